@@ -1,0 +1,1 @@
+"""The torch side of Pomona: networks, training, ONNX export. The only package that imports torch."""

@@ -1,0 +1,1 @@
+"""Pomona wire contract. Each version lives in its own module (``proto.v1``)."""

@@ -1,0 +1,1 @@
+"""Pomona services: one package per pipeline stage plus the shared runtime."""

@@ -1,0 +1,77 @@
+"""The ``pomona`` command.
+
+Every subcommand lives in its own module, imported only when that subcommand runs, so
+``pomona --help`` stays fast and a service never pays for another's imports. A command module
+provides ``add_arguments(parser)`` and ``run(args) -> int``; its module docstring's first line is
+the help text shown in ``pomona --help``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# (command words, module, one-line help). Group words ("eval", "bench", ...) are created on the fly.
+COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
+    (("up",), "services.launcher.up", "start the whole pipeline on this machine (embedded defaults)"),
+    (("echo",), "services.runtime.echo", "subscribe to a key expression and print decoded messages"),
+    (("infer",), "services.infer", "run the whole chain on one RGB-D frame, no bus"),
+    (("dataset", "synth"), "services.orchard_sim.cli_synth", "generate a synthetic RGB-D orchard data set"),
+    (("dataset", "show"), "services.orchard_sim.cli_show", "draw masks, boxes, spheres and grasps of a frame"),
+    (("eval", "recognition"), "services.recognition.evaluate", "precision/recall/F1/mask IoU of Dasnet"),
+    (("eval", "grasp"), "services.grasp_estimation.evaluate", "the paper's Tables 1-2: IoU_3D, orientation"),
+    (("bench", "bus"), "services.runtime.bench_bus", "Zenoh hop latency and throughput of a 640x480 Frame"),
+    (("bench", "synth"), "services.orchard_sim.bench", "synthetic frame generation speed"),
+    (("bench", "recognition"), "services.recognition.bench", "Dasnet onnxruntime CPU latency, fp32 and int8"),
+    (("bench", "grasp"), "services.grasp_estimation.bench", "pre-processing, PointNet, RANSAC, Hough timings"),
+    (("bench", "pipeline"), "services.launcher.bench", "end-to-end latency of the running pipeline"),
+    (("train", "dasnet"), "exporters.dasnet.train", "train Dasnet (needs the 'train' extra: torch)"),
+    (("train", "pointnet"), "exporters.pointnet.train", "train PointNet (needs the 'train' extra: torch)"),
+    (("export", "dasnet"), "exporters.dasnet.export", "export a Dasnet checkpoint to ONNX"),
+    (("export", "pointnet"), "exporters.pointnet.export", "export a PointNet checkpoint to ONNX"),
+]
+
+def build_parser(argv: list[str]) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="pomona", description="Pomona: apple recognition and grasping.")
+    parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ... (default INFO)")
+    groups: dict[tuple[str, ...], argparse._SubParsersAction] = {
+        (): parser.add_subparsers(dest="cmd0", metavar="COMMAND", required=True)
+    }
+    group_parsers: dict[tuple[str, ...], argparse.ArgumentParser] = {}
+    wanted = tuple(a for a in argv if not a.startswith("-"))
+    for words, module, help_text in COMMANDS:
+        for depth in range(1, len(words)):
+            prefix = words[:depth]
+            if prefix not in groups:
+                sub = groups[prefix[:-1]].add_parser(prefix[-1], help=f"{prefix[-1]} commands")
+                group_parsers[prefix] = sub
+                groups[prefix] = sub.add_subparsers(dest=f"cmd{depth}", metavar="COMMAND", required=True)
+        leaf = groups[words[:-1]].add_parser(words[-1], help=help_text, description=help_text)
+        leaf.set_defaults(_module=module)
+        # Only the chosen command's module is imported (to add its arguments).
+        if wanted[: len(words)] == words:
+            try:
+                mod = importlib.import_module(module)
+            except ModuleNotFoundError as exc:
+                leaf.set_defaults(_missing=str(exc))
+            else:
+                mod.add_arguments(leaf)
+    return parser
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(argv)
+    args = parser.parse_args(argv)
+    from services.runtime.logs import setup_logging
+
+    setup_logging(args.log_level)
+    missing = getattr(args, "_missing", None)
+    if missing:
+        print(f"pomona: this command is not available: {missing}", file=sys.stderr)
+        return 2
+    mod = importlib.import_module(args._module)
+    return int(mod.run(args) or 0)
+
+if __name__ == "__main__":
+    sys.exit(main())
