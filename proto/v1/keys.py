@@ -1,0 +1,71 @@
+"""Key expressions and QoS of every v1 topic: the only place they are spelled.
+
+Grammar: ``pomona/<robot>/<camera>/<topic>/v1``. A topic consumed by a scalable stage is also published
+to one worker at a time under ``.../<topic>/v1/to/<instance>`` (see ``services.runtime.dispatch``);
+a plain subscriber uses :func:`Topic.any_key` to see both.
+Liveliness tokens: ``pomona/<robot>/alive/<service>/<instance>``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+from proto.v1 import messages as m
+
+PREFIX = "pomona"
+
+
+class Delivery(Enum):
+    LATEST = "latest"  # frames: a busy stage takes the newest; congestion drops; counted as stale
+    RELIABLE = "reliable"  # poses and arm traffic: reliable, blocking congestion, never dropped silently
+
+
+@dataclass(frozen=True)
+class Topic:
+    name: str
+    message: type
+    delivery: Delivery
+    priority: str  # zenoh.Priority member name
+
+    def key(self, robot: str, camera: str) -> str:
+        return f"{PREFIX}/{robot}/{camera}/{self.name}/v{m.VERSION}"
+
+    def worker_key(self, robot: str, camera: str, instance: str) -> str:
+        return f"{self.key(robot, camera)}/to/{instance}"
+
+    def any_key(self, robot: str = "*", camera: str = "*") -> str:
+        """Matches the broadcast key and every worker key of this topic."""
+        return f"{self.key(robot, camera)}/**"
+
+
+FRAME = Topic("frame", m.Frame, Delivery.LATEST, "DATA")
+DETECTIONS = Topic("detections", m.Detections, Delivery.LATEST, "DATA")
+CLOUDS = Topic("clouds", m.FruitClouds, Delivery.LATEST, "DATA")
+GRASPS = Topic("grasps", m.GraspPoses, Delivery.RELIABLE, "INTERACTIVE_HIGH")
+DROPPED = Topic("dropped", m.FrameDropped, Delivery.RELIABLE, "DATA")
+ARM_COMMAND = Topic("arm/command", m.ArmCommand, Delivery.RELIABLE, "REAL_TIME")
+ARM_STATUS = Topic("arm/status", m.ArmStatus, Delivery.RELIABLE, "INTERACTIVE_HIGH")
+
+TOPICS = (FRAME, DETECTIONS, CLOUDS, GRASPS, DROPPED, ARM_COMMAND, ARM_STATUS)
+
+
+def liveliness_key(robot: str, service: str, instance: str) -> str:
+    return f"{PREFIX}/{robot}/alive/{service}/{instance}"
+
+
+def liveliness_pattern(robot: str = "*", service: str = "*") -> str:
+    return f"{PREFIX}/{robot}/alive/{service}/*"
+
+
+def topic_for_key(key: str) -> Topic | None:
+    """The topic a concrete key belongs to (for ``pomona echo``), or None."""
+    parts = key.split("/")
+    if len(parts) < 5 or parts[0] != PREFIX:
+        return None
+    rest = "/".join(parts[3:])
+    for topic in TOPICS:
+        base = f"{topic.name}/v{m.VERSION}"
+        if rest == base or rest.startswith(base + "/"):
+            return topic
+    return None

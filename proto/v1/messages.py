@@ -1,0 +1,290 @@
+"""Pomona wire contract, version 1: every message of the pipeline.
+
+Units are SI and named in fields; angles in radians; points in metres in the camera optical frame
+(x right, y down, z forward) unless a field's name says otherwise; transforms are ``T_<to>_<from>``.
+Colour is RGB. Every message starts with a :class:`Header`.
+
+Evolution rule: add fields only at the END of a message, with a default; never rename, reuse or retype
+a field. A breaking change is a new module ``proto/v2`` with new keys.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from proto.codec import array_field
+
+VERSION = 1
+
+
+@dataclass(kw_only=True)
+class StageStamp:
+    """One stage's passage: receive and publish wall-clock times (ns since the Unix epoch)."""
+
+    stage: str
+    instance: str
+    recv_ns: int
+    pub_ns: int
+
+
+@dataclass(kw_only=True)
+class Header:
+    """Common header. ``stamp_ns`` is the capture time (not send time); ``frame_id`` is monotonic per camera."""
+
+    schema: str
+    version: int
+    robot: str
+    camera: str
+    frame_id: int
+    stamp_ns: int
+    trail: list[StageStamp] = field(default_factory=list)
+
+    def check(self) -> None:
+        if self.frame_id < 0 or self.stamp_ns < 0:
+            raise ValueError("frame_id and stamp_ns must be >= 0")
+        if len(self.trail) > 32:
+            raise ValueError("timing trail longer than 32 stages")
+
+
+@dataclass(kw_only=True)
+class CameraIntrinsics:
+    """Pinhole intrinsics in pixels; ``distortion`` is the OpenCV coefficient vector (k1, k2, p1, p2, k3, ...)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    distortion: np.ndarray = array_field("<f8", (None,), default_factory=lambda: np.zeros(5))
+    distortion_model: str = "plumb_bob"
+
+    def check(self) -> None:
+        if not (self.fx > 0 and self.fy > 0 and 0 < self.width <= 8192 and 0 < self.height <= 8192):
+            raise ValueError("intrinsics need fx, fy > 0 and 0 < width, height <= 8192")
+        if self.distortion.shape[0] > 14:
+            raise ValueError("distortion has more than 14 coefficients")
+
+
+@dataclass(kw_only=True)
+class Frame:
+    """An RGB-D frame, depth aligned to colour. ``depth * depth_scale_m`` is metres; 0 = no reading."""
+
+    SCHEMA = "pomona.Frame"
+
+    header: Header
+    color: np.ndarray = array_field("|u1", (None, None, 3))  # (H, W, 3) RGB
+    depth: np.ndarray = array_field("<u2", (None, None))  # (H, W)
+    depth_scale_m: float = 0.001
+    intrinsics: CameraIntrinsics | None = None
+    T_base_camera: np.ndarray | None = array_field("<f8", (4, 4), default=None)
+
+    def check(self) -> None:
+        h, w = self.color.shape[:2]
+        if self.depth.shape != (h, w):
+            raise ValueError(f"depth shape {self.depth.shape} does not match colour {(h, w)}")
+        if self.intrinsics is None:
+            raise ValueError("intrinsics are missing")
+        if (self.intrinsics.width, self.intrinsics.height) != (w, h):
+            raise ValueError(f"intrinsics size {self.intrinsics.width}x{self.intrinsics.height} is not {w}x{h}")
+        if not 0 < self.depth_scale_m < 1:
+            raise ValueError("depth_scale_m must be in (0, 1)")
+
+
+@dataclass(kw_only=True)
+class PackedMask:
+    """A binary mask cropped to its box: ``bits`` is ``np.packbits`` of the (height, width) crop, row-major.
+
+    The crop's top-left pixel is (x0, y0) in the full image.
+    """
+
+    x0: int
+    y0: int
+    width: int
+    height: int
+    bits: np.ndarray = array_field("|u1", (None,))
+
+    def check(self) -> None:
+        if min(self.x0, self.y0, self.width, self.height) < 0 or self.width * self.height > 8192 * 8192:
+            raise ValueError("mask origin and size must be >= 0 and bounded")
+        if self.bits.shape[0] != (self.width * self.height + 7) // 8:
+            raise ValueError(f"{self.bits.shape[0]} mask bytes for a {self.width}x{self.height} crop")
+
+    @classmethod
+    def from_full(cls, mask: np.ndarray) -> PackedMask:
+        """(H, W) bool full-image mask -> packed crop (empty mask -> 0x0 crop)."""
+        ys, xs = np.nonzero(mask)
+        if ys.size == 0:
+            return cls(0, 0, 0, 0, np.zeros(0, np.uint8))
+        y0, y1, x0, x1 = int(ys.min()), int(ys.max()) + 1, int(xs.min()), int(xs.max()) + 1
+        crop = np.ascontiguousarray(mask[y0:y1, x0:x1], dtype=bool)
+        return cls(x0, y0, x1 - x0, y1 - y0, np.packbits(crop.ravel()))
+
+    def to_full(self, height: int, width: int) -> np.ndarray:
+        """The (height, width) bool full-image mask; pixels outside the image are cut off."""
+        full = np.zeros((height, width), dtype=bool)
+        if self.width == 0 or self.height == 0:
+            return full
+        crop = np.unpackbits(self.bits, count=self.width * self.height).reshape(self.height, self.width)
+        y1, x1 = min(self.y0 + self.height, height), min(self.x0 + self.width, width)
+        if y1 > self.y0 and x1 > self.x0:
+            full[self.y0 : y1, self.x0 : x1] = crop[: y1 - self.y0, : x1 - self.x0].astype(bool)
+        return full
+
+
+@dataclass(kw_only=True)
+class Instance:
+    """One detected fruit: box (x0, y0, x1, y1) in pixels of the frame, score in [0, 1], class, mask."""
+
+    box_xyxy: np.ndarray = array_field("<f4", (4,))
+    score: float = 0.0
+    class_id: int = 0
+    mask: PackedMask | None = None
+
+    def check(self) -> None:
+        if not 0.0 <= self.score <= 1.0:
+            raise ValueError(f"score {self.score} outside [0, 1]")
+
+
+@dataclass(kw_only=True)
+class Detections:
+    """Dasnet's output for one frame. ``model`` names the model file/version that produced it."""
+
+    SCHEMA = "pomona.Detections"
+
+    header: Header
+    image_width: int
+    image_height: int
+    instances: list[Instance] = field(default_factory=list)
+    model: str = ""
+
+
+@dataclass(kw_only=True)
+class FruitCloud:
+    """One fruit's filtered, sampled cloud: ``points`` (N, 3) metres; ``centre_m`` is their mean."""
+
+    detection_index: int
+    points: np.ndarray = array_field("<f4", (None, 3))
+    centre_m: np.ndarray = array_field("<f4", (3,))
+    n_raw: int = 0
+    n_filtered: int = 0
+    n_voxel: int = 0
+    box_xyxy: np.ndarray = array_field("<f4", (4,), default_factory=lambda: np.zeros(4, np.float32))
+    score: float = 0.0
+
+
+@dataclass(kw_only=True)
+class RejectedFruit:
+    """A detection that did not become a cloud, with a low-cardinality reason (e.g. ``too_few_points``)."""
+
+    detection_index: int
+    reason: str
+
+
+@dataclass(kw_only=True)
+class FruitClouds:
+    SCHEMA = "pomona.FruitClouds"
+
+    header: Header
+    clouds: list[FruitCloud] = field(default_factory=list)
+    rejected: list[RejectedFruit] = field(default_factory=list)
+    n_detections: int = 0
+
+
+@dataclass(kw_only=True)
+class Grasp:
+    """Sphere and grasp pose of one fruit, camera optical frame.
+
+    ``position_m`` is the grasp position (visible-part centre); ``theta_rad``/``phi_rad`` per
+    ``services.runtime.geometry``; ``T_camera_grasp`` the 4x4 pose (x axis = approach direction);
+    ``T_base_grasp`` the same in the robot base frame when ``T_base_camera`` is known.
+    ``method`` is ``pointnet``, ``ransac`` or ``hough``; ``flags`` lists quality issues (empty = good).
+    """
+
+    detection_index: int
+    centre_m: np.ndarray = array_field("<f4", (3,))
+    radius_m: float = 0.0
+    position_m: np.ndarray = array_field("<f4", (3,))
+    theta_rad: float = 0.0
+    phi_rad: float = 0.0
+    T_camera_grasp: np.ndarray = array_field("<f8", (4, 4))
+    T_base_grasp: np.ndarray | None = array_field("<f8", (4, 4), default=None)
+    method: str = "pointnet"
+    valid: bool = True
+    flags: list[str] = field(default_factory=list)
+    score: float = 0.0
+
+    def check(self) -> None:
+        if self.radius_m < 0:
+            raise ValueError("radius_m < 0")
+        if abs(self.theta_rad) > math.pi or abs(self.phi_rad) > math.pi:
+            raise ValueError("angles outside [-pi, pi]")
+
+
+@dataclass(kw_only=True)
+class GraspPoses:
+    SCHEMA = "pomona.GraspPoses"
+
+    header: Header
+    grasps: list[Grasp] = field(default_factory=list)
+
+
+@dataclass(kw_only=True)
+class FrameDropped:
+    """A stage gave up on a frame: ``reason`` is low-cardinality (``stale``, ``busy``, ``bad_input``, ...).
+
+    Every frame ends as a GraspPoses or as one of these, so the pose consumer can account for all of them.
+    """
+
+    SCHEMA = "pomona.FrameDropped"
+
+    header: Header
+    stage: str
+    reason: str
+    detail: str = ""
+
+
+@dataclass(kw_only=True)
+class ArmCommand:
+    """Pick one fruit: go to ``T_base_grasp`` (robot base frame) and detach."""
+
+    SCHEMA = "pomona.ArmCommand"
+
+    header: Header
+    command_id: int
+    target_id: int
+    T_base_grasp: np.ndarray = array_field("<f8", (4, 4))
+    radius_m: float = 0.0
+    approach_speed_m_s: float = 0.1
+
+
+@dataclass(kw_only=True)
+class ArmStatus:
+    """What the arm did with a command: ``state`` in accepted, executing, succeeded, failed, rejected."""
+
+    SCHEMA = "pomona.ArmStatus"
+
+    header: Header
+    command_id: int
+    state: str
+    reason: str = ""
+    duration_s: float = 0.0
+
+    def check(self) -> None:
+        if self.state not in ARM_STATES:
+            raise ValueError(f"state {self.state!r} not in {ARM_STATES}")
+
+
+ARM_STATES = ("accepted", "executing", "succeeded", "failed", "rejected")
+
+MESSAGE_TYPES = (Frame, Detections, FruitClouds, GraspPoses, FrameDropped, ArmCommand, ArmStatus)
+
+
+def make_header(schema: str, robot: str, camera: str, frame_id: int, stamp_ns: int, trail=None) -> Header:
+    return Header(
+        schema=schema, version=VERSION, robot=robot, camera=camera, frame_id=frame_id, stamp_ns=stamp_ns,
+        trail=list(trail or []),
+    )

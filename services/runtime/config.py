@@ -1,0 +1,141 @@
+"""Typed service configuration from TOML files.
+
+Every service config is a dataclass whose fields have defaults (the embedded defaults run the whole
+pipeline on one machine). A TOML file overrides any subset; unknown keys and wrong types are errors
+that name the file and the field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+class ConfigError(ValueError):
+    pass
+
+
+@dataclass
+class BusConfig:
+    """Zenoh session settings. ``mode`` is client, peer or router; endpoints are zenoh locators."""
+
+    mode: str = "client"
+    connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    listen: list[str] = field(default_factory=list)
+    multicast_scouting: bool = False
+    # Session lease: how fast a dead peer's liveliness token disappears (dispatch fails over in ~lease).
+    lease_ms: int = 1000
+    config_file: str = ""  # a full zenoh JSON5 config; when set, it wins over the fields above
+
+
+@dataclass
+class IdentityConfig:
+    robot: str = "harvester1"
+    camera: str = "cam0"
+    instance: str = ""  # empty: <service>-<pid>
+
+
+@dataclass
+class MetricsConfig:
+    port: int = 0  # 0: no /metrics endpoint
+    host: str = "127.0.0.1"
+
+
+@dataclass
+class CommonConfig:
+    identity: IdentityConfig = field(default_factory=IdentityConfig)
+    bus: BusConfig = field(default_factory=BusConfig)
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
+    log_level: str = "INFO"
+
+
+T = typing.TypeVar("T")
+
+
+def _build(cls: type[T], data: dict[str, typing.Any], where: str) -> T:
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {unknown}; known: {sorted(names)}")
+    kwargs = {}
+    for name, value in data.items():
+        kwargs[name] = _coerce(value, hints[name], f"{where}.{name}")
+    return cls(**kwargs)
+
+
+def _coerce(value: typing.Any, hint: typing.Any, where: str) -> typing.Any:
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        return None if value is None else _coerce(value, args[0], where)
+    if dataclasses.is_dataclass(hint):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a table, got {value!r}")
+        return _build(hint, value, where)
+    if origin is list:
+        (item,) = typing.get_args(hint)
+        if not isinstance(value, list):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        return [_coerce(v, item, f"{where}[{i}]") for i, v in enumerate(value)]
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        return tuple(value)
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a table, got {value!r}")
+        return dict(value)
+    if hint is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if hint in (int, float, str, bool) and not (type(value) is hint):
+        raise ConfigError(f"{where}: expected {hint.__name__}, got {value!r}")
+    return value
+
+
+def load_config(cls: type[T], path: str | Path | None = None, overrides: dict | None = None) -> T:
+    """Defaults of ``cls``, then the TOML file at ``path``, then ``overrides`` (a nested dict)."""
+    data: dict[str, typing.Any] = {}
+    where = cls.__name__
+    if path:
+        p = Path(path)
+        where = str(p)
+        try:
+            data = tomllib.loads(p.read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"{p}: config file not found") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    if overrides:
+        data = _merge(data, overrides)
+    return _build(cls, data, where)
+
+
+def _merge(base: dict, extra: dict) -> dict:
+    out = dict(base)
+    for k, v in extra.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def parse_set_options(items: list[str]) -> dict:
+    """``["bus.mode=peer", "recognition.threads=2"]`` -> nested dict; values parsed as TOML scalars."""
+    out: dict = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE")
+        key, raw = item.split("=", 1)
+        try:
+            value = tomllib.loads(f"v = {raw}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw
+        node = out
+        parts = key.split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = value
+    return out

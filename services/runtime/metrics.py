@@ -1,0 +1,143 @@
+"""Every Prometheus metric of Pomona, named once (DESIGN.md "Metrics").
+
+Names are ``pomona_<what>_<unit>``; labels are low-cardinality only (service, instance, stage, reason,
+outcome). Each service instance owns an isolated ``CollectorRegistry`` so tests can read exact values.
+Dashboards (``deploy/grafana``) and alert rules (``deploy/prometheus``) use these names.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+
+# The paper's figure on a GTX-980M laptop: our real-time budget per frame, capture to pose.
+BUDGET_S = 0.32
+
+STAGE_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.02, 0.04, 0.06, 0.08, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 2.5)
+E2E_BUCKETS_S = (0.05, 0.08, 0.1, 0.12, 0.14, 0.16, 0.2, 0.24, 0.28, 0.32, 0.36, 0.4, 0.5, 0.75, 1.0, 2.0, 5.0)
+
+# Metric names, for code that reads them back (tests, dashboards' generator, bench).
+MESSAGES_IN = "pomona_messages_in_total"
+MESSAGES_OUT = "pomona_messages_out_total"
+FRAMES_DROPPED = "pomona_frames_dropped_total"
+BAD_MESSAGES = "pomona_bad_messages_total"
+PROCESSING_SECONDS = "pomona_processing_seconds"
+IN_PROGRESS = "pomona_in_progress"
+LAST_PROCESSED = "pomona_last_processed_timestamp_seconds"
+SERVICE_INFO = "pomona_service_info"
+E2E_LATENCY = "pomona_e2e_latency_seconds"
+STAGE_LATENCY = "pomona_stage_latency_seconds"
+FRAMES_OVER_BUDGET = "pomona_frames_over_budget_total"
+FRAMES_ACCOUNTED = "pomona_frames_accounted_total"
+POSES_REJECTED = "pomona_poses_rejected_total"
+ARM_PICKS = "pomona_arm_picks_total"
+LIVE_INSTANCES = "pomona_live_instances"
+BUDGET_GAUGE = "pomona_latency_budget_seconds"
+
+
+@dataclass
+class ServiceMetrics:
+    """The per-stage metrics every service has. Create with :func:`service_metrics`."""
+
+    registry: CollectorRegistry
+    service: str
+    instance: str
+    messages_in: Counter
+    messages_out: Counter
+    dropped: Counter
+    bad_messages: Counter
+    processing: Histogram
+    in_progress: Gauge
+    last_processed: Gauge
+
+    def labels(self) -> dict[str, str]:
+        return {"service": self.service, "instance": self.instance}
+
+    def drop(self, reason: str, n: int = 1) -> None:
+        self.dropped.labels(self.service, self.instance, reason).inc(n)
+
+    def bad(self, reason: str) -> None:
+        self.bad_messages.labels(self.service, self.instance, reason).inc()
+
+    def count_in(self) -> None:
+        self.messages_in.labels(self.service, self.instance).inc()
+
+    def count_out(self) -> None:
+        self.messages_out.labels(self.service, self.instance).inc()
+
+    def observe_processing(self, seconds: float) -> None:
+        self.processing.labels(self.service, self.instance).observe(seconds)
+        self.last_processed.labels(self.service, self.instance).set(time.time())
+
+
+def service_metrics(service: str, instance: str, registry: CollectorRegistry | None = None) -> ServiceMetrics:
+    reg = registry or CollectorRegistry()
+    sl = ("service", "instance")
+    info = Gauge(SERVICE_INFO, "Always 1 for a running service instance", sl, registry=reg)
+    info.labels(service, instance).set(1)
+    Gauge(BUDGET_GAUGE, "The real-time budget per frame, capture to pose", registry=reg).set(BUDGET_S)
+    m = ServiceMetrics(
+        registry=reg,
+        service=service,
+        instance=instance,
+        messages_in=Counter(MESSAGES_IN.removesuffix("_total"), "Messages received", sl, registry=reg),
+        messages_out=Counter(MESSAGES_OUT.removesuffix("_total"), "Messages published", sl, registry=reg),
+        dropped=Counter(
+            FRAMES_DROPPED.removesuffix("_total"), "Frames this stage gave up on, by reason", (*sl, "reason"),
+            registry=reg,
+        ),
+        bad_messages=Counter(
+            BAD_MESSAGES.removesuffix("_total"), "Undecodable or invalid messages, by reason", (*sl, "reason"),
+            registry=reg,
+        ),
+        processing=Histogram(
+            PROCESSING_SECONDS, "Time to process one message", sl, buckets=STAGE_BUCKETS_S, registry=reg
+        ),
+        in_progress=Gauge(IN_PROGRESS, "Messages being processed now", sl, registry=reg),
+        last_processed=Gauge(LAST_PROCESSED, "Unix time of the last processed message", sl, registry=reg),
+    )
+    m.messages_in.labels(service, instance)
+    m.messages_out.labels(service, instance)
+    m.in_progress.labels(service, instance).set(0)
+    return m
+
+
+@dataclass
+class PipelineMetrics:
+    """End-to-end metrics, kept by the pose consumer (the end of the line)."""
+
+    e2e: Histogram
+    stage: Histogram
+    over_budget: Counter
+    accounted: Counter
+    poses_rejected: Counter
+    arm_picks: Counter
+    live_instances: Gauge
+
+
+def pipeline_metrics(registry: CollectorRegistry) -> PipelineMetrics:
+    return PipelineMetrics(
+        e2e=Histogram(E2E_LATENCY, "Capture-to-pose latency per frame", buckets=E2E_BUCKETS_S, registry=registry),
+        stage=Histogram(
+            STAGE_LATENCY, "Per-stage latency from the timing trail (receive to publish, or transit)",
+            ("stage",), buckets=STAGE_BUCKETS_S, registry=registry,
+        ),
+        over_budget=Counter(
+            FRAMES_OVER_BUDGET.removesuffix("_total"), f"Frames whose capture-to-pose latency exceeded {BUDGET_S} s",
+            registry=registry,
+        ),
+        accounted=Counter(
+            FRAMES_ACCOUNTED.removesuffix("_total"),
+            "Every camera frame's fate: processed, dropped (by stage, reason) or lost", ("outcome", "stage", "reason"),
+            registry=registry,
+        ),
+        poses_rejected=Counter(
+            POSES_REJECTED.removesuffix("_total"), "Grasp poses the arm side refused, by reason", ("reason",),
+            registry=registry,
+        ),
+        arm_picks=Counter(ARM_PICKS.removesuffix("_total"), "Picks the arm finished, by result", ("result",),
+                          registry=registry),
+        live_instances=Gauge(LIVE_INSTANCES, "Live service instances seen on the bus", ("stage",), registry=registry),
+    )
