@@ -1,0 +1,1 @@
+"""PointNet grasp estimation, torch side: network, augmentations, training pool, training, ONNX export."""

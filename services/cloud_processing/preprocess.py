@@ -1,0 +1,142 @@
+"""The one pre-processing of a fruit's point cloud (DESIGN.md, "Point cloud pre-processing").
+
+mask + aligned depth + intrinsics -> points (``points_from_mask``), then ``preprocess_fruit``:
+drop non-finite and out-of-range points, Euclidean outlier rejection (distance to the cloud centre
+> ``outlier_factor`` x the mean distance, ``outlier_passes`` times), Open3D voxel downsampling
+(``voxel_size_m``), rejection of clouds with fewer than ``min_points`` voxels, and ``n_points`` picked
+at random without replacement (seeded through the caller's ``np.random.Generator``).
+
+All points are float32 metres in the camera optical frame O (x right, y down, z forward).
+Used as is by the cloud-processing service, the PointNet training pool and ``pomona eval grasp``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+REJECT_REASONS = ("too_few_points", "no_depth", "non_finite")
+
+
+@dataclass(frozen=True)
+class PreprocessConfig:
+    outlier_factor: float = 2.0  # reject points farther than this x the mean distance to the centre
+    outlier_passes: int = 3
+    voxel_size_m: float = 0.003
+    n_points: int = 200  # points handed to the grasp estimator
+    min_points: int = 200  # fewer voxels than this after downsampling: rejected
+    min_depth_m: float = 0.1
+    max_depth_m: float = 3.0
+
+    def __post_init__(self) -> None:
+        if self.n_points > self.min_points:
+            raise ValueError(
+                f"PreprocessConfig: n_points ({self.n_points}) must not exceed min_points ({self.min_points})"
+            )
+        if self.voxel_size_m < 0 or self.outlier_factor <= 0 or self.outlier_passes < 0:
+            raise ValueError("PreprocessConfig: voxel_size_m >= 0, outlier_factor > 0, outlier_passes >= 0")
+
+
+@dataclass
+class PreprocessResult:
+    """``points`` (n_points, 3) float32 metres in O, or None when rejected (then ``reject_reason`` says why).
+
+    ``centre`` (3,) float32: mean of the returned points (the visible-part centre the network input is
+    expressed relative to); of whatever survived when rejected, NaN when nothing did.
+    ``n_raw`` input points, ``n_filtered`` after finite/depth checks and outlier rejection, ``n_voxel``
+    after voxel downsampling.
+    """
+
+    points: np.ndarray | None
+    centre: np.ndarray
+    n_raw: int
+    n_filtered: int
+    n_voxel: int
+    reject_reason: str | None = None
+
+
+def points_from_mask(
+    mask: np.ndarray, depth_mm: np.ndarray, fx: float, fy: float, cx: float, cy: float
+) -> np.ndarray:
+    """Back-project the masked, valid depth pixels. mask (H, W) bool, depth_mm (H, W) uint16 (0 = no reading).
+
+    Returns (M, 3) float32 metres in the optical frame: x = (u - cx) z / fx, y = (v - cy) z / fy.
+    """
+    mask = np.asarray(mask)
+    depth_mm = np.asarray(depth_mm)
+    if mask.shape != depth_mm.shape[:2] or depth_mm.ndim != 2:
+        raise ValueError(f"points_from_mask: mask {mask.shape} and depth {depth_mm.shape} must share (H, W)")
+    sel = mask.astype(bool) & (depth_mm > 0)
+    v, u = np.nonzero(sel)
+    z = depth_mm[v, u].astype(np.float32) * np.float32(0.001)
+    x = (u.astype(np.float32) - np.float32(cx)) * z / np.float32(fx)
+    y = (v.astype(np.float32) - np.float32(cy)) * z / np.float32(fy)
+    return np.stack([x, y, z], axis=1).astype(np.float32, copy=False)
+
+
+def reject_outliers(points: np.ndarray, factor: float, passes: int) -> np.ndarray:
+    """Keep points within ``factor`` x the mean distance to the centroid, ``passes`` times. (M, 3)->(K, 3)"""
+    for _ in range(passes):
+        if len(points) < 2:
+            break
+        dist = np.linalg.norm(points - points.mean(axis=0), axis=1)
+        keep = dist <= factor * dist.mean()
+        if keep.all():
+            break  # further passes would keep everything too
+        points = points[keep]
+    return points
+
+
+def voxel_downsample(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
+    """Open3D voxel downsampling (the mean of the points in each voxel). (M, 3) float -> (K, 3) float32."""
+    if voxel_size_m <= 0 or len(points) == 0:
+        return points.astype(np.float32, copy=False)
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+    return np.asarray(pcd.voxel_down_sample(voxel_size_m).points, dtype=np.float32)
+
+
+def filter_and_downsample(points: np.ndarray, cfg: PreprocessConfig) -> PreprocessResult:
+    """Every step but the final random pick: ``.points`` is the whole voxel cloud (n_voxel, 3), or None.
+
+    ``preprocess_fruit`` is this plus the pick; the PointNet training pool keeps the whole voxel cloud so
+    that each epoch can draw fresh 200-point subsets the same way the runtime does.
+    """
+    pts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+    n_raw = len(pts)
+    nan3 = np.full(3, np.nan, np.float32)
+    if n_raw == 0:
+        return PreprocessResult(None, nan3, 0, 0, 0, "no_depth")
+    finite = np.isfinite(pts).all(axis=1)
+    if not finite.any():
+        return PreprocessResult(None, nan3, n_raw, 0, 0, "non_finite")
+    pts = pts[finite]
+    pts = pts[(pts[:, 2] >= cfg.min_depth_m) & (pts[:, 2] <= cfg.max_depth_m)]
+    if len(pts) == 0:
+        return PreprocessResult(None, nan3, n_raw, 0, 0, "no_depth")
+    pts = reject_outliers(pts, cfg.outlier_factor, cfg.outlier_passes)
+    n_filtered = len(pts)
+    vox = voxel_downsample(pts, cfg.voxel_size_m)
+    n_voxel = len(vox)
+    centre = vox.mean(axis=0).astype(np.float32) if n_voxel else nan3
+    if n_voxel < cfg.min_points:
+        return PreprocessResult(None, centre, n_raw, n_filtered, n_voxel, "too_few_points")
+    return PreprocessResult(vox, centre, n_raw, n_filtered, n_voxel, None)
+
+
+def pick_points(vox: np.ndarray, n_points: int, rng: np.random.Generator) -> np.ndarray:
+    """``n_points`` of the voxel cloud (K >= n_points, 3) at random, without replacement. -> float32."""
+    idx = rng.choice(len(vox), size=n_points, replace=False)
+    return np.ascontiguousarray(vox[idx], dtype=np.float32)
+
+
+def preprocess_fruit(points: np.ndarray, cfg: PreprocessConfig, rng: np.random.Generator) -> PreprocessResult:
+    """One fruit's raw cloud (M, 3) float32 metres in O -> PreprocessResult (see its docstring)."""
+    res = filter_and_downsample(points, cfg)
+    if res.points is None:
+        return res
+    out = pick_points(res.points, cfg.n_points, rng)
+    res.points, res.centre = out, out.mean(axis=0).astype(np.float32)
+    return res
