@@ -1,0 +1,23 @@
+"""Synthetic RGB-D orchard: ray-cast apples, leaves, branches and background with full ground truth.
+
+The one generator for training (exporters/), tests, benchmarks and the pipeline's default camera.
+numpy + opencv only (no torch). See docs/synthetic-data.md.
+"""
+
+from .clouds import CONDITIONS, make_fruit_clouds
+from .config import VARIETIES, CameraConfig, CloudSetConfig, DepthModelConfig, SceneConfig
+from .render import AppleTruth, SynthFrame, render_frame, render_scene
+
+__all__ = [
+    "CONDITIONS",
+    "VARIETIES",
+    "AppleTruth",
+    "CameraConfig",
+    "CloudSetConfig",
+    "DepthModelConfig",
+    "SceneConfig",
+    "SynthFrame",
+    "make_fruit_clouds",
+    "render_frame",
+    "render_scene",
+]
