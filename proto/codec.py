@@ -95,7 +95,9 @@ def _decode_array(raw: typing.Any, spec: ArraySpec | None, where: str) -> np.nda
     if (
         not isinstance(shape, list)
         or len(shape) > 8
-        or not all(isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= MAX_ARRAY_ELEMENTS for n in shape)
+        or not all(
+            isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= MAX_ARRAY_ELEMENTS for n in shape
+        )
     ):
         raise DecodeError("bad_shape", f"{where}: shape {shape!r} is not a list of sizes")
     n_elements = math.prod(shape)
@@ -109,8 +111,9 @@ def _decode_array(raw: typing.Any, spec: ArraySpec | None, where: str) -> np.nda
     np_dtype = np.dtype(dtype)
     if len(data) != n_elements * np_dtype.itemsize:
         raise DecodeError(
-            "bad_shape", f"{where}: {len(data)} bytes for shape {tuple(shape)} of {dtype} "
-            f"(needs {n_elements * np_dtype.itemsize})"
+            "bad_shape",
+            f"{where}: {len(data)} bytes for shape {tuple(shape)} of {dtype} "
+            f"(needs {n_elements * np_dtype.itemsize})",
         )
     arr = np.frombuffer(data, dtype=np_dtype).reshape(shape)
     if np_dtype.kind == "f" and not np.isfinite(arr).all():
@@ -193,7 +196,14 @@ def decode(payload: bytes | bytearray | memoryview, cls: type) -> typing.Any:
             max_map_len=MAX_MAP_LEN,
             max_ext_len=0,
         )
-    except (ValueError, msgpack.UnpackException, TypeError, OverflowError, MemoryError, RecursionError) as exc:
+    except (
+        ValueError,
+        msgpack.UnpackException,
+        TypeError,
+        OverflowError,
+        MemoryError,
+        RecursionError,
+    ) as exc:
         # ExtraData, FormatError, StackError and "exceeds max_*_len" are all ValueError subclasses.
         raise DecodeError("not_msgpack", f"{type(exc).__name__}: {exc}"[:300]) from None
     header = raw.get("header") if isinstance(raw, dict) else None

@@ -15,22 +15,48 @@ import sys
 # (command words, module, one-line help). Group words ("eval", "bench", ...) are created on the fly.
 COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("up",), "services.launcher.up", "start the whole pipeline on this machine (embedded defaults)"),
+    (("router",), "services.runtime.router", "run a Zenoh router (the hub services connect to)"),
     (("echo",), "services.runtime.echo", "subscribe to a key expression and print decoded messages"),
     (("infer",), "services.infer", "run the whole chain on one RGB-D frame, no bus"),
     (("dataset", "synth"), "services.orchard_sim.cli_synth", "generate a synthetic RGB-D orchard data set"),
-    (("dataset", "show"), "services.orchard_sim.cli_show", "draw masks, boxes, spheres and grasps of a frame"),
+    (
+        ("dataset", "show"),
+        "services.orchard_sim.cli_show",
+        "draw masks, boxes, spheres and grasps of a frame",
+    ),
     (("eval", "recognition"), "services.recognition.evaluate", "precision/recall/F1/mask IoU of Dasnet"),
     (("eval", "grasp"), "services.grasp_estimation.evaluate", "the paper's Tables 1-2: IoU_3D, orientation"),
     (("bench", "bus"), "services.runtime.bench_bus", "Zenoh hop latency and throughput of a 640x480 Frame"),
     (("bench", "synth"), "services.orchard_sim.bench", "synthetic frame generation speed"),
     (("bench", "recognition"), "services.recognition.bench", "Dasnet onnxruntime CPU latency, fp32 and int8"),
-    (("bench", "grasp"), "services.grasp_estimation.bench", "pre-processing, PointNet, RANSAC, Hough timings"),
+    (
+        ("bench", "grasp"),
+        "services.grasp_estimation.bench",
+        "pre-processing, PointNet, RANSAC, Hough timings",
+    ),
     (("bench", "pipeline"), "services.launcher.bench", "end-to-end latency of the running pipeline"),
     (("train", "dasnet"), "exporters.dasnet.train", "train Dasnet (needs the 'train' extra: torch)"),
     (("train", "pointnet"), "exporters.pointnet.train", "train PointNet (needs the 'train' extra: torch)"),
     (("export", "dasnet"), "exporters.dasnet.export", "export a Dasnet checkpoint to ONNX"),
     (("export", "pointnet"), "exporters.pointnet.export", "export a PointNet checkpoint to ONNX"),
 ]
+
+
+def _command_words(argv: list[str]) -> tuple[str, ...]:
+    """The leading command words of argv, skipping the global options (and their values)."""
+    words, i = [], 0
+    while i < len(argv):
+        a = argv[i]
+        if a == "--log-level":
+            i += 2
+            continue
+        if a.startswith("-"):
+            i += 1
+            continue
+        words.append(a)
+        i += 1
+    return tuple(words)
+
 
 def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pomona", description="Pomona: apple recognition and grasping.")
@@ -39,7 +65,7 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
         (): parser.add_subparsers(dest="cmd0", metavar="COMMAND", required=True)
     }
     group_parsers: dict[tuple[str, ...], argparse.ArgumentParser] = {}
-    wanted = tuple(a for a in argv if not a.startswith("-"))
+    wanted = _command_words(argv)
     for words, module, help_text in COMMANDS:
         for depth in range(1, len(words)):
             prefix = words[:depth]
@@ -59,6 +85,7 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
                 mod.add_arguments(leaf)
     return parser
 
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser(argv)
@@ -72,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     mod = importlib.import_module(args._module)
     return int(mod.run(args) or 0)
+
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -89,7 +89,9 @@ class Frame:
         if self.intrinsics is None:
             raise ValueError("intrinsics are missing")
         if (self.intrinsics.width, self.intrinsics.height) != (w, h):
-            raise ValueError(f"intrinsics size {self.intrinsics.width}x{self.intrinsics.height} is not {w}x{h}")
+            raise ValueError(
+                f"intrinsics size {self.intrinsics.width}x{self.intrinsics.height} is not {w}x{h}"
+            )
         if not 0 < self.depth_scale_m < 1:
             raise ValueError("depth_scale_m must be in (0, 1)")
 
@@ -118,10 +120,10 @@ class PackedMask:
         """(H, W) bool full-image mask -> packed crop (empty mask -> 0x0 crop)."""
         ys, xs = np.nonzero(mask)
         if ys.size == 0:
-            return cls(0, 0, 0, 0, np.zeros(0, np.uint8))
+            return cls(x0=0, y0=0, width=0, height=0, bits=np.zeros(0, np.uint8))
         y0, y1, x0, x1 = int(ys.min()), int(ys.max()) + 1, int(xs.min()), int(xs.max()) + 1
         crop = np.ascontiguousarray(mask[y0:y1, x0:x1], dtype=bool)
-        return cls(x0, y0, x1 - x0, y1 - y0, np.packbits(crop.ravel()))
+        return cls(x0=x0, y0=y0, width=x1 - x0, height=y1 - y0, bits=np.packbits(crop.ravel()))
 
     def to_full(self, height: int, width: int) -> np.ndarray:
         """The (height, width) bool full-image mask; pixels outside the image are cut off."""
@@ -285,6 +287,11 @@ MESSAGE_TYPES = (Frame, Detections, FruitClouds, GraspPoses, FrameDropped, ArmCo
 
 def make_header(schema: str, robot: str, camera: str, frame_id: int, stamp_ns: int, trail=None) -> Header:
     return Header(
-        schema=schema, version=VERSION, robot=robot, camera=camera, frame_id=frame_id, stamp_ns=stamp_ns,
+        schema=schema,
+        version=VERSION,
+        robot=robot,
+        camera=camera,
+        frame_id=frame_id,
+        stamp_ns=stamp_ns,
         trail=list(trail or []),
     )

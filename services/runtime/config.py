@@ -29,6 +29,7 @@ class BusConfig:
     multicast_scouting: bool = False
     # Session lease: how fast a dead peer's liveliness token disappears (dispatch fails over in ~lease).
     lease_ms: int = 1000
+    open_timeout_s: float = 15.0  # keep retrying to reach the router this long at start-up
     config_file: str = ""  # a full zenoh JSON5 config; when set, it wins over the fields above
 
 
@@ -92,7 +93,7 @@ def _coerce(value: typing.Any, hint: typing.Any, where: str) -> typing.Any:
         return dict(value)
     if hint is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
-    if hint in (int, float, str, bool) and not (type(value) is hint):
+    if hint in (int, float, str, bool) and type(value) is not hint:
         raise ConfigError(f"{where}: expected {hint.__name__}, got {value!r}")
     return value
 

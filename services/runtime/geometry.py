@@ -34,7 +34,9 @@ def body_to_optical(v_B: np.ndarray) -> np.ndarray:
     return np.stack([-v_B[..., 1], -v_B[..., 2], v_B[..., 0]], axis=-1)
 
 
-def approach_angles(visible_centre_O: np.ndarray, apple_centre_O: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def approach_angles(
+    visible_centre_O: np.ndarray, apple_centre_O: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """θ, φ (radians, unclipped) of the approach from ``v`` to ``c``. Inputs (..., 3) metres in O."""
     d_O = np.asarray(apple_centre_O, np.float64) - np.asarray(visible_centre_O, np.float64)
     norm = np.linalg.norm(d_O, axis=-1, keepdims=True)

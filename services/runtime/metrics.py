@@ -16,7 +16,25 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 BUDGET_S = 0.32
 
 STAGE_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.02, 0.04, 0.06, 0.08, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 2.5)
-E2E_BUCKETS_S = (0.05, 0.08, 0.1, 0.12, 0.14, 0.16, 0.2, 0.24, 0.28, 0.32, 0.36, 0.4, 0.5, 0.75, 1.0, 2.0, 5.0)
+E2E_BUCKETS_S = (
+    0.05,
+    0.08,
+    0.1,
+    0.12,
+    0.14,
+    0.16,
+    0.2,
+    0.24,
+    0.28,
+    0.32,
+    0.36,
+    0.4,
+    0.5,
+    0.75,
+    1.0,
+    2.0,
+    5.0,
+)
 
 # Metric names, for code that reads them back (tests, dashboards' generator, bench).
 MESSAGES_IN = "pomona_messages_in_total"
@@ -85,11 +103,15 @@ def service_metrics(service: str, instance: str, registry: CollectorRegistry | N
         messages_in=Counter(MESSAGES_IN.removesuffix("_total"), "Messages received", sl, registry=reg),
         messages_out=Counter(MESSAGES_OUT.removesuffix("_total"), "Messages published", sl, registry=reg),
         dropped=Counter(
-            FRAMES_DROPPED.removesuffix("_total"), "Frames this stage gave up on, by reason", (*sl, "reason"),
+            FRAMES_DROPPED.removesuffix("_total"),
+            "Frames this stage gave up on, by reason",
+            (*sl, "reason"),
             registry=reg,
         ),
         bad_messages=Counter(
-            BAD_MESSAGES.removesuffix("_total"), "Undecodable or invalid messages, by reason", (*sl, "reason"),
+            BAD_MESSAGES.removesuffix("_total"),
+            "Undecodable or invalid messages, by reason",
+            (*sl, "reason"),
             registry=reg,
         ),
         processing=Histogram(
@@ -119,25 +141,40 @@ class PipelineMetrics:
 
 def pipeline_metrics(registry: CollectorRegistry) -> PipelineMetrics:
     return PipelineMetrics(
-        e2e=Histogram(E2E_LATENCY, "Capture-to-pose latency per frame", buckets=E2E_BUCKETS_S, registry=registry),
+        e2e=Histogram(
+            E2E_LATENCY, "Capture-to-pose latency per frame", buckets=E2E_BUCKETS_S, registry=registry
+        ),
         stage=Histogram(
-            STAGE_LATENCY, "Per-stage latency from the timing trail (receive to publish, or transit)",
-            ("stage",), buckets=STAGE_BUCKETS_S, registry=registry,
+            STAGE_LATENCY,
+            "Per-stage latency from the timing trail (receive to publish, or transit)",
+            ("stage",),
+            buckets=STAGE_BUCKETS_S,
+            registry=registry,
         ),
         over_budget=Counter(
-            FRAMES_OVER_BUDGET.removesuffix("_total"), f"Frames whose capture-to-pose latency exceeded {BUDGET_S} s",
+            FRAMES_OVER_BUDGET.removesuffix("_total"),
+            f"Frames whose capture-to-pose latency exceeded {BUDGET_S} s",
             registry=registry,
         ),
         accounted=Counter(
             FRAMES_ACCOUNTED.removesuffix("_total"),
-            "Every camera frame's fate: processed, dropped (by stage, reason) or lost", ("outcome", "stage", "reason"),
+            "Every camera frame's fate: processed, dropped (by stage, reason) or lost",
+            ("outcome", "stage", "reason"),
             registry=registry,
         ),
         poses_rejected=Counter(
-            POSES_REJECTED.removesuffix("_total"), "Grasp poses the arm side refused, by reason", ("reason",),
+            POSES_REJECTED.removesuffix("_total"),
+            "Grasp poses the arm side refused, by reason",
+            ("reason",),
             registry=registry,
         ),
-        arm_picks=Counter(ARM_PICKS.removesuffix("_total"), "Picks the arm finished, by result", ("result",),
-                          registry=registry),
-        live_instances=Gauge(LIVE_INSTANCES, "Live service instances seen on the bus", ("stage",), registry=registry),
+        arm_picks=Counter(
+            ARM_PICKS.removesuffix("_total"),
+            "Picks the arm finished, by result",
+            ("result",),
+            registry=registry,
+        ),
+        live_instances=Gauge(
+            LIVE_INSTANCES, "Live service instances seen on the bus", ("stage",), registry=registry
+        ),
     )

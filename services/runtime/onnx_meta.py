@@ -36,4 +36,6 @@ def require(meta: dict[str, object], path: Path, **expected: object) -> None:
         if field not in meta:
             raise ModelMetadataError(f"{path}: metadata field '{field}' is missing (expected {want!r})")
         if meta[field] != want:
-            raise ModelMetadataError(f"{path}: metadata field '{field}' is {meta[field]!r}, expected {want!r}")
+            raise ModelMetadataError(
+                f"{path}: metadata field '{field}' is {meta[field]!r}, expected {want!r}"
+            )

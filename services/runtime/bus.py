@@ -1,0 +1,216 @@
+"""The bus every service talks through: Zenoh in production, :class:`FakeBus` in unit tests.
+
+Both implement the same small interface, so service logic is tested without Zenoh:
+
+- ``put(topic, key, payload)``: publish bytes with the topic's QoS (``proto.v1.keys``).
+- ``subscribe(key_expr, callback)``: ``callback(key, payload)`` on a bus thread; keep it short.
+- ``declare_token(key)``: a liveliness token, gone when the process dies or the token is closed.
+- ``watch_liveliness(key_expr, callback)``: ``callback(key, alive)`` for tokens now and later.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable
+from typing import Protocol
+
+from proto.v1.keys import Delivery, Topic
+from services.runtime.config import BusConfig
+
+log = logging.getLogger(__name__)
+
+Callback = Callable[[str, bytes], None]
+LivenessCallback = Callable[[str, bool], None]
+
+
+class Closeable(Protocol):
+    def close(self) -> None: ...
+
+
+class Bus(Protocol):
+    def put(self, topic: Topic, key: str, payload: bytes) -> None: ...
+    def subscribe(self, key_expr: str, callback: Callback) -> Closeable: ...
+    def declare_token(self, key: str) -> Closeable: ...
+    def watch_liveliness(self, key_expr: str, callback: LivenessCallback) -> Closeable: ...
+    def close(self) -> None: ...
+
+
+def zenoh_config(cfg: BusConfig):
+    """A ``zenoh.Config`` from our BusConfig (explicit endpoints, multicast scouting off by default)."""
+    import zenoh
+
+    if cfg.config_file:
+        return zenoh.Config.from_file(cfg.config_file)
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(cfg.mode))
+    conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
+    conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+    conf.insert_json5("transport/link/tx/lease", json.dumps(int(cfg.lease_ms)))
+    return conf
+
+
+class _Handle:
+    def __init__(self, close: Callable[[], None]) -> None:
+        self._close = close
+        self._closed = False
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._close()
+
+
+class ZenohBus:
+    """A real Zenoh session. Publishers are declared once per key and reused."""
+
+    def __init__(self, cfg: BusConfig) -> None:
+        import zenoh
+
+        self._zenoh = zenoh
+        # A client started before its router (systemd, the launcher) retries instead of failing at once.
+        deadline = time.monotonic() + cfg.open_timeout_s
+        while True:
+            try:
+                self.session = zenoh.open(zenoh_config(cfg))
+                break
+            except zenoh.ZError as exc:
+                if time.monotonic() > deadline:
+                    raise ConnectionError(
+                        f"could not open a zenoh session ({cfg.mode}, connect={cfg.connect}) within "
+                        f"{cfg.open_timeout_s} s: {exc}"
+                    ) from None
+                time.sleep(0.2)
+        self._publishers: dict[str, object] = {}
+        self._lock = threading.Lock()
+
+    def _publisher(self, topic: Topic, key: str):
+        with self._lock:
+            pub = self._publishers.get(key)
+            if pub is None:
+                z = self._zenoh
+                latest = topic.delivery is Delivery.LATEST
+                pub = self.session.declare_publisher(
+                    key,
+                    congestion_control=z.CongestionControl.DROP if latest else z.CongestionControl.BLOCK,
+                    priority=getattr(z.Priority, topic.priority),
+                    reliability=z.Reliability.BEST_EFFORT if latest else z.Reliability.RELIABLE,
+                    express=not latest,
+                )
+                self._publishers[key] = pub
+            return pub
+
+    def put(self, topic: Topic, key: str, payload: bytes) -> None:
+        self._publisher(topic, key).put(payload)
+
+    def subscribe(self, key_expr: str, callback: Callback) -> Closeable:
+        def on_sample(sample) -> None:
+            try:
+                callback(str(sample.key_expr), sample.payload.to_bytes())
+            except Exception:  # a bug in a callback must not kill zenoh's thread silently
+                log.exception("subscriber callback failed on %s", sample.key_expr)
+
+        sub = self.session.declare_subscriber(key_expr, on_sample)
+        return _Handle(sub.undeclare)
+
+    def declare_token(self, key: str) -> Closeable:
+        token = self.session.liveliness().declare_token(key)
+        return _Handle(token.undeclare)
+
+    def watch_liveliness(self, key_expr: str, callback: LivenessCallback) -> Closeable:
+        put = self._zenoh.SampleKind.PUT
+
+        def on_sample(sample) -> None:
+            try:
+                callback(str(sample.key_expr), sample.kind == put)
+            except Exception:
+                log.exception("liveliness callback failed on %s", sample.key_expr)
+
+        sub = self.session.liveliness().declare_subscriber(key_expr, on_sample, history=True)
+        return _Handle(sub.undeclare)
+
+    def close(self) -> None:
+        with self._lock:
+            for pub in self._publishers.values():
+                try:
+                    pub.undeclare()
+                except Exception:  # already gone at shutdown
+                    pass
+            self._publishers.clear()
+        self.session.close()
+
+
+def key_matches(key_expr: str, key: str) -> bool:
+    """Zenoh key-expression matching for ``*`` (one chunk) and ``**`` (zero or more chunks)."""
+    pat, parts = key_expr.split("/"), key.split("/")
+
+    def match(i: int, j: int) -> bool:
+        if i == len(pat):
+            return j == len(parts)
+        if pat[i] == "**":
+            return any(match(i + 1, k) for k in range(j, len(parts) + 1))
+        if j == len(parts):
+            return False
+        return (pat[i] == "*" or pat[i] == parts[j]) and match(i + 1, j + 1)
+
+    return match(0, 0)
+
+
+class FakeBus:
+    """In-process bus with Zenoh's matching rules, delivering synchronously. For unit tests only.
+
+    Several FakeBus objects made with the same ``hub`` see each other, like sessions on one router.
+    """
+
+    def __init__(self, hub: FakeHub | None = None) -> None:
+        self.hub = hub or FakeHub()
+        self.published: list[tuple[str, bytes]] = []
+
+    def put(self, topic: Topic, key: str, payload: bytes) -> None:
+        self.published.append((key, payload))
+        self.hub.deliver(key, payload)
+
+    def subscribe(self, key_expr: str, callback: Callback) -> Closeable:
+        entry = (key_expr, callback)
+        self.hub.subscribers.append(entry)
+        return _Handle(lambda: self.hub.subscribers.remove(entry))
+
+    def declare_token(self, key: str) -> Closeable:
+        self.hub.set_token(key, True)
+        return _Handle(lambda: self.hub.set_token(key, False))
+
+    def watch_liveliness(self, key_expr: str, callback: LivenessCallback) -> Closeable:
+        entry = (key_expr, callback)
+        self.hub.watchers.append(entry)
+        for key in list(self.hub.tokens):
+            if key_matches(key_expr, key):
+                callback(key, True)
+        return _Handle(lambda: self.hub.watchers.remove(entry))
+
+    def close(self) -> None:
+        pass
+
+
+class FakeHub:
+    def __init__(self) -> None:
+        self.subscribers: list[tuple[str, Callback]] = []
+        self.watchers: list[tuple[str, LivenessCallback]] = []
+        self.tokens: set[str] = set()
+
+    def deliver(self, key: str, payload: bytes) -> None:
+        for key_expr, cb in list(self.subscribers):
+            if key_matches(key_expr, key):
+                cb(key, payload)
+
+    def set_token(self, key: str, alive: bool) -> None:
+        (self.tokens.add if alive else self.tokens.discard)(key)
+        for key_expr, cb in list(self.watchers):
+            if key_matches(key_expr, key):
+                cb(key, alive)
+
+
+def open_bus(cfg: BusConfig) -> Bus:
+    return ZenohBus(cfg)

@@ -1,0 +1,315 @@
+"""The run loop every Pomona service shares.
+
+A stage service subclasses :class:`Stage` and implements ``process(message, recv_ns)``. The runtime:
+
+- opens the bus, announces the instance with a liveliness token, serves ``/metrics``;
+- subscribes to the stage's input topic at ``<topic>/v1/to/<instance>`` (upstream dispatches each frame to
+  exactly one live worker, see :class:`Dispatcher`), decodes strictly (bad input is counted by reason and
+  skipped), and keeps only the newest message (latest-value: a message replaced before it was processed is
+  reported dropped as ``stale``);
+- stamps the timing trail, publishes outputs, reports every dropped frame on the ``dropped`` topic so the
+  end of the line can account for each frame;
+- stops cleanly within 2 s on SIGTERM/SIGINT, and feeds the systemd watchdog when run under systemd.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import socket
+import threading
+import time
+from dataclasses import dataclass
+
+from proto import codec
+from proto.errors import DecodeError
+from proto.v1 import keys
+from proto.v1 import messages as m
+from services.runtime.bus import Bus, Closeable, open_bus
+from services.runtime.config import CommonConfig
+from services.runtime.metrics import ServiceMetrics, service_metrics
+
+log = logging.getLogger(__name__)
+
+
+def default_instance(service: str) -> str:
+    return f"{service}-{socket.gethostname().split('.')[0]}-{os.getpid()}"
+
+
+class LatestSlot:
+    """A one-place mailbox: ``offer`` replaces what is waiting and returns the replaced item (or None)."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._item: object | None = None
+
+    def offer(self, item: object) -> object | None:
+        with self._cond:
+            replaced, self._item = self._item, item
+            self._cond.notify()
+            return replaced
+
+    def take(self, timeout_s: float) -> object | None:
+        with self._cond:
+            if self._item is None:
+                self._cond.wait(timeout_s)
+            item, self._item = self._item, None
+            return item
+
+
+class Dispatcher:
+    """Chooses which live worker of a downstream stage gets a frame: ``sorted(live)[frame_id % n]``.
+
+    Workers are known from their liveliness tokens, so a dead worker drops out after the session lease
+    (``bus.lease_ms``, 1 s by default) and its share moves to the others.
+    """
+
+    def __init__(self, bus: Bus, robot: str, service: str) -> None:
+        self._live: set[str] = set()
+        self._lock = threading.Lock()
+        self._sorted: list[str] = []
+        self._handle = bus.watch_liveliness(keys.liveliness_pattern(robot, service), self._on_change)
+
+    def _on_change(self, key: str, alive: bool) -> None:
+        instance = key.rsplit("/", 1)[-1]
+        with self._lock:
+            (self._live.add if alive else self._live.discard)(instance)
+            self._sorted = sorted(self._live)
+
+    def live(self) -> list[str]:
+        with self._lock:
+            return list(self._sorted)
+
+    def choose(self, frame_id: int) -> str | None:
+        live = self.live()
+        return live[frame_id % len(live)] if live else None
+
+    def close(self) -> None:
+        self._handle.close()
+
+
+class _Watchdog:
+    """sd_notify without libsystemd: READY, WATCHDOG keep-alives (rate-limited), STOPPING."""
+
+    def __init__(self) -> None:
+        addr = os.environ.get("NOTIFY_SOCKET", "")
+        self._addr = "\0" + addr[1:] if addr.startswith("@") else addr
+        usec = int(os.environ.get("WATCHDOG_USEC", "0") or 0)
+        self._period_s = usec / 2e6 if usec else 0.0
+        self._last = 0.0
+
+    def notify(self, state: str) -> None:
+        if not self._addr:
+            return
+        try:
+            with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
+                s.sendto(state.encode(), self._addr)
+        except OSError:
+            pass
+
+    def kick(self) -> None:
+        now = time.monotonic()
+        if self._period_s and now - self._last >= self._period_s:
+            self._last = now
+            self.notify("WATCHDOG=1")
+
+
+@dataclass
+class Incoming:
+    message: object
+    recv_ns: int
+    key: str
+
+
+class Service:
+    """Lifecycle shared by all services: bus, token, metrics endpoint, signals, loop."""
+
+    name = "service"
+
+    def __init__(self, common: CommonConfig, bus: Bus | None = None) -> None:
+        self.common = common
+        self.robot = common.identity.robot
+        self.camera = common.identity.camera
+        self.instance = common.identity.instance or default_instance(self.name)
+        self.metrics: ServiceMetrics = service_metrics(self.name, self.instance)
+        self.stop_event = threading.Event()
+        self._bus = bus
+        self._owns_bus = bus is None
+        self._handles: list[Closeable] = []
+        self._http = None
+        self._watchdog = _Watchdog()
+
+    @property
+    def bus(self) -> Bus:
+        assert self._bus is not None, "start() first"
+        return self._bus
+
+    # -- lifecycle -------------------------------------------------------------------------------
+    def start(self) -> None:
+        if self._bus is None:
+            self._bus = open_bus(self.common.bus)
+        if self.common.metrics.port:
+            from prometheus_client import start_http_server
+
+            self._http, _ = start_http_server(
+                self.common.metrics.port, addr=self.common.metrics.host, registry=self.metrics.registry
+            )
+        self.setup()
+        self._handles.append(
+            self.bus.declare_token(keys.liveliness_key(self.robot, self.name, self.instance))
+        )
+        self._watchdog.notify("READY=1")
+        log.info("%s up as %s (robot %s, camera %s)", self.name, self.instance, self.robot, self.camera)
+
+    def setup(self) -> None:
+        """Declare subscriptions and load models. Runs before the liveliness token is announced."""
+
+    def step(self) -> None:
+        """One iteration of the loop; must return within ~0.2 s when idle."""
+        self.stop_event.wait(0.1)
+
+    def teardown(self) -> None:
+        pass
+
+    def stop(self) -> None:
+        self.stop_event.set()
+
+    def close(self) -> None:
+        self._watchdog.notify("STOPPING=1")
+        for h in reversed(self._handles):
+            try:
+                h.close()
+            except Exception:  # closing is best-effort at shutdown
+                log.debug("close failed", exc_info=True)
+        self._handles.clear()
+        self.teardown()
+        if self._http is not None:
+            self._http.shutdown()
+            self._http.server_close()
+        if self._owns_bus and self._bus is not None:
+            self._bus.close()
+            self._bus = None
+
+    def run(self) -> int:
+        """Start, loop until SIGTERM/SIGINT (or ``stop()``), close. Returns the process exit code."""
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                signal.signal(sig, lambda *_: self.stop_event.set())
+        self.start()
+        try:
+            while not self.stop_event.is_set():
+                self.step()
+                self._watchdog.kick()
+        finally:
+            log.info("%s %s stopping", self.name, self.instance)
+            self.close()
+        return 0
+
+    # -- helpers for subclasses ------------------------------------------------------------------
+    def key(self, topic: keys.Topic) -> str:
+        return topic.key(self.robot, self.camera)
+
+    def report_drop(self, header: m.Header, reason: str, detail: str = "") -> None:
+        """Count a dropped frame and tell the end of the line, so the frame is accounted for."""
+        self.metrics.drop(reason)
+        notice = m.FrameDropped(
+            header=m.make_header(
+                m.FrameDropped.SCHEMA,
+                header.robot,
+                header.camera,
+                header.frame_id,
+                header.stamp_ns,
+                header.trail,
+            ),
+            stage=self.name,
+            reason=reason,
+            detail=detail[:200],
+        )
+        self.bus.put(keys.DROPPED, keys.DROPPED.key(header.robot, header.camera), codec.encode(notice))
+
+
+class Stage(Service):
+    """A pipeline stage: one latest-value input topic, processed one message at a time.
+
+    ``downstream`` names the service that consumes this stage's output; outputs are dispatched to one of
+    its live workers. Subclasses implement :meth:`process`.
+    """
+
+    input_topic: keys.Topic
+    output_topic: keys.Topic | None = None
+    downstream: str | None = None
+
+    def setup(self) -> None:
+        self._slot = LatestSlot()
+        self._dispatcher = (
+            Dispatcher(self.bus, self.robot, self.downstream)
+            if self.downstream and self.output_topic
+            else None
+        )
+        if self._dispatcher is not None:
+            self._handles.append(self._dispatcher)
+        key = self.input_topic.worker_key(self.robot, self.camera, self.instance)
+        self._handles.append(self.bus.subscribe(key, self.on_payload))
+        self.load()
+
+    def load(self) -> None:
+        """Load models and other heavy state (called once in setup)."""
+
+    def on_payload(self, key: str, payload: bytes) -> None:
+        recv_ns = time.time_ns()
+        self.metrics.count_in()
+        try:
+            message = codec.decode(payload, self.input_topic.message)
+        except DecodeError as exc:
+            self.metrics.bad(exc.reason)
+            self.metrics.drop("bad_input")
+            log.warning("%s: bad %s on %s: %s", self.name, self.input_topic.name, key, exc)
+            return
+        replaced = self._slot.offer(Incoming(message, recv_ns, key))
+        if replaced is not None:
+            self.report_drop(replaced.message.header, "stale", "replaced by a newer message while busy")
+
+    def step(self) -> None:
+        item = self._slot.take(timeout_s=0.1)
+        if item is None:
+            return
+        self.metrics.in_progress.labels(self.name, self.instance).inc()
+        t0 = time.perf_counter()
+        try:
+            self.process(item.message, item.recv_ns)
+        except Exception as exc:  # a bug on one frame must not take the stage down; count and go on
+            log.exception("%s: processing frame %s failed", self.name, item.message.header.frame_id)
+            self.report_drop(item.message.header, "error", f"{type(exc).__name__}: {exc}")
+        finally:
+            self.metrics.in_progress.labels(self.name, self.instance).dec()
+            self.metrics.observe_processing(time.perf_counter() - t0)
+
+    def process(self, message, recv_ns: int) -> None:
+        raise NotImplementedError
+
+    def stamp(self, header: m.Header, recv_ns: int, schema: str) -> m.Header:
+        """The outgoing header: same frame identity, this stage appended to the timing trail."""
+        trail = [
+            *header.trail,
+            m.StageStamp(stage=self.name, instance=self.instance, recv_ns=recv_ns, pub_ns=time.time_ns()),
+        ]
+        return m.make_header(schema, header.robot, header.camera, header.frame_id, header.stamp_ns, trail)
+
+    def publish(self, message, topic: keys.Topic | None = None) -> None:
+        """Encode and publish; a dispatched topic goes to one live downstream worker, else it is dropped."""
+        topic = topic or self.output_topic
+        assert topic is not None
+        header: m.Header = message.header
+        payload = codec.encode(message)
+        base = topic.key(header.robot, header.camera)
+        if self._dispatcher is not None and topic is self.output_topic:
+            worker = self._dispatcher.choose(header.frame_id)
+            if worker is None:
+                self.bus.put(topic, base, payload)  # observers still see it
+                self.report_drop(header, "no_worker", f"no live {self.downstream} instance")
+                return
+            self.bus.put(topic, topic.worker_key(header.robot, header.camera, worker), payload)
+        else:
+            self.bus.put(topic, base, payload)
+        self.metrics.count_out()

@@ -1,0 +1,102 @@
+"""One deterministic sample of every v1 message, for round-trip tests and the golden fixtures."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from proto.v1 import messages as m
+from services.runtime.geometry import T_camera_grasp
+
+
+def header(schema: str, frame_id: int = 42) -> m.Header:
+    return m.make_header(
+        schema,
+        "harvester1",
+        "cam0",
+        frame_id,
+        1_700_000_000_000_000_000,
+        [
+            m.StageStamp(
+                stage="camera_ingest",
+                instance="cam-1",
+                recv_ns=1_700_000_000_000_000_000,
+                pub_ns=1_700_000_000_001_000_000,
+            )
+        ],
+    )
+
+
+def samples() -> dict[str, object]:
+    rng = np.random.default_rng(7)
+    intr = m.CameraIntrinsics(fx=615.0, fy=615.0, cx=32.0, cy=24.0, width=64, height=48)
+    mask = np.zeros((48, 64), bool)
+    mask[10:20, 30:45] = True
+    grasp = m.Grasp(
+        detection_index=0,
+        centre_m=np.array([0.01, -0.02, 0.8], np.float32),
+        radius_m=0.04,
+        position_m=np.array([0.01, -0.02, 0.76], np.float32),
+        theta_rad=0.1,
+        phi_rad=-0.05,
+        T_camera_grasp=T_camera_grasp(np.array([0.01, -0.02, 0.76]), 0.1, -0.05),
+        method="pointnet",
+        valid=True,
+        flags=[],
+        score=0.93,
+    )
+    return {
+        "Frame": m.Frame(
+            header=header(m.Frame.SCHEMA),
+            color=rng.integers(0, 255, (48, 64, 3), dtype=np.uint8),
+            depth=rng.integers(0, 2000, (48, 64), dtype=np.uint16),
+            depth_scale_m=0.001,
+            intrinsics=intr,
+            T_base_camera=np.eye(4),
+        ),
+        "Detections": m.Detections(
+            header=header(m.Detections.SCHEMA),
+            image_width=64,
+            image_height=48,
+            model="dasnet-test",
+            instances=[
+                m.Instance(
+                    box_xyxy=np.array([30, 10, 45, 20], np.float32),
+                    score=0.9,
+                    class_id=0,
+                    mask=m.PackedMask.from_full(mask),
+                )
+            ],
+        ),
+        "FruitClouds": m.FruitClouds(
+            header=header(m.FruitClouds.SCHEMA),
+            n_detections=2,
+            clouds=[
+                m.FruitCloud(
+                    detection_index=0,
+                    points=rng.normal(0, 0.02, (200, 3)).astype(np.float32),
+                    centre_m=np.array([0.0, 0.0, 0.8], np.float32),
+                    n_raw=900,
+                    n_filtered=880,
+                    n_voxel=400,
+                    box_xyxy=np.array([30, 10, 45, 20], np.float32),
+                    score=0.9,
+                )
+            ],
+            rejected=[m.RejectedFruit(detection_index=1, reason="too_few_points")],
+        ),
+        "GraspPoses": m.GraspPoses(header=header(m.GraspPoses.SCHEMA), grasps=[grasp]),
+        "FrameDropped": m.FrameDropped(
+            header=header(m.FrameDropped.SCHEMA), stage="recognition", reason="no_fruit", detail=""
+        ),
+        "ArmCommand": m.ArmCommand(
+            header=header(m.ArmCommand.SCHEMA),
+            command_id=3,
+            target_id=11,
+            T_base_grasp=np.eye(4),
+            radius_m=0.04,
+            approach_speed_m_s=0.1,
+        ),
+        "ArmStatus": m.ArmStatus(
+            header=header(m.ArmStatus.SCHEMA), command_id=3, state="succeeded", reason="", duration_s=2.5
+        ),
+    }

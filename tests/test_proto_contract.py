@@ -1,0 +1,239 @@
+"""Contract tests of proto v1: round trips, golden fixtures, strictness, hostile input."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+import tracemalloc
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from proto import codec
+from proto.errors import DecodeError
+from proto.v1 import keys
+from proto.v1 import messages as m
+from tests.proto_samples import samples
+
+FIXTURES = Path(__file__).parent / "fixtures" / "proto_v1"
+TYPES = {cls.__name__: cls for cls in m.MESSAGE_TYPES}
+
+
+def assert_same(a, b, path="msg"):
+    assert type(a) is type(b), path
+    if dataclasses.is_dataclass(a):
+        for f in dataclasses.fields(a):
+            assert_same(getattr(a, f.name), getattr(b, f.name), f"{path}.{f.name}")
+    elif isinstance(a, np.ndarray):
+        assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b), path
+    elif isinstance(a, list):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_same(x, y, f"{path}[{i}]")
+    else:
+        assert a == b, path
+
+
+def test_every_type_has_a_sample():
+    assert set(samples()) == set(TYPES)
+
+
+@pytest.mark.parametrize("name", sorted(TYPES))
+def test_round_trip(name):
+    msg = samples()[name]
+    assert_same(codec.decode(codec.encode(msg), TYPES[name]), msg)
+
+
+@pytest.mark.parametrize("name", sorted(TYPES))
+def test_golden_fixture_still_decodes(name):
+    """Fixtures written by an older build must keep decoding (regenerate only with a new version)."""
+    path = FIXTURES / f"{name}.msgpack"
+    assert path.exists(), f"{path} missing: run `python -m tests.make_fixtures` once for a new type"
+    decoded = codec.decode(path.read_bytes(), TYPES[name])
+    assert_same(decoded, samples()[name])
+
+
+def test_packed_mask_round_trip():
+    rng = np.random.default_rng(1)
+    full = rng.random((37, 53)) > 0.6
+    packed = m.PackedMask.from_full(full)
+    sub = np.zeros_like(full)
+    ys, xs = np.nonzero(full)
+    sub[ys.min() : ys.max() + 1, xs.min() : xs.max() + 1] = full[
+        ys.min() : ys.max() + 1, xs.min() : xs.max() + 1
+    ]
+    assert np.array_equal(packed.to_full(37, 53), sub)
+    assert m.PackedMask.from_full(np.zeros((5, 5), bool)).to_full(5, 5).sum() == 0
+
+
+def test_unknown_fields_are_ignored_and_missing_defaults_filled():
+    raw = msgpack.unpackb(codec.encode(samples()["ArmStatus"]))
+    raw["added_in_a_later_minor"] = 5
+    del raw["duration_s"]
+    msg = codec.decode(msgpack.packb(raw), m.ArmStatus)
+    assert msg.duration_s == 0.0 and msg.state == "succeeded"
+
+
+def _mutate(name: str, fn):
+    raw = msgpack.unpackb(codec.encode(samples()[name]))
+    fn(raw)
+    return msgpack.packb(raw, use_bin_type=True)
+
+
+def _set_depth_shape(raw):
+    raw["depth"]["shape"] = [48, 65]
+
+
+def _nan_radius(raw):
+    raw["grasps"][0]["radius_m"] = float("nan")
+
+
+def _nan_points(raw):
+    raw["clouds"][0]["points"]["data"] = np.full((200, 3), np.inf, np.float32).tobytes()
+
+
+def _depth_dtype(raw):
+    raw["depth"]["dtype"] = "<f8"
+
+
+def _object_dtype(raw):
+    raw["color"]["dtype"] = "|O"
+
+
+def _mismatched_depth(raw):
+    raw["depth"] = {"dtype": "<u2", "shape": [10, 10], "data": b"\0" * 200}
+
+
+def _wrong_type(raw):
+    raw["header"]["frame_id"] = "42"
+
+
+def _bool_as_int(raw):
+    raw["image_width"] = True
+
+
+def _bad_state(raw):
+    raw["state"] = "exploded"
+
+
+def _missing_header(raw):
+    del raw["header"]
+
+
+def _bad_mask_bytes(raw):
+    raw["instances"][0]["mask"]["bits"] = {"dtype": "|u1", "shape": [3], "data": b"abc"}
+
+
+def _absurd_shape(raw):
+    raw["color"]["shape"] = [100000, 100000, 3]
+
+
+def _wrong_schema(raw):
+    raw["header"]["schema"] = "pomona.Detections"
+
+
+MUTATIONS = [
+    ("Frame", _set_depth_shape, "bad_shape"),
+    ("GraspPoses", _nan_radius, "non_finite"),
+    ("FruitClouds", _nan_points, "non_finite"),
+    ("Frame", _depth_dtype, "bad_array"),
+    ("Frame", _object_dtype, "bad_array"),
+    ("Frame", _mismatched_depth, "bad_value"),
+    ("Frame", _wrong_type, "wrong_type"),
+    ("Detections", _bool_as_int, "wrong_type"),
+    ("ArmStatus", _bad_state, "bad_value"),
+    ("Frame", _missing_header, "missing_field"),
+    ("Detections", _bad_mask_bytes, "bad_value"),
+    ("Frame", _absurd_shape, "too_large"),
+    ("Frame", _wrong_schema, "wrong_schema"),
+]
+
+
+@pytest.mark.parametrize(("name", "mutation", "reason"), MUTATIONS, ids=[m_[1].__name__ for m_ in MUTATIONS])
+def test_mutations_rejected_with_reason(name, mutation, reason):
+    with pytest.raises(DecodeError) as err:
+        codec.decode(_mutate(name, mutation), TYPES[name])
+    assert err.value.reason == reason
+
+
+def hostile_corpus() -> dict[str, bytes]:
+    frame = codec.encode(samples()["Frame"])
+    return {
+        "empty": b"",
+        "truncated_frame": frame[: len(frame) // 2],
+        "bin32_4gib_header": b"\xc6\xff\xff\xff\xff" + b"\0" * 8,
+        "str32_4gib_header": b"\xdb\xff\xff\xff\xff",
+        "array32_huge": b"\xdd\xff\xff\xff\xff",
+        "map32_huge": b"\xdf\xff\xff\xff\xff",
+        "deep_nesting_arrays": b"\x91" * 100_000,
+        "deep_nesting_maps": b"\x81\xa1a" * 50_000,
+        "ext_type": b"\xd4\x01\x00",
+        "nan_float": msgpack.packb(float("nan")),
+        "not_a_map": msgpack.packb([1, 2, 3]),
+        "trailing_garbage": frame + b"\x00",
+        "huge_map_keys": msgpack.packb({str(i): i for i in range(1000)}),
+        "int_keys": msgpack.packb({1: 2}),
+        "absurd_array_shape": msgpack.packb(
+            {"header": {}, "color": {"dtype": "|u1", "shape": [2**31, 2**31, 3], "data": b""}}
+        ),
+        "random_bytes": np.random.default_rng(3).integers(0, 256, 100_000, dtype=np.uint8).tobytes(),
+    }
+
+
+@pytest.mark.parametrize("case", sorted(hostile_corpus()))
+def test_hostile_corpus_rejected_fast_with_bounded_memory(case):
+    payload = hostile_corpus()[case]
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    with pytest.raises(DecodeError):
+        codec.decode(payload, m.Frame)
+    elapsed_s = time.perf_counter() - t0
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    # Generous bounds for a shared CI box; the point is no 4 GiB allocation and no quadratic blow-up.
+    assert elapsed_s < 0.05, f"{case}: {elapsed_s * 1e3:.1f} ms"
+    assert peak < 16 * 1024 * 1024, f"{case}: peak {peak} bytes"
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=2048))
+def test_random_bytes_only_raise_decode_error(data):
+    for cls in m.MESSAGE_TYPES:
+        try:
+            codec.decode(data, cls)
+        except DecodeError:
+            pass
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(sorted(TYPES)), st.data())
+def test_mutated_valid_messages_only_raise_decode_error(name, data):
+    payload = bytearray(codec.encode(samples()[name]))
+    for _ in range(data.draw(st.integers(1, 8))):
+        i = data.draw(st.integers(0, len(payload) - 1))
+        payload[i] = data.draw(st.integers(0, 255))
+    cut = data.draw(st.integers(0, len(payload)))
+    try:
+        codec.decode(bytes(payload[:cut] if data.draw(st.booleans()) else payload), TYPES[name])
+    except DecodeError:
+        pass
+
+
+def test_encode_refuses_invalid_messages():
+    frame = samples()["Frame"]
+    frame.depth = frame.depth[:, :10]
+    with pytest.raises(DecodeError):
+        codec.encode(frame)
+
+
+def test_keys_are_versioned_and_resolvable():
+    for topic in keys.TOPICS:
+        key = topic.key("r", "c")
+        assert key.endswith("/v1") and key.startswith("pomona/r/c/")
+        assert keys.topic_for_key(key) is topic
+        assert keys.topic_for_key(topic.worker_key("r", "c", "w1")) is topic
+    assert keys.topic_for_key("other/thing") is None
