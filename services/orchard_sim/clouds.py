@@ -19,7 +19,7 @@ import numpy as np
 from .config import CloudSetConfig, SceneConfig
 from .depth_model import apply_depth_model
 from .raycast import _window, ray_axes, raycast, sphere_depth
-from .render import apple_truth, blob_noise
+from .render import apple_truth, depth_noise
 from .scene import (
     FAR_WALL,
     GROUND,
@@ -102,7 +102,7 @@ def _one_cloud(cfg: CloudSetConfig, scfg: SceneConfig, condition: str, rng: np.r
     t0 = truths[0]
     if t0.angles_clipped or t0.visible_fraction < cfg.min_visible_fraction:
         return None
-    depth_mm = apply_depth_model(geo.z, cfg.depth, rng, blob_noise(scene, roi))
+    depth_mm = apply_depth_model(geo.z, cfg.depth, rng, **depth_noise(scene, roi))
     target = inst == 1
     if clutter:
         import cv2
@@ -131,7 +131,7 @@ def _one_cloud(cfg: CloudSetConfig, scfg: SceneConfig, condition: str, rng: np.r
     if condition in ("noise", "combined") and cfg.noise_sigma_m > 0:
         pts = pts + rng.normal(0.0, cfg.noise_sigma_m, pts.shape).astype(np.float32)
     if condition in ("outlier", "combined"):
-        n_out = max(1, int(round(rng.uniform(*cfg.outlier_fraction) * len(pts))))
+        n_out = max(1, round(rng.uniform(*cfg.outlier_fraction) * len(pts)))
         n_box = n_out // 2
         lo = pts.min(axis=0) - cfg.outlier_margin_m
         hi = pts.max(axis=0) + cfg.outlier_margin_m

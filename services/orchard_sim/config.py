@@ -106,7 +106,7 @@ class SceneConfig:
     leaf_length_m: tuple[float, float] = (0.06, 0.11)
     n_branches: tuple[int, int] = (0, 3)
     branch_radius_m: tuple[float, float] = (0.006, 0.025)
-    backdrop_coverage: tuple[float, float] = (0.2, 0.85)
+    backdrop_coverage: tuple[float, float] = (0.3, 0.9)
     background: bool = True
     sun_brightness: tuple[float, float] = (0.55, 1.35)
     cluster_size: tuple[int, int] = (2, 6)

@@ -8,8 +8,11 @@ from .config import DepthModelConfig
 
 
 def _quantise_mm(z_m: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    mm = np.rint(np.where(valid, z_m, 0.0) * np.float32(1000.0))
-    return np.clip(mm, 0, 65535).astype(np.uint16)
+    import cv2
+
+    mm = z_m * np.float32(1000.0)
+    cv2.copyTo(np.zeros_like(mm), (~valid).view(np.uint8), mm)  # fast masked write (also clears inf/nan)
+    return np.rint(np.clip(mm, 0, 65535)).astype(np.uint16)
 
 
 def edge_mask(z_m: np.ndarray, jump_m: float, width_px: int) -> np.ndarray:
@@ -31,34 +34,47 @@ def edge_mask(z_m: np.ndarray, jump_m: float, width_px: int) -> np.ndarray:
 
 
 def apply_depth_model(
-    z_m: np.ndarray, cfg: DepthModelConfig, rng: np.random.Generator, blob_noise: np.ndarray | None = None
+    z_m: np.ndarray,
+    cfg: DepthModelConfig,
+    rng: np.random.Generator,
+    blob_noise: np.ndarray | None = None,
+    normal: np.ndarray | None = None,
+    uniform: np.ndarray | None = None,
 ) -> np.ndarray:
     """Sensor depth from true depth.
 
     z_m: (h, w) float32 true depth along the optical axis, metres, +inf (or 0) where nothing is hit.
     blob_noise: optional (h, w) float32 in [0, 1], smooth noise whose top share becomes blob holes.
+    normal, uniform: optional (h, w) float32 per-pixel standard-normal / uniform [0, 1) noise to use
+      instead of drawing from rng (render_frame passes slices of cached noise: drawing is slow).
+      Edge holes use uniform, pixel dropout uses 1 - uniform.
     Returns (h, w) uint16 millimetres, 0 = no reading.
     """
     z_m = np.asarray(z_m, np.float32)
     valid = np.isfinite(z_m) & (z_m > 0)
     if not cfg.enabled:
         return _quantise_mm(z_m, valid)
+    if uniform is None and (
+        (cfg.edge_holes and cfg.edge_drop_prob < 1) or (cfg.dropout and cfg.dropout_prob > 0)
+    ):
+        uniform = rng.random(z_m.shape, dtype=np.float32)
     z = z_m
     if cfg.noise and cfg.noise_sigma_at_1m_m > 0:
-        zf = np.where(valid, z_m, np.float32(0.0))
-        z = zf + np.float32(cfg.noise_sigma_at_1m_m) * zf * zf * rng.standard_normal(
-            z_m.shape, dtype=np.float32
-        )
-    valid &= (z >= cfg.min_range_m) & (z <= cfg.max_range_m)
+        if normal is None:
+            normal = rng.standard_normal(z_m.shape, dtype=np.float32)
+        with np.errstate(invalid="ignore"):
+            z = z_m + np.float32(cfg.noise_sigma_at_1m_m) * z_m * z_m * normal  # inf stays inf (or nan)
+    with np.errstate(invalid="ignore"):
+        valid &= (z >= cfg.min_range_m) & (z <= cfg.max_range_m)
     if cfg.edge_holes and cfg.edge_drop_prob > 0:
         e = edge_mask(z_m, cfg.edge_jump_m, cfg.edge_width_px)
         if cfg.edge_drop_prob < 1:
-            e &= rng.random(z_m.shape, dtype=np.float32) < cfg.edge_drop_prob
+            e &= uniform < np.float32(cfg.edge_drop_prob)
         valid &= ~e
     if cfg.dropout:
         if cfg.dropout_prob > 0:
-            valid &= rng.random(z_m.shape, dtype=np.float32) >= cfg.dropout_prob
+            valid &= uniform < np.float32(1.0 - cfg.dropout_prob)
         if blob_noise is not None and cfg.blob_dropout_fraction > 0:
-            # The smooth noise is roughly uniform; its top share (with a margin for its spread) is dropped.
+            # The smooth noise is roughly uniform on [0, 1]: its top share is dropped.
             valid &= blob_noise < np.float32(1.0 - cfg.blob_dropout_fraction)
     return _quantise_mm(z, valid)

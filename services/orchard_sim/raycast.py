@@ -92,8 +92,6 @@ def raycast(scene: Scene, roi: Roi | None = None) -> Geometry:
     dx_all, dy_all = ray_axes(cam)
     dx = dx_all[X0:X1][None, :]
     dy = dy_all[Y0:Y1][:, None]
-    z = np.full((h, w), np.inf, np.float32)
-    obj = np.full((h, w), SKY, np.int32)
     bg = scene.background
     S = texture_size(cam.width, cam.height)
 
@@ -102,36 +100,44 @@ def raycast(scene: Scene, roi: Roi | None = None) -> Geometry:
         return noise_texture(band, S)[oy + Y0 : oy + Y1, ox + X0 : ox + X1]
 
     low, mid, high = tex("low", 0), tex("mid", 1), tex("high", 2)
-
+    # numpy's masked writes (np.where, copyto(where=)) are slow on full frames: background layers
+    # are combined with np.minimum and cv2.copyTo instead.
     if bg.enabled:
-        # Distant foliage (the next row): a heightfield below a wavy treeline.
-        low_b = tex("low", 3)
+        import cv2
+
+        # Distant foliage (the next row): a heightfield below a wavy treeline; sky above it.
         oy, ox = bg.offsets[4]
-        line = noise_texture("low", S)[oy, ox + X0 : ox + X1]
-        treeline = bg.treeline_v_px + bg.treeline_amp_px * 2.0 * (line - 0.5)
+        line = (
+            noise_texture("low", S)[oy, ox + X0 : ox + X1]
+            + 0.5 * noise_texture("mid", S)[oy, ox + X0 : ox + X1]
+        )
+        treeline = bg.treeline_v_px + bg.treeline_amp_px * 2.0 * (line - 0.75)  # crowns: broad and bumpy
         rows = np.arange(Y0, Y1, dtype=np.float32)[:, None]
-        wall = rows >= treeline[None, :]
-        z_wall = np.float32(bg.wall_z_m) + np.float32(bg.wall_amp_m) * (low_b - np.float32(0.5))
-        z[wall] = z_wall[wall]
-        obj[wall] = FAR_WALL
+        sky = (rows < treeline[None, :]).view(np.uint8)
+        z = np.float32(bg.wall_z_m - 0.5 * bg.wall_amp_m) + np.float32(bg.wall_amp_m) * tex("low", 3)
+        obj = np.full((h, w), FAR_WALL, np.int32)
+        cv2.copyTo(np.full((h, w), np.inf, np.float32), sky, z)
+        cv2.copyTo(np.zeros((h, w), np.int32), sky, obj)
         # Ground plane, camera ground_height_m above it, pitched by pitch_rad (positive = looking up).
         cp, sp = np.float32(np.cos(bg.pitch_rad)), np.float32(np.sin(bg.pitch_rad))
-        up_dot_d = -cp * dy + sp  # (h, 1): world up . ray
-        with np.errstate(divide="ignore"):
-            tg = np.where(up_dot_d < -1e-4, np.float32(-bg.ground_height_m) / up_dot_d, np.inf).astype(
-                np.float32
-            )
-        tg = np.broadcast_to(tg, (h, w))
-        g = tg < z
-        z[g] = tg[g]
-        obj[g] = GROUND
+        up_dot_d = (-cp * dy + sp).ravel()  # (h,): world up . ray
+        tg = np.full(h, np.inf, np.float32)
+        down = up_dot_d < -1e-4
+        tg[down] = np.float32(-bg.ground_height_m) / up_dot_d[down]
+        tg2 = np.repeat(tg[:, None], w, axis=1)
+        g = (tg2 < z).view(np.uint8)
+        cv2.copyTo(tg2, g, z)
+        cv2.copyTo(np.full((h, w), GROUND, np.int32), g, obj)
         # Canopy foliage behind the apples: a heightfield with gaps (mid-band noise above a threshold).
         q = texture_quantiles("mid", S)
-        thr = q[int(round(100 * (1.0 - bg.backdrop_coverage)))]
-        m = (mid > thr) & (z > bg.backdrop_z_m)
-        z_b = np.float32(bg.backdrop_z_m) + np.float32(bg.backdrop_amp_m) * (low - np.float32(0.5))
-        z[m] = z_b[m]
-        obj[m] = BACKDROP
+        thr = q[round(100 * (1.0 - bg.backdrop_coverage))]
+        z_b = np.float32(bg.backdrop_z_m - 0.5 * bg.backdrop_amp_m) + np.float32(bg.backdrop_amp_m) * low
+        m = ((mid > thr) & (z_b < z)).view(np.uint8)
+        cv2.copyTo(z_b, m, z)
+        cv2.copyTo(np.full((h, w), BACKDROP, np.int32), m, obj)
+    else:
+        z = np.full((h, w), np.inf, np.float32)
+        obj = np.full((h, w), SKY, np.int32)
 
     ap = scene.apples
     base = scene.first_leaf - ap.n

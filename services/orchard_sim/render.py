@@ -13,7 +13,7 @@ from .depth_model import apply_depth_model
 from .raycast import Geometry, Roi, _window, ray_axes, raycast
 from .scene import FIRST_OBJECT, Scene, sample_scene
 from .shading import shade
-from .textures import noise_texture, texture_size
+from .textures import noise_texture, texture_size, white_noise
 
 
 @dataclass
@@ -95,8 +95,8 @@ def apple_truth(scene: Scene, geo: Geometry, max_angle_rad: float) -> tuple[np.n
     """Instance ids (h, w) int32 over geo.roi and the AppleTruth list of scene.apples."""
     cam = scene.camera
     ap = scene.apples
-    X0, Y0, X1, Y1 = geo.roi
-    h, w = geo.z.shape
+    X0, Y0, _X1, _Y1 = geo.roi
+    _h, w = geo.z.shape
     obj = geo.obj
     is_apple = (obj >= FIRST_OBJECT) & (obj < FIRST_OBJECT + ap.n)
     inst = np.where(is_apple, obj - (FIRST_OBJECT - 1), 0).astype(np.int32)
@@ -149,12 +149,21 @@ def apple_truth(scene: Scene, geo: Geometry, max_angle_rad: float) -> tuple[np.n
     return inst, truths
 
 
-def blob_noise(scene: Scene, roi: Roi) -> np.ndarray:
+def depth_noise(scene: Scene, roi: Roi) -> dict[str, np.ndarray]:
+    """Slices of the cached noise textures the depth model uses for this scene (blob, normal, uniform)."""
     cam = scene.camera
     S = texture_size(cam.width, cam.height)
-    oy, ox = scene.background.offsets[5]
     X0, Y0, X1, Y1 = roi
-    return noise_texture("mid", S)[oy + Y0 : oy + Y1, ox + X0 : ox + X1]
+    off = scene.background.offsets
+    out = {}
+    for key, k, tex in (
+        ("blob_noise", 5, noise_texture("mid", S)),
+        ("normal", 6, white_noise("normal", S)),
+        ("uniform", 7, white_noise("uniform", S)),
+    ):
+        oy, ox = off[k]
+        out[key] = tex[oy + Y0 : oy + Y1, ox + X0 : ox + X1]
+    return out
 
 
 def render_scene(
@@ -163,7 +172,7 @@ def render_scene(
     """Ray-cast, shade, apply the depth model and extract the truth of an already sampled scene."""
     geo = raycast(scene)
     color = shade(scene, geo, rng, cfg.colour_noise)
-    depth_mm = apply_depth_model(geo.z, cfg.depth, rng, blob_noise(scene, geo.roi))
+    depth_mm = apply_depth_model(geo.z, cfg.depth, rng, **depth_noise(scene, geo.roi))
     inst, truths = apple_truth(scene, geo, cfg.max_angle_rad)
     depth_true = np.where(np.isfinite(geo.z), geo.z, np.float32(0.0)).astype(np.float32)
     return SynthFrame(color, depth_mm, inst, truths, scene.camera, depth_true, seed)

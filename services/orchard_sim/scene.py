@@ -95,7 +95,7 @@ class Background:
     backdrop_z_m: float = 1.4  # canopy foliage behind the apples
     backdrop_amp_m: float = 0.15
     backdrop_coverage: float = 0.5
-    offsets: np.ndarray = field(default_factory=lambda: np.zeros((6, 2), np.int64))  # texture offsets
+    offsets: np.ndarray = field(default_factory=lambda: np.zeros((10, 2), np.int64))  # texture offsets
 
 
 @dataclass
@@ -208,7 +208,7 @@ def make_leaves(centre: np.ndarray, rng: np.random.Generator, length_m=(0.06, 0.
     width = length * rng.uniform(0.38, 0.55, n)
     g = rng.uniform(0.0, 1.0, n)
     rgb = np.stack(
-        [0.10 + 0.14 * g + rng.normal(0, 0.02, n), 0.28 + 0.22 * g + rng.normal(0, 0.03, n), 0.06 + 0.08 * g],
+        [0.13 + 0.16 * g + rng.normal(0, 0.02, n), 0.33 + 0.25 * g + rng.normal(0, 0.03, n), 0.07 + 0.08 * g],
         axis=-1,
     )
     return Leaves(
@@ -289,7 +289,7 @@ def sample_lighting(rng: np.random.Generator, brightness=(0.55, 1.35)) -> Lighti
     return Lighting(
         sun_dir=sun_dir,
         sun=float(sun * (1.0 - 0.5 * overcast)),
-        ambient=float(rng.uniform(0.22, 0.38) * (0.8 + 0.6 * overcast)),
+        ambient=float(rng.uniform(0.3, 0.48) * (0.8 + 0.6 * overcast)),
         sky_rgb=sky.astype(np.float32),
         dapple=float(rng.uniform(0.0, 0.6) * (1 - overcast)),
     )
@@ -305,14 +305,14 @@ def sample_background(
         enabled=cfg.background,
         wall_z_m=float(rng.uniform(3.0, 6.0)),
         wall_amp_m=float(rng.uniform(0.3, 1.2)),
-        treeline_v_px=float(rng.uniform(-0.4, 0.35) * cam.height),
+        treeline_v_px=float(rng.uniform(-0.15, 0.6) * cam.height),
         treeline_amp_px=float(rng.uniform(0.05, 0.2) * cam.height),
         ground_height_m=float(rng.uniform(0.8, 2.0)),
         pitch_rad=float(rng.uniform(-0.2, 0.25)),
         backdrop_z_m=float(max(canopy_z + rng.uniform(0.15, 0.5), far_apple + 0.06)),
         backdrop_amp_m=float(rng.uniform(0.03, 0.12)),
         backdrop_coverage=float(rng.uniform(*cfg.backdrop_coverage)),
-        offsets=rng.integers(0, max(max_off, 1), (6, 2)),
+        offsets=rng.integers(0, max(max_off, 1), (10, 2)),
     )
 
 

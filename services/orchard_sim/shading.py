@@ -2,6 +2,9 @@
 
 Colours are designed and shaded directly in display (sRGB-like) space in [0, 1]; the output is
 RGB uint8 (h, w, 3). Normals come from the true geometry of each hit (sphere, blade, cylinder).
+Work is planar (one (h, w) array per channel) and per object class on its pixels only: numpy is
+slow on (..., 3) broadcasting and on masked writes over whole frames, so background layers are
+composited with cv2.copyTo and channels interleaved once at the end.
 """
 
 from __future__ import annotations
@@ -9,146 +12,169 @@ from __future__ import annotations
 import numpy as np
 
 from .raycast import Geometry, ray_axes
-from .scene import BACKDROP, FAR_WALL, FIRST_OBJECT, GROUND, SKY, Scene
+from .scene import FAR_WALL, FIRST_OBJECT, GROUND, SKY, Scene
+from .textures import background_albedo, texture_size, white_noise
+
+Vec = tuple[np.ndarray, np.ndarray, np.ndarray]
 
 
-def _unit_rows(v: np.ndarray) -> np.ndarray:
-    return v / np.maximum(np.sqrt(np.sum(v * v, axis=-1, keepdims=True)), 1e-9)
+def _dot(a: Vec, b) -> np.ndarray:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
-def _pow_sq(x: np.ndarray, squarings: int) -> np.ndarray:
-    for _ in range(squarings):
-        x = x * x
-    return x
+def _unit(a: Vec) -> Vec:
+    inv = 1.0 / np.maximum(np.sqrt(_dot(a, a)), np.float32(1e-9))
+    return a[0] * inv, a[1] * inv, a[2] * inv
+
+
+def _cols(a: np.ndarray, k: np.ndarray) -> Vec:
+    """Gather rows k of a small (N, 3) table as three float32 (len(k),) arrays."""
+    a = np.asarray(a, np.float32)
+    return a[k, 0], a[k, 1], a[k, 2]
 
 
 def shade(scene: Scene, geo: Geometry, rng: np.random.Generator, colour_noise: float = 0.015) -> np.ndarray:
+    """(h, w, 3) uint8 RGB of the ray-cast window geo.roi. rng is unused (noise comes from textures)."""
+    import cv2
+
     cam = scene.camera
-    X0, Y0, X1, Y1 = geo.roi
+    X0, Y0, _, _ = geo.roi
     h, w = geo.z.shape
     dx_all, dy_all = ray_axes(cam)
-    obj = geo.obj.ravel()
+    obj2 = geo.obj
+    obj = obj2.ravel()
     z = geo.z.ravel()
-    low, mid, high = geo.low.ravel(), geo.mid.ravel(), geo.high.ravel()
-    out = np.empty((h * w, 3), np.float32)
+    high = geo.high.ravel()
     L = scene.light
-    Ld = L.sun_dir.astype(np.float32)
-    sun_rgb = np.array([1.0, 0.97, 0.9], np.float32) * np.float32(L.sun)
-    amb_rgb = (np.float32(L.ambient) * (0.6 + 0.4 * L.sky_rgb / L.sky_rgb.max())).astype(np.float32)
-    # Canopy shadow dapples on everything near: low-frequency light modulation.
-    dapple = np.float32(1.0) - np.float32(L.dapple) * np.clip((low - 0.45) * 4.0, 0.0, 1.0)
+    Ld = tuple(float(x) for x in L.sun_dir)
+    sun = tuple(float(x) * L.sun for x in (1.0, 0.97, 0.9))
+    amb = tuple(float(L.ambient * (0.6 + 0.4 * s / L.sky_rgb.max())) for s in L.sky_rgb)
+    # Canopy shadow dapples: low-frequency modulation of the sun on everything near.
+    dapple2 = np.float32(1.0) - np.float32(L.dapple) * np.clip((geo.low - 0.45) * 4.0, 0.0, 1.0)
+    dapple = dapple2.ravel()
 
-    def px_points(idx: np.ndarray) -> np.ndarray:
-        u = idx % w + X0
-        v = idx // w + Y0
+    # Background layers: baked albedo sliced at this frame's offset, times per-layer light.
+    S = texture_size(cam.width, cam.height)
+    oy, ox = scene.background.offsets[2]
+    sl = (slice(oy + Y0, oy + Y0 + h), slice(ox + X0, ox + X0 + w))
+    baked = background_albedo(S)
+    chans = [baked["backdrop"][c][sl] * np.float32(amb[c] * 1.2 + 0.55 * sun[c]) * dapple2 for c in range(3)]
+    m = (obj2 == GROUND).view(np.uint8)
+    if m.any():
+        up_l = max(0.0, -Ld[1])
+        for c in range(3):
+            cv2.copyTo(baked["ground"][c][sl] * np.float32(amb[c] + up_l * sun[c]) * dapple2, m, chans[c])
+    m = (obj2 == FAR_WALL).view(np.uint8)
+    if m.any():
+        for c in range(3):
+            gain = np.float32((amb[c] * 1.6 + 0.5 * sun[c]) * 0.8)
+            haze = np.float32(0.12 * L.sky_rgb[c] * (0.5 + 0.5 * L.ambient))
+            cv2.copyTo(baked["wall"][c][sl] * gain + haze, m, chans[c])
+    m = (obj2 == SKY).view(np.uint8)
+    if m.any():
+        rows = np.flatnonzero(m.any(axis=1))
+        r0, r1 = int(rows[0]), int(rows[-1]) + 1  # only the rows that hold sky
+        t = np.clip(np.arange(Y0 + r0, Y0 + r1, dtype=np.float32) / cam.height, 0.0, 1.0)[:, None]
+        bright = np.float32(0.6 + 0.4 * min(L.sun, 1.2))
+        cloud = baked["cloud"][sl][r0:r1]
+        for c in range(3):
+            sky = (np.float32(L.sky_rgb[c]) * (1.0 - 0.35 * t) + np.float32(0.35) * t) * bright
+            sky = sky + cloud * (np.float32(0.92) * bright - sky)
+            cv2.copyTo(sky.astype(np.float32), m[r0:r1], chans[c][r0:r1])
+    flat = [c.ravel() for c in chans]
+
+    def points(idx: np.ndarray) -> Vec:
         zz = z[idx]
-        return np.stack([dx_all[u] * zz, dy_all[v] * zz, zz], axis=-1)
+        return dx_all[idx % w + X0] * zz, dy_all[idx // w + Y0] * zz, zz
 
-    def lit(idx, albedo, n, ks=0.0, shininess_sq=4):
-        """albedo (k, 3), n (k, 3) facing the camera; returns colours (k, 3)."""
-        lam = np.clip(n @ Ld, 0.0, None)
+    def lit(idx, alb: Vec, n: Vec, P: Vec, ks: float = 0.0, squarings: int = 4) -> None:
+        """Write albedo alb lit along normal n (facing the camera) at pixels idx."""
         d = dapple[idx]
-        col = albedo * (amb_rgb + (lam * d)[:, None] * sun_rgb)
+        lam = np.clip(_dot(n, Ld), 0.0, None) * d
+        spec = None
         if ks > 0:
-            P = px_points(idx)
-            H = _unit_rows(Ld - _unit_rows(P))
-            spec = _pow_sq(np.clip(np.sum(n * H, axis=-1), 0.0, 1.0), shininess_sq) * d
-            col += (np.float32(ks) * spec)[:, None] * sun_rgb
-        return col
-
-    # Sky: vertical gradient, clouds from the mid band.
-    idx = np.flatnonzero(obj == SKY)
-    if idx.size:
-        t = np.clip((idx // w + Y0) / cam.height, 0.0, 1.0).astype(np.float32)
-        sky = L.sky_rgb[None, :] * (1.0 - 0.35 * t[:, None]) + np.float32(0.35) * t[:, None]
-        cloud = np.clip((mid[idx] - 0.55) * 2.5, 0.0, 1.0)[:, None]
-        out[idx] = (sky * (1 - cloud) + cloud * np.float32(0.92)) * np.float32(0.6 + 0.4 * min(L.sun, 1.2))
-
-    # Distant foliage: dark green, hazed towards the sky colour.
-    idx = np.flatnonzero(obj == FAR_WALL)
-    if idx.size:
-        g = (0.35 + 0.9 * high[idx] * mid[idx])[:, None]
-        base = np.array([0.10, 0.20, 0.07], np.float32) * g
-        out[idx] = base * (amb_rgb * 1.6 + 0.5 * sun_rgb) * 0.8 + 0.25 * L.sky_rgb * (0.5 + 0.5 * L.ambient)
-
-    # Ground: grass and soil.
-    idx = np.flatnonzero(obj == GROUND)
-    if idx.size:
-        s = np.clip((low[idx] - 0.3) * 2.0, 0.0, 1.0)[:, None]
-        base = (
-            np.array([0.22, 0.32, 0.10], np.float32) * (1 - s) + np.array([0.38, 0.30, 0.20], np.float32) * s
-        )
-        base = base * (0.7 + 0.6 * high[idx])[:, None]
-        up_l = max(0.0, -float(Ld[1]))
-        out[idx] = base * (amb_rgb + up_l * sun_rgb * dapple[idx][:, None])
-
-    # Canopy foliage behind the apples: leaf-sized bright/dark patches.
-    idx = np.flatnonzero(obj == BACKDROP)
-    if idx.size:
-        hi = high[idx]
-        leafy = np.clip((hi - 0.35) * 3.0, 0.0, 1.0)[:, None]
-        base = (
-            np.array([0.07, 0.16, 0.05], np.float32) * (1 - leafy)
-            + np.array([0.16, 0.32, 0.09], np.float32) * leafy
-        )
-        base = base * (0.8 + 0.4 * mid[idx])[:, None]
-        out[idx] = base * (amb_rgb * 1.2 + (0.55 * dapple[idx])[:, None] * sun_rgb)
+            v = _unit(P)
+            H = _unit((Ld[0] - v[0], Ld[1] - v[1], Ld[2] - v[2]))
+            spec = np.clip(_dot(n, H), 0.0, 1.0)
+            for _ in range(squarings):
+                spec = spec * spec
+            spec *= d * np.float32(ks)
+        for c in range(3):
+            col = alb[c] * (np.float32(amb[c]) + lam * np.float32(sun[c]))
+            if spec is not None:
+                col += spec * np.float32(sun[c])
+            flat[c][idx] = col
 
     ap = scene.apples
-    a0 = FIRST_OBJECT
-    idx = np.flatnonzero((obj >= a0) & (obj < a0 + ap.n))
+    idx = np.flatnonzero((obj >= FIRST_OBJECT) & (obj < FIRST_OBJECT + ap.n))
     if idx.size:
-        k = obj[idx] - a0
-        P = px_points(idx)
-        n = (P - ap.centre[k].astype(np.float32)) / ap.radius[k].astype(np.float32)[:, None]
-        up = ap.up[k].astype(np.float32)
-        lat = np.sum(n * up, axis=-1)
-        ea = _unit_rows(np.cross(up, np.array([0.0, 0.0, 1.0], np.float32)) + np.float32(1e-4))
-        eb = np.cross(up, ea)
-        lon = np.arctan2(np.sum(n * eb, axis=-1), np.sum(n * ea, axis=-1))
-        streak = 0.5 + 0.25 * np.sin(lon * 23.0 + k) + 0.25 * np.sin(lon * 41.0 + 2.0 * k)
-        score = 0.5 + 0.5 * np.sum(n * ap.blush_dir[k].astype(np.float32), axis=-1)
-        score = score + ap.streak[k] * 0.35 * (streak - 0.5) * (1.0 - np.abs(lat))
-        mix = np.clip((score - (1.0 - ap.blush_cover[k])) / 0.18, 0.0, 1.0)[:, None]
-        alb = ap.base_rgb[k] * (1 - mix) + ap.blush_rgb[k] * mix
-        # Stem cavity and calyx: darker, brownish near the poles; lenticel speckles.
-        pole = np.clip((np.abs(lat) - 0.9) * 10.0, 0.0, 1.0)[:, None]
-        alb = alb * (1 - 0.55 * pole) + np.array([0.25, 0.2, 0.08], np.float32) * 0.55 * pole
-        alb = alb * (0.94 + 0.12 * high[idx])[:, None]
-        out[idx] = lit(idx, alb, n, ks=0.45, shininess_sq=5)
+        k = obj[idx] - FIRST_OBJECT
+        P = points(idx)
+        cx, cy, cz = _cols(ap.centre, k)
+        inv_r = (1.0 / ap.radius.astype(np.float32))[k]
+        n = ((P[0] - cx) * inv_r, (P[1] - cy) * inv_r, (P[2] - cz) * inv_r)
+        up_t = np.asarray(ap.up, np.float32)
+        ea_t = np.stack([up_t[:, 1], -up_t[:, 0], np.zeros(ap.n, np.float32)], axis=1)
+        ea_t /= np.maximum(np.linalg.norm(ea_t, axis=1, keepdims=True), 1e-6)
+        eb_t = np.cross(up_t, ea_t)
+        lat = _dot(n, _cols(up_t, k))
+        lon = np.arctan2(_dot(n, _cols(eb_t, k)), _dot(n, _cols(ea_t, k)))
+        kf = k.astype(np.float32)
+        streak = 0.25 * np.sin(lon * np.float32(23.0) + kf) + 0.25 * np.sin(lon * np.float32(41.0) + 2 * kf)
+        score = 0.5 + 0.5 * _dot(n, _cols(ap.blush_dir, k))
+        score += ap.streak[k] * np.float32(0.35) * streak * (1.0 - np.abs(lat))
+        mix = np.clip((score - (1.0 - ap.blush_cover[k])) * np.float32(1 / 0.18), 0.0, 1.0)
+        pole = np.clip((np.abs(lat) - 0.9) * 10.0, 0.0, 1.0) * np.float32(0.55)
+        grain = 0.94 + 0.12 * high[idx]
+        base, blush = _cols(ap.base_rgb, k), _cols(ap.blush_rgb, k)
+        cavity = (0.25, 0.2, 0.08)  # stem cavity and calyx: brownish, near the poles
+        alb = tuple(
+            (((base[c] + mix * (blush[c] - base[c])) * (1 - pole) + cavity[c] * pole) * grain)
+            for c in range(3)
+        )
+        lit(idx, alb, n, P, ks=0.45, squarings=5)
 
     lv = scene.leaves
     l0 = scene.first_leaf
     idx = np.flatnonzero((obj >= l0) & (obj < l0 + lv.n))
     if idx.size:
         k = obj[idx] - l0
-        P = px_points(idx)
-        n = lv.normal[k].astype(np.float32)
-        facing = np.sum(n * P, axis=-1) > 0  # normal points away from the camera: flip
-        n[facing] = -n[facing]
-        b = np.sum(
-            (P - lv.centre[k].astype(np.float32)) * lv.e2[k].astype(np.float32), axis=-1
-        ) / lv.half_wid[k].astype(np.float32)
-        rib = np.clip(1.0 - np.abs(b) * 12.0, 0.0, 1.0)[:, None]
-        alb = lv.rgb[k] * (0.85 + 0.3 * high[idx])[:, None] * (1 + 0.5 * rib)
-        col = lit(idx, alb, n, ks=0.12, shininess_sq=4)
-        back = np.clip(-(n @ Ld), 0.0, None) * dapple[idx]  # sun through the blade
-        col += (0.3 * back)[:, None] * alb * np.array([1.1, 1.3, 0.6], np.float32) * np.float32(L.sun)
-        out[idx] = col
+        P = points(idx)
+        n = _cols(lv.normal, k)
+        flip = np.where(_dot(n, P) > 0, np.float32(-1.0), np.float32(1.0))  # face the camera
+        n = (n[0] * flip, n[1] * flip, n[2] * flip)
+        cx, cy, cz = _cols(lv.centre, k)
+        b = _dot((P[0] - cx, P[1] - cy, P[2] - cz), _cols(lv.e2, k)) / lv.half_wid.astype(np.float32)[k]
+        rib = 1.0 + 0.5 * np.clip(1.0 - np.abs(b) * 12.0, 0.0, 1.0)  # lighter midrib
+        g = (0.85 + 0.3 * high[idx]) * rib
+        alb = tuple(c * g for c in _cols(lv.rgb, k))
+        lit(idx, alb, n, P, ks=0.12, squarings=4)
+        back = (
+            np.clip(-_dot(n, Ld), 0.0, None) * dapple[idx] * np.float32(0.3 * L.sun)
+        )  # sun through the blade
+        for c, tint in enumerate((1.1, 1.3, 0.6)):
+            flat[c][idx] += back * alb[c] * np.float32(tint)
 
     br = scene.branches
     b0 = scene.first_branch
     idx = np.flatnonzero((obj >= b0) & (obj < b0 + br.n))
     if idx.size:
         k = obj[idx] - b0
-        P = px_points(idx)
-        wv = P - br.p0[k].astype(np.float32)
-        ax = br.axis[k].astype(np.float32)
-        n = _unit_rows(wv - np.sum(wv * ax, axis=-1, keepdims=True) * ax)
-        alb = br.rgb[k] * (0.7 + 0.5 * high[idx])[:, None]
-        out[idx] = lit(idx, alb, n)
+        P = points(idx)
+        px, py, pz = _cols(br.p0, k)
+        ax = _cols(br.axis, k)
+        wv = (P[0] - px, P[1] - py, P[2] - pz)
+        s = _dot(wv, ax)
+        n = _unit((wv[0] - s * ax[0], wv[1] - s * ax[1], wv[2] - s * ax[2]))
+        g = 0.7 + 0.5 * high[idx]
+        alb = tuple(c * g for c in _cols(br.rgb, k))
+        lit(idx, alb, n, P)
 
     if colour_noise > 0:
-        out += rng.standard_normal(h * w, dtype=np.float32)[:, None] * np.float32(colour_noise)
-    np.clip(out, 0.0, 1.0, out=out)
-    return (out * np.float32(255.0) + np.float32(0.5)).astype(np.uint8).reshape(h, w, 3)
+        oy, ox = scene.background.offsets[3]
+        grain = white_noise("normal", S)[oy + Y0 : oy + Y0 + h, ox + X0 : ox + X0 + w] * np.float32(
+            colour_noise
+        )
+        chans = [c + grain for c in chans]
+    # Saturating float -> uint8 (negatives from the grain are tiny; convertScaleAbs folds them up).
+    return cv2.convertScaleAbs(cv2.merge(chans), alpha=255.0)
