@@ -90,3 +90,14 @@ def sphere_aabb_iou(centre_a: np.ndarray, radius_a, centre_b: np.ndarray, radius
     vol_a = np.prod(2 * ra, axis=-1)
     vol_b = np.prod(2 * rb, axis=-1)
     return inter / np.maximum(vol_a + vol_b - inter, 1e-18)
+
+
+def default_T_base_camera(height_m: float = 1.0) -> np.ndarray:
+    """The embedded default mounting: camera at ``height_m`` above the base origin, looking along base +x.
+
+    Base frame: x forward, y left, z up (like B), so the rotation is B's axes in O, transposed.
+    """
+    T = np.eye(4)
+    T[:3, :3] = R_OPTICAL_BODY.T
+    T[2, 3] = height_m
+    return T

@@ -41,6 +41,7 @@ MESSAGES_IN = "pomona_messages_in_total"
 MESSAGES_OUT = "pomona_messages_out_total"
 FRAMES_DROPPED = "pomona_frames_dropped_total"
 BAD_MESSAGES = "pomona_bad_messages_total"
+FRUITS_REJECTED = "pomona_fruits_rejected_total"
 PROCESSING_SECONDS = "pomona_processing_seconds"
 IN_PROGRESS = "pomona_in_progress"
 LAST_PROCESSED = "pomona_last_processed_timestamp_seconds"
@@ -66,6 +67,7 @@ class ServiceMetrics:
     messages_out: Counter
     dropped: Counter
     bad_messages: Counter
+    fruits_rejected: Counter
     processing: Histogram
     in_progress: Gauge
     last_processed: Gauge
@@ -78,6 +80,9 @@ class ServiceMetrics:
 
     def bad(self, reason: str) -> None:
         self.bad_messages.labels(self.service, self.instance, reason).inc()
+
+    def reject_fruit(self, reason: str) -> None:
+        self.fruits_rejected.labels(self.service, self.instance, reason).inc()
 
     def count_in(self) -> None:
         self.messages_in.labels(self.service, self.instance).inc()
@@ -111,6 +116,12 @@ def service_metrics(service: str, instance: str, registry: CollectorRegistry | N
         bad_messages=Counter(
             BAD_MESSAGES.removesuffix("_total"),
             "Undecodable or invalid messages, by reason",
+            (*sl, "reason"),
+            registry=reg,
+        ),
+        fruits_rejected=Counter(
+            FRUITS_REJECTED.removesuffix("_total"),
+            "Detected fruits that gave no usable cloud or grasp, by reason",
             (*sl, "reason"),
             registry=reg,
         ),

@@ -196,7 +196,11 @@ class Service:
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGTERM, signal.SIGINT):
                 signal.signal(sig, lambda *_: self.stop_event.set())
-        self.start()
+        try:
+            self.start()
+        except BaseException:
+            self.close()
+            raise
         try:
             while not self.stop_event.is_set():
                 self.step()

@@ -1,0 +1,44 @@
+# The two commands of the README: `make up` (set up, then run the pipeline) and `make test`.
+# Everything a fresh machine needs is installed here: Debian packages, then a virtualenv in .venv.
+
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+SUDO   := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+# libusb: open3d's runtime dependency. prometheus: promtool and the server the integration tests start.
+APT_PACKAGES := libusb-1.0-0 prometheus
+
+.PHONY: up test system lint clean
+
+up: $(VENV)/.runtime system
+	$(BIN)/pomona up
+
+test: $(VENV)/.dev system
+	$(BIN)/python -m pytest
+
+lint: $(VENV)/.dev
+	$(BIN)/ruff check . && $(BIN)/ruff format --check .
+
+system:
+	@missing=$$(for p in $(APT_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
+	if [ -n "$$missing" ]; then \
+		echo "installing Debian packages: $$missing"; \
+		$(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq $$missing; \
+	fi
+
+$(VENV)/bin/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+
+# Runtime only: what the harvester box runs (no torch).
+$(VENV)/.runtime: pyproject.toml | $(VENV)/bin/python
+	$(BIN)/pip install -q -e .
+	touch $@
+
+# Training/export (torch pinned to the CPU wheel 2.13.0) and the test tools.
+$(VENV)/.dev: pyproject.toml | $(VENV)/bin/python
+	$(BIN)/pip install -q -e ".[train,dev]"
+	touch $@ $(VENV)/.runtime
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache

@@ -1,0 +1,35 @@
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from services.runtime.config import CommonConfig
+
+
+@dataclass
+class SimArmConfig:
+    """Timing of a harvesting arm: move at ``speed_m_s`` from home, grasp and detach, retreat and drop."""
+
+    home_xyz_m: list[float] = field(default_factory=lambda: [0.3, 0.0, 1.0])
+    speed_m_s: float = 0.5
+    grasp_detach_s: float = 1.2
+    retreat_drop_s: float = 1.0
+    success_rate: float = 0.9
+    time_scale: float = 1.0  # < 1 runs faster than real time (tests)
+    seed: int = 0
+
+
+@dataclass
+class URArmConfig:
+    host: str = "192.168.1.10"
+    speed_m_s: float = 0.25
+    accel_m_s2: float = 0.5
+    gripper_output: int = 0  # standard digital output driving the end effector
+    drop_pose: list[float] = field(default_factory=lambda: [0.3, -0.3, 0.6, 0.0, 3.14159, 0.0])
+
+
+@dataclass
+class ArmControllerConfig:
+    common: CommonConfig = field(default_factory=CommonConfig)
+    arm: str = "sim"  # sim | ur
+    sim: SimArmConfig = field(default_factory=SimArmConfig)
+    ur: URArmConfig = field(default_factory=URArmConfig)

@@ -1,0 +1,52 @@
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from services.runtime.config import CommonConfig
+
+
+@dataclass
+class SyntheticSourceConfig:
+    seed: int = 0  # frame k is render_frame(scene, seed + k): reproducible, so tests can rebuild the truth
+    width: int = 640
+    height: int = 480
+    n_apples: list[int] = field(default_factory=lambda: [5, 7])  # the paper's benchmark frames hold 5-7
+    dense_clutter: bool = False
+
+
+@dataclass
+class FolderSourceConfig:
+    """``<path>/color/*.{png,jpg}`` and ``<path>/depth/*.png`` (uint16 mm), paired by sorted name.
+
+    Intrinsics from ``intrinsics_file`` (JSON with fx, fy, cx, cy, width, height; relative to ``path``) or,
+    when that is empty, from the fields below.
+    """
+
+    path: str = ""
+    intrinsics_file: str = "intrinsics.json"
+    fx: float = 0.0
+    fy: float = 0.0
+    cx: float = 0.0
+    cy: float = 0.0
+    depth_scale_m: float = 0.001
+    loop: bool = True
+
+
+@dataclass
+class RealSenseSourceConfig:
+    width: int = 640
+    height: int = 480
+    fps: int = 15
+    serial: str = ""
+
+
+@dataclass
+class CameraIngestConfig:
+    common: CommonConfig = field(default_factory=CommonConfig)
+    source: str = "synthetic"  # synthetic | folder | realsense
+    rate_hz: float = 5.0
+    max_frames: int = 0  # 0: run until stopped
+    T_base_camera: list[list[float]] = field(default_factory=list)  # empty: not sent
+    synthetic: SyntheticSourceConfig = field(default_factory=SyntheticSourceConfig)
+    folder: FolderSourceConfig = field(default_factory=FolderSourceConfig)
+    realsense: RealSenseSourceConfig = field(default_factory=RealSenseSourceConfig)

@@ -1,0 +1,213 @@
+"""Frame sources. Each ``read()`` returns a :class:`RawFrame` or None when the source is exhausted."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from proto.v1 import messages as m
+from services.camera_ingest.config import FolderSourceConfig, RealSenseSourceConfig, SyntheticSourceConfig
+
+
+@dataclass
+class RawFrame:
+    color: np.ndarray  # (H, W, 3) uint8 RGB
+    depth: np.ndarray  # (H, W) uint16, aligned to colour; 0 = no reading
+    depth_scale_m: float
+    intrinsics: m.CameraIntrinsics
+    stamp_ns: int  # capture time
+
+
+class Source(Protocol):
+    def read(self) -> RawFrame | None: ...
+    def close(self) -> None: ...
+
+
+class SourceError(ValueError):
+    pass
+
+
+class SyntheticSource:
+    """The synthetic orchard (services.orchard_sim); frame k uses seed ``cfg.seed + k``."""
+
+    def __init__(self, cfg: SyntheticSourceConfig) -> None:
+        from services.orchard_sim import CameraConfig, SceneConfig
+
+        scale = cfg.width / 640.0
+        self.camera = CameraConfig(
+            width=cfg.width,
+            height=cfg.height,
+            fx=615.0 * scale,
+            fy=615.0 * scale,
+            cx=cfg.width / 2,
+            cy=cfg.height / 2,
+        )
+        self.scene = SceneConfig(
+            camera=self.camera, n_apples=tuple(cfg.n_apples), dense_clutter=cfg.dense_clutter
+        )
+        self.seed = cfg.seed
+        self.index = 0
+
+    def read(self) -> RawFrame:
+        from services.orchard_sim import render_frame
+
+        stamp_ns = time.time_ns()
+        f = render_frame(self.scene, self.seed + self.index)
+        self.index += 1
+        c = self.camera
+        return RawFrame(
+            f.color,
+            f.depth_mm,
+            0.001,
+            m.CameraIntrinsics(fx=c.fx, fy=c.fy, cx=c.cx, cy=c.cy, width=c.width, height=c.height),
+            stamp_ns,
+        )
+
+    def close(self) -> None:
+        pass
+
+
+def load_intrinsics_json(path: Path) -> m.CameraIntrinsics:
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise SourceError(f"{path}: cannot read intrinsics: {exc}") from None
+    missing = [k for k in ("fx", "fy", "cx", "cy", "width", "height") if k not in d]
+    if missing:
+        raise SourceError(f"{path}: intrinsics lack {missing}")
+    return m.CameraIntrinsics(
+        fx=float(d["fx"]),
+        fy=float(d["fy"]),
+        cx=float(d["cx"]),
+        cy=float(d["cy"]),
+        width=int(d["width"]),
+        height=int(d["height"]),
+        distortion=np.asarray(d.get("distortion", [0.0] * 5), float),
+    )
+
+
+class FolderSource:
+    """Replays colour/depth pairs from a folder, looping or once."""
+
+    def __init__(self, cfg: FolderSourceConfig) -> None:
+        import cv2
+
+        self._cv2 = cv2
+        root = Path(cfg.path)
+        if not root.is_dir():
+            raise SourceError(f"folder source: {root} is not a directory")
+        colors = sorted(
+            p for p in (root / "color").glob("*") if p.suffix.lower() in (".png", ".jpg", ".jpeg")
+        )
+        depths = sorted((root / "depth").glob("*.png"))
+        if not colors or len(colors) != len(depths):
+            raise SourceError(
+                f"folder source: {root}/color has {len(colors)} images, {root}/depth {len(depths)} PNGs"
+            )
+        self.pairs = list(zip(colors, depths))
+        intr_path = root / cfg.intrinsics_file if cfg.intrinsics_file else None
+        if intr_path is not None and intr_path.is_file():
+            self.intrinsics = load_intrinsics_json(intr_path)
+        elif cfg.fx > 0:
+            h, w = cv2.imread(str(colors[0]), cv2.IMREAD_UNCHANGED).shape[:2]
+            self.intrinsics = m.CameraIntrinsics(
+                fx=cfg.fx, fy=cfg.fy or cfg.fx, cx=cfg.cx, cy=cfg.cy, width=w, height=h
+            )
+        else:
+            raise SourceError(f"folder source: no {intr_path} and no fx/fy/cx/cy in the config")
+        self.cfg = cfg
+        self.index = 0
+
+    def read(self) -> RawFrame | None:
+        if self.index >= len(self.pairs):
+            if not self.cfg.loop:
+                return None
+            self.index = 0
+        cpath, dpath = self.pairs[self.index]
+        self.index += 1
+        stamp_ns = time.time_ns()
+        bgr = self._cv2.imread(str(cpath), self._cv2.IMREAD_COLOR)
+        depth = self._cv2.imread(str(dpath), self._cv2.IMREAD_UNCHANGED)
+        if bgr is None or depth is None or depth.dtype != np.uint16 or depth.shape != bgr.shape[:2]:
+            raise SourceError(
+                f"folder source: {cpath.name}/{dpath.name} unreadable or not a uint16 depth of the same size"
+            )
+        return RawFrame(
+            self._cv2.cvtColor(bgr, self._cv2.COLOR_BGR2RGB),
+            depth,
+            self.cfg.depth_scale_m,
+            self.intrinsics,
+            stamp_ns,
+        )
+
+    def close(self) -> None:
+        pass
+
+
+class RealSenseSource:
+    """Intel RealSense through pyrealsense2 (optional extra ``realsense``), depth aligned to colour.
+
+    ``rs`` is the pyrealsense2 module; tests pass a fake with the same surface.
+    """
+
+    def __init__(self, cfg: RealSenseSourceConfig, rs=None) -> None:
+        if rs is None:
+            try:
+                import pyrealsense2 as rs
+            except ImportError:
+                raise SourceError(
+                    "realsense source: pyrealsense2 is not installed (pip install 'pomona[realsense]')"
+                ) from None
+        self.rs = rs
+        self.pipeline = rs.pipeline()
+        config = rs.config()
+        if cfg.serial:
+            config.enable_device(cfg.serial)
+        config.enable_stream(rs.stream.color, cfg.width, cfg.height, rs.format.rgb8, cfg.fps)
+        config.enable_stream(rs.stream.depth, cfg.width, cfg.height, rs.format.z16, cfg.fps)
+        profile = self.pipeline.start(config)
+        self.depth_scale_m = float(profile.get_device().first_depth_sensor().get_depth_scale())
+        self.align = rs.align(rs.stream.color)
+        intr = profile.get_stream(rs.stream.color).as_video_stream_profile().get_intrinsics()
+        self.intrinsics = m.CameraIntrinsics(
+            fx=float(intr.fx),
+            fy=float(intr.fy),
+            cx=float(intr.ppx),
+            cy=float(intr.ppy),
+            width=int(intr.width),
+            height=int(intr.height),
+            distortion=np.asarray(list(intr.coeffs), float),
+        )
+
+    def read(self) -> RawFrame | None:
+        frames = self.align.process(self.pipeline.wait_for_frames())
+        color, depth = frames.get_color_frame(), frames.get_depth_frame()
+        if not color or not depth:
+            return None
+        # The device clock is in ms; we stamp with the host's clock at arrival (same clock as the trail).
+        stamp_ns = time.time_ns()
+        return RawFrame(
+            np.asanyarray(color.get_data()).copy(),
+            np.asanyarray(depth.get_data()).copy(),
+            self.depth_scale_m,
+            self.intrinsics,
+            stamp_ns,
+        )
+
+    def close(self) -> None:
+        self.pipeline.stop()
+
+
+def make_source(kind: str, cfg) -> Source:
+    if kind == "synthetic":
+        return SyntheticSource(cfg.synthetic)
+    if kind == "folder":
+        return FolderSource(cfg.folder)
+    if kind == "realsense":
+        return RealSenseSource(cfg.realsense)
+    raise SourceError(f"camera_ingest: unknown source {kind!r} (synthetic, folder or realsense)")

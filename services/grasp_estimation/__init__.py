@@ -1,0 +1,6 @@
+"""Grasp estimation: PointNet (ONNX) — or the RANSAC / Hough sphere baselines — on every fruit cloud of a
+frame in one batch, giving each fruit's sphere and grasp pose.
+
+Input: ``clouds`` (its worker key). Output: ``grasps`` (GraspPoses, reliable) in the camera frame and,
+with ``T_base_camera`` configured, in the robot base frame too.
+"""

@@ -1,0 +1,303 @@
+"""The pipeline as real processes: a Zenoh router, then every service as its own ``python -m`` process.
+
+:class:`Pipeline` starts and stops them; :class:`Observer` watches the bus like an operator would
+(liveliness of every instance, the GraspPoses and FrameDropped of every frame) and keeps the same frame
+ledger and latency figures as the pose consumer.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from proto import codec
+from proto.errors import DecodeError
+from proto.v1 import keys
+from proto.v1 import messages as m
+from services.runtime.accounting import FrameLedger, trail_latency
+from services.runtime.bus import open_bus
+from services.runtime.config import BusConfig
+
+log = logging.getLogger(__name__)
+
+REPO = Path(__file__).resolve().parents[2]
+
+# Start order: consumers first, so the camera's first frame finds live workers.
+SERVICES = (
+    "arm_controller",
+    "pose_consumer",
+    "grasp_estimation",
+    "cloud_processing",
+    "recognition",
+    "camera_ingest",
+)
+SCALABLE = ("recognition", "cloud_processing", "grasp_estimation")
+# /metrics ports (deploy/prometheus/prometheus.yml scrapes these). Worker k of a stage: base + 10 * k.
+METRICS_PORTS = {
+    "camera_ingest": 9101,
+    "recognition": 9102,
+    "cloud_processing": 9103,
+    "grasp_estimation": 9104,
+    "pose_consumer": 9105,
+    "arm_controller": 9106,
+}
+ROUTER_PORT = 7447
+
+
+def metrics_port(service: str, worker: int, base_offset: int = 0) -> int:
+    return METRICS_PORTS[service] + 10 * worker + base_offset
+
+
+def port_free(port: int) -> bool:
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", port)) != 0
+
+
+@dataclass
+class ServiceProcess:
+    service: str
+    worker: int
+    instance: str
+    metrics_port: int
+    proc: subprocess.Popen
+    log_path: Path
+
+
+@dataclass
+class PipelineOptions:
+    router_port: int = ROUTER_PORT
+    metrics_offset: int = 0
+    workers: dict[str, int] = field(default_factory=dict)
+    sets: dict[str, list[str]] = field(default_factory=dict)  # service -> ["key=value", ...]
+    configs: dict[str, str] = field(default_factory=dict)  # service -> TOML path
+    log_dir: Path = Path("runs/logs")
+    robot: str = "harvester1"
+    camera: str = "cam0"
+
+
+class Pipeline:
+    def __init__(self, opts: PipelineOptions) -> None:
+        self.opts = opts
+        self.endpoint = f"tcp/127.0.0.1:{opts.router_port}"
+        self.router: subprocess.Popen | None = None
+        self.procs: list[ServiceProcess] = []
+        self.env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.env["PYTHONPATH"] = str(REPO) + os.pathsep + self.env.get("PYTHONPATH", "")
+
+    def _spawn(self, args: list[str], log_path: Path) -> subprocess.Popen:
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        fh = open(log_path, "w")  # noqa: SIM115 - the child owns it for its lifetime
+        return subprocess.Popen(
+            args, cwd=REPO, env=self.env, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True
+        )
+
+    def start_router(self) -> None:
+        if not port_free(self.opts.router_port):
+            raise RuntimeError(
+                f"127.0.0.1:{self.opts.router_port} is in use: another pipeline or router is running "
+                "(stop it, or pass --port)"
+            )
+        self.router = self._spawn(
+            [
+                sys.executable,
+                "-m",
+                "services.cli",
+                "--log-level",
+                "WARNING",
+                "router",
+                "--listen",
+                self.endpoint,
+            ],
+            self.opts.log_dir / "router.log",
+        )
+        deadline = time.monotonic() + 15
+        while port_free(self.opts.router_port):
+            if self.router.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"the zenoh router did not start; see {self.opts.log_dir / 'router.log'}")
+            time.sleep(0.05)
+
+    def start_service(
+        self, service: str, worker: int = 0, extra_sets: list[str] | None = None
+    ) -> ServiceProcess:
+        instance = f"{service}-{worker}"
+        port = metrics_port(service, worker, self.opts.metrics_offset)
+        args = [
+            sys.executable,
+            "-m",
+            f"services.{service}",
+            "--set",
+            f'common.bus.connect=["{self.endpoint}"]',
+            "--set",
+            f'common.identity.instance="{instance}"',
+            "--set",
+            f'common.identity.robot="{self.opts.robot}"',
+            "--set",
+            f'common.identity.camera="{self.opts.camera}"',
+            "--set",
+            f"common.metrics.port={port}",
+        ]
+        if service in self.opts.configs:
+            args += ["--config", self.opts.configs[service]]
+        for s in [*self.opts.sets.get(service, []), *(extra_sets or [])]:
+            args += ["--set", s]
+        sp = ServiceProcess(
+            service,
+            worker,
+            instance,
+            port,
+            self._spawn(args, self.opts.log_dir / f"{instance}.log"),
+            self.opts.log_dir / f"{instance}.log",
+        )
+        self.procs.append(sp)
+        return sp
+
+    def start_all(self, camera_sets: list[str] | None = None) -> None:
+        self.start_router()
+        for service in SERVICES:
+            if service == "camera_ingest":
+                continue
+            for k in range(self.opts.workers.get(service, 1) if service in SCALABLE else 1):
+                self.start_service(service, k)
+
+    def start_camera(self, camera_sets: list[str] | None = None) -> ServiceProcess:
+        return self.start_service("camera_ingest", 0, camera_sets)
+
+    def dead(self) -> list[ServiceProcess]:
+        return [p for p in self.procs if p.proc.poll() is not None]
+
+    def stop(self, timeout_s: float = 5.0) -> dict[str, int | None]:
+        """SIGTERM every service, then the router; SIGKILL what is still up after ``timeout_s``."""
+        for p in self.procs:
+            if p.proc.poll() is None:
+                p.proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + timeout_s
+        codes: dict[str, int | None] = {}
+        for p in self.procs:
+            try:
+                codes[p.instance] = p.proc.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.proc.kill()
+                codes[p.instance] = None
+        if self.router is not None and self.router.poll() is None:
+            self.router.send_signal(signal.SIGTERM)
+            try:
+                self.router.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.router.kill()
+        return codes
+
+
+def tail(path: Path, n: int = 15) -> str:
+    try:
+        return "\n".join(path.read_text(errors="replace").splitlines()[-n:])
+    except OSError:
+        return ""
+
+
+class Observer:
+    """Watches the bus: live instances, and each frame's outcome and latency (like the pose consumer)."""
+
+    def __init__(self, endpoint: str, robot: str, lost_after_s: float = 3.0) -> None:
+        self.bus = open_bus(BusConfig(mode="client", connect=[endpoint]))
+        self.ledger = FrameLedger(lost_after_s=lost_after_s)
+        self.live: Counter = Counter()
+        self._live_keys: set[str] = set()
+        self.e2e_s: list[float] = []
+        self.stage_s: dict[str, list[float]] = {}
+        self.processed_at: list[float] = []
+        self.poses: list[m.GraspPoses] = []
+        self.n_grasps = 0
+        self.arm: Counter = Counter()
+        self._lock = threading.Lock()
+        self._handles = [
+            self.bus.watch_liveliness(keys.liveliness_pattern(robot, "*"), self._on_live),
+            self.bus.subscribe(keys.GRASPS.any_key(robot, "*"), self._on_grasps),
+            self.bus.subscribe(keys.DROPPED.any_key(robot, "*"), self._on_dropped),
+            self.bus.subscribe(keys.ARM_STATUS.any_key(robot, "*"), self._on_arm),
+        ]
+
+    def _on_live(self, key: str, alive: bool) -> None:
+        with self._lock:
+            if alive and key not in self._live_keys:
+                self._live_keys.add(key)
+            elif not alive:
+                self._live_keys.discard(key)
+            self.live = Counter(k.split("/")[-2] for k in self._live_keys)
+
+    def _on_grasps(self, key: str, payload: bytes) -> None:
+        try:
+            msg = codec.decode(payload, m.GraspPoses)
+        except DecodeError:
+            return
+        now_ns = time.time_ns()
+        if self.ledger.resolve(msg.header.frame_id, "processed") is None:
+            return
+        lat = trail_latency(msg.header, now_ns)
+        with self._lock:
+            self.e2e_s.append(lat.e2e_s)
+            for stage, s in lat.stages_s.items():
+                self.stage_s.setdefault(stage, []).append(s)
+            self.stage_s.setdefault("bus", []).append(lat.transit_s)
+            self.processed_at.append(time.monotonic())
+            self.poses.append(msg)
+            self.n_grasps += sum(g.valid for g in msg.grasps)
+
+    def _on_dropped(self, key: str, payload: bytes) -> None:
+        try:
+            msg = codec.decode(payload, m.FrameDropped)
+        except DecodeError:
+            return
+        self.ledger.resolve(msg.header.frame_id, "dropped", msg.stage, msg.reason)
+
+    def _on_arm(self, key: str, payload: bytes) -> None:
+        try:
+            msg = codec.decode(payload, m.ArmStatus)
+        except DecodeError:
+            return
+        if msg.state in ("succeeded", "failed", "rejected"):
+            with self._lock:
+                self.arm[msg.state] += 1
+
+    def fps(self, window_s: float = 5.0) -> float:
+        now = time.monotonic()
+        with self._lock:
+            recent = [t for t in self.processed_at if now - t <= window_s]
+        if len(recent) < 2:
+            return 0.0
+        return (len(recent) - 1) / max(1e-6, recent[-1] - recent[0])
+
+    def e2e_percentiles(self, last: int = 0) -> dict[str, float]:
+        with self._lock:
+            data = np.array(self.e2e_s[-last:] if last else self.e2e_s)
+        if data.size == 0:
+            return {}
+        return {f"p{q}": float(np.percentile(data, q)) for q in (50, 95, 99)}
+
+    def status_line(self) -> str:
+        totals = self.ledger.totals()
+        drops = self.ledger.drops_by_reason()
+        pct = self.e2e_percentiles(last=100)
+        lat = f"e2e p50 {pct['p50']:.3f}s p95 {pct['p95']:.3f}s" if pct else "e2e -"
+        drop_txt = ", ".join(f"{k} {v}" for k, v in sorted(drops.items())) or "none"
+        up = " ".join(f"{s.split('_')[0]}:{n}" for s, n in sorted(self.live.items()))
+        return (
+            f"{self.fps():4.1f} fps | {lat} | frames {sum(totals.values())} processed "
+            f"{totals.get('processed', 0)} grasps {self.n_grasps} picks {self.arm.get('succeeded', 0)} | "
+            f"drops: {drop_txt} | up {up}"
+        )
+
+    def close(self) -> None:
+        for h in self._handles:
+            h.close()
+        self.bus.close()

@@ -1,0 +1,212 @@
+"""``pomona up``: the whole pipeline on this machine with the embedded defaults.
+
+A Zenoh router on 127.0.0.1, then every service as its own process, the synthetic orchard camera last.
+A live status line shows fps, end-to-end latency, drops by reason and the live instances; Ctrl-C stops
+everything cleanly. With ``--frames N`` it runs N frames, prints a summary and exits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+from services.launcher.pipeline import SERVICES, Observer, Pipeline, PipelineOptions, tail
+from services.runtime.metrics import BUDGET_S
+
+
+def add_common_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--workers",
+        action="append",
+        default=[],
+        metavar="STAGE=N",
+        help="workers of a scalable stage, e.g. --workers recognition=2 (repeatable)",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SERVICE.KEY=VALUE",
+        help="config override for one service, e.g. --set camera_ingest.rate_hz=8",
+    )
+    p.add_argument(
+        "--config-dir",
+        type=Path,
+        default=None,
+        help="folder of <service>.toml configs (e.g. deploy/config); missing files use defaults",
+    )
+    p.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1 (default 7447)")
+    p.add_argument("--metrics-offset", type=int, default=0, help="added to every /metrics port (default 0)")
+    p.add_argument(
+        "--rate-hz", type=float, default=None, help="camera frame rate (default from its config: 5)"
+    )
+    p.add_argument("--log-dir", type=Path, default=Path("runs/logs"), help="service logs (default runs/logs)")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_common_arguments(p)
+    p.add_argument(
+        "--frames", type=int, default=0, help="run this many frames, print a summary, exit (0: until Ctrl-C)"
+    )
+    p.add_argument("--summary", type=Path, default=None, help="also write the summary as JSON here")
+
+
+def options_from_args(args: argparse.Namespace) -> PipelineOptions:
+    workers = {}
+    for item in args.workers:
+        stage, _, n = item.partition("=")
+        if stage not in SERVICES or not n.isdigit() or int(n) < 1:
+            raise SystemExit(f"--workers {item!r}: expected STAGE=N with STAGE one of {SERVICES}")
+        workers[stage] = int(n)
+    sets: dict[str, list[str]] = {}
+    for item in args.set:
+        service, _, rest = item.partition(".")
+        if service not in SERVICES or "=" not in rest:
+            raise SystemExit(f"--set {item!r}: expected SERVICE.KEY=VALUE with SERVICE one of {SERVICES}")
+        sets.setdefault(service, []).append(rest)
+    if args.rate_hz:
+        sets.setdefault("camera_ingest", []).append(f"rate_hz={args.rate_hz}")
+    configs = {}
+    if args.config_dir:
+        for service in SERVICES:
+            path = args.config_dir / f"{service}.toml"
+            if path.is_file():
+                configs[service] = str(path)
+    return PipelineOptions(
+        router_port=args.port,
+        metrics_offset=args.metrics_offset,
+        workers=workers,
+        sets=sets,
+        configs=configs,
+        log_dir=args.log_dir,
+    )
+
+
+def wait_live(pipe: Pipeline, obs: Observer, expected: dict[str, int], timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        missing = {s: n for s, n in expected.items() if obs.live.get(s, 0) < n}
+        if not missing:
+            return
+        dead = pipe.dead()
+        if dead:
+            p = dead[0]
+            raise RuntimeError(f"{p.instance} exited with code {p.proc.returncode}:\n{tail(p.log_path)}")
+        if time.monotonic() > deadline:
+            raise RuntimeError(
+                f"services not up after {timeout_s:.0f} s: {missing}; logs in {pipe.opts.log_dir}"
+            )
+        time.sleep(0.1)
+
+
+def expected_instances(opts: PipelineOptions) -> dict[str, int]:
+    return {s: opts.workers.get(s, 1) for s in SERVICES if s != "camera_ingest"}
+
+
+def summary(obs: Observer, frames_sent: int, elapsed_s: float) -> dict:
+    totals = obs.ledger.totals()
+    pct = obs.e2e_percentiles()
+    over = sum(1 for s in obs.e2e_s if s > BUDGET_S)
+    return {
+        "frames_sent": frames_sent,
+        "frames_accounted": sum(totals.values()),
+        "processed": totals.get("processed", 0),
+        "dropped": totals.get("dropped", 0),
+        "lost": totals.get("lost", 0),
+        "drops_by_reason": obs.ledger.drops_by_reason(),
+        "grasps_valid": obs.n_grasps,
+        "arm": dict(obs.arm),
+        "e2e_s": pct,
+        "over_budget": over,
+        "budget_s": BUDGET_S,
+        "elapsed_s": elapsed_s,
+    }
+
+
+def print_summary(s: dict) -> None:
+    print("\n--- pomona summary ---")
+    print(
+        f"frames sent {s['frames_sent']}, accounted {s['frames_accounted']}: processed {s['processed']}, "
+        f"dropped {s['dropped']}, lost {s['lost']}"
+    )
+    for reason, n in sorted(s["drops_by_reason"].items()):
+        print(f"  dropped {reason}: {n}")
+    print(f"valid grasp poses {s['grasps_valid']}; arm {s['arm'] or 'no picks finished'}")
+    if s["e2e_s"]:
+        e = s["e2e_s"]
+        print(
+            f"capture-to-pose latency p50 {e['p50']:.3f} s, p95 {e['p95']:.3f} s, p99 {e['p99']:.3f} s; "
+            f"{s['over_budget']} frame(s) over the {s['budget_s']} s budget"
+        )
+
+
+def run(args: argparse.Namespace) -> int:
+    opts = options_from_args(args)
+    pipe = Pipeline(opts)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    tty = sys.stdout.isatty()
+    t_start = time.monotonic()
+    obs = None
+    code = 0
+    try:
+        print(f"starting the pipeline (logs in {opts.log_dir}) ...", flush=True)
+        pipe.start_all()
+        obs = Observer(pipe.endpoint, opts.robot)
+        wait_live(pipe, obs, expected_instances(opts), timeout_s=90)
+        camera_sets = [f"max_frames={args.frames}"] if args.frames else []
+        pipe.start_camera(camera_sets)
+        print(
+            "all services up; the camera is streaming. Ctrl-C stops."
+            if not args.frames
+            else f"all services up; running {args.frames} frames.",
+            flush=True,
+        )
+        last_print = 0.0
+        while not stop.is_set():
+            time.sleep(0.2)
+            obs.ledger.expire()
+            dead = pipe.dead()
+            if dead:
+                p = dead[0]
+                print(
+                    f"\n{p.instance} exited with code {p.proc.returncode}:\n{tail(p.log_path)}",
+                    file=sys.stderr,
+                )
+                code = 1
+                break
+            if args.frames:
+                obs.ledger.mark_expected(args.frames - 1)
+                if sum(obs.ledger.totals().values()) >= args.frames:
+                    break
+                if time.monotonic() - t_start > 90 + args.frames * 2:
+                    print("\ntimed out waiting for frames", file=sys.stderr)
+                    code = 1
+                    break
+            if time.monotonic() - last_print >= (0.5 if tty else 2.0):
+                last_print = time.monotonic()
+                line = obs.status_line()
+                print(("\r" + line[:200].ljust(200)) if tty else line, end="" if tty else "\n", flush=True)
+    except RuntimeError as exc:
+        print(f"pomona up: {exc}", file=sys.stderr)
+        code = 1
+    finally:
+        codes = pipe.stop()
+        if obs is not None:
+            obs.ledger.expire(final=True) if args.frames else None
+            s = summary(obs, args.frames or sum(obs.ledger.totals().values()), time.monotonic() - t_start)
+            s["exit_codes"] = codes
+            obs.close()
+            print_summary(s)
+            unclean = {k: v for k, v in codes.items() if v not in (0, -signal.SIGTERM)}
+            if unclean:
+                print(f"services that did not stop cleanly: {unclean}", file=sys.stderr)
+            if args.summary:
+                args.summary.write_text(json.dumps(s, indent=2))
+    return code

@@ -1,0 +1,35 @@
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from services.runtime.config import CommonConfig
+
+
+@dataclass
+class WorkspaceConfig:
+    """Reachable box in the robot base frame (x forward, y left, z up), metres."""
+
+    min_xyz_m: list[float] = field(default_factory=lambda: [0.2, -0.9, 0.1])
+    max_xyz_m: list[float] = field(default_factory=lambda: [1.8, 0.9, 2.0])
+
+
+@dataclass
+class PoseChecks:
+    max_age_s: float = 1.0  # capture-to-decision; older poses describe a scene that may have moved
+    min_radius_m: float = 0.02  # the paper's failure mode: defective depth gives tiny spheres
+    max_radius_m: float = 0.07
+    max_angle_rad: float = 0.7853981633974483  # pi/4
+    same_fruit_m: float = 0.03  # a new pose this close to a known target is the same fruit
+    remember_s: float = 30.0  # how long a picked/sent fruit is remembered for de-duplication
+
+
+@dataclass
+class PoseConsumerConfig:
+    common: CommonConfig = field(default_factory=CommonConfig)
+    workspace: WorkspaceConfig = field(default_factory=WorkspaceConfig)
+    checks: PoseChecks = field(default_factory=PoseChecks)
+    T_base_camera: list[list[float]] = field(default_factory=list)  # empty: geometry.default_T_base_camera()
+    max_queue: int = 32
+    command_timeout_s: float = 15.0
+    lost_after_s: float = 3.0
+    budget_warn_every_s: float = 5.0  # at most one budget warning per this interval in the log

@@ -1,0 +1,152 @@
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+
+from proto import codec
+from proto.errors import DecodeError
+from proto.v1 import keys
+from proto.v1 import messages as m
+from services.pose_consumer.config import PoseConsumerConfig
+from services.pose_consumer.core import TargetBook, check_grasp
+from services.runtime.accounting import FrameLedger, trail_latency
+from services.runtime.bus import Bus
+from services.runtime.geometry import default_T_base_camera
+from services.runtime.metrics import BUDGET_S, pipeline_metrics
+from services.runtime.service import Service
+
+log = logging.getLogger(__name__)
+
+TERMINAL = ("succeeded", "failed", "rejected")
+
+
+class PoseConsumer(Service):
+    name = "pose_consumer"
+
+    def __init__(self, cfg: PoseConsumerConfig, bus: Bus | None = None) -> None:
+        super().__init__(cfg.common, bus)
+        self.cfg = cfg
+        self.T_base_camera = (
+            np.array(cfg.T_base_camera, float) if cfg.T_base_camera else default_T_base_camera()
+        )
+        self.pipeline = pipeline_metrics(self.metrics.registry)
+        self.ledger = FrameLedger(lost_after_s=cfg.lost_after_s)
+        self.book = TargetBook(cfg.checks, cfg.max_queue)
+        self._lock = threading.Lock()
+        self._in_flight: tuple[int, int, float] | None = None  # (command_id, target_id, sent monotonic s)
+        self._next_command = 1
+        self._last_budget_warning = 0.0
+        self.arm_results: dict[str, int] = {}
+
+    def setup(self) -> None:
+        self._handles.append(self.bus.subscribe(keys.GRASPS.any_key(self.robot, "*"), self._on_grasps))
+        self._handles.append(self.bus.subscribe(keys.DROPPED.any_key(self.robot, "*"), self._on_dropped))
+        self._handles.append(self.bus.subscribe(keys.ARM_STATUS.any_key(self.robot, "*"), self._on_status))
+
+    def _decode(self, payload: bytes, cls: type, key: str):
+        self.metrics.count_in()
+        try:
+            return codec.decode(payload, cls)
+        except DecodeError as exc:
+            self.metrics.bad(exc.reason)
+            log.warning("bad %s on %s: %s", cls.__name__, key, exc)
+            return None
+
+    # -- frame accounting and latency ------------------------------------------------------------
+    def _on_dropped(self, key: str, payload: bytes) -> None:
+        msg = self._decode(payload, m.FrameDropped, key)
+        if msg is not None and self.ledger.resolve(msg.header.frame_id, "dropped", msg.stage, msg.reason):
+            self.pipeline.accounted.labels("dropped", msg.stage, msg.reason).inc()
+
+    def _on_grasps(self, key: str, payload: bytes) -> None:
+        t0 = time.perf_counter()
+        msg: m.GraspPoses | None = self._decode(payload, m.GraspPoses, key)
+        if msg is None:
+            return
+        now_ns = time.time_ns()
+        if self.ledger.resolve(msg.header.frame_id, "processed") is None:
+            return  # a duplicate delivery: already accounted for
+        self.pipeline.accounted.labels("processed", "", "").inc()
+        lat = trail_latency(msg.header, now_ns)
+        self.pipeline.e2e.observe(lat.e2e_s)
+        for stage, seconds in lat.stages_s.items():
+            self.pipeline.stage.labels(stage).observe(seconds)
+        self.pipeline.stage.labels("bus").observe(lat.transit_s)
+        if lat.e2e_s > BUDGET_S:
+            self.pipeline.over_budget.inc()
+            if time.monotonic() - self._last_budget_warning > self.cfg.budget_warn_every_s:
+                self._last_budget_warning = time.monotonic()
+                worst = max(lat.stages_s.items(), key=lambda kv: kv[1], default=("?", 0.0))
+                log.warning(
+                    "frame %d over the %.2f s budget: %.3f s capture-to-pose (slowest stage %s %.3f s)",
+                    msg.header.frame_id,
+                    BUDGET_S,
+                    lat.e2e_s,
+                    worst[0],
+                    worst[1],
+                )
+        self._take_poses(msg, lat.e2e_s)
+        self.metrics.observe_processing(time.perf_counter() - t0)
+
+    def _take_poses(self, msg: m.GraspPoses, age_s: float) -> None:
+        now = time.monotonic()
+        with self._lock:
+            for g in msg.grasps:
+                T = g.T_base_grasp if g.T_base_grasp is not None else self.T_base_camera @ g.T_camera_grasp
+                reason = check_grasp(g, T, age_s, self.cfg.checks, self.cfg.workspace)
+                if reason is None:
+                    reason = self.book.offer(T, g.radius_m, now, msg.header.stamp_ns)
+                if reason is not None:
+                    self.pipeline.poses_rejected.labels(reason).inc()
+
+    # -- the arm ---------------------------------------------------------------------------------
+    def _on_status(self, key: str, payload: bytes) -> None:
+        msg: m.ArmStatus | None = self._decode(payload, m.ArmStatus, key)
+        if msg is None or msg.state not in TERMINAL:
+            return
+        with self._lock:
+            if self._in_flight and self._in_flight[0] == msg.command_id:
+                self.book.finish(self._in_flight[1], time.monotonic())
+                self._in_flight = None
+        self.pipeline.arm_picks.labels(
+            msg.state if msg.state != "failed" else f"failed_{msg.reason or 'unknown'}"
+        ).inc()
+        self.arm_results[msg.state] = self.arm_results.get(msg.state, 0) + 1
+
+    def _maybe_send(self) -> None:
+        now = time.monotonic()
+        with self._lock:
+            if self._in_flight is not None:
+                if now - self._in_flight[2] < self.cfg.command_timeout_s:
+                    return
+                log.warning(
+                    "arm command %d timed out after %.1f s", self._in_flight[0], self.cfg.command_timeout_s
+                )
+                self.pipeline.arm_picks.labels("timeout").inc()
+                self.book.finish(self._in_flight[1], now)
+                self._in_flight = None
+            target = self.book.next_target(now)
+            if target is None:
+                return
+            target.state = "sent"
+            command_id = self._next_command
+            self._next_command += 1
+            self._in_flight = (command_id, target.target_id, now)
+        cmd = m.ArmCommand(
+            header=m.make_header(m.ArmCommand.SCHEMA, self.robot, self.camera, command_id, target.stamp_ns),
+            command_id=command_id,
+            target_id=target.target_id,
+            T_base_grasp=target.T_base_grasp,
+            radius_m=float(target.radius_m),
+        )
+        self.bus.put(keys.ARM_COMMAND, keys.ARM_COMMAND.key(self.robot, self.camera), codec.encode(cmd))
+        self.metrics.count_out()
+
+    def step(self) -> None:
+        for lost in self.ledger.expire():
+            self.pipeline.accounted.labels("lost", lost.stage, lost.reason).inc()
+        self._maybe_send()
+        self.stop_event.wait(0.02)

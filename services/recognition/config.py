@@ -1,0 +1,14 @@
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from services.runtime.config import CommonConfig
+
+
+@dataclass
+class RecognitionConfig:
+    common: CommonConfig = field(default_factory=CommonConfig)
+    model_path: str = ""  # empty: models/dasnet.onnx
+    intra_op_threads: int = 2
+    score_threshold: float = -1.0  # < 0: the threshold stored in the model's metadata
+    max_age_s: float = 1.0  # a frame older than this on arrival is dropped as stale

@@ -1,0 +1,130 @@
+"""Frame accounting and latency from the timing trail, shared by the pose consumer and the launcher.
+
+Every camera frame ends as exactly one of: ``processed`` (a GraspPoses arrived), ``dropped`` (a stage
+reported a FrameDropped with a reason), or ``lost`` (neither arrived within ``lost_after_s`` of a later
+frame's outcome: for example in flight at a worker that died). Frame ids are consecutive per camera, so
+ids skipped between outcomes are known to exist.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+from proto.v1 import messages as m
+
+
+@dataclass
+class TrailLatency:
+    """Latencies of one frame in seconds: end to end (capture to now), per stage, and bus transit total."""
+
+    e2e_s: float
+    stages_s: dict[str, float]
+    transit_s: float
+
+
+def trail_latency(header: m.Header, now_ns: int | None = None) -> TrailLatency:
+    now_ns = time.time_ns() if now_ns is None else now_ns
+    stages: dict[str, float] = {}
+    transit_ns = 0
+    prev_pub = header.stamp_ns
+    for s in header.trail:
+        stages[s.stage] = stages.get(s.stage, 0.0) + max(0, s.pub_ns - s.recv_ns) / 1e9
+        transit_ns += max(0, s.recv_ns - prev_pub)
+        prev_pub = s.pub_ns
+    transit_ns += max(0, now_ns - prev_pub)
+    return TrailLatency(e2e_s=(now_ns - header.stamp_ns) / 1e9, stages_s=stages, transit_s=transit_ns / 1e9)
+
+
+@dataclass
+class Outcome:
+    frame_id: int
+    outcome: str  # processed | dropped | lost
+    stage: str = ""
+    reason: str = ""
+
+
+@dataclass
+class FrameLedger:
+    """Tracks each frame id of one camera until its outcome is known. Thread-safe; bounded memory."""
+
+    lost_after_s: float = 3.0
+    max_pending: int = 10_000
+    outcomes: Counter = field(default_factory=Counter)  # (outcome, stage, reason) -> n
+    _done: set[int] = field(default_factory=set)
+    _first_id: int | None = None
+    _next_unresolved: int = 0
+    _max_id: int = -1
+    _last_progress: float = field(default_factory=time.monotonic)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def resolve(self, frame_id: int, outcome: str, stage: str = "", reason: str = "") -> Outcome | None:
+        """Record a frame's outcome; returns it, or None for a duplicate or an id already given up on."""
+        with self._lock:
+            if self._first_id is None or frame_id < self._first_id - 1000:  # first frame, or camera restarted
+                self._first_id = frame_id
+                self._next_unresolved = frame_id
+                self._done.clear()
+                self._max_id = frame_id - 1
+            if frame_id < self._next_unresolved or frame_id in self._done:
+                return None
+            self._done.add(frame_id)
+            self._max_id = max(self._max_id, frame_id)
+            self._last_progress = time.monotonic()
+            key = (outcome, stage, reason)
+            self.outcomes[key] += 1
+            self._advance()
+            return Outcome(frame_id, outcome, stage, reason)
+
+    def _advance(self) -> None:
+        while self._next_unresolved in self._done:
+            self._done.discard(self._next_unresolved)
+            self._next_unresolved += 1
+
+    def expire(self, now: float | None = None, final: bool = False) -> list[Outcome]:
+        """Declare lost every id below the newest outcome that has waited too long (or all, when final)."""
+        now = time.monotonic() if now is None else now
+        lost: list[Outcome] = []
+        with self._lock:
+            if self._first_id is None:
+                return lost
+            waited = now - self._last_progress >= self.lost_after_s
+            too_many = self._max_id - self._next_unresolved > self.max_pending
+            if not (waited or too_many or final):
+                return lost
+            while self._next_unresolved <= self._max_id:
+                if self._next_unresolved not in self._done:
+                    lost.append(Outcome(self._next_unresolved, "lost", "", "timeout"))
+                    self.outcomes[("lost", "", "timeout")] += 1
+                self._done.discard(self._next_unresolved)
+                self._next_unresolved += 1
+        return lost
+
+    def mark_expected(self, last_frame_id: int) -> None:
+        """Frames up to ``last_frame_id`` were sent (the launcher knows); unseen ones can then expire."""
+        with self._lock:
+            if self._first_id is None:
+                self._first_id = 0
+                self._next_unresolved = 0
+            self._max_id = max(self._max_id, last_frame_id)
+
+    def totals(self) -> dict[str, int]:
+        with self._lock:
+            out: dict[str, int] = Counter()
+            for (outcome, _, _), n in self.outcomes.items():
+                out[outcome] += n
+            return dict(out)
+
+    def drops_by_reason(self) -> dict[str, int]:
+        with self._lock:
+            out: dict[str, int] = Counter()
+            for (outcome, stage, reason), n in self.outcomes.items():
+                if outcome != "processed":
+                    out[f"{stage + ':' if stage else ''}{reason}"] += n
+            return dict(out)
+
+    def pending(self) -> int:
+        with self._lock:
+            return max(0, self._max_id - self._next_unresolved + 1 - len(self._done))

@@ -1,0 +1,50 @@
+"""``python -m services.<name>``: parse ``--config FILE`` / ``--set KEY=VALUE``, build the service, run it."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from services.runtime.config import ConfigError, load_config, parse_set_options
+from services.runtime.logs import setup_logging
+
+
+def _load(path: str):
+    module, name = path.split(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def service_main(service_path: str, config_path: str, argv: list[str] | None = None) -> int:
+    service_cls, config_cls = _load(service_path), _load(config_path)
+    p = argparse.ArgumentParser(
+        prog=f"python -m {service_path.split(':')[0].rsplit('.', 1)[0]}",
+        description=(service_cls.__doc__ or sys.modules[service_cls.__module__].__doc__ or "").strip()
+        or f"Pomona {service_cls.name} service",
+    )
+    p.add_argument("--config", default="", help="TOML config file (defaults are embedded)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one config value, e.g. --set common.metrics.port=9101 (repeatable)",
+    )
+    p.add_argument("--print-config", action="store_true", help="print the effective config and exit")
+    args = p.parse_args(argv)
+    try:
+        cfg = load_config(config_cls, args.config or None, parse_set_options(args.set))
+    except ConfigError as exc:
+        print(f"config error: {exc}", file=sys.stderr)
+        return 2
+    if args.print_config:
+        print(cfg)
+        return 0
+    setup_logging(cfg.common.log_level)
+    try:
+        return service_cls(cfg).run()
+    except (ConfigError, ValueError, FileNotFoundError, ConnectionError) as exc:
+        # A model whose metadata does not match, a missing file, no router: say so and exit non-zero.
+        logging.getLogger(service_cls.name).error("cannot start: %s", exc)
+        return 2

@@ -1,0 +1,401 @@
+"""Service logic on the fake bus: latest-value drops, bad input, dispatch, each stage's output."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from proto import codec
+from proto.v1 import keys
+from proto.v1 import messages as m
+from services.arm_controller.arm import SimulatedArm, URArm
+from services.arm_controller.config import ArmControllerConfig, SimArmConfig, URArmConfig
+from services.arm_controller.service import ArmControllerService
+from services.cloud_processing.config import CloudProcessingConfig
+from services.cloud_processing.service import CloudProcessing
+from services.grasp_estimation.config import GraspEstimationConfig
+from services.grasp_estimation.service import GraspEstimation
+from services.pose_consumer.config import PoseConsumerConfig
+from services.pose_consumer.service import PoseConsumer
+from services.recognition.config import RecognitionConfig
+from services.recognition.model import RecognitionResult
+from services.recognition.service import Recognition
+from services.runtime.bus import FakeBus, FakeHub, key_matches
+from services.runtime.config import CommonConfig, IdentityConfig
+from services.runtime.geometry import default_T_base_camera
+from services.runtime.service import Dispatcher
+
+ROBOT, CAMERA = "harvester1", "cam0"
+
+
+def common(instance: str) -> CommonConfig:
+    return CommonConfig(identity=IdentityConfig(robot=ROBOT, camera=CAMERA, instance=instance))
+
+
+def counter(svc, name: str, **labels) -> float:
+    value = svc.metrics.registry.get_sample_value(
+        name, {"service": svc.name, "instance": svc.instance, **labels}
+    )
+    return value or 0.0
+
+
+def frame_msg(frame_id: int, h: int = 48, w: int = 64, depth_mm: int = 800) -> m.Frame:
+    return m.Frame(
+        header=m.make_header(m.Frame.SCHEMA, ROBOT, CAMERA, frame_id, time.time_ns()),
+        color=np.full((h, w, 3), 128, np.uint8),
+        depth=np.full((h, w), depth_mm, np.uint16),
+        intrinsics=m.CameraIntrinsics(fx=60.0, fy=60.0, cx=w / 2, cy=h / 2, width=w, height=h),
+    )
+
+
+class FakeDasnet:
+    """Finds one 'apple' in the image centre (a fake for the stage logic, not a model)."""
+
+    def __init__(self, n: int = 1) -> None:
+        self.n = n
+        self.path = type("P", (), {"name": "fake.onnx"})()
+        self.calls = 0
+
+    def detect(self, color):
+        self.calls += 1
+        h, w = color.shape[:2]
+        masks = np.zeros((self.n, h, w), bool)
+        masks[:, h // 4 : 3 * h // 4, w // 4 : 3 * w // 4] = True
+        return RecognitionResult(
+            boxes_xyxy=np.tile(np.array([w / 4, h / 4, 3 * w / 4, 3 * h / 4], np.float32), (self.n, 1)),
+            scores=np.full(self.n, 0.9, np.float32),
+            class_ids=np.zeros(self.n, np.int32),
+            masks=masks,
+        )
+
+
+def started(svc):
+    svc.start()
+    return svc
+
+
+def collect(hub: FakeHub, key_expr: str) -> list[tuple[str, bytes]]:
+    got: list[tuple[str, bytes]] = []
+    hub.subscribers.append((key_expr, lambda k, p: got.append((k, p))))
+    return got
+
+
+def test_key_matching_follows_zenoh_rules():
+    assert key_matches("a/*/c", "a/b/c") and not key_matches("a/*/c", "a/b/x/c")
+    assert key_matches("a/**", "a") and key_matches("a/**", "a/b/c")
+    assert key_matches("pomona/r/c/frame/v1/**", "pomona/r/c/frame/v1/to/w1")
+
+
+def test_recognition_latest_value_bad_input_and_no_fruit():
+    hub = FakeHub()
+    drops = collect(hub, keys.DROPPED.any_key())
+    cloud_worker = FakeBus(hub)
+    cloud_worker.declare_token(keys.liveliness_key(ROBOT, "cloud_processing", "c1"))
+    out = collect(hub, keys.DETECTIONS.worker_key(ROBOT, CAMERA, "c1"))
+    rec = started(Recognition(RecognitionConfig(common=common("r1")), FakeBus(hub), model=FakeDasnet()))
+    in_key = keys.FRAME.worker_key(ROBOT, CAMERA, "r1")
+    # Two frames arrive while the stage is busy: the older is replaced (stale), the newer processed.
+    hub.deliver(in_key, codec.encode(frame_msg(1)))
+    hub.deliver(in_key, codec.encode(frame_msg(2)))
+    rec.step()
+    assert [codec.decode(p, m.Detections).header.frame_id for _, p in out] == [2]
+    assert [codec.decode(p, m.FrameDropped).reason for _, p in drops] == ["stale"]
+    # Garbage and a frame whose arrays do not match their shapes: counted by reason, the stage goes on.
+    hub.deliver(in_key, b"\x00garbage")
+    bad = codec._encode_value(frame_msg(3))
+    bad["depth"]["shape"] = [10, 10]
+    import msgpack
+
+    hub.deliver(in_key, msgpack.packb(bad))
+    assert counter(rec, "pomona_bad_messages_total", reason="not_msgpack") == 1
+    assert counter(rec, "pomona_bad_messages_total", reason="bad_shape") == 1
+    assert counter(rec, "pomona_frames_dropped_total", reason="bad_input") == 2
+    rec.model.n = 0
+    hub.deliver(in_key, codec.encode(frame_msg(4)))
+    rec.step()
+    assert codec.decode(drops[-1][1], m.FrameDropped).reason == "no_fruit"
+    det = codec.decode(out[0][1], m.Detections)
+    assert det.instances[0].mask.to_full(48, 64).sum() == 24 * 32
+    rec.close()
+
+
+def test_dispatcher_splits_frames_and_fails_over():
+    hub = FakeHub()
+    a, b = FakeBus(hub), FakeBus(hub)
+    ta = a.declare_token(keys.liveliness_key(ROBOT, "recognition", "w-a"))
+    b.declare_token(keys.liveliness_key(ROBOT, "recognition", "w-b"))
+    d = Dispatcher(FakeBus(hub), ROBOT, "recognition")
+    chosen = [d.choose(i) for i in range(6)]
+    assert chosen == ["w-a", "w-b"] * 3  # each frame to exactly one worker, alternating
+    ta.close()  # worker a dies: its liveliness token goes
+    assert {d.choose(i) for i in range(6)} == {"w-b"}
+
+
+def test_no_live_worker_is_a_counted_drop():
+    hub = FakeHub()
+    drops = collect(hub, keys.DROPPED.any_key())
+    rec = started(Recognition(RecognitionConfig(common=common("r1")), FakeBus(hub), model=FakeDasnet()))
+    hub.deliver(keys.FRAME.worker_key(ROBOT, CAMERA, "r1"), codec.encode(frame_msg(5)))
+    rec.step()
+    assert [codec.decode(p, m.FrameDropped).reason for _, p in drops] == ["no_worker"]
+
+
+def detections_for(frame: m.Frame, masks: list[np.ndarray]) -> m.Detections:
+    return m.Detections(
+        header=m.make_header(
+            m.Detections.SCHEMA, ROBOT, CAMERA, frame.header.frame_id, frame.header.stamp_ns
+        ),
+        image_width=frame.color.shape[1],
+        image_height=frame.color.shape[0],
+        instances=[
+            m.Instance(box_xyxy=np.zeros(4, np.float32), score=0.9, mask=m.PackedMask.from_full(mk))
+            for mk in masks
+        ],
+    )
+
+
+def test_cloud_processing_joins_depth_and_rejects_by_reason():
+    from services.orchard_sim import CameraConfig, SceneConfig, render_frame
+
+    cam = CameraConfig()
+    synth = render_frame(SceneConfig(camera=cam, n_apples=(3, 3)), seed=11)
+    frame = m.Frame(
+        header=m.make_header(m.Frame.SCHEMA, ROBOT, CAMERA, 7, time.time_ns()),
+        color=synth.color,
+        depth=synth.depth_mm,
+        intrinsics=m.CameraIntrinsics(
+            fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, width=cam.width, height=cam.height
+        ),
+    )
+    hub = FakeHub()
+    FakeBus(hub).declare_token(keys.liveliness_key(ROBOT, "grasp_estimation", "g1"))
+    out = collect(hub, keys.CLOUDS.worker_key(ROBOT, CAMERA, "g1"))
+    drops = collect(hub, keys.DROPPED.any_key())
+    svc = started(CloudProcessing(CloudProcessingConfig(common=common("c1")), FakeBus(hub)))
+    hub.deliver(keys.FRAME.worker_key(ROBOT, CAMERA, "r1"), codec.encode(frame))
+    masks = [synth.instance_ids == i + 1 for i in range(len(synth.apples))]
+    tiny = np.zeros_like(masks[0])
+    tiny[0, 0] = True
+    empty = np.zeros_like(masks[0])
+    hub.deliver(
+        keys.DETECTIONS.worker_key(ROBOT, CAMERA, "c1"),
+        codec.encode(detections_for(frame, [*masks, tiny, empty])),
+    )
+    svc.step()
+    assert len(out) == 1, f"no clouds; drops: {[codec.decode(p, m.FrameDropped).reason for _, p in drops]}"
+    msg = codec.decode(out[0][1], m.FruitClouds)
+    assert msg.n_detections == len(masks) + 2
+    reasons = {r.detection_index: r.reason for r in msg.rejected}
+    assert reasons[len(masks) + 1] == "empty_mask"
+    assert reasons[len(masks)] in ("too_few_points", "no_depth")
+    for c in msg.clouds:
+        truth = synth.apples[c.detection_index]
+        assert c.points.shape == (200, 3)
+        # The visible-surface centroid lies within one radius of the true centre.
+        assert np.linalg.norm(c.centre_m - truth.centre_m) < truth.radius_m * 1.2
+    # Detections whose frame never arrived: dropped as no_depth after the wait, not kept forever.
+    svc.cfg.depth_wait_s = 0.01
+    hub.deliver(
+        keys.DETECTIONS.worker_key(ROBOT, CAMERA, "c1"), codec.encode(detections_for(frame_msg(99), []))
+    )
+    svc.step()
+    assert codec.decode(drops[-1][1], m.FrameDropped).reason == "no_depth"
+
+
+def sphere_cloud(centre, radius, n=200, seed=0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    v = rng.normal(size=(n * 4, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    v = v[v[:, 2] < -0.2][:n]  # the cap facing the camera
+    return (np.asarray(centre) + radius * v).astype(np.float32)
+
+
+def test_grasp_estimation_ransac_publishes_base_frame_poses():
+    hub = FakeHub()
+    out = collect(hub, keys.GRASPS.any_key())
+    svc = started(GraspEstimation(GraspEstimationConfig(common=common("g1"), method="ransac"), FakeBus(hub)))
+    pts = sphere_cloud([0.05, 0.0, 0.9], 0.04)
+    clouds = m.FruitClouds(
+        header=m.make_header(m.FruitClouds.SCHEMA, ROBOT, CAMERA, 3, time.time_ns()),
+        clouds=[
+            m.FruitCloud(detection_index=0, points=pts, centre_m=pts.mean(0)),
+            m.FruitCloud(detection_index=1, points=pts[:50], centre_m=pts.mean(0)),
+        ],
+        n_detections=2,
+    )
+    hub.deliver(keys.CLOUDS.worker_key(ROBOT, CAMERA, "g1"), codec.encode(clouds))
+    svc.step()
+    msg = codec.decode(out[0][1], m.GraspPoses)
+    assert len(msg.grasps) == 1 and msg.grasps[0].method == "ransac"
+    g = msg.grasps[0]
+    assert abs(g.radius_m - 0.04) < 0.003 and np.linalg.norm(g.centre_m - [0.05, 0.0, 0.9]) < 0.005
+    assert np.allclose(g.T_base_grasp, default_T_base_camera() @ g.T_camera_grasp)
+    assert counter(svc, "pomona_fruits_rejected_total", reason="bad_point_count") == 1
+
+
+def grasp_poses(frame_id: int, positions, radius=0.04, theta=0.0, stamp_ns=None) -> m.GraspPoses:
+    from services.runtime.geometry import T_camera_grasp
+
+    grasps = []
+    for i, p in enumerate(positions):
+        T = T_camera_grasp(np.asarray(p), theta, 0.0)
+        grasps.append(
+            m.Grasp(
+                detection_index=i,
+                centre_m=np.asarray(p, np.float32),
+                radius_m=radius,
+                position_m=np.asarray(p, np.float32),
+                theta_rad=theta,
+                phi_rad=0.0,
+                T_camera_grasp=T,
+                T_base_grasp=default_T_base_camera() @ T,
+            )
+        )
+    return m.GraspPoses(
+        header=m.make_header(m.GraspPoses.SCHEMA, ROBOT, CAMERA, frame_id, stamp_ns or time.time_ns()),
+        grasps=grasps,
+    )
+
+
+def test_pose_consumer_checks_dedups_orders_and_accounts():
+    hub = FakeHub()
+    commands = collect(hub, keys.ARM_COMMAND.any_key())
+    pc = started(PoseConsumer(PoseConsumerConfig(common=common("p1"), lost_after_s=0.0), FakeBus(hub)))
+    reg = pc.metrics.registry
+    gkey = keys.GRASPS.key(ROBOT, CAMERA)
+    near, far = [0.0, 0.0, 0.6], [0.1, 0.0, 1.2]
+    hub.deliver(gkey, codec.encode(grasp_poses(0, [far, near])))
+    hub.deliver(gkey, codec.encode(grasp_poses(1, [[0.0, 0.0, 0.61]])))  # the same fruit again
+    hub.deliver(gkey, codec.encode(grasp_poses(2, [[0.0, 0.0, 5.0]])))  # outside the workspace
+    hub.deliver(gkey, codec.encode(grasp_poses(3, [[0.2, 0.1, 0.8]], radius=0.005)))  # defective depth
+    hub.deliver(gkey, codec.encode(grasp_poses(4, [[0.2, 0.1, 0.8]], theta=1.2)))
+    hub.deliver(
+        gkey, codec.encode(grasp_poses(5, [[0.2, 0.1, 0.8]], stamp_ns=time.time_ns() - 5_000_000_000))
+    )
+    hub.deliver(gkey, b"garbage")
+    hub.deliver(
+        keys.DROPPED.key(ROBOT, CAMERA),
+        codec.encode(
+            m.FrameDropped(
+                header=m.make_header(m.FrameDropped.SCHEMA, ROBOT, CAMERA, 6, time.time_ns()),
+                stage="recognition",
+                reason="no_fruit",
+            )
+        ),
+    )
+    hub.deliver(gkey, codec.encode(grasp_poses(8, [])))  # frame 7 never arrives: lost
+    pc.step()
+    rej = {
+        r: reg.get_sample_value("pomona_poses_rejected_total", {"reason": r})
+        for r in ("outside_workspace", "radius_out_of_range", "angle_out_of_range", "stale")
+    }
+    assert rej == {"outside_workspace": 1, "radius_out_of_range": 1, "angle_out_of_range": 1, "stale": 1}
+    assert len(commands) == 1
+    first = codec.decode(commands[0][1], m.ArmCommand)
+    assert np.allclose(first.T_base_grasp[:3, 3], (default_T_base_camera() @ np.r_[0.0, 0.0, 0.61, 1.0])[:3])
+    # The arm reports success: the nearest fruit is done; the far one goes next; the near one never again.
+    hub.deliver(
+        keys.ARM_STATUS.key(ROBOT, CAMERA),
+        codec.encode(
+            m.ArmStatus(
+                header=m.make_header(m.ArmStatus.SCHEMA, ROBOT, CAMERA, 1, time.time_ns()),
+                command_id=first.command_id,
+                state="succeeded",
+            )
+        ),
+    )
+    hub.deliver(gkey, codec.encode(grasp_poses(9, [near, far])))
+    pc.step()
+    second = codec.decode(commands[1][1], m.ArmCommand)
+    assert second.T_base_grasp[0, 3] > 1.1  # the far fruit
+    assert reg.get_sample_value("pomona_poses_rejected_total", {"reason": "duplicate"}) == 1
+    acc = {
+        o: reg.get_sample_value("pomona_frames_accounted_total", {"outcome": o, "stage": s, "reason": r})
+        for o, s, r in [
+            ("processed", "", ""),
+            ("dropped", "recognition", "no_fruit"),
+            ("lost", "", "timeout"),
+        ]
+    }
+    assert acc == {"processed": 8, "dropped": 1, "lost": 1}
+    assert reg.get_sample_value("pomona_e2e_latency_seconds_count") == 8
+    assert (
+        pc.metrics.registry.get_sample_value(
+            "pomona_bad_messages_total",
+            {"service": pc.name, "instance": pc.instance, "reason": "not_msgpack"},
+        )
+        == 1
+    )
+
+
+def test_arm_controller_runs_one_pick_at_a_time():
+    hub = FakeHub()
+    statuses = collect(hub, keys.ARM_STATUS.any_key())
+    arm = SimulatedArm(SimArmConfig(time_scale=0.0, success_rate=1.0))
+    svc = started(ArmControllerService(ArmControllerConfig(common=common("a1")), FakeBus(hub), arm=arm))
+
+    def cmd(i):
+        return codec.encode(
+            m.ArmCommand(
+                header=m.make_header(m.ArmCommand.SCHEMA, ROBOT, CAMERA, i, time.time_ns()),
+                command_id=i,
+                target_id=i,
+                T_base_grasp=np.eye(4),
+                radius_m=0.04,
+            )
+        )
+
+    hub.deliver(keys.ARM_COMMAND.key(ROBOT, CAMERA), cmd(1))
+    hub.deliver(keys.ARM_COMMAND.key(ROBOT, CAMERA), cmd(2))  # arm busy: rejected
+    svc.step()
+    states = [(s.command_id, s.state) for s in (codec.decode(p, m.ArmStatus) for _, p in statuses)]
+    assert states == [(1, "accepted"), (2, "rejected"), (1, "executing"), (1, "succeeded")]
+    assert len(arm.picks) == 1
+
+
+def test_simulated_arm_timing_is_realistic():
+    arm = SimulatedArm(SimArmConfig(time_scale=0.0))
+    T = np.eye(4)
+    T[:3, 3] = [1.3, 0.0, 1.0]  # 1 m from home
+    r = arm.pick(T, 0.04)
+    assert r.duration_s == pytest.approx(2 * 1.0 / 0.5 + 1.2 + 1.0)
+
+
+class FakeRTDE:
+    def __init__(self, fail_at: int | None = None):
+        self.moves: list[list[float]] = []
+        self.outputs: list[tuple[int, bool]] = []
+        self.fail_at = fail_at
+
+    def moveL(self, pose, speed, accel):
+        self.moves.append(pose)
+        return self.fail_at is None or len(self.moves) != self.fail_at
+
+    def setStandardDigitalOut(self, n, value):
+        self.outputs.append((n, value))
+
+    def isProtectiveStopped(self):
+        return False
+
+    def stopScript(self):
+        pass
+
+    def disconnect(self):
+        pass
+
+
+def test_ur_arm_sequence_with_fake_rtde():
+    fake = FakeRTDE()
+    arm = URArm(URArmConfig(), control=fake, receive=fake, io=fake)
+    T = default_T_base_camera() @ __import__("services.runtime.geometry", fromlist=["x"]).T_camera_grasp(
+        np.array([0.0, 0.0, 0.8]), 0.0, 0.0
+    )
+    assert arm.pick(T, 0.04).success
+    pre, at = np.array(fake.moves[0][:3]), np.array(fake.moves[1][:3])
+    assert np.allclose(at, T[:3, 3]) and np.allclose(at - pre, T[:3, 0] * 0.14)  # approach along gripper x
+    assert fake.outputs == [(0, True), (0, False)]
+    failing = FakeRTDE(fail_at=1)
+    r = URArm(URArmConfig(), control=failing, receive=failing, io=failing).pick(T, 0.04)
+    assert not r.success and r.reason == "unreachable"
