@@ -161,7 +161,10 @@ def train(cfg: dict) -> Path:
     running = None
     while step < max_steps and time.monotonic() < deadline:
         model.train()
-        lr = lr1 + 0.5 * (lr0 - lr1) * (1.0 + math.cos(math.pi * step / max_steps))
+        # Progress is steps or wall time, whichever is further along, so a run cut by max_minutes still
+        # ends its cosine decay at lr_final.
+        progress = min(1.0, max(step / max_steps, (time.monotonic() - t0) / (deadline - t0)))
+        lr = lr1 + 0.5 * (lr0 - lr1) * (1.0 + math.cos(math.pi * progress))
         for group in opt.param_groups:
             group["lr"] = lr
         idx = rng.integers(0, n_train, int(tc["batch_size"]))
@@ -184,7 +187,7 @@ def train(cfg: dict) -> Path:
         step += 1
         running = loss.item() if running is None else 0.98 * running + 0.02 * loss.item()
         bar.update(1)
-        bar.set_postfix(loss=f"{running:.4f}", lr=f"{lr:.1e}")
+        bar.set_postfix(loss=f"{running:.4f}", lr=f"{lr:.1e}", refresh=False)
         last = step >= max_steps or time.monotonic() >= deadline
         if step % int(tc["eval_every"]) == 0 or last:
             val = evaluate_val(model, pool["val"], n_points, model_cfg.scale_m)
