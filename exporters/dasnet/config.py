@@ -1,0 +1,123 @@
+"""Typed configuration of a Dasnet variant; one TOML file per variant under ``exporters/dasnet/configs``.
+
+A variant is a config, never a copied script: ``pomona train dasnet --config configs/<variant>.toml``.
+No torch here (the evaluation and bench commands read configs too).
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any
+
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+
+
+@dataclass
+class NetConfig:
+    depth: int = 18  # ResNet depth: 18 / 34 (basic blocks) or 50 (bottlenecks)
+    width: int = 64  # channels of the first ResNet stage (64 = the standard ResNet)
+    fpn_channels: int = 256
+    head_channels: int = 256
+    mask_size: int = 16  # SPRNet mask: mask_size x mask_size logits reconstructed from one pixel's vector
+    mask_hidden: int = 128
+    num_classes: int = 1
+    input_size: int = 320  # square network input, pixels (letterboxed)
+    # The paper's anchors (32/80/160 px on C3/C4/C5) are for an image of anchor_ref_px; they scale with
+    # input_size / anchor_ref_px so an apple keeps its anchor when the input is resized.
+    anchors_px: tuple[float, float, float] = (32.0, 80.0, 160.0)
+    anchor_ref_px: float = 640.0
+    aspp_dilations: tuple[int, int, int] = (1, 2, 4)
+
+    def scaled_anchors_px(self) -> list[float]:
+        """Anchor side per level (C3, C4, C5) in network-input pixels."""
+        return [a * self.input_size / self.anchor_ref_px for a in self.anchors_px]
+
+
+@dataclass
+class AugConfig:
+    scale_min: float = 0.8
+    scale_max: float = 1.2
+    rotate_deg: float = 10.0
+    hflip_p: float = 0.5
+    saturation: tuple[float, float] = (0.8, 1.2)
+    brightness: tuple[float, float] = (0.8, 1.2)
+    min_box_px: float = 3.0  # boxes smaller than this after augmentation are dropped
+    min_visible_frac: float = 0.35  # boxes cut by the crop to less than this fraction are dropped
+
+
+@dataclass
+class LossConfig:
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+    anchor_ratio_max: float = 3.0  # a box is assigned to every level whose anchor is within this ratio
+    w_obj: float = 1.0
+    w_box: float = 2.0
+    w_cls: float = 0.5
+    w_mask: float = 1.0
+    # Real photos have boxes only: their mask target is the ellipse inscribed in the box, weighted down.
+    w_mask_real_ellipse: float = 0.3
+
+
+@dataclass
+class TrainConfig:
+    epochs: int = 30
+    batch_size: int = 16
+    lr: float = 1e-3
+    lr_decay_per_epoch: float = 0.88  # paper: 0.75/epoch over 150 epochs; adapted to the short CPU schedule
+    warmup_iters: int = 100
+    weight_decay: float = 5e-5
+    ema_decay: float = 0.999
+    threads: int = 2
+    seed: int = 0
+    val_photos: int = 20  # source photos held out (of 105): the split is by photo, never by crop
+    split_seed: int = 81
+    synth_frames: int = 0  # synthetic frames mixed in per epoch (0 = real photos only)
+    synth_cache: str = "/tmp/pomona_synth_cache"
+    synth_width: int = 640
+    synth_height: int = 480
+    max_iters_per_epoch: int = 0  # 0 = full epoch; >0 for smoke runs
+
+
+@dataclass
+class DasnetConfig:
+    name: str = "dasnet"
+    net: NetConfig = field(default_factory=NetConfig)
+    aug: AugConfig = field(default_factory=AugConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _fill(cls: type, data: dict[str, Any], where: str) -> Any:
+    known = {f.name: f for f in fields(cls)}
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        if key not in known:
+            raise ValueError(f"{where}: unknown field '{key}' (known: {', '.join(sorted(known))})")
+        default = getattr(cls(), key)
+        if is_dataclass(default):
+            kwargs[key] = _fill(type(default), value, f"{where}.{key}")
+        elif isinstance(default, tuple):
+            kwargs[key] = tuple(value)
+        else:
+            kwargs[key] = type(default)(value) if default is not None else value
+    return cls(**kwargs)
+
+
+def from_dict(data: dict[str, Any], where: str = "config") -> DasnetConfig:
+    return _fill(DasnetConfig, data, where)
+
+
+def load_config(path: Path | str) -> DasnetConfig:
+    """Read a variant TOML; a bare name (``small``) means ``exporters/dasnet/configs/<name>.toml``."""
+    p = Path(path)
+    if not p.suffix:
+        p = CONFIG_DIR / f"{p}.toml"
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: Dasnet config not found")
+    with p.open("rb") as fh:
+        return from_dict(tomllib.load(fh), where=str(p))

@@ -1,0 +1,280 @@
+"""Training data for Dasnet: the real AppleBBCH81 crops (boxes only) and cached synthetic frames (true masks),
+the paper's augmentations, and the assignment of boxes to the one anchor per FPN level.
+
+Pure numpy + OpenCV (no torch), so it is testable on its own. Images are RGB uint8 (H, W, 3); boxes are
+float32 (K, 4) xyxy in pixels of the image they belong to.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from exporters.dasnet.config import AugConfig, NetConfig
+
+LETTERBOX_FILL = 114  # grey padding, also what services.recognition.model pads with
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+
+
+@dataclass
+class Sample:
+    """One training image. ``instance_ids`` (H, W) int32 (0 none, i+1 = box i) only for synthetic frames."""
+
+    image: np.ndarray
+    boxes_xyxy: np.ndarray
+    instance_ids: np.ndarray | None = None
+    name: str = ""
+
+
+def photo_id(name: str) -> str:
+    """Source photo of an AppleBBCH81 crop: the first two '_' parts (``DSC_1042_17kv1r16k_3`` -> ``DSC_1042``)."""
+    parts = Path(name).stem.split("_")
+    return "_".join(parts[:2])
+
+
+def list_yolo_pairs(images_dir: Path, labels_dir: Path) -> list[tuple[Path, Path]]:
+    """(image, label) pairs; an image without a label file is an error (it would count as 'no apple')."""
+    if not images_dir.is_dir():
+        raise FileNotFoundError(f"{images_dir}: images folder not found")
+    if not labels_dir.is_dir():
+        raise FileNotFoundError(f"{labels_dir}: labels folder not found")
+    pairs = []
+    for img in sorted(p for p in images_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES):
+        lab = labels_dir / (img.stem + ".txt")
+        if not lab.is_file():
+            raise FileNotFoundError(f"{lab}: label file missing for image {img.name}")
+        pairs.append((img, lab))
+    return pairs
+
+
+def split_by_photo(names: list[str], val_photos: int, seed: int) -> tuple[list[str], list[str]]:
+    """Seeded split of the source photos: returns (train_photos, val_photos), each sorted."""
+    photos = sorted({photo_id(n) for n in names})
+    if not 0 < val_photos < len(photos):
+        raise ValueError(f"val_photos={val_photos}: need 0 < val_photos < {len(photos)} source photos")
+    rng = random.Random(seed)
+    val = sorted(rng.sample(photos, val_photos))
+    train = sorted(set(photos) - set(val))
+    return train, val
+
+
+def read_yolo_labels(path: Path, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """YOLO ``cls cx cy w h`` (normalised) -> (boxes (K, 4) float32 xyxy px, class_ids (K,) int32)."""
+    rows = []
+    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        parts = line.split()
+        if len(parts) != 5:
+            raise ValueError(f"{path}:{lineno}: expected 'cls cx cy w h', got {line!r}")
+        rows.append([float(v) for v in parts])
+    if not rows:
+        return np.zeros((0, 4), np.float32), np.zeros((0,), np.int32)
+    a = np.asarray(rows, np.float64)
+    cx, cy, w, h = a[:, 1] * width, a[:, 2] * height, a[:, 3] * width, a[:, 4] * height
+    boxes = np.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], 1).astype(np.float32)
+    return boxes, a[:, 0].astype(np.int32)
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError(f"{path}: not a readable image")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def load_real(pairs: list[tuple[Path, Path]]) -> list[Sample]:
+    out = []
+    for img_p, lab_p in pairs:
+        img = read_rgb(img_p)
+        boxes, _ = read_yolo_labels(lab_p, img.shape[1], img.shape[0])
+        out.append(Sample(img, boxes, None, img_p.name))
+    return out
+
+
+def load_synth_cache(cache_dir: Path, limit: int) -> list[Sample]:
+    """Synthetic frames pre-rendered by ``exporters.dasnet.synth_cache`` (npz: color, instance_ids, boxes)."""
+    files = sorted(Path(cache_dir).glob("frame_*.npz"))[:limit]
+    out = []
+    for f in files:
+        z = np.load(f)
+        out.append(Sample(z["color"], z["boxes"].astype(np.float32), z["instance_ids"], f.name))
+    return out
+
+
+def ellipse_mask(size: int) -> np.ndarray:
+    """(size, size) float32: the ellipse inscribed in the box (the weak mask target of box-only photos)."""
+    c = (np.arange(size, dtype=np.float32) + 0.5) / size * 2 - 1
+    return ((c[None, :] ** 2 + c[:, None] ** 2) <= 1.0).astype(np.float32)
+
+
+def augment(
+    sample: Sample, size: int, mask_size: int, aug: AugConfig | None, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One random view of ``sample`` as a (size, size) network image.
+
+    The paper's augmentations: random crop, scale 0.8-1.2, horizontal flip, rotation +-10 deg, saturation
+    and brightness 0.8-1.2 in HSV. ``aug=None`` gives the plain letterbox (evaluation view).
+    Returns image (size, size, 3) uint8, boxes (K, 4) float32 xyxy px, mask targets (K, M, M) float32,
+    has_true_mask (K,) bool.
+    """
+    img = sample.image
+    H, W = img.shape[:2]
+    base = size / max(H, W)
+    if aug is None:
+        s, ang, flip = base, 0.0, False
+        tx, ty = 0.0, 0.0
+    else:
+        s = base * rng.uniform(aug.scale_min, aug.scale_max)
+        ang = rng.uniform(-aug.rotate_deg, aug.rotate_deg)
+        flip = rng.random() < aug.hflip_p
+        # random crop: place the scaled image anywhere that keeps it overlapping the window well
+        span_x, span_y = size - W * s, size - H * s
+        tx = rng.uniform(min(0.0, span_x), max(0.0, span_x))
+        ty = rng.uniform(min(0.0, span_y), max(0.0, span_y))
+    # affine: flip (about image centre) -> rotate+scale about image centre -> translate to window
+    a = math.radians(ang)
+    ca, sa = math.cos(a) * s, math.sin(a) * s
+    fx = -1.0 if flip else 1.0
+    cx0, cy0 = W / 2, H / 2
+    # p' = R*S*(F*(p - c)) + c*s + t
+    M = np.array([[ca * fx, -sa, 0.0], [sa * fx, ca, 0.0]], np.float64)
+    M[:, 2] = -M[:, :2] @ np.array([cx0, cy0]) + np.array([cx0 * s + tx, cy0 * s + ty])
+    out = cv2.warpAffine(
+        img,
+        M,
+        (size, size),
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=(LETTERBOX_FILL,) * 3,
+    )
+    if aug is not None:
+        hsv = cv2.cvtColor(out, cv2.COLOR_RGB2HSV).astype(np.float32)
+        hsv[..., 1] *= rng.uniform(*aug.saturation)
+        hsv[..., 2] *= rng.uniform(*aug.brightness)
+        out = cv2.cvtColor(np.clip(hsv, 0, 255).astype(np.uint8), cv2.COLOR_HSV2RGB)
+    min_px = aug.min_box_px if aug else 2.0
+    min_vis = aug.min_visible_frac if aug else 0.0
+    if sample.instance_ids is not None:
+        ids = cv2.warpAffine(
+            sample.instance_ids.astype(np.int32).astype(np.float32),
+            M,
+            (size, size),
+            flags=cv2.INTER_NEAREST,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0,
+        ).astype(np.int32)
+        return _targets_from_instances(
+            out, ids, len(sample.boxes_xyxy), sample, M, mask_size, min_px, min_vis
+        )
+    boxes = sample.boxes_xyxy
+    if len(boxes) == 0:
+        return (
+            out,
+            np.zeros((0, 4), np.float32),
+            np.zeros((0, mask_size, mask_size), np.float32),
+            np.zeros(0, bool),
+        )
+    # Box of the rotated inscribed ellipse (apples are round): tighter than rotating the box corners.
+    c = np.stack([(boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2, np.ones(len(boxes))], 1)
+    cn = c @ M.T
+    ra, rb = (boxes[:, 2] - boxes[:, 0]) / 2 * s, (boxes[:, 3] - boxes[:, 1]) / 2 * s
+    hw = np.sqrt((ra * math.cos(a)) ** 2 + (rb * math.sin(a)) ** 2)
+    hh = np.sqrt((ra * math.sin(a)) ** 2 + (rb * math.cos(a)) ** 2)
+    full = np.stack([cn[:, 0] - hw, cn[:, 1] - hh, cn[:, 0] + hw, cn[:, 1] + hh], 1)
+    clipped = np.clip(full, 0, size)
+    area_full = np.maximum((full[:, 2] - full[:, 0]) * (full[:, 3] - full[:, 1]), 1e-6)
+    wc, hc = clipped[:, 2] - clipped[:, 0], clipped[:, 3] - clipped[:, 1]
+    keep = (wc >= min_px) & (hc >= min_px) & (wc * hc / area_full >= min_vis)
+    k = int(keep.sum())
+    masks = np.repeat(ellipse_mask(mask_size)[None], k, 0)
+    return out, clipped[keep].astype(np.float32), masks, np.zeros(k, bool)
+
+
+def _targets_from_instances(out, ids, n, sample, M, mask_size, min_px, min_vis):
+    size = out.shape[0]
+    area_src = np.bincount(sample.instance_ids.ravel(), minlength=n + 1)[1:].astype(np.float64)
+    area_src *= abs(np.linalg.det(M[:, :2]))
+    boxes, masks = [], []
+    for i in range(1, n + 1):
+        m = ids == i
+        ys, xs = np.nonzero(m)
+        if len(xs) == 0:
+            continue
+        x0, y0, x1, y1 = xs.min(), ys.min(), xs.max() + 1, ys.max() + 1
+        if x1 - x0 < min_px or y1 - y0 < min_px or len(xs) < min_vis * area_src[i - 1]:
+            continue
+        crop = m[y0:y1, x0:x1].astype(np.float32)
+        masks.append(cv2.resize(crop, (mask_size, mask_size), interpolation=cv2.INTER_AREA))
+        boxes.append([x0, y0, x1, y1])
+    if not boxes:
+        return (
+            out,
+            np.zeros((0, 4), np.float32),
+            np.zeros((0, mask_size, mask_size), np.float32),
+            np.zeros(0, bool),
+        )
+    b = np.asarray(boxes, np.float32).clip(0, size)
+    return out, b, np.stack(masks).astype(np.float32), np.ones(len(b), bool)
+
+
+@dataclass
+class Assignment:
+    """Positives of one batch at one level: batch index, cell (gy, gx), and index into the batch's GT list."""
+
+    b: np.ndarray
+    gy: np.ndarray
+    gx: np.ndarray
+    gt: np.ndarray
+
+
+def assign(
+    boxes_per_image: list[np.ndarray], net: NetConfig, strides: tuple[int, ...], ratio_max: float
+) -> list[Assignment]:
+    """One anchor per level: a box goes to every level whose anchor is within ``ratio_max`` of its size
+    (the best level always), at the cell of its centre plus the two nearest neighbour cells.
+
+    GT indices count over the concatenation of ``boxes_per_image``.
+    """
+    S = net.input_size
+    anchors = net.scaled_anchors_px()
+    result = []
+    offsets = np.concatenate([np.cumsum([0] + [len(b) for b in boxes_per_image])])
+    for lvl, (stride, anchor) in enumerate(zip(strides, anchors)):
+        G = S // stride
+        bs, gys, gxs, gts = [], [], [], []
+        for bi, boxes in enumerate(boxes_per_image):
+            if len(boxes) == 0:
+                continue
+            w = np.maximum(boxes[:, 2] - boxes[:, 0], 1e-3)
+            h = np.maximum(boxes[:, 3] - boxes[:, 1], 1e-3)
+            side = np.sqrt(w * h)
+            r = np.maximum(np.maximum(w / anchor, anchor / w), np.maximum(h / anchor, anchor / h))
+            best = np.argmin(np.abs(np.log(side[:, None] / np.asarray(anchors)[None])), 1)
+            ok = (r < ratio_max) | (best == lvl)
+            cx = (boxes[:, 0] + boxes[:, 2]) / 2 / stride
+            cy = (boxes[:, 1] + boxes[:, 3]) / 2 / stride
+            for j in np.nonzero(ok)[0]:
+                gx, gy = int(min(cx[j], G - 1e-3)), int(min(cy[j], G - 1e-3))
+                fx, fy = cx[j] - gx, cy[j] - gy
+                cells = [(gy, gx), (gy, gx - 1 if fx < 0.5 else gx + 1), (gy - 1 if fy < 0.5 else gy + 1, gx)]
+                for yy, xx in cells:
+                    if 0 <= yy < G and 0 <= xx < G:
+                        bs.append(bi)
+                        gys.append(yy)
+                        gxs.append(xx)
+                        gts.append(offsets[bi] + j)
+        result.append(
+            Assignment(
+                np.asarray(bs, np.int64),
+                np.asarray(gys, np.int64),
+                np.asarray(gxs, np.int64),
+                np.asarray(gts, np.int64),
+            )
+        )
+    return result

@@ -1,0 +1,291 @@
+"""Export a Dasnet checkpoint to ONNX (pinned opset, uint8 RGB in, decoded candidates out), check parity
+with torch on random inputs, pick the score threshold on the validation photos, and write the metadata.
+
+``pomona export dasnet --checkpoint /tmp/pomona_runs/dasnet_small/last.pt --out models/dasnet.onnx``
+Optionally ``--int8 models/dasnet_int8.onnx``: static QDQ per-channel quantisation calibrated on real
+training photos. A model without a checkpoint (random weights, for timing) is ``--random-config r50_paper``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+CLASSES = ["apple"]
+NMS_IOU = 0.5
+MAX_DETECTIONS = 100
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", type=Path, default=None, help="last.pt of a training run")
+    parser.add_argument("--random-config", default=None, help="export random weights of this config (timing)")
+    parser.add_argument("--out", type=Path, required=True, help="ONNX file to write")
+    parser.add_argument("--weights", choices=("ema", "model"), default="ema", help="which weights to export")
+    parser.add_argument("--int8", type=Path, default=None, help="also write a static-int8 (QDQ) model here")
+    parser.add_argument(
+        "--calib-images", type=int, default=64, help="real training photos for int8 calibration"
+    )
+    parser.add_argument(
+        "--score-threshold",
+        type=float,
+        default=None,
+        help="fix the threshold instead of picking the F1-best one on the validation photos",
+    )
+    parser.add_argument("--no-val", action="store_true", help="skip the validation-split evaluation")
+    parser.add_argument(
+        "--data-dir", type=Path, default=None, help="default: services.runtime.paths.data_dir()"
+    )
+
+
+def build(checkpoint: Path | None, random_config: str | None, weights: str = "ema"):
+    """-> (torch DasnetExport in eval mode, DasnetConfig, checkpoint dict or None)."""
+    import torch
+
+    from exporters.dasnet.config import from_dict, load_config
+    from exporters.dasnet.model import Dasnet, DasnetExport
+
+    if checkpoint is not None:
+        ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
+        cfg = from_dict(ck["config"], where=f"{checkpoint}:config")
+        net = Dasnet(cfg.net)
+        net.load_state_dict(ck[weights])
+    elif random_config is not None:
+        ck, cfg = None, load_config(random_config)
+        torch.manual_seed(0)
+        net = Dasnet(cfg.net)
+    else:
+        raise SystemExit("give --checkpoint or --random-config")
+    return DasnetExport(net.eval()).eval(), cfg, ck
+
+
+def to_onnx(wrap, input_size: int, path: Path) -> None:
+    import torch
+
+    from exporters.onnx_common import ONNX_OPSET
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    dummy = torch.zeros(1, input_size, input_size, 3, dtype=torch.uint8)
+    with torch.no_grad():
+        torch.onnx.export(
+            wrap,
+            (dummy,),
+            str(path),
+            opset_version=ONNX_OPSET,
+            dynamo=False,
+            input_names=["image_u8"],
+            output_names=["boxes", "scores", "class_ids", "mask_logits"],
+        )
+
+
+def parity(wrap, onnx_path: Path, input_size: int, n: int = 3, seed: int = 0) -> dict[str, float]:
+    """Max abs difference torch vs onnxruntime over ``n`` random uint8 images, per output."""
+    import onnxruntime as ort
+    import torch
+
+    sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(seed)
+    worst = {"boxes": 0.0, "scores": 0.0, "class_ids": 0.0, "mask_logits": 0.0}
+    for _ in range(n):
+        x = rng.integers(0, 256, (1, input_size, input_size, 3), dtype=np.uint8)
+        with torch.no_grad():
+            ref = [t.numpy() for t in wrap(torch.from_numpy(x))]
+        got = sess.run(None, {"image_u8": x})
+        for k, a, b in zip(worst, ref, got):
+            worst[k] = max(worst[k], float(np.max(np.abs(a.astype(np.float64) - b.astype(np.float64)))))
+    return worst
+
+
+def metadata(cfg, ck, score_threshold: float, metrics: dict | None, extra: dict | None = None) -> dict:
+    from exporters.dasnet.model import PIXEL_MEAN, PIXEL_STD, STRIDES
+    from exporters.onnx_common import git_revision
+    from services.recognition.model import FORMAT_VERSION
+
+    meta = {
+        "model": "dasnet",
+        "format_version": FORMAT_VERSION,
+        "variant": cfg.name,
+        "input_size": cfg.net.input_size,
+        "input": "image_u8 (1, S, S, 3) uint8 RGB, letterboxed: scale S/max(H, W), top-left, fill 114",
+        "classes": CLASSES,
+        "strides": list(STRIDES),
+        "anchors_px": [round(a, 3) for a in cfg.net.scaled_anchors_px()],
+        "anchors_note": f"paper anchors {list(cfg.net.anchors_px)} px at {cfg.net.anchor_ref_px:.0f} px, "
+        f"scaled by input_size / {cfg.net.anchor_ref_px:.0f}",
+        "normalisation": {"mean_rgb": list(PIXEL_MEAN), "std_rgb": list(PIXEL_STD), "in_graph": True},
+        "mask_size": cfg.net.mask_size,
+        "score_threshold": score_threshold,
+        "nms_iou": NMS_IOU,
+        "max_detections": MAX_DETECTIONS,
+        "backbone": f"ResNet-{cfg.net.depth} width {cfg.net.width}, FPN {cfg.net.fpn_channels}",
+        "git_revision": git_revision(),
+        "config": cfg.to_dict(),
+    }
+    if ck is not None:
+        meta["training_data"] = {
+            "real": "AppleBBCH81 dev subset (../shared/data/applebbch81), boxes only, split by source photo",
+            "synthetic_pool_frames": ck.get("synth_frames_pool", 0),
+            "synthetic_per_epoch": cfg.train.synth_frames,
+            "epochs": ck["epoch"] + 1,
+            "train_seconds": round(float(ck.get("train_seconds", 0.0)), 1),
+            "mask_supervision": "true masks on synthetic frames (w=1); inscribed ellipse in the box on real "
+            f"photos (w={cfg.loss.w_mask_real_ellipse})",
+        }
+        meta["split"] = ck["split"]
+    else:
+        meta["training_data"] = "none: random weights (timing only)"
+    if metrics is not None:
+        meta["metrics"] = metrics
+    if extra:
+        meta.update(extra)
+    return meta
+
+
+def val_tally(onnx_path: Path, val_photos: list[str], data_root: Path, threads: int = 2):
+    """Evaluate an ONNX file on the validation photos through DasnetModel.detect (low threshold)."""
+    from tqdm import tqdm
+
+    from exporters.dasnet.data import list_yolo_pairs, photo_id, read_rgb, read_yolo_labels
+    from services.recognition.evaluate import Tally
+    from services.recognition.model import DasnetModel
+
+    model = DasnetModel.load(onnx_path, intra_op_threads=threads, score_threshold=0.05)
+    root = data_root / "applebbch81"
+    pairs = [
+        p for p in list_yolo_pairs(root / "images", root / "labels") if photo_id(p[0].name) in set(val_photos)
+    ]
+    tally = Tally()
+    for img_p, lab_p in tqdm(pairs, desc=f"val {onnx_path.name}", unit="img"):
+        img = read_rgb(img_p)
+        gt, _ = read_yolo_labels(lab_p, img.shape[1], img.shape[0])
+        r = model.detect(img, with_masks=False)
+        tally.add(r.boxes_xyxy, r.scores, gt)
+    return tally
+
+
+def quantize_int8(
+    fp32_path: Path, int8_path: Path, input_size: int, train_photos: list[str], data_root: Path, n_images: int
+) -> None:
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    from exporters.dasnet.data import list_yolo_pairs, photo_id, read_rgb
+    from services.recognition.model import letterbox
+
+    root = data_root / "applebbch81"
+    pairs = [
+        p
+        for p in list_yolo_pairs(root / "images", root / "labels")
+        if photo_id(p[0].name) in set(train_photos)
+    ]
+    rng = np.random.default_rng(0)
+    pick = rng.choice(len(pairs), size=min(n_images, len(pairs)), replace=False)
+
+    class Reader(CalibrationDataReader):
+        def __init__(self):
+            self.it = iter(int(i) for i in pick)
+
+        def get_next(self):
+            i = next(self.it, None)
+            if i is None:
+                return None
+            return {"image_u8": letterbox(read_rgb(pairs[i][0]), input_size)[0][None]}
+
+    pre = int8_path.with_suffix(".pre.onnx")
+    quant_pre_process(str(fp32_path), str(pre), skip_symbolic_shape=True)
+    # The decode tail (sigmoid, grid offsets, box arithmetic) stays fp32: only convolutions are quantised.
+    quantize_static(
+        str(pre),
+        str(int8_path),
+        Reader(),
+        quant_format=QuantFormat.QDQ,
+        per_channel=True,
+        activation_type=QuantType.QUInt8,
+        weight_type=QuantType.QInt8,
+        op_types_to_quantize=["Conv"],
+    )
+    pre.unlink(missing_ok=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    from exporters.onnx_common import write_metadata
+    from services.recognition.evaluate import PAPER_TABLE3
+    from services.runtime.paths import data_dir
+
+    t0 = time.time()
+    wrap, cfg, ck = build(args.checkpoint, args.random_config, args.weights)
+    S = cfg.net.input_size
+    to_onnx(wrap, S, args.out)
+    diff = parity(wrap, args.out, S)
+    print(f"parity torch vs onnxruntime (max abs diff): {diff}")
+    if diff["scores"] > 1e-3 or diff["boxes"] > 0.05:
+        raise SystemExit(f"{args.out}: parity check failed: {diff}")
+    data_root = args.data_dir or data_dir()
+    thr = 0.5 if args.score_threshold is None else args.score_threshold
+    metrics = None
+    if ck is not None and not args.no_val:
+        write_metadata(args.out, metadata(cfg, ck, thr, None))
+        tally = val_tally(args.out, ck["split"]["val_photos"], data_root)
+        if args.score_threshold is None:
+            thr, _ = tally.best_threshold()
+        m = tally.at(thr)
+        metrics = {
+            "split": "validation photos (metadata split.val_photos)",
+            "iou_match": 0.5,
+            "score_threshold_picked_on": "validation F1" if args.score_threshold is None else "fixed",
+            "precision": round(m["precision"], 4),
+            "recall": round(m["recall"], 4),
+            "f1": round(m["f1"], 4),
+            "images": tally.images,
+            "instances": tally.n_gt,
+            "paper_table3": PAPER_TABLE3,
+        }
+        print(f"validation at threshold {thr:.3f}: {metrics}")
+    extra = {"parity_max_abs_diff": diff}
+    write_metadata(args.out, metadata(cfg, ck, thr, metrics, extra))
+    size_mb = args.out.stat().st_size / 1e6
+    print(f"wrote {args.out} ({size_mb:.1f} MB) in {time.time() - t0:.0f} s")
+    if args.int8:
+        if ck is None:
+            import tempfile
+
+            # random weights: calibrate on real photos anyway (no split), so timing sees a real int8 graph
+            from exporters.dasnet.data import list_yolo_pairs, photo_id
+
+            root = data_root / "applebbch81"
+            photos = sorted({photo_id(p[0].name) for p in list_yolo_pairs(root / "images", root / "labels")})
+            del tempfile
+        else:
+            photos = ck["split"]["train_photos"]
+        quantize_int8(args.out, args.int8, S, photos, data_root, args.calib_images)
+        extra8 = dict(
+            extra,
+            quantisation="static QDQ, per-channel int8 weights, uint8 activations, Conv only, "
+            f"calibrated on {args.calib_images} real training photos",
+        )
+        m8 = None
+        if ck is not None and not args.no_val:
+            write_metadata(args.int8, metadata(cfg, ck, thr, None, extra8))
+            t8 = val_tally(args.int8, ck["split"]["val_photos"], data_root).at(thr)
+            m8 = dict(
+                metrics,
+                precision=round(t8["precision"], 4),
+                recall=round(t8["recall"], 4),
+                f1=round(t8["f1"], 4),
+                score_threshold_picked_on="same threshold as the fp32 model",
+            )
+            print(f"int8 validation at threshold {thr:.3f}: {m8}  (fp32 F1 {metrics['f1']})")
+        write_metadata(args.int8, metadata(cfg, ck, thr, m8, extra8))
+        print(f"wrote {args.int8} ({args.int8.stat().st_size / 1e6:.1f} MB)")
+    summary = {
+        "onnx": str(args.out),
+        "size_mb": size_mb,
+        "score_threshold": thr,
+        "metrics": metrics,
+        "parity": diff,
+    }
+    args.out.with_suffix(".export.json").write_text(json.dumps(summary, indent=2))
+    return 0

@@ -1,0 +1,238 @@
+"""Dasnet in torch: ResNet backbone, 3-level FPN (C3-C5), ASPP (dilations 1, 2, 4) and per level an
+instance branch (box + confidence, class, SPRNet-style single-pixel mask).
+
+Tensors: images are float32 (B, 3, S, S), RGB, already normalised (see ``DasnetExport`` for the uint8
+graph). Per level l (stride 8, 16, 32) the raw head gives
+  box (B, 5, H_l, W_l): objectness logit, tx, ty, tw, th
+  cls (B, C, H_l, W_l): class logits
+  mask (B, M*M, H_l, W_l): mask logits of an M x M grid spanning the box, from that pixel's vector alone.
+Decoding (YOLOv5 style, bounded): cx = (gx + 2 sigmoid(tx) - 0.5) * stride, w = anchor * (2 sigmoid(tw))^2.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+from torch.nn import functional as F  # noqa: N812  (the torch idiom)
+
+from exporters.dasnet.config import NetConfig
+
+# ImageNet statistics on 0..255 RGB; there is no pretrained backbone, but normalising keeps activations sane.
+PIXEL_MEAN = (123.675, 116.28, 103.53)
+PIXEL_STD = (58.395, 57.12, 57.375)
+STRIDES = (8, 16, 32)
+
+
+def conv_bn(c_in: int, c_out: int, k: int = 3, stride: int = 1, dilation: int = 1, act: bool = True):
+    pad = dilation * (k - 1) // 2
+    layers: list[nn.Module] = [
+        nn.Conv2d(c_in, c_out, k, stride, pad, dilation=dilation, bias=False),
+        nn.BatchNorm2d(c_out),
+    ]
+    if act:
+        layers.append(nn.ReLU(inplace=True))
+    return nn.Sequential(*layers)
+
+
+class BasicBlock(nn.Module):
+    expansion = 1
+
+    def __init__(self, c_in: int, c_mid: int, stride: int):
+        super().__init__()
+        c_out = c_mid * self.expansion
+        self.body = nn.Sequential(conv_bn(c_in, c_mid, 3, stride), conv_bn(c_mid, c_out, 3, act=False))
+        self.short = (
+            conv_bn(c_in, c_out, 1, stride, act=False) if (stride != 1 or c_in != c_out) else nn.Identity()
+        )
+
+    def forward(self, x):
+        return F.relu(self.body(x) + self.short(x))
+
+
+class Bottleneck(nn.Module):
+    expansion = 4
+
+    def __init__(self, c_in: int, c_mid: int, stride: int):
+        super().__init__()
+        c_out = c_mid * self.expansion
+        self.body = nn.Sequential(
+            conv_bn(c_in, c_mid, 1),
+            conv_bn(c_mid, c_mid, 3, stride),
+            conv_bn(c_mid, c_out, 1, act=False),
+        )
+        self.short = (
+            conv_bn(c_in, c_out, 1, stride, act=False) if (stride != 1 or c_in != c_out) else nn.Identity()
+        )
+
+    def forward(self, x):
+        return F.relu(self.body(x) + self.short(x))
+
+
+RESNET_LAYOUTS = {
+    18: (BasicBlock, (2, 2, 2, 2)),
+    34: (BasicBlock, (3, 4, 6, 3)),
+    50: (Bottleneck, (3, 4, 6, 3)),
+}
+
+
+class ResNet(nn.Module):
+    """ResNet-{18,34,50} with first-stage width ``width``; returns C3, C4, C5 (strides 8, 16, 32)."""
+
+    def __init__(self, depth: int, width: int):
+        super().__init__()
+        if depth not in RESNET_LAYOUTS:
+            raise ValueError(f"net.depth={depth}: supported depths are {sorted(RESNET_LAYOUTS)}")
+        block, counts = RESNET_LAYOUTS[depth]
+        self.stem = nn.Sequential(conv_bn(3, width, 7, 2), nn.MaxPool2d(3, 2, 1))
+        stages = []
+        c_in = width
+        for i, n in enumerate(counts):
+            c_mid = width * 2**i
+            blocks = []
+            for j in range(n):
+                blocks.append(block(c_in, c_mid, 2 if (j == 0 and i > 0) else 1))
+                c_in = c_mid * block.expansion
+            stages.append(nn.Sequential(*blocks))
+        self.stages = nn.ModuleList(stages)
+        self.out_channels = [width * 2**i * block.expansion for i in (1, 2, 3)]
+
+    def forward(self, x):
+        x = self.stem(x)
+        feats = []
+        for stage in self.stages:
+            x = stage(x)
+            feats.append(x)
+        return feats[1:]
+
+
+class FPN(nn.Module):
+    """Top-down FPN: higher levels upsampled (nearest, x2) and added into lower ones, then a 3x3 smooth."""
+
+    def __init__(self, in_channels: list[int], c: int):
+        super().__init__()
+        self.lateral = nn.ModuleList(conv_bn(ci, c, 1) for ci in in_channels)
+        self.smooth = nn.ModuleList(conv_bn(c, c, 3) for _ in in_channels)
+
+    def forward(self, feats):
+        lat = [m(f) for m, f in zip(self.lateral, feats)]
+        outs = [lat[-1]]
+        for i in range(len(lat) - 2, -1, -1):
+            outs.insert(0, lat[i] + F.interpolate(outs[0], scale_factor=2.0, mode="nearest"))
+        return [m(o) for m, o in zip(self.smooth, outs)]
+
+
+class ASPP(nn.Module):
+    """Parallel 3x3 convolutions with dilations (1, 2, 4), concatenated and fused by a 1x1."""
+
+    def __init__(self, c: int, dilations: tuple[int, ...]):
+        super().__init__()
+        cb = max(c // 2, 16)
+        self.branches = nn.ModuleList(conv_bn(c, cb, 3, dilation=d) for d in dilations)
+        self.fuse = conv_bn(cb * len(dilations), c, 1)
+
+    def forward(self, x):
+        return self.fuse(torch.cat([b(x) for b in self.branches], 1)) + x
+
+
+class InstanceBranch(nn.Module):
+    def __init__(self, c_in: int, c: int, num_classes: int, mask_size: int, mask_hidden: int):
+        super().__init__()
+        self.stem = conv_bn(c_in, c, 3)
+        self.box = nn.Conv2d(c, 5, 1)
+        self.cls = nn.Conv2d(c, num_classes, 1)
+        # SPRNet: the mask comes from the single pixel's feature vector (1x1 = a per-pixel fully connected
+        # decoder), not from pooled box features.
+        self.mask = nn.Sequential(
+            conv_bn(c, mask_hidden, 1), nn.Conv2d(mask_hidden, mask_size * mask_size, 1)
+        )
+        prior = -math.log((1 - 0.01) / 0.01)
+        nn.init.constant_(self.box.bias, 0.0)
+        with torch.no_grad():
+            self.box.bias[0] = prior
+        nn.init.constant_(self.cls.bias, 0.0)  # one class: no rare-class prior needed
+
+    def forward(self, x):
+        h = self.stem(x)
+        return self.box(h), self.cls(h), self.mask(h)
+
+
+class Dasnet(nn.Module):
+    def __init__(self, cfg: NetConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.backbone = ResNet(cfg.depth, cfg.width)
+        self.fpn = FPN(self.backbone.out_channels, cfg.fpn_channels)
+        self.aspp = nn.ModuleList(ASPP(cfg.fpn_channels, cfg.aspp_dilations) for _ in STRIDES)
+        self.heads = nn.ModuleList(
+            InstanceBranch(
+                cfg.fpn_channels, cfg.head_channels, cfg.num_classes, cfg.mask_size, cfg.mask_hidden
+            )
+            for _ in STRIDES
+        )
+        self.register_buffer("anchors", torch.tensor(cfg.scaled_anchors_px(), dtype=torch.float32))
+
+    def forward(self, x):
+        """x float32 (B, 3, S, S) normalised -> list over levels of (box, cls, mask) raw maps."""
+        feats = self.fpn(self.backbone(x))
+        return [head(aspp(f)) for head, aspp, f in zip(self.heads, self.aspp, feats)]
+
+
+def decode_level(box, cls, mask, stride: int, anchor):
+    """Raw maps of one level -> boxes (B, N, 4) xyxy input px, scores (B, N), class (B, N), masks (B, N, M*M).
+
+    N = H_l * W_l, row-major over (y, x).
+    """
+    B, _, H, W = box.shape
+    ys = torch.arange(H, dtype=box.dtype).view(1, H, 1)
+    xs = torch.arange(W, dtype=box.dtype).view(1, 1, W)
+    sig = torch.sigmoid(box)
+    cx = (xs + 2.0 * sig[:, 1] - 0.5) * stride
+    cy = (ys + 2.0 * sig[:, 2] - 0.5) * stride
+    w = anchor * (2.0 * sig[:, 3]) ** 2
+    h = anchor * (2.0 * sig[:, 4]) ** 2
+    boxes = torch.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], -1).reshape(B, H * W, 4)
+    cls_p = torch.sigmoid(cls).reshape(B, cls.shape[1], H * W)
+    cls_max, cls_id = cls_p.max(1)
+    scores = sig[:, 0].reshape(B, H * W) * cls_max
+    masks = mask.reshape(B, mask.shape[1], H * W).transpose(1, 2)
+    return boxes, scores, cls_id, masks
+
+
+def decode_all(outs, anchors):
+    parts = [decode_level(b, c, m, s, anchors[i]) for i, ((b, c, m), s) in enumerate(zip(outs, STRIDES))]
+    return tuple(torch.cat([p[k] for p in parts], 1) for k in range(4))
+
+
+class DasnetExport(nn.Module):
+    """What goes into the ONNX file: uint8 RGB (1, S, S, 3) letterboxed image in, decoded candidates out.
+
+    Outputs (N = sum over levels of H_l * W_l candidates, before threshold/NMS):
+      boxes (N, 4) float32 xyxy in network-input pixels; scores (N,) float32 in [0, 1];
+      class_ids (N,) int64; mask_logits (N, M*M) float32 (M x M grid over the box, row-major).
+    """
+
+    def __init__(self, net: Dasnet):
+        super().__init__()
+        self.net = net
+        self.register_buffer("mean", torch.tensor(PIXEL_MEAN).view(1, 3, 1, 1))
+        self.register_buffer("inv_std", 1.0 / torch.tensor(PIXEL_STD).view(1, 3, 1, 1))
+
+    def forward(self, image_u8):
+        x = image_u8.permute(0, 3, 1, 2).to(torch.float32)
+        x = (x - self.mean) * self.inv_std
+        boxes, scores, cls_id, masks = decode_all(self.net(x), self.net.anchors)
+        return boxes[0], scores[0], cls_id[0], masks[0]
+
+
+def normalise(images_u8_nhwc: torch.Tensor) -> torch.Tensor:
+    """uint8 (B, S, S, 3) RGB -> float32 (B, 3, S, S) normalised, channels-last memory."""
+    mean = torch.tensor(PIXEL_MEAN).view(1, 3, 1, 1)
+    std = torch.tensor(PIXEL_STD).view(1, 3, 1, 1)
+    x = images_u8_nhwc.permute(0, 3, 1, 2).float()
+    return ((x - mean) / std).contiguous(memory_format=torch.channels_last)
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())

@@ -1,0 +1,261 @@
+"""Train Dasnet on the real AppleBBCH81 photos (split by source photo) plus cached synthetic frames.
+
+``pomona train dasnet --config small --out /tmp/pomona_runs/dasnet_small`` writes ``last.pt`` (model, EMA,
+optimiser, epoch: resumable with ``--resume``) and ``log.jsonl`` (one line per epoch). Runs on the CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--config", default="small", help="variant TOML path or name under exporters/dasnet/configs"
+    )
+    parser.add_argument(
+        "--out", type=Path, default=None, help="run folder (default /tmp/pomona_runs/dasnet_<name>)"
+    )
+    parser.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
+    parser.add_argument("--epochs", type=int, default=None, help="override train.epochs")
+    parser.add_argument("--max-iters-per-epoch", type=int, default=None, help="override (smoke runs)")
+    parser.add_argument("--synth-frames", type=int, default=None, help="override train.synth_frames")
+    parser.add_argument(
+        "--val-every", type=int, default=2, help="validate the EMA model every N epochs (0 = never)"
+    )
+    parser.add_argument("--threads", type=int, default=None, help="override train.threads (torch intra-op)")
+    parser.add_argument(
+        "--data-dir", type=Path, default=None, help="default: services.runtime.paths.data_dir()"
+    )
+    parser.add_argument(
+        "--time-budget-min",
+        type=float,
+        default=0.0,
+        help="stop after the epoch that would overrun this wall time (0 = no limit)",
+    )
+
+
+def _real_split(data_root: Path, cfg):
+    from exporters.dasnet.data import list_yolo_pairs, photo_id, split_by_photo
+
+    root = data_root / "applebbch81"
+    pairs = list_yolo_pairs(root / "images", root / "labels")
+    train_ph, val_ph = split_by_photo([p[0].name for p in pairs], cfg.train.val_photos, cfg.train.split_seed)
+    tr = [p for p in pairs if photo_id(p[0].name) in set(train_ph)]
+    va = [p for p in pairs if photo_id(p[0].name) in set(val_ph)]
+    return tr, va, train_ph, val_ph
+
+
+def shrink(samples, max_side: int):
+    """Pre-shrink (INTER_AREA, like the runtime letterbox) so the random warp only rescales mildly."""
+    import cv2
+    import numpy as np
+
+    for s in samples:
+        H, W = s.image.shape[:2]
+        f = max_side / max(H, W)
+        if f >= 1:
+            continue
+        size = (round(W * f), round(H * f))
+        s.image = cv2.resize(s.image, size, interpolation=cv2.INTER_AREA)
+        s.boxes_xyxy = (s.boxes_xyxy * np.float32(f)).astype(np.float32)
+        if s.instance_ids is not None:
+            s.instance_ids = cv2.resize(
+                s.instance_ids.astype(np.float32), size, interpolation=cv2.INTER_NEAREST
+            ).astype(np.int32)
+    return samples
+
+
+def validate(model_eval, val_samples, cfg, max_images: int = 0):
+    """EMA model through the SAME letterbox + postprocess as the runtime; returns best-threshold metrics."""
+    import torch
+
+    from exporters.dasnet.model import DasnetExport
+    from services.recognition.evaluate import Tally
+    from services.recognition.model import letterbox, postprocess
+
+    wrap = DasnetExport(model_eval).eval()
+    tally = Tally()
+    with torch.no_grad():
+        for s in val_samples[: max_images or None]:
+            img, scale = letterbox(s.image_full, cfg.net.input_size)
+            outs = [o.numpy() for o in wrap(torch.from_numpy(img[None]))]
+            r = postprocess(
+                *outs,
+                scale=scale,
+                image_hw=s.image_full.shape[:2],
+                score_threshold=0.05,
+                nms_iou=0.5,
+                max_detections=300,
+                with_masks=False,
+            )
+            tally.add(r.boxes_xyxy, r.scores, s.boxes_full)
+    thr, m = tally.best_threshold()
+    return {"val_best_threshold": thr, **{f"val_{k}": v for k, v in m.items()}, "val_at_0.3": tally.at(0.3)}
+
+
+def run(args: argparse.Namespace) -> int:
+    import copy
+    import random
+
+    import cv2
+    import numpy as np
+    import torch
+    from tqdm import tqdm
+
+    from exporters.dasnet.config import load_config
+    from exporters.dasnet.data import assign, augment, load_real, load_synth_cache
+    from exporters.dasnet.loss import dasnet_loss
+    from exporters.dasnet.model import STRIDES, Dasnet, count_parameters, normalise
+    from services.runtime.paths import data_dir
+
+    cfg = load_config(args.config)
+    if args.epochs is not None:
+        cfg.train.epochs = args.epochs
+    if args.max_iters_per_epoch is not None:
+        cfg.train.max_iters_per_epoch = args.max_iters_per_epoch
+    if args.synth_frames is not None:
+        cfg.train.synth_frames = args.synth_frames
+    if args.threads is not None:
+        cfg.train.threads = args.threads
+    tc, nc = cfg.train, cfg.net
+    out = args.out or Path(f"/tmp/pomona_runs/dasnet_{cfg.name}")
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(tc.threads)
+    torch.set_flush_denormal(True)  # denormal activations/moments slow CPU kernels many-fold late in training
+    cv2.setNumThreads(1)
+    torch.manual_seed(tc.seed)
+    rng = np.random.default_rng(tc.seed)
+    random.seed(tc.seed)
+
+    data_root = args.data_dir or data_dir()
+    tr_pairs, va_pairs, train_ph, val_ph = _real_split(data_root, cfg)
+    t0 = time.time()
+    real = shrink(load_real(tr_pairs), int(np.ceil(nc.input_size * cfg.aug.scale_max)))
+    val = load_real(va_pairs)
+    for s in val:
+        s.image_full, s.boxes_full = s.image, s.boxes_xyxy
+    synth = []
+    if tc.synth_frames > 0:
+        synth = load_synth_cache(Path(tc.synth_cache), 100000)
+        if not synth:
+            print(
+                f"warning: synth_frames={tc.synth_frames} but no frames in {tc.synth_cache}: real photos only"
+            )
+        shrink(synth, int(np.ceil(nc.input_size * cfg.aug.scale_max)))
+    print(
+        f"data: {len(real)} real train crops ({len(train_ph)} photos), {len(val)} val crops ({len(val_ph)} "
+        f"photos), {len(synth)} synthetic frames in the pool; loaded in {time.time() - t0:.0f} s"
+    )
+
+    model = Dasnet(nc).to(memory_format=torch.channels_last)
+    ema = copy.deepcopy(model).eval()
+    for p in ema.parameters():
+        p.requires_grad_(False)
+    opt = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    start_epoch, it_global, elapsed_prev = 0, 0, 0.0
+    ckpt_path = out / "last.pt"
+    if args.resume and ckpt_path.is_file():
+        ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        model.load_state_dict(ck["model"])
+        ema.load_state_dict(ck["ema"])
+        opt.load_state_dict(ck["opt"])
+        start_epoch, it_global, elapsed_prev = ck["epoch"] + 1, ck["iters"], ck.get("train_seconds", 0.0)
+        rng = np.random.default_rng(tc.seed + start_epoch)
+        print(f"resumed from {ckpt_path} at epoch {start_epoch}")
+    print(
+        f"model: ResNet-{nc.depth} width {nc.width}, FPN {nc.fpn_channels}, {count_parameters(model) / 1e6:.2f} M "
+        f"params, input {nc.input_size}, anchors {[round(a, 1) for a in nc.scaled_anchors_px()]} px"
+    )
+    anchors = nc.scaled_anchors_px()
+    M = nc.mask_size
+    t_start = time.time()
+    for epoch in range(start_epoch, tc.epochs):
+        model.train()
+        items = [("r", i) for i in range(len(real))]
+        if synth and tc.synth_frames:
+            pick = rng.choice(len(synth), size=min(tc.synth_frames, len(synth)), replace=False)
+            items += [("s", int(i)) for i in pick]
+        order = rng.permutation(len(items))
+        n_batches = len(items) // tc.batch_size
+        if tc.max_iters_per_epoch:
+            n_batches = min(n_batches, tc.max_iters_per_epoch)
+        lr_epoch = tc.lr * tc.lr_decay_per_epoch**epoch
+        sums: dict[str, float] = {}
+        bar = tqdm(range(n_batches), desc=f"epoch {epoch + 1}/{tc.epochs}", unit="batch")
+        for bi in bar:
+            t_data = time.time()
+            imgs, boxes_l, masks_l, mw_l = [], [], [], []
+            for k in order[bi * tc.batch_size : (bi + 1) * tc.batch_size]:
+                kind, idx = items[k]
+                sample = real[idx] if kind == "r" else synth[idx]
+                im, bx, mk, true_m = augment(sample, nc.input_size, M, cfg.aug, rng)
+                imgs.append(im)
+                boxes_l.append(bx)
+                masks_l.append(mk.reshape(len(mk), M * M))
+                mw_l.append(np.where(true_m, 1.0, cfg.loss.w_mask_real_ellipse).astype(np.float32))
+            x = normalise(torch.from_numpy(np.stack(imgs)))
+            assigns = assign(boxes_l, nc, STRIDES, cfg.loss.anchor_ratio_max)
+            gt_b = torch.from_numpy(np.concatenate(boxes_l) if boxes_l else np.zeros((0, 4), np.float32))
+            gt_m = torch.from_numpy(np.concatenate(masks_l))
+            gt_w = torch.from_numpy(np.concatenate(mw_l))
+            lr = lr_epoch * min(1.0, (it_global + 1) / tc.warmup_iters)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            t_net = time.time()
+            outs = model(x)
+            loss, parts = dasnet_loss(outs, anchors, assigns, gt_b, gt_m, gt_w, cfg.loss)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+            opt.step()
+            it_global += 1
+            d = tc.ema_decay * (1 - np.exp(-it_global / 200.0))  # EMA warm-up
+            with torch.no_grad():
+                for pe, pm in zip(ema.state_dict().values(), model.state_dict().values()):
+                    if pe.dtype.is_floating_point:
+                        pe.mul_(d).add_(pm.detach(), alpha=1 - d)
+                    else:
+                        pe.copy_(pm)
+            parts["loss"] = float(loss.detach())
+            for k2, v in parts.items():
+                sums[k2] = sums.get(k2, 0.0) + v
+            sums["data_s"] = sums.get("data_s", 0.0) + (t_net - t_data)
+            sums["net_s"] = sums.get("net_s", 0.0) + (time.time() - t_net)
+            bar.set_postfix(
+                loss=f"{sums['loss'] / (bi + 1):.3f}", lr=f"{lr:.1e}", data_s=f"{t_net - t_data:.2f}"
+            )
+        rec = {"epoch": epoch + 1, "lr": lr_epoch, **{k2: v / max(n_batches, 1) for k2, v in sums.items()}}
+        train_seconds = elapsed_prev + time.time() - t_start
+        rec["train_seconds"] = train_seconds
+        if args.val_every and ((epoch + 1) % args.val_every == 0 or epoch + 1 == tc.epochs):
+            tv = time.time()
+            rec.update(validate(ema, val, cfg))
+            rec["val_seconds"] = time.time() - tv
+        torch.save(
+            {
+                "model": model.state_dict(),
+                "ema": ema.state_dict(),
+                "opt": opt.state_dict(),
+                "epoch": epoch,
+                "iters": it_global,
+                "config": cfg.to_dict(),
+                "train_seconds": train_seconds,
+                "split": {"train_photos": train_ph, "val_photos": val_ph, "seed": tc.split_seed},
+                "synth_frames_pool": len(synth),
+            },
+            ckpt_path.with_suffix(".tmp"),
+        )
+        ckpt_path.with_suffix(".tmp").replace(ckpt_path)
+        with (out / "log.jsonl").open("a") as fh:
+            fh.write(json.dumps(rec) + "\n")
+        print(json.dumps(rec), flush=True)
+        epoch_s = (time.time() - t_start) / (epoch + 1 - start_epoch)
+        if args.time_budget_min and train_seconds + epoch_s > args.time_budget_min * 60:
+            print(f"time budget {args.time_budget_min} min reached after epoch {epoch + 1}: stopping")
+            break
+    print(f"done: {ckpt_path}")
+    return 0

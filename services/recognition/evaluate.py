@@ -1,0 +1,209 @@
+"""Precision/recall/F1 of Dasnet at box IoU >= 0.5 and mask IoU, beside the paper's Table 3.
+
+``pomona eval recognition --images DIR --labels DIR`` (YOLO labels, e.g. the AppleBBCH81 layout) or
+``--synthetic N`` (orchard_sim frames with true masks). Detections come from ``DasnetModel.detect``, the
+same call the service makes. ``--split val`` restricts AppleBBCH81 to the source photos held out in training.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+PAPER_TABLE3 = {"f1": 0.873, "recall": 0.868, "accuracy": 0.88, "iou_mask": 0.873}
+IOU_MATCH = 0.5
+
+
+def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a (N, 4), b (M, 4) xyxy -> (N, M) IoU."""
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros((len(a), len(b)), np.float64)
+    ix0 = np.maximum(a[:, None, 0], b[None, :, 0])
+    iy0 = np.maximum(a[:, None, 1], b[None, :, 1])
+    ix1 = np.minimum(a[:, None, 2], b[None, :, 2])
+    iy1 = np.minimum(a[:, None, 3], b[None, :, 3])
+    inter = np.clip(ix1 - ix0, 0, None) * np.clip(iy1 - iy0, 0, None)
+    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
+    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    return inter / np.maximum(area_a[:, None] + area_b[None] - inter, 1e-9)
+
+
+def match(pred_boxes: np.ndarray, pred_scores: np.ndarray, gt_boxes: np.ndarray, iou_thr: float = IOU_MATCH):
+    """Greedy by descending score: each prediction takes the unmatched GT of highest IoU >= iou_thr.
+
+    Returns (is_tp (N,) bool in the order of ``pred_scores`` descending, scores sorted, gt_index (N,) int
+    with -1 for false positives).
+    """
+    order = np.argsort(-pred_scores, kind="stable")
+    iou = box_iou(pred_boxes[order], gt_boxes)
+    used = np.zeros(len(gt_boxes), bool)
+    gt_idx = np.full(len(order), -1, np.int64)
+    for k in range(len(order)):
+        if iou.shape[1] == 0:
+            break
+        cand = np.where(used, -1.0, iou[k])
+        j = int(np.argmax(cand))
+        if cand[j] >= iou_thr:
+            used[j] = True
+            gt_idx[k] = j
+    return gt_idx >= 0, pred_scores[order], gt_idx, order
+
+
+@dataclass
+class Tally:
+    """Accumulates matches over images; can re-score at any threshold above the one detections were made at."""
+
+    scores: list[np.ndarray] = field(default_factory=list)
+    tps: list[np.ndarray] = field(default_factory=list)
+    n_gt: int = 0
+    images: int = 0
+    mask_ious: list[float] = field(default_factory=list)
+
+    def add(self, pred_boxes, pred_scores, gt_boxes, pred_masks=None, gt_masks=None) -> None:
+        tp, s, gi, order = match(pred_boxes, pred_scores, gt_boxes)
+        self.scores.append(s)
+        self.tps.append(tp)
+        self.n_gt += len(gt_boxes)
+        self.images += 1
+        if pred_masks is not None and gt_masks is not None:
+            for k in np.nonzero(tp)[0]:
+                pm, gm = pred_masks[order[k]], gt_masks[gi[k]]
+                union = np.logical_or(pm, gm).sum()
+                self.mask_ious.append(float(np.logical_and(pm, gm).sum() / union) if union else 0.0)
+
+    def at(self, threshold: float) -> dict[str, float]:
+        s = np.concatenate(self.scores) if self.scores else np.zeros(0)
+        tp = np.concatenate(self.tps) if self.tps else np.zeros(0, bool)
+        keep = s >= threshold
+        n_tp, n_det = int(tp[keep].sum()), int(keep.sum())
+        precision = n_tp / n_det if n_det else 0.0
+        recall = n_tp / self.n_gt if self.n_gt else 0.0
+        f1 = 2 * precision * recall / (precision + recall) if precision + recall else 0.0
+        return {"precision": precision, "recall": recall, "f1": f1, "tp": n_tp, "detections": n_det}
+
+    def best_threshold(self, grid=None) -> tuple[float, dict[str, float]]:
+        grid = np.round(np.arange(0.05, 0.95, 0.025), 3) if grid is None else grid
+        best = max(((float(t), self.at(float(t))) for t in grid), key=lambda kv: kv[1]["f1"])
+        return best
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", type=Path, default=None, help="ONNX model (default models/dasnet.onnx)")
+    parser.add_argument("--images", type=Path, help="folder of images (YOLO layout)")
+    parser.add_argument("--labels", type=Path, help="folder of YOLO label .txt files, one per image")
+    parser.add_argument(
+        "--split",
+        choices=("all", "val", "train"),
+        default="all",
+        help="with AppleBBCH81 names: keep only the source photos of this split (the model's metadata split)",
+    )
+    parser.add_argument("--synthetic", type=int, default=0, help="evaluate on N orchard_sim frames instead")
+    parser.add_argument(
+        "--synthetic-seed", type=int, default=100000, help="first seed of the synthetic frames"
+    )
+    parser.add_argument("--score-threshold", type=float, default=None, help="override the model's threshold")
+    parser.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
+    parser.add_argument("--limit", type=int, default=0, help="evaluate at most this many images (0 = all)")
+    parser.add_argument("--sweep", action="store_true", help="also print F1 over score thresholds")
+    parser.add_argument("--out", type=Path, default=None, help="write the metrics JSON here")
+
+
+def _iter_yolo(args, meta):
+    # exporters.dasnet.data is numpy + OpenCV only (no torch): safe on the harvester box
+    from exporters.dasnet.data import list_yolo_pairs, photo_id, read_rgb, read_yolo_labels
+
+    pairs = list_yolo_pairs(args.images, args.labels)
+    if args.split != "all":
+        split = meta.get("split") or {}
+        photos = set(split.get(f"{args.split}_photos", []))
+        if not photos:
+            raise SystemExit(f"--split {args.split}: the model metadata has no '{args.split}_photos' list")
+        pairs = [p for p in pairs if photo_id(p[0].name) in photos]
+    if args.limit:
+        pairs = pairs[: args.limit]
+    for img_p, lab_p in pairs:
+        img = read_rgb(img_p)
+        boxes, _ = read_yolo_labels(lab_p, img.shape[1], img.shape[0])
+        yield img, boxes, None
+
+
+def _iter_synth(args):
+    from services.orchard_sim import CameraConfig, SceneConfig, render_frame
+
+    n = args.synthetic if not args.limit else min(args.synthetic, args.limit)
+    cam = CameraConfig(width=640, height=480, fx=615.0, fy=615.0, cx=319.5, cy=239.5)
+    for k in range(n):
+        f = render_frame(SceneConfig(camera=cam), args.synthetic_seed + k)
+        boxes = np.asarray([a.box_xyxy for a in f.apples], np.float32).reshape(-1, 4)
+        masks = np.stack([f.instance_ids == i + 1 for i in range(len(f.apples))]) if len(f.apples) else None
+        yield f.color, boxes, masks
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from services.recognition.model import DasnetModel
+    from services.runtime.paths import models_dir
+
+    path = args.model or models_dir() / "dasnet.onnx"
+    model = DasnetModel.load(path, intra_op_threads=args.threads, score_threshold=args.score_threshold)
+    if args.synthetic:
+        source, it, total = "synthetic (services.orchard_sim)", _iter_synth(args), args.synthetic
+    else:
+        if not (args.images and args.labels):
+            raise SystemExit("give --images DIR --labels DIR, or --synthetic N")
+        source, it, total = f"{args.images} ({args.split})", _iter_yolo(args, model.metadata), None
+    # Detect once at a low threshold: the sweep re-scores these; the reported figures (and the masks) use
+    # only the detections at the operating threshold.
+    thr = float(
+        args.score_threshold if args.score_threshold is not None else model.metadata["score_threshold"]
+    )
+    model.score_threshold = min(0.05, thr)
+    tally, tally_thr = Tally(), Tally()
+    for img, gt, gt_masks in tqdm(it, total=total, desc="eval recognition", unit="img"):
+        res = model.detect(img, with_masks=gt_masks is not None)
+        tally.add(res.boxes_xyxy, res.scores, gt)
+        k = res.scores >= thr
+        tally_thr.add(
+            res.boxes_xyxy[k], res.scores[k], gt, res.masks[k] if gt_masks is not None else None, gt_masks
+        )
+    m = tally_thr.at(thr)
+    out = {
+        "model": str(path),
+        "source": source,
+        "score_threshold": thr,
+        "iou_match": IOU_MATCH,
+        "precision": m["precision"],
+        "recall": m["recall"],
+        "f1": m["f1"],
+        "iou_mask": float(np.mean(tally_thr.mask_ious)) if tally_thr.mask_ious else None,
+        "images": tally.images,
+        "instances": tally.n_gt,
+        "detections": m["detections"],
+        "true_positives": m["tp"],
+        "paper_table3": PAPER_TABLE3,
+    }
+    if args.sweep:
+        out["sweep"] = {f"{t:.3f}": tally.at(float(t)) for t in np.round(np.arange(0.1, 0.91, 0.05), 2)}
+    print(f"\nDasnet recognition on {source}: {tally.images} images, {tally.n_gt} apples, IoU >= {IOU_MATCH}")
+    print(f"{'metric':<22}{'ours':>8}{'paper T3':>10}")
+    rows = [
+        ("F1", out["f1"], PAPER_TABLE3["f1"]),
+        ("recall", out["recall"], PAPER_TABLE3["recall"]),
+        ("precision (accuracy)", out["precision"], PAPER_TABLE3["accuracy"]),
+        ("IoU_mask", out["iou_mask"], PAPER_TABLE3["iou_mask"]),
+    ]
+    for name, ours, paper in rows:
+        print(f"{name:<22}{'n/a' if ours is None else f'{ours:.3f}':>8}{paper:>10.3f}")
+    if args.sweep:
+        for t, v in out["sweep"].items():
+            print(f"  threshold {t}: P {v['precision']:.3f} R {v['recall']:.3f} F1 {v['f1']:.3f}")
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(out, indent=2))
+        print(f"wrote {args.out}")
+    return 0
