@@ -148,7 +148,9 @@ def _one_cloud(cfg: CloudSetConfig, scfg: SceneConfig, condition: str, rng: np.r
     return pts.astype(np.float32), label, t0
 
 
-def make_fruit_clouds(n: int, condition: str, seed: int, cfg: CloudSetConfig | None = None) -> dict:
+def make_fruit_clouds(
+    n: int, condition: str, seed: int, cfg: CloudSetConfig | None = None, progress: bool = False
+) -> dict:
     """n single-view apple clouds under ``condition`` (one of CONDITIONS), reproducible from seed.
 
     Returns a dict of numpy arrays (metres, camera optical frame of each sample's own camera):
@@ -170,6 +172,11 @@ def make_fruit_clouds(n: int, condition: str, seed: int, cfg: CloudSetConfig | N
     rng = np.random.default_rng([seed, CONDITIONS.index(condition)])
     clouds, labels, truths = [], [], []
     tries = 0
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n, desc=f"clouds {condition}", unit="cloud")
     while len(clouds) < n:
         tries += 1
         if tries > 50 * n + 100:
@@ -183,6 +190,10 @@ def make_fruit_clouds(n: int, condition: str, seed: int, cfg: CloudSetConfig | N
         clouds.append(got[0])
         labels.append(got[1])
         truths.append(got[2])
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
     counts = np.array([len(p) for p in clouds], np.int32)
     P = int(counts.max()) if n else 0
     points = np.zeros((n, P, 3), np.float32)

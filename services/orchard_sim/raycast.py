@@ -125,7 +125,8 @@ def raycast(scene: Scene, roi: Roi | None = None) -> Geometry:
         down = up_dot_d < -1e-4
         tg[down] = np.float32(-bg.ground_height_m) / up_dot_d[down]
         tg2 = np.repeat(tg[:, None], w, axis=1)
-        g = (tg2 < z).view(np.uint8)
+        # The next row's trees stand on the ground: no ground beyond them (no horizon under the sky).
+        g = ((tg2 < z) & (tg2 < np.float32(bg.wall_z_m + 0.5 * bg.wall_amp_m))).view(np.uint8)
         cv2.copyTo(tg2, g, z)
         cv2.copyTo(np.full((h, w), GROUND, np.int32), g, obj)
         # Canopy foliage behind the apples: a heightfield with gaps (mid-band noise above a threshold).

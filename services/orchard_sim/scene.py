@@ -185,8 +185,10 @@ def _sample_apple_positions(cfg: SceneConfig, n: int, canopy_z: float, rng: np.r
             d = _unit(rng.normal(size=3) * np.array([1.0, 1.0, 0.6]))
             c = centres[j] + d * (radii[j] + r + rng.uniform(0.0, cfg.cluster_gap_m))
         else:
-            u = rng.uniform(-0.05 * cam.width, 1.05 * cam.width)
-            v = rng.uniform(-0.05 * cam.height, 1.05 * cam.height)
+            # Cluster seeds stay well inside the image, so clusters are seen whole.
+            m = 0.12 if cfg.dense_clutter else -0.05
+            u = rng.uniform(m * cam.width, (1 - m) * cam.width)
+            v = rng.uniform(m * cam.height, (1 - m) * cam.height)
             z = np.clip(canopy_z + rng.uniform(-cfg.canopy_spread_m, cfg.canopy_spread_m), zlo, zhi)
             c = ray_of_pixel(cam, u, v) * z
         if not (zlo <= c[2] <= zhi):
@@ -307,8 +309,8 @@ def sample_background(
         wall_amp_m=float(rng.uniform(0.3, 1.2)),
         treeline_v_px=float(rng.uniform(-0.15, 0.6) * cam.height),
         treeline_amp_px=float(rng.uniform(0.05, 0.2) * cam.height),
-        ground_height_m=float(rng.uniform(0.8, 2.0)),
-        pitch_rad=float(rng.uniform(-0.2, 0.25)),
+        ground_height_m=float(rng.uniform(1.0, 2.0)),
+        pitch_rad=float(rng.uniform(-0.08, 0.2)),
         backdrop_z_m=float(max(canopy_z + rng.uniform(0.15, 0.5), far_apple + 0.06)),
         backdrop_amp_m=float(rng.uniform(0.03, 0.12)),
         backdrop_coverage=float(rng.uniform(*cfg.backdrop_coverage)),

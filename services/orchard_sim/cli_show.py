@@ -1,0 +1,62 @@
+"""Draw masks, boxes, true sphere outlines and grasp arrows of a synthetic frame into a PNG.
+
+FRAME is a data set directory (with --index), a frame file inside one (e.g. DIR/color/000003.png),
+or seed:N to render frame N of the default scene on the fly. The depth colour map is drawn beside
+the overlay unless --no-depth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("frame", metavar="FRAME", help="DIR, DIR/color/NNNNNN.png, or seed:N")
+    parser.add_argument("--out", required=True, type=Path, help="PNG to write")
+    parser.add_argument("--index", type=int, default=0, help="frame index when FRAME is a directory")
+    parser.add_argument("--no-depth", action="store_true", help="overlay only, no depth panel")
+    parser.add_argument(
+        "--dense-clutter", action="store_true", help="with seed:N, render a dense-clutter frame"
+    )
+
+
+def load(spec: str, index: int, dense_clutter: bool = False):
+    from .io import load_frame
+
+    if spec.startswith("seed:"):
+        from . import SceneConfig, render_frame
+
+        return render_frame(SceneConfig(dense_clutter=dense_clutter), int(spec[5:]))
+    p = Path(spec)
+    if p.is_file():
+        try:
+            index = int(p.stem)
+        except ValueError as exc:
+            raise ValueError(f"{p}: frame file names are NNNNNN.png") from exc
+        p = p.parent.parent
+    if not p.is_dir():
+        raise FileNotFoundError(f"{spec}: not a data set directory, frame file or seed:N")
+    return load_frame(p, index)
+
+
+def run(args: argparse.Namespace) -> int:
+    import cv2
+
+    from .draw import frame_panel
+
+    try:
+        frame = load(args.frame, args.index, args.dense_clutter)
+    except (FileNotFoundError, ValueError) as exc:
+        log.error("%s", exc)
+        return 2
+    img = frame_panel(frame, with_depth=not args.no_depth)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(args.out), cv2.cvtColor(img, cv2.COLOR_RGB2BGR)):
+        log.error("could not write %s", args.out)
+        return 1
+    print(f"wrote {args.out} ({len(frame.apples)} apples)")
+    return 0
