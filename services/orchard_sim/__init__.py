@@ -6,6 +6,7 @@ numpy + opencv only (no torch). See docs/synthetic-data.md.
 
 from .clouds import CONDITIONS, make_fruit_clouds
 from .config import VARIETIES, CameraConfig, CloudSetConfig, DepthModelConfig, SceneConfig
+from .io import load_clouds, load_frame
 from .render import AppleTruth, SynthFrame, render_frame, render_scene
 
 __all__ = [
@@ -17,6 +18,8 @@ __all__ = [
     "DepthModelConfig",
     "SceneConfig",
     "SynthFrame",
+    "load_clouds",
+    "load_frame",
     "make_fruit_clouds",
     "render_frame",
     "render_scene",

@@ -20,7 +20,7 @@ def _palette(n: int) -> np.ndarray:
 
 def project(cam, p: np.ndarray) -> tuple[int, int]:
     p = np.asarray(p, np.float64)
-    return int(round(cam.fx * p[0] / p[2] + cam.cx)), int(round(cam.fy * p[1] / p[2] + cam.cy))
+    return round(float(cam.fx * p[0] / p[2] + cam.cx)), round(float(cam.fy * p[1] / p[2] + cam.cy))
 
 
 def draw_frame(frame: SynthFrame, arrow_m: float = 0.12, labels: bool = True) -> np.ndarray:
