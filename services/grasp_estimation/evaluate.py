@@ -356,6 +356,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads")
 
 
+def _command_line(args: argparse.Namespace) -> str:
+    parts = ["pomona eval grasp", f"--out {args.out}"]
+    if args.clouds is not None:
+        parts.append(f"--clouds {args.clouds}")
+    else:
+        sweep = args.sweep_mm or "''"
+        parts += [f"--n {args.n}", f"--seed {args.seed}", f"--sweep-mm {sweep}"]
+    parts.append(f"--methods {args.methods}")
+    if args.model is not None:
+        parts.append(f"--model {args.model}")
+    if args.kinect:
+        parts.append("--kinect")
+    return " ".join(parts)
+
+
 def run(args: argparse.Namespace) -> int:
     from exporters.onnx_common import git_revision
 
@@ -372,8 +387,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"pomona eval grasp: {exc}", file=sys.stderr)
         return 1
     report.update(
-        command="pomona eval grasp "
-        + " ".join(sys.argv[3:] if sys.argv[1:3] == ["eval", "grasp"] else sys.argv[1:]),
+        command=_command_line(args),
         n_per_condition=args.n if args.clouds is None else None,
         seed=args.seed,
         git_revision=git_revision(),

@@ -1,0 +1,118 @@
+"""Pre-processing: mask+depth -> points, outlier rejection, voxels, the 200-point rule, reject reasons."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.cloud_processing.preprocess import (
+    PreprocessConfig,
+    filter_and_downsample,
+    points_from_mask,
+    preprocess_fruit,
+    reject_outliers,
+)
+
+
+def sphere_cap(centre, radius, n, rng, noise=0.0):
+    """Points on the camera-facing half of a sphere (camera at the origin). (n, 3) float32."""
+    centre = np.asarray(centre, np.float64)
+    v = rng.normal(size=(4 * n, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    p = centre + radius * v
+    p = p[np.sum(v * p, axis=1) < 0][:n]
+    return (p + rng.normal(scale=noise, size=p.shape)).astype(np.float32)
+
+
+def test_points_from_mask_backprojects_with_intrinsics():
+    depth = np.zeros((4, 6), np.uint16)
+    mask = np.zeros((4, 6), bool)
+    depth[1, 2], mask[1, 2] = 1500, True
+    depth[3, 5], mask[3, 5] = 0, True  # no reading: dropped
+    depth[0, 0] = 900  # not in the mask: dropped
+    pts = points_from_mask(mask, depth, fx=500.0, fy=400.0, cx=3.0, cy=2.0)
+    assert pts.dtype == np.float32 and pts.shape == (1, 3)
+    np.testing.assert_allclose(pts[0], [(2 - 3.0) * 1.5 / 500.0, (1 - 2.0) * 1.5 / 400.0, 1.5], rtol=1e-6)
+
+
+def test_points_from_mask_rejects_shape_mismatch():
+    with pytest.raises(ValueError, match="share"):
+        points_from_mask(np.ones((3, 3), bool), np.ones((4, 3), np.uint16), 1, 1, 0, 0)
+
+
+def test_preprocess_removes_outliers_and_returns_200_points():
+    rng = np.random.default_rng(0)
+    cap = sphere_cap([0.05, -0.02, 0.8], 0.04, 3000, rng)
+    far = np.array([[0.5, 0.5, 1.5], [-0.4, 0.3, 0.5], [0.05, -0.02, 2.5]], np.float32)
+    res = preprocess_fruit(np.concatenate([cap, far]), PreprocessConfig(), np.random.default_rng(1))
+    assert res.reject_reason is None
+    assert res.points.shape == (200, 3) and res.points.dtype == np.float32
+    assert res.n_raw == 3003 and res.n_filtered <= 3000 and res.n_voxel >= 200
+    assert np.linalg.norm(res.points - [0.05, -0.02, 0.8], axis=1).max() < 0.045
+    np.testing.assert_allclose(res.centre, res.points.mean(axis=0), atol=1e-6)
+    assert len(np.unique(res.points, axis=0)) == 200  # picked without replacement
+
+
+def test_preprocess_is_seeded():
+    cap = sphere_cap([0, 0, 0.7], 0.045, 3000, np.random.default_rng(0))
+    a = preprocess_fruit(cap, PreprocessConfig(), np.random.default_rng(5)).points
+    b = preprocess_fruit(cap, PreprocessConfig(), np.random.default_rng(5)).points
+    c = preprocess_fruit(cap, PreprocessConfig(), np.random.default_rng(6)).points
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+def test_voxel_downsampling_merges_points_in_one_voxel():
+    rng = np.random.default_rng(0)
+    cap = sphere_cap([0, 0, 0.7], 0.045, 3000, rng)
+    res = filter_and_downsample(cap, PreprocessConfig())
+    # 3000 points on a 4.5 cm cap at 3 mm: well under 3000 voxels, and no two closer than a voxel allows.
+    assert 200 <= res.n_voxel < 1500
+    coarse = filter_and_downsample(cap, PreprocessConfig(voxel_size_m=0.01, n_points=10, min_points=10))
+    assert coarse.n_voxel < res.n_voxel
+
+
+@pytest.mark.parametrize(
+    ("points", "reason"),
+    [
+        (np.zeros((0, 3), np.float32), "no_depth"),
+        (np.full((50, 3), np.nan, np.float32), "non_finite"),
+        (np.tile(np.float32([0, 0, 5.0]), (300, 1)), "no_depth"),  # beyond max_depth_m
+    ],
+)
+def test_reject_reasons(points, reason):
+    res = preprocess_fruit(points, PreprocessConfig(), np.random.default_rng(0))
+    assert res.points is None and res.reject_reason == reason
+
+
+def test_too_few_points_after_voxels_is_rejected():
+    rng = np.random.default_rng(0)
+    small = sphere_cap([0, 0, 0.7], 0.012, 3000, rng)  # a 1.2 cm cap holds < 200 voxels of 3 mm
+    res = preprocess_fruit(small, PreprocessConfig(), rng)
+    assert res.points is None and res.reject_reason == "too_few_points"
+    assert 0 < res.n_voxel < 200 and np.isfinite(res.centre).all()
+
+
+def test_non_finite_points_are_dropped_not_fatal():
+    rng = np.random.default_rng(0)
+    cap = sphere_cap([0, 0, 0.6], 0.045, 3000, rng)
+    cap[:10] = np.nan
+    res = preprocess_fruit(cap, PreprocessConfig(), rng)
+    assert res.reject_reason is None and np.isfinite(res.points).all()
+
+
+def test_reject_outliers_repeats_passes():
+    rng = np.random.default_rng(0)
+    core = rng.normal(scale=0.01, size=(500, 3))
+    mid = np.array([[0.06, 0, 0]] * 30)  # survives pass 1 (the far point inflates the mean), not later
+    far = np.array([[5.0, 0, 0]])
+    pts = np.concatenate([core, mid, far])
+    one = reject_outliers(pts, 2.0, 1)
+    three = reject_outliers(pts, 2.0, 3)
+    assert len(three) <= len(one) < len(pts)
+    assert np.abs(three).max() < 0.06
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="n_points"):
+        PreprocessConfig(n_points=300, min_points=200)
