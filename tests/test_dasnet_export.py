@@ -1,0 +1,160 @@
+"""Dasnet torch side: shapes, a loss that learns, ONNX parity (onnxruntime vs torch), runtime API, and the
+shipped model file."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("onnx")
+
+from exporters.dasnet.config import DasnetConfig, NetConfig  # noqa: E402
+from exporters.dasnet.data import assign  # noqa: E402
+from services.recognition.model import DasnetModel, RecognitionResult  # noqa: E402
+from services.runtime.onnx_meta import ModelMetadataError  # noqa: E402
+from services.runtime.paths import models_dir  # noqa: E402
+
+TINY = NetConfig(
+    depth=18, width=8, fpn_channels=16, head_channels=16, mask_size=8, mask_hidden=16, input_size=128
+)
+
+
+def _tiny_cfg() -> DasnetConfig:
+    cfg = DasnetConfig(name="tiny", net=TINY)
+    cfg.train.synth_frames = 0
+    return cfg
+
+
+def test_resnet_depths_build_and_heads_have_the_right_shapes():
+    from exporters.dasnet.model import STRIDES, Dasnet
+
+    torch.manual_seed(0)
+    for depth in (18, 34, 50):
+        net = Dasnet(
+            NetConfig(
+                depth=depth,
+                width=8,
+                fpn_channels=16,
+                head_channels=16,
+                mask_size=8,
+                mask_hidden=16,
+                input_size=128,
+            )
+        ).eval()
+        outs = net(torch.zeros(1, 3, 128, 128))
+        for (box, cls, mask), s in zip(outs, STRIDES):
+            assert box.shape == (1, 5, 128 // s, 128 // s)
+            assert cls.shape == (1, 1, 128 // s, 128 // s)
+            assert mask.shape == (1, 64, 128 // s, 128 // s)
+
+
+def test_loss_falls_when_overfitting_one_batch():
+    from exporters.dasnet.config import LossConfig
+    from exporters.dasnet.loss import dasnet_loss
+    from exporters.dasnet.model import STRIDES, Dasnet
+
+    torch.manual_seed(0)
+    torch.set_num_threads(1)
+    net = Dasnet(TINY)
+    img = torch.zeros(2, 3, 128, 128)
+    img[0, 0, 30:60, 40:70] = 2.0
+    img[1, 0, 70:110, 20:60] = 2.0
+    boxes = [np.array([[40, 30, 70, 60]], np.float32), np.array([[20, 70, 60, 110]], np.float32)]
+    gt_b = torch.from_numpy(np.concatenate(boxes))
+    gt_m = torch.ones(2, 64)
+    gt_w = torch.ones(2)
+    assigns = assign(boxes, TINY, STRIDES, 3.0)
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(25):
+        loss, parts = dasnet_loss(net(img), TINY.scaled_anchors_px(), assigns, gt_b, gt_m, gt_w, LossConfig())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert np.isfinite(losses).all()
+    assert losses[-1] < 0.5 * losses[0], losses
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """(ONNX path, the torch DasnetExport it came from), random weights, with metadata."""
+    from exporters.dasnet import export
+    from exporters.dasnet.model import Dasnet, DasnetExport
+    from exporters.onnx_common import write_metadata
+
+    torch.manual_seed(0)
+    cfg = _tiny_cfg()
+    wrap = DasnetExport(Dasnet(cfg.net).eval()).eval()
+    path = tmp_path_factory.mktemp("dasnet") / "tiny.onnx"
+    export.to_onnx(wrap, cfg.net.input_size, path)
+    write_metadata(path, export.metadata(cfg, None, 0.0, None))
+    return path, wrap
+
+
+@pytest.fixture(scope="module")
+def tiny_onnx(tiny) -> Path:
+    return tiny[0]
+
+
+def test_onnx_matches_torch_on_random_inputs(tiny):
+    from exporters.dasnet import export
+
+    path, wrap = tiny
+    diff = export.parity(wrap, path, 128, n=3)
+    assert diff["scores"] < 1e-4 and diff["boxes"] < 1e-2 and diff["mask_logits"] < 1e-3, diff
+
+
+def test_runtime_api_on_a_640x480_frame(tiny_onnx: Path):
+    model = DasnetModel.load(tiny_onnx, intra_op_threads=1, score_threshold=0.0)
+    assert model.metadata["model"] == "dasnet" and model.input_size == 128
+    frame = np.random.default_rng(0).integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    res = model.detect(frame)
+    assert isinstance(res, RecognitionResult)
+    k = len(res)
+    assert 0 < k <= model.max_detections
+    assert res.boxes_xyxy.shape == (k, 4) and res.boxes_xyxy.dtype == np.float32
+    assert res.scores.dtype == np.float32 and res.class_ids.dtype == np.int32
+    assert res.masks.shape == (k, 480, 640) and res.masks.dtype == bool
+    assert (res.boxes_xyxy[:, [0, 2]] <= 640).all() and (res.boxes_xyxy[:, [1, 3]] <= 480).all()
+    assert (np.diff(res.scores) <= 0).all()
+
+
+def test_bad_metadata_is_refused(tiny_onnx: Path, tmp_path: Path):
+    import shutil
+
+    from exporters.onnx_common import write_metadata
+
+    bad = tmp_path / "bad.onnx"
+    shutil.copy(tiny_onnx, bad)
+    write_metadata(bad, {"model": "pointnet", "format_version": 1})
+    with pytest.raises(ModelMetadataError, match="model"):
+        DasnetModel.load(bad)
+    with pytest.raises(ModelMetadataError, match="not found"):
+        DasnetModel.load(tmp_path / "missing.onnx")
+
+
+def test_shipped_model_is_small_and_complete():
+    path = models_dir() / "dasnet.onnx"
+    if not path.exists():
+        pytest.skip(f"{path} not built yet (pomona export dasnet)")
+    assert path.stat().st_size <= 25e6
+    model = DasnetModel.load(path)
+    meta = model.metadata
+    for field in (
+        "input_size",
+        "classes",
+        "anchors_px",
+        "normalisation",
+        "training_data",
+        "metrics",
+        "git_revision",
+        "split",
+    ):
+        assert field in meta, field
+    assert not set(meta["split"]["train_photos"]) & set(meta["split"]["val_photos"])
+    res = model.detect(np.zeros((480, 640, 3), np.uint8))
+    assert res.masks.shape[1:] == (480, 640)
