@@ -34,7 +34,7 @@ def test_every_variant_config_loads():
 
 
 def test_config_rejects_unknown_field():
-    with pytest.raises(ValueError, match="config.net: unknown field .dpeth."):
+    with pytest.raises(ValueError, match=r"config.net: unknown field .dpeth."):
         from_dict({"net": {"dpeth": 18}})
 
 
@@ -59,7 +59,7 @@ def test_yolo_labels(tmp_path: Path):
     np.testing.assert_allclose(boxes, [[256, 96, 384, 144]], atol=1e-4)
     assert cls.tolist() == [0]
     p.write_text("0 0.5 0.5\n")
-    with pytest.raises(ValueError, match="a.txt:1"):
+    with pytest.raises(ValueError, match=r"a\.txt:1"):
         read_yolo_labels(p, 640, 480)
 
 

@@ -70,7 +70,7 @@ def test_loss_falls_when_overfitting_one_batch():
     opt = torch.optim.Adam(net.parameters(), lr=3e-3)
     losses = []
     for _ in range(25):
-        loss, parts = dasnet_loss(net(img), TINY.scaled_anchors_px(), assigns, gt_b, gt_m, gt_w, LossConfig())
+        loss, _ = dasnet_loss(net(img), TINY.scaled_anchors_px(), assigns, gt_b, gt_m, gt_w, LossConfig())
         opt.zero_grad()
         loss.backward()
         opt.step()
