@@ -329,3 +329,45 @@ def test_clutter_clouds_hold_other_objects(clouds):
 def test_clouds_reject_bad_condition():
     with pytest.raises(ValueError, match="condition"):
         make_fruit_clouds(1, "fog", seed=0)
+
+
+def test_dataset_round_trip(tmp_path):
+    import argparse
+    import json
+
+    from services.orchard_sim import load_clouds, load_frame
+    from services.orchard_sim.cli_synth import add_arguments, run
+    from services.orchard_sim.io import rle_decode
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    args = p.parse_args(
+        ["--out", str(tmp_path), "--frames", "2", "--seed", "5", "--condition", "normal", "--clouds", "3"]
+    )
+    assert run(args) == 0
+    f = load_frame(tmp_path, 1)
+    g = render_frame(SceneConfig(), 5 * 1_000_003 + 1)
+    assert np.array_equal(f.color, g.color) and np.array_equal(f.depth_mm, g.depth_mm)
+    assert np.array_equal(f.instance_ids, g.instance_ids)
+    assert len(f.apples) == len(g.apples)
+    for a, b in zip(f.apples, g.apples):
+        assert np.allclose(a.centre_m, b.centre_m) and a.theta_rad == pytest.approx(b.theta_rad)
+        assert a.variety == b.variety and a.n_visible_px == b.n_visible_px
+    coco = json.loads((tmp_path / "instances_coco.json").read_text())
+    ann = [a for a in coco["annotations"] if a["image_id"] == 1]
+    assert len(ann) == sum(a.n_visible_px > 0 for a in g.apples)
+    for a in ann:
+        assert np.array_equal(rle_decode(a["segmentation"]), g.instance_ids == a["instance_id"])
+    clouds = load_clouds(tmp_path / "clouds_normal.npz")
+    assert clouds["points"].shape[0] == 3 and clouds["meta"]["condition"] == "normal"
+    with pytest.raises(FileNotFoundError, match="000009"):
+        load_frame(tmp_path, 9)
+
+
+def test_show_draws_a_picture(tmp_path):
+    from services.orchard_sim.draw import draw_frame, frame_panel
+
+    f = render_frame(SceneConfig(n_apples=(4, 4)), 1)
+    img = draw_frame(f)
+    assert img.shape == f.color.shape and not np.array_equal(img, f.color)
+    assert frame_panel(f).shape == (480, 1280, 3)

@@ -105,6 +105,7 @@ def save_frame(out_dir: Path, index: int, frame: SynthFrame, save_true_depth: bo
         "camera": frame.camera.as_dict(),
         "depth_scale_m": frame.depth_scale_m,
         "apples": [apple_to_json(a) for a in frame.apples],
+        "meta": frame.meta,
     }
     (out_dir / "annotations" / f"{name}.json").write_text(json.dumps(ann, indent=1))
     if save_true_depth and frame.depth_true_m is not None:
@@ -203,6 +204,7 @@ def load_frame(root: str | Path, index: int) -> SynthFrame:
         camera=cam,
         depth_true_m=depth_true,
         seed=ann.get("seed"),
+        meta=ann.get("meta", {}),
     )
 
 

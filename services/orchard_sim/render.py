@@ -58,6 +58,7 @@ class SynthFrame:
     color: (H, W, 3) uint8 RGB. depth_mm: (H, W) uint16 millimetres after the sensor model, 0 = no
     reading. instance_ids: (H, W) int32, 0 = not an apple, i + 1 = apples[i] (its visible pixels).
     depth_true_m: (H, W) float32 exact ray-cast depth in metres, 0 where nothing is hit (sky).
+    meta: scene facts (sun direction in the optical frame, brightness, leaf/branch counts).
     """
 
     color: np.ndarray
@@ -175,7 +176,16 @@ def render_scene(
     depth_mm = apply_depth_model(geo.z, cfg.depth, rng, **depth_noise(scene, geo.roi))
     inst, truths = apple_truth(scene, geo, cfg.max_angle_rad)
     depth_true = np.where(np.isfinite(geo.z), geo.z, np.float32(0.0)).astype(np.float32)
-    return SynthFrame(color, depth_mm, inst, truths, scene.camera, depth_true, seed)
+    L = scene.light
+    meta = {
+        "sun_dir_optical": [float(v) for v in L.sun_dir],
+        "sun_brightness": float(L.sun),
+        "ambient": float(L.ambient),
+        "n_leaves": scene.leaves.n,
+        "n_branches": scene.branches.n,
+        "dense_clutter": bool(cfg.dense_clutter),
+    }
+    return SynthFrame(color, depth_mm, inst, truths, scene.camera, depth_true, seed, meta)
 
 
 def render_frame(cfg: SceneConfig, seed: int) -> SynthFrame:

@@ -13,7 +13,7 @@ import numpy as np
 
 from .raycast import Geometry, ray_axes
 from .scene import FAR_WALL, FIRST_OBJECT, GROUND, SKY, Scene
-from .textures import background_albedo, texture_size, white_noise
+from .textures import background_albedo, leaf_sheet, texture_size, white_noise
 
 Vec = tuple[np.ndarray, np.ndarray, np.ndarray]
 
@@ -58,7 +58,17 @@ def shade(scene: Scene, geo: Geometry, rng: np.random.Generator, colour_noise: f
     oy, ox = scene.background.offsets[2]
     sl = (slice(oy + Y0, oy + Y0 + h), slice(ox + X0, ox + X0 + w))
     baked = background_albedo(S)
-    chans = [baked["backdrop"][c][sl] * np.float32(amb[c] * 1.2 + 0.55 * sun[c]) * dapple2 for c in range(3)]
+    # Canopy backdrop: the baked leaf sheet (same offset as the ray cast), Lambert per leaf, light
+    # through the blades when the sun is behind them.
+    sheet = leaf_sheet(S)
+    oy8, ox8 = scene.background.offsets[8]
+    sl8 = (slice(oy8 + Y0, oy8 + Y0 + h), slice(ox8 + X0, ox8 + X0 + w))
+    nl = sheet["normal"] @ np.asarray(Ld, np.float32)
+    leaf_light = np.clip(nl, 0.0, None) + np.float32(0.3) * np.clip(-nl, 0.0, None)
+    lam = leaf_light[sheet["id"][sl8]] * dapple2
+    chans = [
+        sheet["albedo"][c][sl8] * (np.float32(amb[c] * 1.1) + np.float32(sun[c]) * lam) for c in range(3)
+    ]
     m = (obj2 == GROUND).view(np.uint8)
     if m.any():
         up_l = max(0.0, -Ld[1])

@@ -87,3 +87,80 @@ def background_albedo(size: int) -> dict[str, np.ndarray]:
     for v in out.values():
         v.setflags(write=False)
     return out
+
+
+@lru_cache(maxsize=4)
+def leaf_sheet(size: int) -> dict[str, np.ndarray]:
+    """A baked canopy of overlapping lens-shaped leaves (painter's order), for the foliage backdrop.
+
+    id: (size, size) int32 leaf index per pixel, 0 = gap. value: (n + 1,) float32 per-leaf cover key
+    (mid-band noise at the leaf, so leaves thin out in clumps; a frame keeps leaves with value above
+    a threshold). normal: (n + 1, 3) float32 unit leaf normals facing the camera (optical frame).
+    albedo: (3, size, size) float32 planar RGB with a lighter midrib. depth_off_m: (size, size)
+    float32 per-leaf depth offset plus tilt across the blade, metres. pixel_value: (size, size)
+    float32 value of the leaf at each pixel (-1 in gaps).
+    """
+    import cv2
+
+    rng = np.random.default_rng(31)
+    mid = noise_texture("mid", size)
+    area = size * size
+    n = int(2.6 * area / 420.0)  # mean blade area ~420 px: about 2.6 layers deep
+    ids = np.zeros((size, size), np.int32)
+    cx = rng.uniform(-20, size + 20, n)
+    cy = rng.uniform(-20, size + 20, n)
+    length = rng.uniform(20, 46, n)
+    width = length * rng.uniform(0.36, 0.55, n)
+    ang = rng.uniform(0, np.pi, n)
+    t = np.linspace(-1.0, 1.0, 13)
+    for i in range(n):
+        # Lens outline: half width (1 - t^2) along the blade.
+        xs = np.concatenate([t, t[::-1]]) * length[i] / 2
+        ys = np.concatenate([1 - t * t, -(1 - t[::-1] ** 2)]) * width[i] / 2
+        ca, sa = np.cos(ang[i]), np.sin(ang[i])
+        pts = np.stack([cx[i] + ca * xs - sa * ys, cy[i] + sa * xs + ca * ys], axis=1)
+        cv2.fillConvexPoly(ids, np.round(pts).astype(np.int32), i + 1)
+    ix = np.clip(cx.astype(int), 0, size - 1)
+    iy = np.clip(cy.astype(int), 0, size - 1)
+    value = np.concatenate([[-1.0], mid[iy, ix] + rng.normal(0, 0.04, n)]).astype(np.float32)
+    normal = rng.normal(size=(n + 1, 3)) + np.array([0.0, -0.3, -1.3])
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    g = rng.uniform(0.0, 1.0, n + 1)
+    base = np.stack([0.09 + 0.14 * g, 0.24 + 0.22 * g, 0.05 + 0.07 * g], axis=1)
+    base *= rng.uniform(0.75, 1.15, (n + 1, 1))
+    base[0] = (0.03, 0.06, 0.02)  # gaps (never shown: they are not backdrop)
+    # Distance from each pixel to its leaf's axis, for the midrib and tilt.
+    yy, xx = np.mgrid[0:size, 0:size].astype(np.float32)
+    ca, sa = np.cos(ang).astype(np.float32), np.sin(ang).astype(np.float32)
+    ca, sa = np.concatenate([[1.0], ca]).astype(np.float32), np.concatenate([[0.0], sa]).astype(np.float32)
+    cxp = np.concatenate([[0.0], cx]).astype(np.float32)
+    cyp = np.concatenate([[0.0], cy]).astype(np.float32)
+    wp = np.concatenate([[1.0], width]).astype(np.float32)
+    ox, oy = xx - cxp[ids], yy - cyp[ids]
+    across = (-sa[ids] * ox + ca[ids] * oy) / (wp[ids] / 2)
+    along = ca[ids] * ox + sa[ids] * oy
+    rib = 1.0 + 0.35 * np.clip(1.0 - np.abs(across) * 8.0, 0.0, 1.0)
+    edge = 0.85 + 0.15 * (1.0 - np.abs(across))
+    hi = noise_texture("high", size)
+    shade_px = (rib * edge * (0.9 + 0.2 * hi)).astype(np.float32)
+    albedo = np.stack([base[ids, c].astype(np.float32) * shade_px for c in range(3)])
+    tilt = rng.uniform(-0.0012, 0.0012, n + 1).astype(np.float32)  # metres per pixel along the blade
+    offset = rng.uniform(-0.03, 0.03, n + 1).astype(np.float32)
+    depth_off = offset[ids] + tilt[ids] * along
+    out = {
+        "id": ids,
+        "value": value,
+        "normal": normal.astype(np.float32),
+        "albedo": albedo.astype(np.float32),
+        "depth_off_m": depth_off.astype(np.float32),
+        "pixel_value": value[ids],
+    }
+    for v in out.values():
+        v.setflags(write=False)
+    return out
+
+
+@lru_cache(maxsize=4)
+def leaf_sheet_quantiles(size: int) -> np.ndarray:
+    """101 quantiles of leaf_sheet pixel_value: threshold for a wanted backdrop coverage."""
+    return np.percentile(leaf_sheet(size)["pixel_value"][::4, ::4], np.arange(101)).astype(np.float32)
