@@ -320,7 +320,7 @@ def test_clutter_clouds_hold_other_objects(clouds):
         d = clouds[cond]
         for i in range(40):
             res, lab = _residual(d, i)
-            assert np.count_nonzero(lab == 1) >= 0.02 * len(lab)
+            assert 0.03 * len(lab) <= np.count_nonzero(lab == 1) <= 0.5 * len(lab)
             assert np.median(np.abs(res[lab == 1])) > 0.004  # neighbours and leaves: off the target sphere
     comb = clouds["combined"]["label"]
     assert np.any(comb == 2)

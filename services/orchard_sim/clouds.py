@@ -56,7 +56,7 @@ def _sample_scene(cfg: CloudSetConfig, scfg: SceneConfig, clutter: bool, rng: np
                 break
             rn = rng.uniform(*cfg.radius_m)
             # Beside or in front of the target (never hidden behind it), touching it.
-            d = _unit(np.array([rng.normal(), rng.normal(), rng.uniform(-0.8, 0.25)]))
+            d = _unit(np.array([rng.normal(), rng.normal(), rng.uniform(-0.5, 0.4)]))
             cn = c + d * (r + rn + rng.uniform(0.0, 0.002))
             others = np.asarray(centres)
             if (
@@ -72,7 +72,7 @@ def _sample_scene(cfg: CloudSetConfig, scfg: SceneConfig, clutter: bool, rng: np
     lc = np.zeros((nl, 3))
     for j in range(nl):
         ahead = r + rng.uniform(0.005, 0.08)
-        lat = rng.normal(0.0, 1.0, 2) * r * (0.9 if clutter else 1.4)
+        lat = rng.normal(0.0, 1.0, 2) * r * (1.2 if clutter else 1.4)
         lc[j] = c - _unit(c) * ahead + np.array([lat[0], lat[1], 0.0])
     leaves = make_leaves(lc, rng)
     branches = make_branches(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), rng)
@@ -126,8 +126,9 @@ def _one_cloud(cfg: CloudSetConfig, scfg: SceneConfig, condition: str, rng: np.r
     v = ys + roi[1]
     pts = np.stack([dx_all[u] * zz, dy_all[v] * zz, zz], axis=-1)
     label = np.where(target[ys, xs], TARGET, CLUTTER).astype(np.int8)
-    if clutter and np.count_nonzero(label == CLUTTER) < 0.02 * len(label):
-        return None  # a clutter sample must actually hold clutter
+    share = np.count_nonzero(label == CLUTTER) / len(label)
+    if clutter and not (cfg.clutter_share[0] <= share <= cfg.clutter_share[1]):
+        return None  # a clutter sample must hold clutter, but the target must stay the majority
     if condition in ("noise", "combined") and cfg.noise_sigma_m > 0:
         pts = pts + rng.normal(0.0, cfg.noise_sigma_m, pts.shape).astype(np.float32)
     if condition in ("outlier", "combined"):

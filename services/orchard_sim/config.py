@@ -138,7 +138,8 @@ class CloudSetConfig:
     - outlier: ``outlier_fraction`` (range, of the real point count) extra points, half uniform in the
       cloud's box grown by ``outlier_margin_m``, half "flying pixels" along the mask's rays.
     - clutter: touching neighbour apples and leaves in front; the mask is the target's whole projected
-      disc grown by ``clutter_dilate_px``, so their points fall inside it.
+      disc grown by ``clutter_dilate_px``, so their points fall inside it; samples whose share of
+      such points is outside ``clutter_share`` are re-drawn.
     - min_points / min_visible_fraction: samples with fewer real points or a smaller visible share are
       re-drawn, as are samples whose true angles exceed ±``max_angle_rad`` (so none is clipped).
     - max_points: cap on points per cloud (random subset), None = keep all (P = max count in batch).
@@ -153,7 +154,8 @@ class CloudSetConfig:
     outlier_fraction: tuple[float, float] = (0.01, 0.05)
     outlier_margin_m: float = 0.05
     clutter_neighbours: tuple[int, int] = (1, 4)
-    clutter_leaves: tuple[int, int] = (1, 4)
+    clutter_leaves: tuple[int, int] = (1, 3)
+    clutter_share: tuple[float, float] = (0.03, 0.5)
     clutter_dilate_px: int = 3
     normal_leaves: tuple[int, int] = (0, 2)
     min_points: int = 150

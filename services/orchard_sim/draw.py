@@ -85,3 +85,67 @@ def frame_panel(frame: SynthFrame, with_depth: bool = True) -> np.ndarray:
     if not with_depth:
         return over
     return np.concatenate([over, depth_picture(frame.depth_mm)], axis=1)
+
+
+LABEL_RGB = {0: (90, 220, 90), 1: (255, 160, 40), 2: (255, 40, 40)}  # target, clutter, outlier
+
+
+def draw_cloud(clouds: dict, i: int, cell_px: int = 220, half_m: float = 0.1) -> np.ndarray:
+    """(cell_px, 2 * cell_px, 3) uint8 RGB: cloud i of a make_fruit_clouds set, front (x-y) and side (z-y).
+
+    Points are drawn around the true centre (green target, orange clutter, red outliers); the white
+    circle is the true sphere, the yellow arrow the true approach direction ending at the visible centre.
+    """
+    import cv2
+
+    n = int(clouds["counts"][i])
+    p = clouds["points"][i, :n].astype(np.float64) - clouds["centre"][i]
+    lab = clouds["label"][i, :n] if "label" in clouds else np.zeros(n, np.int8)
+    v = clouds["visible_centre"][i].astype(np.float64) - clouds["centre"][i]
+    d = approach_direction_optical(float(clouds["theta"][i]), float(clouds["phi"][i]))
+    r = float(clouds["radius"][i])
+    s = cell_px / (2 * half_m)
+    out = []
+    for ax in (0, 2):  # horizontal axis: x (front view) or z (side view; camera on the left)
+        img = np.full((cell_px, cell_px, 3), 24, np.uint8)
+        u = np.round(cell_px / 2 + p[:, ax] * s).astype(int)
+        w = np.round(cell_px / 2 + p[:, 1] * s).astype(int)
+        ok = (u >= 0) & (u < cell_px) & (w >= 0) & (w < cell_px)
+        for k, rgb in LABEL_RGB.items():
+            m = ok & (lab == k)
+            img[w[m], u[m]] = rgb
+        cv2.circle(img, (cell_px // 2, cell_px // 2), round(r * s), (255, 255, 255), 1, cv2.LINE_AA)
+        a = v - 0.06 * d
+        pa = (round(cell_px / 2 + a[ax] * s), round(cell_px / 2 + a[1] * s))
+        pv = (round(cell_px / 2 + v[ax] * s), round(cell_px / 2 + v[1] * s))
+        cv2.arrowedLine(img, pa, pv, (255, 255, 0), 1, cv2.LINE_AA, tipLength=0.25)
+        cv2.putText(
+            img,
+            "front x-y" if ax == 0 else "side z-y",
+            (4, 12),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.35,
+            (200, 200, 200),
+            1,
+            cv2.LINE_AA,
+        )
+        out.append(img)
+    pic = np.concatenate(out, axis=1)
+    cv2.line(pic, (cell_px, 0), (cell_px, cell_px - 1), (90, 90, 90), 1)
+    return pic
+
+
+def clouds_grid(sets: dict[str, dict], per_set: int = 3, cell_px: int = 180) -> np.ndarray:
+    """One row per condition (name written on it), per_set clouds side by side."""
+    import cv2
+
+    rows = []
+    for name, clouds in sets.items():
+        cells = [draw_cloud(clouds, i, cell_px) for i in range(min(per_set, len(clouds["counts"])))]
+        row = np.concatenate(cells, axis=1)
+        cv2.putText(
+            row, name, (4, cell_px - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA
+        )
+        cv2.line(row, (0, cell_px - 1), (row.shape[1] - 1, cell_px - 1), (120, 120, 120), 1)
+        rows.append(row)
+    return np.concatenate(rows, axis=0)
