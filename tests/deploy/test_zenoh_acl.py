@@ -1,0 +1,256 @@
+"""The Zenoh topology in deploy/zenoh: every file loads, and the hardened router refuses rogue publishers.
+
+Real zenoh sessions on 127.0.0.1: the hardened router (TLS with client certificates + access control)
+runs in this process; the services' sessions are :class:`ZenohBus` objects opened from the shipped
+hardened client configs, so the test covers exactly what a deployed service runs. Certificates are
+issued at test time by the shipped make-certs.sh.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from proto.v1 import keys
+from services.runtime.bus import ZenohBus
+from services.runtime.config import BusConfig
+from tests.deploy.conftest import DEPLOY, free_port
+
+pytestmark = pytest.mark.integration
+
+ZENOH = DEPLOY / "zenoh"
+HARDENED = ZENOH / "hardened"
+ROBOT, CAMERA = "harvester1", "cam0"
+SERVICES = (
+    "camera_ingest",
+    "recognition",
+    "cloud_processing",
+    "grasp_estimation",
+    "pose_consumer",
+    "arm_controller",
+)
+
+
+def localize(name: str, tls_dir: Path, port: int, out_dir: Path) -> Path:
+    """A shipped hardened config with the certificate folder and port of this test."""
+    text = (HARDENED / f"{name}.json5").read_text()
+    text = text.replace("/etc/pomona/tls", str(tls_dir))
+    text = text.replace("tls/0.0.0.0:7447", f"tls/127.0.0.1:{port}")
+    text = text.replace("tls/localhost:7447", f"tls/localhost:{port}")
+    path = out_dir / f"{name}.json5"
+    path.write_text(text)
+    return path
+
+
+class Net:
+    """A hardened router and a way to open service sessions against it."""
+
+    def __init__(self, tls_dir: Path, out_dir: Path) -> None:
+        from services.runtime.router import open_router
+
+        self.tls_dir, self.out_dir = tls_dir, out_dir
+        self.port = free_port()
+        self.router = open_router([], config_file=str(localize("router", tls_dir, self.port, out_dir)))
+        self.buses: list[ZenohBus] = []
+
+    def bus(self, name: str) -> ZenohBus:
+        cfg = BusConfig(config_file=str(localize(name, self.tls_dir, self.port, self.out_dir)))
+        bus = ZenohBus(cfg)
+        self.buses.append(bus)
+        return bus
+
+    def close(self) -> None:
+        for b in self.buses:
+            b.close()
+        self.router.close()
+
+
+@pytest.fixture
+def net(tls_dir, tmp_path):
+    n = Net(tls_dir, tmp_path)
+    try:
+        yield n
+    finally:
+        n.close()
+
+
+class Inbox:
+    def __init__(self) -> None:
+        self.items: list[tuple[str, bytes]] = []
+        self._cond = threading.Condition()
+
+    def __call__(self, key: str, payload: bytes) -> None:
+        with self._cond:
+            self.items.append((key, payload))
+            self._cond.notify_all()
+
+    def wait_for(self, payload: bytes, timeout_s: float = 5.0) -> bool:
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while not any(p == payload for _, p in self.items):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(left)
+            return True
+
+    def payloads(self) -> list[bytes]:
+        with self._cond:
+            return [p for _, p in self.items]
+
+
+def publish_until_seen(allowed, rogue, topic, inbox: Inbox, tag: bytes) -> None:
+    """Rogue publishes first, then the allowed one; once the allowed sample arrived, give the rogue's
+    (sent earlier) ample time to arrive too, so its absence means refusal, not slowness."""
+    key = topic.key(ROBOT, CAMERA)
+    good = b"allowed-" + tag
+    for i in range(3):
+        rogue.put(topic, key, b"rogue-" + tag + bytes([i]))
+    deadline = time.monotonic() + 10
+    while not inbox.wait_for(good, timeout_s=0.5):
+        # The router may still be propagating the subscriber's declaration: publish again.
+        allowed.put(topic, key, good)
+        assert time.monotonic() < deadline, f"the allowed publisher's {topic.name} never arrived"
+    for i in range(3, 6):
+        rogue.put(topic, key, b"rogue-" + tag + bytes([i]))
+    time.sleep(0.5)
+
+
+def test_only_grasp_estimation_publishes_grasps(net):
+    consumer = net.bus("pose_consumer")
+    inbox = Inbox()
+    consumer.subscribe(keys.GRASPS.any_key(ROBOT, "*"), inbox)
+    grasp = net.bus("grasp_estimation")
+    rogue = net.bus("recognition")  # a certified service, but not the one that may publish grasps
+    # The rogue's session works: it may listen, so a refusal below is the access control's doing.
+    rogue_inbox = Inbox()
+    rogue.subscribe(keys.GRASPS.any_key(ROBOT, "*"), rogue_inbox)
+    time.sleep(0.3)
+    publish_until_seen(grasp, rogue, keys.GRASPS, inbox, b"grasps")
+    got = inbox.payloads()
+    assert b"allowed-grasps" in got
+    assert not [p for p in got if p.startswith(b"rogue-")], "a rogue publisher's grasps got through"
+    assert rogue_inbox.wait_for(b"allowed-grasps"), "the rogue's session could not even subscribe"
+
+
+def test_only_pose_consumer_publishes_arm_commands(net):
+    arm = net.bus("arm_controller")
+    inbox = Inbox()
+    arm.subscribe(keys.ARM_COMMAND.any_key(ROBOT, "*"), inbox)
+    consumer = net.bus("pose_consumer")
+    rogue = net.bus("grasp_estimation")  # may publish grasps, never arm commands
+    time.sleep(0.3)
+    publish_until_seen(consumer, rogue, keys.ARM_COMMAND, inbox, b"command")
+    got = inbox.payloads()
+    assert b"allowed-command" in got
+    assert not [p for p in got if p.startswith(b"rogue-")], "a rogue publisher's arm commands got through"
+
+
+def test_operator_certificate_is_subscribe_only(net):
+    arm = net.bus("arm_controller")
+    inbox = Inbox()
+    arm.subscribe(keys.ARM_COMMAND.any_key(ROBOT, "*"), inbox)
+    operator = net.bus("operator")
+    consumer = net.bus("pose_consumer")
+    time.sleep(0.3)
+    publish_until_seen(consumer, operator, keys.ARM_COMMAND, inbox, b"op")
+    assert not [p for p in inbox.payloads() if p.startswith(b"rogue-")]
+
+
+def test_a_rogue_cannot_announce_itself_as_a_worker(net):
+    """A fake recognition token would be handed a share of the frames; only the real service may."""
+    watcher = net.bus("camera_ingest")
+    seen: dict[str, bool] = {}
+    lock = threading.Lock()
+
+    def on_live(key: str, alive: bool) -> None:
+        with lock:
+            seen[key] = alive
+
+    watcher.watch_liveliness(keys.liveliness_pattern(ROBOT, "recognition"), on_live)
+    rogue = net.bus("grasp_estimation")
+    real = net.bus("recognition")
+    rogue_key = keys.liveliness_key(ROBOT, "recognition", "rogue-0")
+    real_key = keys.liveliness_key(ROBOT, "recognition", "recognition-0")
+    # Keep the handles: a token whose handle is garbage-collected is undeclared.
+    tokens = [rogue.declare_token(rogue_key), real.declare_token(real_key)]
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        with lock:
+            if seen.get(real_key):
+                break
+        time.sleep(0.05)
+    time.sleep(0.5)
+    with lock:
+        assert seen.get(real_key), "the real recognition worker's token never arrived"
+        assert rogue_key not in seen, "a rogue announced itself as a recognition worker"
+    for tok in tokens:
+        tok.close()
+
+
+def test_no_client_certificate_no_session(net, tmp_path):
+    """Mutual TLS: a node without a certificate from the Pomona CA cannot even connect."""
+    import zenoh
+
+    text = localize("operator", net.tls_dir, net.port, tmp_path).read_text()
+    conf = zenoh.Config.from_json5(text)
+    conf.insert_json5("transport/link/tls/connect_private_key", "null")
+    conf.insert_json5("transport/link/tls/connect_certificate", "null")
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(conf).close()
+    plain = zenoh.Config()
+    plain.insert_json5("mode", '"client"')
+    plain.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{net.port}"]))
+    plain.insert_json5("scouting/multicast/enabled", "false")
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(plain).close()
+
+
+# -- static checks (no sessions) -----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("path", sorted(ZENOH.rglob("*.json5")), ids=lambda p: str(p.relative_to(ZENOH)))
+def test_every_zenoh_config_loads(path):
+    import zenoh
+
+    conf = zenoh.Config.from_json5(path.read_text())
+    mode = json.loads(conf.get_json("mode"))
+    assert mode == (
+        "router" if path.name.startswith("router") else path.stem if path.stem == "peer" else "client"
+    )
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False, f"{path}: multicast scouting on"
+    if path.parent.name == "hardened":
+        assert json.loads(conf.get_json("transport/link/protocols")) == ["tls"], f"{path}: not TLS-only"
+
+
+def test_hardened_routers_share_one_access_control():
+    import zenoh
+
+    blocks = [
+        json.loads(zenoh.Config.from_json5((HARDENED / n).read_text()).get_json("access_control"))
+        for n in ("router.json5", "router-remote.json5")
+    ]
+    assert blocks[0] == blocks[1]
+    acl = blocks[0]
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    rules = {r["id"]: r for r in acl["rules"]}
+    granted: dict[str, set[str]] = {}
+    subjects = {s["id"]: s.get("cert_common_names") for s in acl["subjects"]}
+    for pol in acl["policies"]:
+        for subject in pol["subjects"]:
+            granted.setdefault(subject, set()).update(pol["rules"])
+    # Exactly one service subject may put grasps, and one may put arm commands.
+    grasp_putters = {s for s, r in granted.items() if "put_grasps" in r and s != "routers"}
+    command_putters = {s for s, r in granted.items() if "put_arm_command" in r and s != "routers"}
+    assert grasp_putters == {"grasp_estimation"}
+    assert command_putters == {"pose_consumer"}
+    assert subjects["grasp_estimation"] == ["grasp_estimation"]
+    assert rules["put_grasps"]["key_exprs"] == ["pomona/*/*/grasps/**"]
+    # Every service has a client config whose certificate is its own.
+    for s in SERVICES:
+        text = (HARDENED / f"{s}.json5").read_text()
+        assert f"/etc/pomona/tls/{s}.crt" in text and f"/etc/pomona/tls/{s}.key" in text
