@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from exporters.pointnet.augment import AugmentConfig, augment_batch, unit_targets
+from exporters.pointnet.augment import AugmentConfig, augment_batch
 from exporters.pointnet.pool import sample_points
 from services.runtime import geometry
 from services.runtime.paths import models_dir
@@ -77,17 +77,41 @@ def test_augment_noise_and_outliers_change_points():
     assert (resid > 0.02).sum(axis=1).min() >= 1  # at least one outlier per cloud
 
 
-def test_unit_targets_are_the_decoders_inverse():
-    from services.grasp_estimation.estimators import decode_pointnet
+@pytest.mark.parametrize("frame", ["camera", "ray"])
+def test_unit_targets_are_the_decoders_inverse(frame):
+    from services.grasp_estimation.estimators import decode_pointnet, network_input, unit_targets
 
     rng = np.random.default_rng(2)
     pts, c, r, th, ph = cap_set(6, rng)
-    centred, unit = unit_targets(pts, c, r, th, ph, 0.05)
+    centred, cc = network_input(pts, frame)
     np.testing.assert_allclose(centred.mean(axis=1), 0, atol=1e-6)
-    g = decode_pointnet(unit, pts.mean(axis=1), 0.05)
+    unit = unit_targets(cc, c, r, th, ph, 0.05, frame)
+    g = decode_pointnet(unit, cc, 0.05, input_frame=frame)
     np.testing.assert_allclose(g.centre_m, c, atol=1e-6)
     np.testing.assert_allclose(g.radius_m, r, atol=1e-6)
-    np.testing.assert_allclose(g.theta_rad, th, atol=1e-6)
+    np.testing.assert_allclose(g.theta_rad, th, atol=1e-5)
+    np.testing.assert_allclose(g.phi_rad, ph, atol=1e-5)
+
+
+def test_ray_frame_looks_straight_ahead():
+    from services.grasp_estimation.estimators import network_input, ray_rotation, unit_targets
+
+    rng = np.random.default_rng(5)
+    pts, c, r, _, _ = cap_set(5, rng)
+    R = ray_rotation(pts.mean(axis=1))
+    np.testing.assert_allclose(
+        R @ np.transpose(R, (0, 2, 1)), np.broadcast_to(np.eye(3), R.shape), atol=1e-12
+    )
+    u = pts.mean(axis=1) / np.linalg.norm(pts.mean(axis=1), axis=1, keepdims=True)
+    np.testing.assert_allclose(np.einsum("nij,nj->ni", R, u), np.tile([0, 0, 1.0], (5, 1)), atol=1e-7)
+    # An unoccluded fruit is approached along its viewing ray (its visible centre lies on the ray to its
+    # centre): in the ray frame its angles are 0 and its offset is straight ahead.
+    v = c * 0.97
+    th_v, ph_v = geometry.approach_angles(v, c)
+    unit = unit_targets(v, c, r, th_v, ph_v, 0.05, "ray")
+    np.testing.assert_allclose(unit[:, [0, 1, 4, 5]], 0, atol=1e-6)
+    assert (unit[:, 2] > 0).all()
+    assert network_input(pts, "ray")[0].shape == pts.shape
 
 
 def test_sample_points_draws_real_points_without_repeats():

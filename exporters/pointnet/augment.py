@@ -85,27 +85,3 @@ def augment_batch(
         idx = rng.choice(P, k, replace=False)
         p[b, idx] = rng.uniform(lo, hi, (k, 3))
     return p.astype(np.float32), c, r, th2, ph2
-
-
-def unit_targets(
-    points: np.ndarray,
-    centre: np.ndarray,
-    radius: np.ndarray,
-    theta: np.ndarray,
-    phi: np.ndarray,
-    scale_m: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Batch -> (centred points (B, P, 3) float32, unit targets (B, 6) float32) as the network sees them."""
-    mean = points.mean(axis=1, dtype=np.float64)
-    centred = (points - mean[:, None, :]).astype(np.float32)
-    lim = geometry.ANGLE_LIMIT_RAD
-    unit = np.concatenate(
-        [
-            (centre - mean) / scale_m,
-            (radius / scale_m)[:, None],
-            (theta / lim)[:, None],
-            (phi / lim)[:, None],
-        ],
-        axis=1,
-    )
-    return centred, unit.astype(np.float32)

@@ -94,8 +94,10 @@ def export(checkpoint: Path, out: Path, atol: float = 1e-4) -> dict:
             "model": POINTNET_MODEL_NAME,
             "scale_m": float(model.cfg.scale_m),
             "n_points": n_points,
+            "input_frame": model.cfg.input_frame,
             "angle_limit_rad": float(geometry.ANGLE_LIMIT_RAD),
-            "input": "points_centred_m (N, n_points, 3) float32, metres, optical frame, minus the cloud mean",
+            "input": "points_centred_m (N, n_points, 3) float32 metres: the cloud minus its mean, in the "
+            "optical frame or the ray frame (input_frame; estimators.network_input)",
             "output": "unit (N, 6) float32 [x_u, y_u, z_u, r_u, theta_u, phi_u]; metres = x S, rad = x pi/4",
             "model_cfg": ckpt["model_cfg"],
             "augment_cfg": ckpt.get("augment_cfg"),

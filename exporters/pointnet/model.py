@@ -21,6 +21,9 @@ class PointNetModelConfig:
     dropout: float = 0.3  # in the FC layers, training only
     scale_m: float = 0.05  # S (see the model card for why not the paper's 0.30)
     init_radius_m: float = 0.04  # bias of r_p so that training starts at a plausible radius
+    # "camera": centred points in the optical frame (the paper); "ray": also rotated so that the viewing ray
+    # to the cloud centre is +z (Frustum PointNets); see services.grasp_estimation.estimators.network_input.
+    input_frame: str = "camera"
 
 
 class PointNetGrasp(nn.Module):

@@ -90,19 +90,20 @@ def predict_unit(model, centred: np.ndarray, batch: int = 512) -> np.ndarray:
     return np.concatenate(outs) if outs else np.zeros((0, 6), np.float32)
 
 
-def evaluate_val(model, val: dict[str, dict], n_points: int, scale_m: float, seed: int = 0) -> dict:
+def evaluate_val(
+    model, val: dict[str, dict], n_points: int, scale_m: float, input_frame: str = "camera", seed: int = 0
+) -> dict:
     """Per validation condition: mean IoU_3D and orientation error of the decoded network outputs."""
     from exporters.pointnet.pool import sample_points
-    from services.grasp_estimation.estimators import decode_pointnet
+    from services.grasp_estimation.estimators import decode_pointnet, network_input
     from services.grasp_estimation.evaluate import score_estimate
 
     out = {}
     for cond, d in val.items():
         rng = np.random.default_rng(seed)
         pts = sample_points(d["points"], d["counts"], n_points, rng)
-        mean = pts.mean(axis=1)
-        unit = predict_unit(model, (pts - mean[:, None, :]).astype(np.float32))
-        g = decode_pointnet(unit, mean, scale_m)
+        centred, mean = network_input(pts, input_frame)
+        g = decode_pointnet(predict_unit(model, centred), mean, scale_m, input_frame=input_frame)
         out[cond] = score_estimate(g, d["centre"], d["radius"], d["theta"], d["phi"])
     return out
 
@@ -117,10 +118,11 @@ def selection_score(val_metrics: dict) -> float:
 def train(cfg: dict) -> Path:
     import torch
 
-    from exporters.pointnet.augment import augment_batch, unit_targets
+    from exporters.pointnet.augment import augment_batch
     from exporters.pointnet.model import PointNetGrasp
     from exporters.pointnet.pool import build_pool, sample_points
     from services.cloud_processing.preprocess import PreprocessConfig
+    from services.grasp_estimation.estimators import network_input, unit_targets
 
     tc = cfg["train"]
     torch.set_num_threads(int(tc["threads"]))
@@ -178,7 +180,8 @@ def train(cfg: dict) -> Path:
             cfg["augment"],
             rng,
         )
-        centred, target = unit_targets(pts, c, r, th, ph, model_cfg.scale_m)
+        centred, cloud_centre = network_input(pts, model_cfg.input_frame)
+        target = unit_targets(cloud_centre, c, r, th, ph, model_cfg.scale_m, model_cfg.input_frame)
         pred = model(torch.from_numpy(centred))
         loss = ((pred - torch.from_numpy(target)) ** 2).sum(dim=1).mean()
         opt.zero_grad()
@@ -190,7 +193,7 @@ def train(cfg: dict) -> Path:
         bar.set_postfix(loss=f"{running:.4f}", lr=f"{lr:.1e}", refresh=False)
         last = step >= max_steps or time.monotonic() >= deadline
         if step % int(tc["eval_every"]) == 0 or last:
-            val = evaluate_val(model, pool["val"], n_points, model_cfg.scale_m)
+            val = evaluate_val(model, pool["val"], n_points, model_cfg.scale_m, model_cfg.input_frame)
             score = selection_score(val)
             rec = {"step": step, "wall_s": round(time.monotonic() - t0, 1), "loss": running, "lr": lr}
             rec["score"] = score

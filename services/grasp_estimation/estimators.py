@@ -118,28 +118,101 @@ class PointNetConfig:
     orientation: str = "network"  # "network": the regressed θ, φ; "centre": from predicted centre and v
 
 
+INPUT_FRAMES = ("camera", "ray")
+
+
+def ray_rotation(cloud_centre_m: np.ndarray) -> np.ndarray:
+    """(N, 3) cloud centres in O -> (N, 3, 3) R with R @ u = (0, 0, 1), u the unit viewing ray to the centre.
+
+    The smallest rotation doing so (no roll), as in Frustum PointNets' frustum rotation: in the "ray" frame
+    every fruit is seen straight ahead, wherever it sits in the image.
+    """
+    u = np.asarray(cloud_centre_m, np.float64).reshape(-1, 3)
+    u = u / np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-12)
+    k = np.cross(u, np.array([0.0, 0.0, 1.0]))  # axis * sin(angle)
+    cos = u[:, 2]
+    K = np.zeros((len(u), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 0] = -k[:, 2], k[:, 1], k[:, 2]
+    K[:, 1, 2], K[:, 2, 0], K[:, 2, 1] = -k[:, 0], -k[:, 1], k[:, 0]
+    return np.eye(3)[None] + K + (K @ K) / np.maximum(1.0 + cos, 1e-12)[:, None, None]
+
+
+def network_input(points: np.ndarray, input_frame: str = "camera") -> tuple[np.ndarray, np.ndarray]:
+    """(N, P, 3) absolute metres in O -> (network input (N, P, 3) float32, cloud centres (N, 3) float32).
+
+    The input is the cloud minus its mean, in O ("camera") or rotated into the ray frame ("ray").
+    """
+    pts = np.asarray(points, np.float32)
+    centre = pts.mean(axis=1)
+    centred = pts - centre[:, None, :]
+    if input_frame == "ray":
+        centred = np.einsum("nij,npj->npi", ray_rotation(centre), centred)
+    elif input_frame != "camera":
+        raise ValueError(f"input_frame: one of {INPUT_FRAMES}, got {input_frame!r}")
+    return np.ascontiguousarray(centred, dtype=np.float32), centre
+
+
+def unit_targets(
+    cloud_centre_m: np.ndarray,
+    centre_m: np.ndarray,
+    radius_m: np.ndarray,
+    theta: np.ndarray,
+    phi: np.ndarray,
+    scale_m: float,
+    input_frame: str = "camera",
+) -> np.ndarray:
+    """The truth as the network should output it, (N, 6) float32: the exact inverse of ``decode_pointnet``."""
+    cc = np.asarray(cloud_centre_m, np.float64).reshape(-1, 3)
+    offset = np.asarray(centre_m, np.float64) - cc
+    th, ph = np.asarray(theta, np.float64), np.asarray(phi, np.float64)
+    if input_frame == "ray":
+        R = ray_rotation(cc)
+        offset = np.einsum("nij,nj->ni", R, offset)
+        d = np.einsum("nij,nj->ni", R, geometry.approach_direction_optical(th, ph))
+        th, ph = geometry.approach_angles(np.zeros_like(d), d)
+    lim = geometry.ANGLE_LIMIT_RAD
+    unit = np.concatenate(
+        [
+            offset / scale_m,
+            (np.asarray(radius_m) / scale_m)[:, None],
+            (th / lim)[:, None],
+            (ph / lim)[:, None],
+        ],
+        axis=1,
+    )
+    return unit.astype(np.float32)
+
+
 def decode_pointnet(
     unit: np.ndarray,
     cloud_centre_m: np.ndarray,
     scale_m: float,
     cfg: PointNetConfig = PointNetConfig(),
+    input_frame: str = "camera",
 ) -> GraspEstimate:
     """The network's activated outputs -> GraspEstimate.
 
     unit (N, 6) float: [x_u, y_u, z_u, r_u, θ_u, φ_u] (x_u..z_u the offset from the cloud centre to the
-    sphere centre / S, r_u = radius / S, θ_u, φ_u = angle / (π/4)); cloud_centre_m (N, 3) metres in O;
-    scale_m the model's S (metadata "scale_m").
+    sphere centre / S, r_u = radius / S, θ_u, φ_u = angle / (π/4)), in O or in the ray frame (model
+    metadata "input_frame"); cloud_centre_m (N, 3) metres in O; scale_m the model's S (metadata "scale_m").
     """
     unit = np.asarray(unit, np.float64).reshape(-1, 6)
     cloud_centre = np.asarray(cloud_centre_m, np.float64).reshape(-1, 3)
-    centre = cloud_centre + unit[:, :3] * scale_m
+    offset = unit[:, :3] * scale_m
+    theta = unit[:, 4] * geometry.ANGLE_LIMIT_RAD
+    phi = unit[:, 5] * geometry.ANGLE_LIMIT_RAD
+    if input_frame == "ray":
+        Rt = np.transpose(ray_rotation(cloud_centre), (0, 2, 1))
+        offset = np.einsum("nij,nj->ni", Rt, offset)
+        d = np.einsum("nij,nj->ni", Rt, geometry.approach_direction_optical(theta, phi))
+        theta, phi = geometry.approach_angles(np.zeros_like(d), d)
+    elif input_frame != "camera":
+        raise ValueError(f"input_frame: one of {INPUT_FRAMES}, got {input_frame!r}")
+    centre = cloud_centre + offset
     radius = unit[:, 3] * scale_m
-    if cfg.orientation == "network":
-        theta = unit[:, 4] * geometry.ANGLE_LIMIT_RAD
-        phi = unit[:, 5] * geometry.ANGLE_LIMIT_RAD
-    elif cfg.orientation == "centre":
+    if cfg.orientation == "centre":
         theta, phi = _angles_from_centres(cloud_centre, centre)
-    else:
+    elif cfg.orientation != "network":
         raise ValueError(f"PointNetConfig.orientation: 'network' or 'centre', got {cfg.orientation!r}")
     return make_grasp_estimate(
         centre, radius, cloud_centre, theta, phi, "pointnet", cfg.min_radius_m, cfg.max_radius_m
@@ -147,7 +220,7 @@ def decode_pointnet(
 
 
 class PointNetEstimator:
-    """PointNet on onnxruntime. The model takes centred clouds (N, P, 3) float32 metres, gives (N, 6) unit."""
+    """PointNet on onnxruntime: ``network_input`` -> the model -> ``decode_pointnet`` (see the model card)."""
 
     method = "pointnet"
 
@@ -164,6 +237,11 @@ class PointNetEstimator:
                 raise ModelMetadataError(f"{self.model_path}: metadata field '{key}' is missing")
         self.scale_m = float(self.meta["scale_m"])
         self.n_points = int(self.meta["n_points"])
+        self.input_frame = str(self.meta.get("input_frame", "camera"))
+        if self.input_frame not in INPUT_FRAMES:
+            raise ModelMetadataError(
+                f"{self.model_path}: metadata field 'input_frame' is {self.input_frame!r}"
+            )
         self.cfg = cfg
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = int(intra_op_threads)
@@ -176,16 +254,15 @@ class PointNetEstimator:
         pts = _check_points(points)
         if pts.shape[1] != self.n_points:
             raise ValueError(f"{self.model_path}: expects {self.n_points} points a fruit, got {pts.shape[1]}")
-        centre = pts.mean(axis=1)
         if len(pts) == 0:
-            return np.zeros((0, 6), np.float32), centre
-        centred = np.ascontiguousarray(pts - centre[:, None, :], dtype=np.float32)
+            return np.zeros((0, 6), np.float32), np.zeros((0, 3), np.float32)
+        centred, centre = network_input(pts, self.input_frame)
         (unit,) = self.session.run(None, {self.input_name: centred})
         return unit, centre
 
     def estimate(self, points: np.ndarray) -> GraspEstimate:
         unit, centre = self.run_unit(points)
-        return decode_pointnet(unit, centre, self.scale_m, self.cfg)
+        return decode_pointnet(unit, centre, self.scale_m, self.cfg, self.input_frame)
 
 
 # ---------------------------------------------------------------------------------------------- RANSAC
