@@ -7,7 +7,7 @@ numpy + opencv only (no torch). See docs/synthetic-data.md.
 from .clouds import CONDITIONS, make_fruit_clouds
 from .config import VARIETIES, CameraConfig, CloudSetConfig, DepthModelConfig, SceneConfig
 from .io import load_clouds, load_frame
-from .render import AppleTruth, SynthFrame, render_frame, render_scene
+from .render import AppleTruth, SynthFrame, render_frame, render_scene, warm_up
 
 __all__ = [
     "CONDITIONS",
@@ -23,4 +23,5 @@ __all__ = [
     "make_fruit_clouds",
     "render_frame",
     "render_scene",
+    "warm_up",
 ]

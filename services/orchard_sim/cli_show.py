@@ -22,6 +22,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, type=Path, help="PNG to write")
     parser.add_argument("--index", type=int, default=0, help="frame index when FRAME is a directory")
     parser.add_argument("--no-depth", action="store_true", help="overlay only, no depth panel")
+    parser.add_argument("--with-color", action="store_true", help="also the plain colour image, on the left")
+    parser.add_argument(
+        "--scale", type=float, default=1.0, help="resize the picture by this factor (default 1)"
+    )
     parser.add_argument(
         "--dense-clutter", action="store_true", help="with seed:N, render a dense-clutter frame"
     )
@@ -74,11 +78,16 @@ def run(args: argparse.Namespace) -> int:
             what = f"{n} clouds"
         else:
             frame = load(args.frame, args.index, args.dense_clutter)
-            img = frame_panel(frame, with_depth=not args.no_depth)
+            img = frame_panel(frame, with_depth=not args.no_depth, with_color=args.with_color)
             what = f"{len(frame.apples)} apples"
     except (FileNotFoundError, ValueError) as exc:
         log.error("%s", exc)
         return 2
+    if args.scale != 1.0:
+        if args.scale <= 0:
+            log.error("--scale must be positive")
+            return 2
+        img = cv2.resize(img, None, fx=args.scale, fy=args.scale, interpolation=cv2.INTER_AREA)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(args.out), cv2.cvtColor(img, cv2.COLOR_RGB2BGR)):
         log.error("could not write %s", args.out)

@@ -79,12 +79,13 @@ def depth_picture(depth_mm: np.ndarray, max_mm: int = 2500) -> np.ndarray:
     return rgb
 
 
-def frame_panel(frame: SynthFrame, with_depth: bool = True) -> np.ndarray:
-    """Overlay picture, with the depth colour map beside it when with_depth."""
-    over = draw_frame(frame)
-    if not with_depth:
-        return over
-    return np.concatenate([over, depth_picture(frame.depth_mm)], axis=1)
+def frame_panel(frame: SynthFrame, with_depth: bool = True, with_color: bool = False) -> np.ndarray:
+    """Overlay picture; the plain colour image left of it when with_color, the depth map right when with_depth."""
+    parts = [frame.color] if with_color else []
+    parts.append(draw_frame(frame))
+    if with_depth:
+        parts.append(depth_picture(frame.depth_mm))
+    return np.concatenate(parts, axis=1)
 
 
 LABEL_RGB = {0: (90, 220, 90), 1: (255, 160, 40), 2: (255, 40, 40)}  # target, clutter, outlier

@@ -188,6 +188,22 @@ def render_scene(
     return SynthFrame(color, depth_mm, inst, truths, scene.camera, depth_true, seed, meta)
 
 
+def warm_up(camera: CameraConfig | None = None) -> None:
+    """Bake the cached textures for this camera size now (about a second, once per process), so a
+    live camera's first frame is not slow."""
+    from .textures import background_albedo, leaf_sheet, leaf_sheet_quantiles, noise_texture
+
+    cam = camera or CameraConfig()
+    S = texture_size(cam.width, cam.height)
+    for band in ("low", "mid", "high"):
+        noise_texture(band, S)
+    white_noise("normal", S)
+    white_noise("uniform", S)
+    background_albedo(S)
+    leaf_sheet(S)
+    leaf_sheet_quantiles(S)
+
+
 def render_frame(cfg: SceneConfig, seed: int) -> SynthFrame:
     """One synthetic orchard frame, fully determined by (cfg, seed)."""
     rng = np.random.default_rng(seed)

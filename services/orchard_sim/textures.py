@@ -112,14 +112,15 @@ def leaf_sheet(size: int) -> dict[str, np.ndarray]:
     length = rng.uniform(20, 46, n)
     width = length * rng.uniform(0.36, 0.55, n)
     ang = rng.uniform(0, np.pi, n)
+    # Lens outlines, all at once: half width (1 - t^2) along the blade.
     t = np.linspace(-1.0, 1.0, 13)
+    xs = np.concatenate([t, t[::-1]])[None, :] * (length[:, None] / 2)
+    ys = np.concatenate([1 - t * t, -(1 - t[::-1] ** 2)])[None, :] * (width[:, None] / 2)
+    ca, sa = np.cos(ang)[:, None], np.sin(ang)[:, None]
+    polys = np.round(np.stack([cx[:, None] + ca * xs - sa * ys, cy[:, None] + sa * xs + ca * ys], axis=-1))
+    polys = polys.astype(np.int32)
     for i in range(n):
-        # Lens outline: half width (1 - t^2) along the blade.
-        xs = np.concatenate([t, t[::-1]]) * length[i] / 2
-        ys = np.concatenate([1 - t * t, -(1 - t[::-1] ** 2)]) * width[i] / 2
-        ca, sa = np.cos(ang[i]), np.sin(ang[i])
-        pts = np.stack([cx[i] + ca * xs - sa * ys, cy[i] + sa * xs + ca * ys], axis=1)
-        cv2.fillConvexPoly(ids, np.round(pts).astype(np.int32), i + 1)
+        cv2.fillConvexPoly(ids, polys[i], i + 1)
     ix = np.clip(cx.astype(int), 0, size - 1)
     iy = np.clip(cy.astype(int), 0, size - 1)
     value = np.concatenate([[-1.0], mid[iy, ix] + rng.normal(0, 0.04, n)]).astype(np.float32)
