@@ -161,7 +161,10 @@ def run(args: argparse.Namespace) -> int:
         obs = Observer(pipe.endpoint, opts.robot)
         wait_live(pipe, obs, expected_instances(opts), timeout_s=90)
         camera_sets = [f"max_frames={args.frames}"] if args.frames else []
+        obs.ledger.expect_from(0)
         pipe.start_camera(camera_sets)
+        t_camera = time.monotonic()
+        rate_hz = args.rate_hz or 5.0
         print(
             "all services up; the camera is streaming. Ctrl-C stops."
             if not args.frames
@@ -182,9 +185,10 @@ def run(args: argparse.Namespace) -> int:
                 code = 1
                 break
             if args.frames:
-                obs.ledger.mark_expected(args.frames - 1)
                 if sum(obs.ledger.totals().values()) >= args.frames:
                     break
+                if time.monotonic() - t_camera > args.frames / rate_hz + 2:
+                    obs.ledger.mark_expected(args.frames - 1)  # all were sent by now
                 if time.monotonic() - t_start > 90 + args.frames * 2:
                     print("\ntimed out waiting for frames", file=sys.stderr)
                     code = 1

@@ -1,16 +1,16 @@
 """Frame accounting and latency from the timing trail, shared by the pose consumer and the launcher.
 
 Every camera frame ends as exactly one of: ``processed`` (a GraspPoses arrived), ``dropped`` (a stage
-reported a FrameDropped with a reason), or ``lost`` (neither arrived within ``lost_after_s`` of a later
-frame's outcome: for example in flight at a worker that died). Frame ids are consecutive per camera, so
-ids skipped between outcomes are known to exist.
+reported a FrameDropped with a reason), or ``lost`` (neither arrived within ``lost_after_s`` of the moment
+the frame was known to exist: for example in flight at a worker that died). Frame ids are consecutive per
+camera, so an outcome for frame k tells that every id below k exists.
 """
 
 from __future__ import annotations
 
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 
 from proto.v1 import messages as m
@@ -57,26 +57,43 @@ class FrameLedger:
     _first_id: int | None = None
     _next_unresolved: int = 0
     _max_id: int = -1
-    _last_progress: float = field(default_factory=time.monotonic)
+    # (highest id known at that time, monotonic time): ids up to that high mark were known from then on.
+    _known: deque = field(default_factory=deque)
+    # Outcomes arrive slightly out of order (a frame dropped early overtakes one still in flight): ids just
+    # below the first one seen are still counted when they come, but never declared lost.
+    reorder_window: int = 32
+    _early: set[int] = field(default_factory=set)
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     def resolve(self, frame_id: int, outcome: str, stage: str = "", reason: str = "") -> Outcome | None:
         """Record a frame's outcome; returns it, or None for a duplicate or an id already given up on."""
         with self._lock:
-            if self._first_id is None or frame_id < self._first_id - 1000:  # first frame, or camera restarted
+            if self._first_id is None or frame_id < self._max_id - 1000:  # first frame, or camera restarted
                 self._first_id = frame_id
                 self._next_unresolved = frame_id
                 self._done.clear()
                 self._max_id = frame_id - 1
-            if frame_id < self._next_unresolved or frame_id in self._done:
+                self._known.clear()
+                self._early.clear()
+            if frame_id < self._next_unresolved:
+                if not (self._first_id - self.reorder_window <= frame_id < self._first_id) or frame_id in self._early:
+                    return None
+                self._early.add(frame_id)
+                self.outcomes[(outcome, stage, reason)] += 1
+                return Outcome(frame_id, outcome, stage, reason)
+            if frame_id in self._done:
                 return None
             self._done.add(frame_id)
-            self._max_id = max(self._max_id, frame_id)
-            self._last_progress = time.monotonic()
+            self._raise_max(frame_id, time.monotonic())
             key = (outcome, stage, reason)
             self.outcomes[key] += 1
             self._advance()
             return Outcome(frame_id, outcome, stage, reason)
+
+    def _raise_max(self, frame_id: int, now: float) -> None:
+        if frame_id > self._max_id:
+            self._max_id = frame_id
+            self._known.append((frame_id, now))
 
     def _advance(self) -> None:
         while self._next_unresolved in self._done:
@@ -84,23 +101,38 @@ class FrameLedger:
             self._next_unresolved += 1
 
     def expire(self, now: float | None = None, final: bool = False) -> list[Outcome]:
-        """Declare lost every id below the newest outcome that has waited too long (or all, when final)."""
+        """Declare lost every unresolved id known for ``lost_after_s`` or longer (every one, when final)."""
         now = time.monotonic() if now is None else now
         lost: list[Outcome] = []
         with self._lock:
             if self._first_id is None:
                 return lost
-            waited = now - self._last_progress >= self.lost_after_s
-            too_many = self._max_id - self._next_unresolved > self.max_pending
-            if not (waited or too_many or final):
-                return lost
-            while self._next_unresolved <= self._max_id:
+            if final:
+                limit = self._max_id
+            else:
+                limit = self._next_unresolved - 1
+                for high, t in self._known:
+                    if now - t < self.lost_after_s:
+                        break
+                    limit = high
+                limit = max(limit, self._max_id - self.max_pending)
+            while self._next_unresolved <= limit:
                 if self._next_unresolved not in self._done:
                     lost.append(Outcome(self._next_unresolved, "lost", "", "timeout"))
                     self.outcomes[("lost", "", "timeout")] += 1
                 self._done.discard(self._next_unresolved)
                 self._next_unresolved += 1
+            self._advance()
+            while self._known and self._known[0][0] < self._next_unresolved:
+                self._known.popleft()
         return lost
+
+    def expect_from(self, first_frame_id: int) -> None:
+        """The camera's first frame will be ``first_frame_id`` (the launcher starts it): count from there."""
+        with self._lock:
+            if self._first_id is None:
+                self._first_id = self._next_unresolved = first_frame_id
+                self._max_id = first_frame_id - 1
 
     def mark_expected(self, last_frame_id: int) -> None:
         """Frames up to ``last_frame_id`` were sent (the launcher knows); unseen ones can then expire."""
@@ -108,7 +140,7 @@ class FrameLedger:
             if self._first_id is None:
                 self._first_id = 0
                 self._next_unresolved = 0
-            self._max_id = max(self._max_id, last_frame_id)
+            self._raise_max(last_frame_id, time.monotonic())
 
     def totals(self) -> dict[str, int]:
         with self._lock:
