@@ -1,0 +1,160 @@
+"""deploy/systemd: the units parse, point at real modules and configs, and pass `systemd-analyze verify`."""
+
+from __future__ import annotations
+
+import importlib.util
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from services.launcher.pipeline import METRICS_PORTS, SCALABLE, SERVICES, metrics_port
+from tests.deploy.conftest import DEPLOY, REPO, child_env, need_tool
+
+UNITS = DEPLOY / "systemd"
+VENV_PYTHON = "/opt/pomona/.venv/bin/python"
+
+
+def unit_name(service: str) -> str:
+    stem = "pomona-" + service.replace("_", "-")
+    return f"{stem}@.service" if service in SCALABLE else f"{stem}.service"
+
+
+def parse_unit(path: Path) -> dict[str, dict[str, list[str]]]:
+    """systemd's INI dialect: [Section] / Key=Value, repeated keys kept in order, ``\\`` continues a line."""
+    sections: dict[str, dict[str, list[str]]] = {}
+    current = None
+    pending = ""
+    for n, raw in enumerate(path.read_text().splitlines(), 1):
+        line = pending + raw.strip()
+        pending = ""
+        if line.endswith("\\"):
+            pending = line[:-1] + " "
+            continue
+        if not line or line[0] in "#;":
+            continue
+        if line.startswith("["):
+            assert line.endswith("]"), f"{path}:{n}: bad section header"
+            current = sections.setdefault(line[1:-1], {})
+            continue
+        assert current is not None, f"{path}:{n}: key outside a section"
+        assert "=" in line, f"{path}:{n}: expected Key=Value"
+        key, value = line.split("=", 1)
+        current.setdefault(key.strip(), []).append(value.strip())
+    return sections
+
+
+def one(unit: dict, section: str, key: str) -> str:
+    values = unit.get(section, {}).get(key)
+    assert values, f"[{section}] {key}= missing"
+    return values[-1]
+
+
+def expand(text: str, instance: str, env: dict[str, str]) -> str:
+    text = text.replace("%i", instance).replace("%l", "testhost")
+    return re.sub(r"\$\{(\w+)\}", lambda mt: env[mt.group(1)], text)
+
+
+def test_one_unit_per_service_and_a_target():
+    names = sorted(p.name for p in UNITS.iterdir())
+    expected = sorted([*(unit_name(s) for s in SERVICES), "pomona-router.service", "pomona.target"])
+    assert names == expected
+
+
+@pytest.mark.parametrize("service", SERVICES)
+def test_service_unit(service):
+    unit = parse_unit(UNITS / unit_name(service))
+    # Restart with backoff and a start limit; watchdog fed from the loop; clean stop.
+    assert one(unit, "Service", "Type") == "notify"
+    assert one(unit, "Service", "NotifyAccess") == "main"
+    assert one(unit, "Service", "WatchdogSec").endswith("s")
+    assert one(unit, "Service", "Restart") == "on-failure"
+    assert one(unit, "Service", "RestartSec")
+    assert one(unit, "Service", "RestartMaxDelaySec")
+    assert int(one(unit, "Unit", "StartLimitBurst")) >= 3
+    assert one(unit, "Unit", "StartLimitIntervalSec")
+    assert one(unit, "Service", "KillSignal") == "SIGTERM"
+    assert float(one(unit, "Service", "TimeoutStopSec").rstrip("s")) > 2.0  # the runtime stops within 2 s
+    assert one(unit, "Unit", "PartOf") == "pomona.target"
+    assert "pomona-router.service" in one(unit, "Unit", "After")
+    assert one(unit, "Install", "WantedBy") == "pomona.target"
+    if service in SCALABLE:
+        assert one(unit, "Install", "DefaultInstance") == "0"
+
+    argv = shlex.split(one(unit, "Service", "ExecStart"))
+    assert argv[:3] == [VENV_PYTHON, "-m", f"services.{service}"]
+    assert importlib.util.find_spec(f"services.{service}.__main__") is not None
+    config = argv[argv.index("--config") + 1]
+    assert config == f"/etc/pomona/{service}.toml"
+    assert (DEPLOY / "config" / f"{service}.toml").is_file()
+
+    # The metrics port each instance gets is the launcher's (and prometheus targets') scheme.
+    port_value = next(v for v in unit["Service"]["Environment"] if v.startswith("METRICS_PORT="))
+    for k in range(4 if service in SCALABLE else 1):
+        port = int(expand(port_value.split("=", 1)[1], str(k), {}))
+        assert port == metrics_port(service, k), f"{service} worker {k}"
+
+
+@pytest.mark.parametrize("service", SERVICES)
+def test_exec_start_runs(service):
+    """The unit's exact command line, with this checkout's paths, is accepted by the service's entry point."""
+    unit = parse_unit(UNITS / unit_name(service))
+    env = {"METRICS_PORT": str(METRICS_PORTS[service] + 10)}
+    argv = shlex.split(expand(one(unit, "Service", "ExecStart"), "1", env))
+    argv[0] = sys.executable
+    argv[argv.index("--config") + 1] = str(DEPLOY / "config" / f"{service}.toml")
+    out = subprocess.run(
+        [*argv, "--print-config"], cwd=REPO, env=child_env(), capture_output=True, text=True, timeout=60
+    )
+    assert out.returncode == 0, out.stderr
+    assert f"port={env['METRICS_PORT']}" in out.stdout
+    assert f"instance='{service}-testhost-" in out.stdout
+
+
+def test_router_unit():
+    unit = parse_unit(UNITS / "pomona-router.service")
+    env = dict(v.split("=", 1) for v in unit["Service"]["Environment"])
+    argv = shlex.split(expand(one(unit, "Service", "ExecStart"), "", env))
+    assert argv[:5] == [VENV_PYTHON, "-m", "services.cli", "router", "--config"]
+    shipped = Path(argv[5].replace("/etc/pomona/zenoh", str(DEPLOY / "zenoh")))
+    assert shipped.is_file(), f"ROUTER_CONFIG {argv[5]} is not a file of deploy/zenoh"
+    assert one(unit, "Service", "Restart") == "always"
+    assert one(unit, "Unit", "PartOf") == "pomona.target"
+
+
+def test_target_wants_every_unit():
+    target = parse_unit(UNITS / "pomona.target")
+    wants = " ".join(target["Unit"]["Wants"]).split()
+    expected = ["pomona-router.service"] + [unit_name(s).replace("@.", "@0.") for s in SERVICES]
+    assert sorted(wants) == sorted(expected)
+
+
+def test_systemd_analyze_verify(tmp_path):
+    """`systemd-analyze verify` on the units, with this machine's python for the venv's (it checks that
+    ExecStart is executable) and templates instantiated as @0."""
+    tool = need_tool("systemd-analyze")
+    version = int(
+        re.search(
+            r"systemd (\d+)", subprocess.run([tool, "--version"], capture_output=True, text=True).stdout
+        )[1]
+    )
+    files = []
+    for src in UNITS.iterdir():
+        name = src.name.replace("@.service", "@0.service")
+        dst = tmp_path / name
+        dst.write_text(src.read_text().replace(VENV_PYTHON, sys.executable))
+        files.append(str(dst))
+    out = subprocess.run(
+        [tool, "verify", "--man=no", *sorted(files)], capture_output=True, text=True, timeout=120
+    )
+    problems = []
+    for line in (out.stdout + out.stderr).splitlines():
+        # Backoff keys arrived in systemd 254; older versions warn and ignore them (documented in the units).
+        if version < 254 and re.search(r"Unknown key '(RestartSteps|RestartMaxDelaySec)'", line):
+            continue
+        if line.strip():
+            problems.append(line)
+    assert out.returncode == 0 and not problems, "\n".join(problems)
