@@ -32,24 +32,23 @@ class SourceError(ValueError):
     pass
 
 
+def synthetic_scene(cfg: SyntheticSourceConfig):
+    """The orchard_sim SceneConfig the synthetic camera renders (tests rebuild the truth with it)."""
+    from services.orchard_sim import CameraConfig, SceneConfig
+
+    scale = cfg.width / 640.0
+    camera = CameraConfig(
+        width=cfg.width, height=cfg.height, fx=615.0 * scale, fy=615.0 * scale, cx=cfg.width / 2, cy=cfg.height / 2
+    )
+    return SceneConfig(camera=camera, n_apples=tuple(cfg.n_apples), dense_clutter=cfg.dense_clutter)
+
+
 class SyntheticSource:
-    """The synthetic orchard (services.orchard_sim); frame k uses seed ``cfg.seed + k``."""
+    """The synthetic orchard (services.orchard_sim); frame k is ``render_frame(scene, cfg.seed + k)``."""
 
     def __init__(self, cfg: SyntheticSourceConfig) -> None:
-        from services.orchard_sim import CameraConfig, SceneConfig
-
-        scale = cfg.width / 640.0
-        self.camera = CameraConfig(
-            width=cfg.width,
-            height=cfg.height,
-            fx=615.0 * scale,
-            fy=615.0 * scale,
-            cx=cfg.width / 2,
-            cy=cfg.height / 2,
-        )
-        self.scene = SceneConfig(
-            camera=self.camera, n_apples=tuple(cfg.n_apples), dense_clutter=cfg.dense_clutter
-        )
+        self.scene = synthetic_scene(cfg)
+        self.camera = self.scene.camera
         self.seed = cfg.seed
         self.index = 0
 

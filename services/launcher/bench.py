@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     obs = None
     try:
         pipe.start_all()
-        obs = Observer(pipe.endpoint, opts.robot)
+        obs = Observer(pipe.endpoint, opts.robot, opts.camera)
         wait_live(pipe, obs, expected_instances(opts), timeout_s=120)
         cpu0 = {p.instance: proc_stats(p.proc.pid)[0] for p in pipe.procs}
         t0 = time.monotonic()

@@ -25,7 +25,7 @@ from proto import codec
 from proto.errors import DecodeError
 from proto.v1 import keys
 from proto.v1 import messages as m
-from services.runtime.accounting import FrameLedger, trail_latency
+from services.runtime.accounting import CameraLedgers, trail_latency
 from services.runtime.bus import open_bus
 from services.runtime.config import BusConfig
 
@@ -208,9 +208,11 @@ def tail(path: Path, n: int = 15) -> str:
 class Observer:
     """Watches the bus: live instances, and each frame's outcome and latency (like the pose consumer)."""
 
-    def __init__(self, endpoint: str, robot: str, lost_after_s: float = 3.0) -> None:
+    def __init__(self, endpoint: str, robot: str, camera: str, lost_after_s: float = 3.0) -> None:
         self.bus = open_bus(BusConfig(mode="client", connect=[endpoint]))
-        self.ledger = FrameLedger(lost_after_s=lost_after_s)
+        self.ledgers = CameraLedgers(lost_after_s=lost_after_s)
+        self.camera = camera
+        self.ledger = self.ledgers.for_camera(camera)  # the camera the launcher started; figures are for it
         self.live: Counter = Counter()
         self._live_keys: set[str] = set()
         self.e2e_s: list[float] = []
@@ -241,7 +243,7 @@ class Observer:
         except DecodeError:
             return
         now_ns = time.time_ns()
-        if self.ledger.resolve(msg.header.frame_id, "processed") is None:
+        if self.ledgers.resolve(msg.header, "processed") is None or msg.header.camera != self.camera:
             return
         lat = trail_latency(msg.header, now_ns)
         with self._lock:
@@ -258,7 +260,7 @@ class Observer:
             msg = codec.decode(payload, m.FrameDropped)
         except DecodeError:
             return
-        self.ledger.resolve(msg.header.frame_id, "dropped", msg.stage, msg.reason)
+        self.ledgers.resolve(msg.header, "dropped", msg.stage, msg.reason)
 
     def _on_arm(self, key: str, payload: bytes) -> None:
         try:

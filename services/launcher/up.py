@@ -158,7 +158,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         print(f"starting the pipeline (logs in {opts.log_dir}) ...", flush=True)
         pipe.start_all()
-        obs = Observer(pipe.endpoint, opts.robot)
+        obs = Observer(pipe.endpoint, opts.robot, opts.camera)
         wait_live(pipe, obs, expected_instances(opts), timeout_s=90)
         camera_sets = [f"max_frames={args.frames}"] if args.frames else []
         obs.ledger.expect_from(0)

@@ -12,7 +12,7 @@ from proto.v1 import keys
 from proto.v1 import messages as m
 from services.pose_consumer.config import PoseConsumerConfig
 from services.pose_consumer.core import TargetBook, check_grasp
-from services.runtime.accounting import FrameLedger, trail_latency
+from services.runtime.accounting import CameraLedgers, trail_latency
 from services.runtime.bus import Bus
 from services.runtime.geometry import default_T_base_camera
 from services.runtime.metrics import BUDGET_S, pipeline_metrics
@@ -33,7 +33,7 @@ class PoseConsumer(Service):
             np.array(cfg.T_base_camera, float) if cfg.T_base_camera else default_T_base_camera()
         )
         self.pipeline = pipeline_metrics(self.metrics.registry)
-        self.ledger = FrameLedger(lost_after_s=cfg.lost_after_s)
+        self.ledgers = CameraLedgers(lost_after_s=cfg.lost_after_s)
         self.book = TargetBook(cfg.checks, cfg.max_queue)
         self._lock = threading.Lock()
         self._in_flight: tuple[int, int, float] | None = None  # (command_id, target_id, sent monotonic s)
@@ -58,7 +58,7 @@ class PoseConsumer(Service):
     # -- frame accounting and latency ------------------------------------------------------------
     def _on_dropped(self, key: str, payload: bytes) -> None:
         msg = self._decode(payload, m.FrameDropped, key)
-        if msg is not None and self.ledger.resolve(msg.header.frame_id, "dropped", msg.stage, msg.reason):
+        if msg is not None and self.ledgers.resolve(msg.header, "dropped", msg.stage, msg.reason):
             self.pipeline.accounted.labels("dropped", msg.stage, msg.reason).inc()
 
     def _on_grasps(self, key: str, payload: bytes) -> None:
@@ -67,7 +67,7 @@ class PoseConsumer(Service):
         if msg is None:
             return
         now_ns = time.time_ns()
-        if self.ledger.resolve(msg.header.frame_id, "processed") is None:
+        if self.ledgers.resolve(msg.header, "processed") is None:
             return  # a duplicate delivery: already accounted for
         self.pipeline.accounted.labels("processed", "", "").inc()
         lat = trail_latency(msg.header, now_ns)
@@ -146,7 +146,7 @@ class PoseConsumer(Service):
         self.metrics.count_out()
 
     def step(self) -> None:
-        for lost in self.ledger.expire():
+        for lost in self.ledgers.expire():
             self.pipeline.accounted.labels("lost", lost.stage, lost.reason).inc()
         self._maybe_send()
         self.stop_event.wait(0.02)

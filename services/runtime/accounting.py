@@ -76,7 +76,10 @@ class FrameLedger:
                 self._known.clear()
                 self._early.clear()
             if frame_id < self._next_unresolved:
-                if not (self._first_id - self.reorder_window <= frame_id < self._first_id) or frame_id in self._early:
+                if (
+                    not (self._first_id - self.reorder_window <= frame_id < self._first_id)
+                    or frame_id in self._early
+                ):
                     return None
                 self._early.add(frame_id)
                 self.outcomes[(outcome, stage, reason)] += 1
@@ -160,3 +163,27 @@ class FrameLedger:
     def pending(self) -> int:
         with self._lock:
             return max(0, self._max_id - self._next_unresolved + 1 - len(self._done))
+
+
+class CameraLedgers:
+    """One :class:`FrameLedger` per camera (frame ids are per camera)."""
+
+    def __init__(self, lost_after_s: float = 3.0) -> None:
+        self.lost_after_s = lost_after_s
+        self._ledgers: dict[str, FrameLedger] = {}
+        self._lock = threading.Lock()
+
+    def for_camera(self, camera: str) -> FrameLedger:
+        with self._lock:
+            led = self._ledgers.get(camera)
+            if led is None:
+                led = self._ledgers[camera] = FrameLedger(lost_after_s=self.lost_after_s)
+            return led
+
+    def resolve(self, header: m.Header, outcome: str, stage: str = "", reason: str = "") -> Outcome | None:
+        return self.for_camera(header.camera).resolve(header.frame_id, outcome, stage, reason)
+
+    def expire(self, final: bool = False) -> list[Outcome]:
+        with self._lock:
+            ledgers = list(self._ledgers.values())
+        return [o for led in ledgers for o in led.expire(final=final)]
