@@ -52,6 +52,7 @@ def run(args: argparse.Namespace) -> int:
     S = texture_size(cam.width, cam.height)
     stages = {k: [] for k in ("sample", "raycast", "shade", "depth_model", "truth", "total")}
     n_apples = []
+    truths = []
     for i in tqdm(range(args.warmup + args.frames), desc="frames", unit="frame"):
         t0 = time.perf_counter()
         rng = np.random.default_rng(args.seed + i)
@@ -63,13 +64,14 @@ def run(args: argparse.Namespace) -> int:
         t3 = time.perf_counter()
         apply_depth_model(geo.z, cfg.depth, rng, **depth_noise(scene, geo.roi))
         t4 = time.perf_counter()
-        apple_truth(scene, geo, cfg.max_angle_rad)
+        _, tr = apple_truth(scene, geo, cfg.max_angle_rad)
         t5 = time.perf_counter()
         if i < args.warmup:
             continue
         for k, a, b in zip(stages, (t0, t1, t2, t3, t4, t0), (t1, t2, t3, t4, t5, t5)):
             stages[k].append((b - a) * 1000)
         n_apples.append(scene.apples.n)
+        truths.extend(tr)
     frame_stats = {k: _stats(v) for k, v in stages.items()}
     clouds = {}
     for cond in CONDITIONS:
@@ -79,6 +81,21 @@ def run(args: argparse.Namespace) -> int:
         make_fruit_clouds(args.clouds, cond, args.seed)
         dt = time.perf_counter() - t
         clouds[cond] = {"clouds_per_s": args.clouds / dt, "ms_per_cloud": dt / args.clouds * 1000}
+    vis = [a for a in truths if a.n_visible_px > 0]
+    half = [a for a in vis if a.visible_fraction >= 0.5]
+    truth_stats = {
+        "apples": len(truths),
+        "visible_apples": len(vis),
+        "angles_clipped_share_of_visible": float(np.mean([a.angles_clipped for a in vis])) if vis else None,
+        "angles_clipped_share_visible_fraction_ge_0.5": float(np.mean([a.angles_clipped for a in half]))
+        if half
+        else None,
+        "visible_fraction_p10_p50_p90": [
+            float(x) for x in np.percentile([a.visible_fraction for a in truths], [10, 50, 90])
+        ]
+        if truths
+        else None,
+    }
     med = frame_stats["total"]["median_ms"]
     result = {
         "command": "pomona bench synth",
@@ -93,6 +110,7 @@ def run(args: argparse.Namespace) -> int:
         "target_ms": 50.0,
         "meets_target": med <= 50.0,
         "clouds": clouds,
+        "truth": truth_stats,
     }
     print(f"\nsynthetic frame {cam.width}x{cam.height}, {args.frames} frames, cpus {result['cpu_affinity']}")
     print(f"{'stage':<12} {'median ms':>10} {'p90 ms':>10} {'max ms':>10}")
@@ -101,6 +119,13 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"=> {result['fps_at_median']:.1f} fps at the median; target <= 50 ms: {'met' if result['meets_target'] else 'MISSED'}"
     )
+    if vis:
+        print(
+            f"truth: {len(truths)} apples, {len(vis)} visible; angles clipped for "
+            f"{100 * truth_stats['angles_clipped_share_of_visible']:.1f} % of the visible, "
+            f"{100 * (truth_stats['angles_clipped_share_visible_fraction_ge_0.5'] or 0):.1f} % of those with "
+            f"visible fraction >= 0.5"
+        )
     if clouds:
         print(f"{'condition':<12} {'ms/cloud':>10} {'clouds/s':>10}")
         for k, s in clouds.items():

@@ -50,7 +50,10 @@ def shade(scene: Scene, geo: Geometry, rng: np.random.Generator, colour_noise: f
     sun = tuple(float(x) * L.sun for x in (1.0, 0.97, 0.9))
     amb = tuple(float(L.ambient * (0.6 + 0.4 * s / L.sky_rgb.max())) for s in L.sky_rgb)
     # Canopy shadow dapples: low-frequency modulation of the sun on everything near.
-    dapple2 = np.float32(1.0) - np.float32(L.dapple) * np.clip((geo.low - 0.45) * 4.0, 0.0, 1.0)
+    if L.dapple > 0:
+        dapple2 = np.float32(1.0) - np.float32(L.dapple) * np.clip((geo.low - 0.45) * 4.0, 0.0, 1.0)
+    else:
+        dapple2 = np.ones((h, w), np.float32)
     dapple = dapple2.ravel()
 
     # Background layers: baked albedo sliced at this frame's offset, times per-layer light.
@@ -69,21 +72,31 @@ def shade(scene: Scene, geo: Geometry, rng: np.random.Generator, colour_noise: f
     chans = [
         sheet["albedo"][c][sl8] * (np.float32(amb[c] * 1.1) + np.float32(sun[c]) * lam) for c in range(3)
     ]
+    def rows_of(m: np.ndarray) -> tuple[int, int] | None:
+        """Row span holding mask pixels: layers are coloured only there."""
+        rows = np.flatnonzero(m.any(axis=1))
+        return (int(rows[0]), int(rows[-1]) + 1) if rows.size else None
+
     m = (obj2 == GROUND).view(np.uint8)
-    if m.any():
+    span = rows_of(m)
+    if span:
+        r0, r1 = span
         up_l = max(0.0, -Ld[1])
         for c in range(3):
-            cv2.copyTo(baked["ground"][c][sl] * np.float32(amb[c] + up_l * sun[c]) * dapple2, m, chans[c])
+            col = baked["ground"][c][sl][r0:r1] * np.float32(amb[c] + up_l * sun[c]) * dapple2[r0:r1]
+            cv2.copyTo(col, m[r0:r1], chans[c][r0:r1])
     m = (obj2 == FAR_WALL).view(np.uint8)
-    if m.any():
+    span = rows_of(m)
+    if span:
+        r0, r1 = span
         for c in range(3):
             gain = np.float32((amb[c] * 1.6 + 0.5 * sun[c]) * 0.8)
             haze = np.float32(0.12 * L.sky_rgb[c] * (0.5 + 0.5 * L.ambient))
-            cv2.copyTo(baked["wall"][c][sl] * gain + haze, m, chans[c])
+            cv2.copyTo(baked["wall"][c][sl][r0:r1] * gain + haze, m[r0:r1], chans[c][r0:r1])
     m = (obj2 == SKY).view(np.uint8)
-    if m.any():
-        rows = np.flatnonzero(m.any(axis=1))
-        r0, r1 = int(rows[0]), int(rows[-1]) + 1  # only the rows that hold sky
+    span = rows_of(m)
+    if span:
+        r0, r1 = span
         t = np.clip(np.arange(Y0 + r0, Y0 + r1, dtype=np.float32) / cam.height, 0.0, 1.0)[:, None]
         bright = np.float32(0.6 + 0.4 * min(L.sun, 1.2))
         cloud = baked["cloud"][sl][r0:r1]
