@@ -47,8 +47,11 @@ class SyntheticSource:
     """The synthetic orchard (services.orchard_sim); frame k is ``render_frame(scene, cfg.seed + k)``."""
 
     def __init__(self, cfg: SyntheticSourceConfig) -> None:
+        from services.orchard_sim import warm_up
+
         self.scene = synthetic_scene(cfg)
         self.camera = self.scene.camera
+        warm_up(self.camera)  # bake the textures now, so the first frame is not a second late
         self.seed = cfg.seed
         self.index = 0
 
