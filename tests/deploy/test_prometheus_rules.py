@@ -1,0 +1,87 @@
+"""deploy/prometheus: the config and rules pass promtool, the rule unit tests pass, names are Pomona's."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+
+import yaml
+
+from services.launcher.pipeline import METRICS_PORTS
+from services.runtime import metrics as pm
+from tests.deploy.conftest import DEPLOY, need_tool
+
+PROM = DEPLOY / "prometheus"
+RULES = PROM / "rules" / "pomona.rules.yml"
+RULE_TESTS = PROM / "tests" / "pomona.rules.test.yml"
+
+# Every metric name Pomona exports (services/runtime/metrics.py), with the series a histogram adds.
+KNOWN = {v for k, v in vars(pm).items() if k.isupper() and isinstance(v, str) and v.startswith("pomona_")}
+KNOWN |= {
+    f"{n}_{s}"
+    for n in (pm.PROCESSING_SECONDS, pm.E2E_LATENCY, pm.STAGE_LATENCY)
+    for s in ("bucket", "sum", "count")
+}
+
+
+def promtool(*args: str) -> subprocess.CompletedProcess:
+    tool = need_tool("promtool")
+    return subprocess.run([tool, *args], cwd=PROM, capture_output=True, text=True, timeout=120)
+
+
+def metric_names(expr: str) -> set[str]:
+    return set(re.findall(r"\bpomona_[a-z0-9_]+\b", expr))
+
+
+def alert_rules() -> list[dict]:
+    groups = yaml.safe_load(RULES.read_text())["groups"]
+    return [r for g in groups for r in g["rules"] if "alert" in r]
+
+
+def test_promtool_check_config():
+    out = promtool("check", "config", "prometheus.yml")
+    assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_promtool_check_rules():
+    out = promtool("check", "rules", str(RULES.relative_to(PROM)))
+    assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_promtool_test_rules():
+    out = promtool("test", "rules", str(RULE_TESTS.relative_to(PROM)))
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "SUCCESS" in out.stdout
+
+
+def test_every_alert_has_a_firing_and_a_silent_case():
+    tests = yaml.safe_load(RULE_TESTS.read_text())["tests"]
+    fires, silent = set(), set()
+    for t in tests:
+        for a in t["alert_rule_test"]:
+            (fires if a["exp_alerts"] else silent).add(a["alertname"])
+    names = {r["alert"] for r in alert_rules()}
+    assert names == {
+        "PomonaLatencyBudgetBroken",
+        "PomonaServiceDown",
+        "PomonaStageStalled",
+        "PomonaPipelineStalled",
+        "PomonaDropRateHigh",
+        "PomonaFramesLost",
+        "PomonaBadMessages",
+    }
+    assert names <= fires, f"alerts never shown to fire: {sorted(names - fires)}"
+    assert names <= silent, f"alerts never shown to stay silent: {sorted(names - silent)}"
+
+
+def test_rules_use_only_pomona_metric_names():
+    groups = yaml.safe_load(RULES.read_text())["groups"]
+    for rule in (r for g in groups for r in g["rules"]):
+        unknown = metric_names(rule["expr"]) - KNOWN
+        assert not unknown, f"{rule.get('alert') or rule.get('record')}: unknown metric(s) {sorted(unknown)}"
+
+
+def test_targets_cover_every_service_on_its_port():
+    groups = yaml.safe_load((PROM / "targets" / "pomona.yml").read_text())
+    got = {g["labels"]["service"]: g["targets"] for g in groups}
+    assert got == {s: [f"127.0.0.1:{p}"] for s, p in METRICS_PORTS.items()}
