@@ -5,7 +5,7 @@ from __future__ import annotations
 import re
 import subprocess
 
-import yaml
+import pytest
 
 from services.launcher.pipeline import METRICS_PORTS
 from services.runtime import metrics as pm
@@ -24,6 +24,12 @@ KNOWN |= {
 }
 
 
+def load_yaml(path):
+    # PyYAML is not a Pomona dependency; the promtool checks above run without it.
+    yaml = pytest.importorskip("yaml", reason="PyYAML is not installed (pip install pyyaml)")
+    return yaml.safe_load(path.read_text())
+
+
 def promtool(*args: str) -> subprocess.CompletedProcess:
     tool = need_tool("promtool")
     return subprocess.run([tool, *args], cwd=PROM, capture_output=True, text=True, timeout=120)
@@ -34,7 +40,7 @@ def metric_names(expr: str) -> set[str]:
 
 
 def alert_rules() -> list[dict]:
-    groups = yaml.safe_load(RULES.read_text())["groups"]
+    groups = load_yaml(RULES)["groups"]
     return [r for g in groups for r in g["rules"] if "alert" in r]
 
 
@@ -55,7 +61,7 @@ def test_promtool_test_rules():
 
 
 def test_every_alert_has_a_firing_and_a_silent_case():
-    tests = yaml.safe_load(RULE_TESTS.read_text())["tests"]
+    tests = load_yaml(RULE_TESTS)["tests"]
     fires, silent = set(), set()
     for t in tests:
         for a in t["alert_rule_test"]:
@@ -75,13 +81,13 @@ def test_every_alert_has_a_firing_and_a_silent_case():
 
 
 def test_rules_use_only_pomona_metric_names():
-    groups = yaml.safe_load(RULES.read_text())["groups"]
+    groups = load_yaml(RULES)["groups"]
     for rule in (r for g in groups for r in g["rules"]):
         unknown = metric_names(rule["expr"]) - KNOWN
         assert not unknown, f"{rule.get('alert') or rule.get('record')}: unknown metric(s) {sorted(unknown)}"
 
 
 def test_targets_cover_every_service_on_its_port():
-    groups = yaml.safe_load((PROM / "targets" / "pomona.yml").read_text())
+    groups = load_yaml(PROM / "targets" / "pomona.yml")
     got = {g["labels"]["service"]: g["targets"] for g in groups}
     assert got == {s: [f"127.0.0.1:{p}"] for s, p in METRICS_PORTS.items()}
