@@ -220,6 +220,7 @@ class Observer:
         self.processed_at: list[float] = []
         self.poses: list[m.GraspPoses] = []
         self.n_grasps = 0
+        self.duplicates = 0  # outcomes for a frame already resolved: a frame processed twice would show here
         self.arm: Counter = Counter()
         self._lock = threading.Lock()
         self._handles = [
@@ -243,7 +244,11 @@ class Observer:
         except DecodeError:
             return
         now_ns = time.time_ns()
-        if self.ledgers.resolve(msg.header, "processed") is None or msg.header.camera != self.camera:
+        if self.ledgers.resolve(msg.header, "processed") is None:
+            with self._lock:
+                self.duplicates += 1
+            return
+        if msg.header.camera != self.camera:
             return
         lat = trail_latency(msg.header, now_ns)
         with self._lock:

@@ -1,0 +1,82 @@
+"""Two recognition workers share the frames; when one dies the other carries on within 2 s.
+
+Real processes, real Zenoh, the shipped models. About 30 s on 2 cores.
+"""
+
+from __future__ import annotations
+
+import signal
+import time
+
+import pytest
+
+from services.launcher.pipeline import Observer, Pipeline, PipelineOptions, port_free
+from services.launcher.up import expected_instances, wait_live
+from services.runtime.paths import models_dir
+from tests.integration.conftest import free_port
+
+pytestmark = pytest.mark.integration
+
+RATE_HZ = 5.0
+N_FRAMES = 40
+KILL_AFTER = 15
+
+
+def test_workers_share_frames_and_fail_over(tmp_path):
+    for name in ("dasnet.onnx", "pointnet.onnx"):
+        if not (models_dir() / name).is_file():
+            pytest.skip(f"{models_dir() / name} is missing: the shipped models are needed")
+    offset = next(o for o in range(20500, 40000, 500) if all(port_free(p + o) for p in range(9101, 9140)))
+    opts = PipelineOptions(
+        router_port=free_port(),
+        metrics_offset=offset,
+        log_dir=tmp_path,
+        workers={"recognition": 2},
+        sets={"camera_ingest": [f"rate_hz={RATE_HZ}"], "recognition": ["intra_op_threads=1"]},
+    )
+    pipe = Pipeline(opts)
+    obs = None
+    try:
+        pipe.start_all()
+        obs = Observer(pipe.endpoint, opts.robot, opts.camera)
+        wait_live(pipe, obs, expected_instances(opts), timeout_s=120)
+        obs.ledger.expect_from(0)
+        pipe.start_camera([f"max_frames={N_FRAMES}"])
+        deadline = time.monotonic() + 60
+        while sum(obs.ledger.totals().values()) < KILL_AFTER and time.monotonic() < deadline:
+            time.sleep(0.05)
+        victim = next(p for p in pipe.procs if p.instance == "recognition-1")
+        kill_ns = time.time_ns()
+        victim.proc.send_signal(signal.SIGKILL)
+        t_sent = time.monotonic() + (N_FRAMES - KILL_AFTER) / RATE_HZ + 2
+        lost_ids: list[int] = []
+        while sum(obs.ledger.totals().values()) < N_FRAMES and time.monotonic() < deadline + 60:
+            if time.monotonic() > t_sent:
+                obs.ledger.mark_expected(N_FRAMES - 1)
+            lost_ids += [o.frame_id for o in obs.ledger.expire()]
+            time.sleep(0.1)
+        totals = obs.ledger.totals()
+        assert sum(totals.values()) == N_FRAMES, (totals, obs.ledger.drops_by_reason())
+        assert obs.duplicates == 0, "a frame was processed twice"
+        # Both workers took frames before the kill (the trail names the instance of each stage).
+        workers = {s.instance for msg in obs.poses for s in msg.header.trail if s.stage == "recognition"}
+        assert workers == {"recognition-0", "recognition-1"}, workers
+        # Within 2 s of the kill the survivor has all the frames: nothing captured later is lost.
+        late = [msg for msg in obs.poses if msg.header.stamp_ns > kill_ns + 2_000_000_000]
+        assert late, "no frame captured 2 s after the kill was processed"
+        assert all(
+            s.instance == "recognition-0"
+            for msg in late
+            for s in msg.header.trail
+            if s.stage == "recognition"
+        )
+        # Frames in flight at the dead worker are counted as lost, and only those: every lost frame was
+        # captured before kill + 2 s (capture time of frame k from the camera's fixed rate).
+        t0_ns = min(msg.header.stamp_ns - int(msg.header.frame_id / RATE_HZ * 1e9) for msg in obs.poses)
+        for k in lost_ids:
+            assert t0_ns + k / RATE_HZ * 1e9 <= kill_ns + 2_000_000_000, (k, lost_ids)
+        assert totals.get("lost", 0) == len(lost_ids)
+    finally:
+        if obs is not None:
+            obs.close()
+        pipe.stop()
