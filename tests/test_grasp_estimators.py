@@ -147,3 +147,22 @@ def test_score_estimate_shares():
     assert 0.9 < s["iou3d"] <= 1.0 and s["orientation_error_deg"] < 3.0
     bad = score_estimate(g, centres + 0.1, radii, th + 0.5, ph)
     assert bad["iou3d"] == 0.0 and bad["share_error_le_8deg"] == 0.0
+
+
+def test_refinement_pulls_a_nearby_sphere_onto_the_cap_and_ignores_clutter():
+    from services.grasp_estimation.estimators import refine_spheres
+
+    rng = np.random.default_rng(5)
+    pts, centres, radii = cap_batch(5, rng, noise=0.001)
+    pts[:, :20] = pts[:, :20] - np.array([0, 0, 0.03], np.float32)  # a "leaf" 3 cm in front: 10 % of points
+    start_c = centres + rng.uniform(-0.004, 0.004, centres.shape)
+    start_r = radii + rng.uniform(-0.003, 0.003, radii.shape)
+    c, r = refine_spheres(pts, start_c, start_r, PointNetConfig())
+    assert (
+        np.linalg.norm(c - centres, axis=1).max() < 0.0015 < np.linalg.norm(start_c - centres, axis=1).max()
+    )
+    assert np.abs(r - radii).max() < 0.0015
+    # A start too far off to trust is kept as it is.
+    far = centres + np.array([0, 0, 0.05])
+    far_c, _ = refine_spheres(pts, far, radii, PointNetConfig())
+    np.testing.assert_allclose(far_c, far)

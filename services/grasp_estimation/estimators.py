@@ -116,6 +116,52 @@ class PointNetConfig:
     min_radius_m: float = 0.02  # below: "radius_below_threshold" (the paper's defective-depth failure)
     max_radius_m: float = 0.07
     orientation: str = "network"  # "network": the regressed θ, φ; "centre": from predicted centre and v
+    # Robust sphere refinement of the network's centre and radius (Tukey-weighted Gauss-Newton on the same
+    # 200 points, started from the network's sphere). False: the network's output alone (the paper's).
+    refine: bool = True
+    refine_iterations: int = 8
+    refine_tukey_k: float = 2.5  # residuals beyond k x the robust residual scale get weight 0
+    refine_min_scale_m: float = 0.0015  # floor of that scale (the sensor's noise)
+    refine_max_shift_m: float = 0.015  # a refinement moving the centre further is dropped (network kept)
+
+
+def refine_spheres(
+    points: np.ndarray, centre_m: np.ndarray, radius_m: np.ndarray, cfg: PointNetConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """Tukey-weighted Gauss-Newton sphere fit, per fruit, from a starting sphere.
+
+    points (N, P, 3), centre_m (N, 3), radius_m (N,) metres in O -> refined (centre (N, 3), radius (N,)).
+    Points far from the starting sphere (leaves, neighbours, outliers) get no weight, so the start must be
+    close (the network's prediction is); a fit that leaves the radius bounds or moves the centre by more than
+    ``refine_max_shift_m`` falls back to the start.
+    """
+    P = np.asarray(points, np.float64)
+    c0 = np.asarray(centre_m, np.float64).reshape(-1, 3)
+    r0 = np.asarray(radius_m, np.float64).reshape(-1)
+    c, r = c0.copy(), r0.copy()
+    for _ in range(cfg.refine_iterations):
+        diff = P - c[:, None, :]
+        dist = np.maximum(np.linalg.norm(diff, axis=2), 1e-9)
+        e = dist - r[:, None]
+        scale = np.maximum(1.4826 * np.median(np.abs(e), axis=1), cfg.refine_min_scale_m)
+        u = e / (cfg.refine_tukey_k * scale[:, None])
+        w = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
+        J = np.concatenate([-diff / dist[..., None], -np.ones_like(e)[..., None]], axis=2)  # d e / d (c, r)
+        JtW = J * w[..., None]
+        A = np.einsum("npi,npj->nij", JtW, J) + 1e-9 * np.eye(4)
+        b = np.einsum("npi,np->ni", JtW, e)
+        step = -np.linalg.solve(A, b[..., None])[..., 0]
+        c += step[:, :3]
+        r += step[:, 3]
+    bad = (
+        ~np.isfinite(r)
+        | ~np.isfinite(c).all(axis=1)
+        | (np.linalg.norm(c - c0, axis=1) > cfg.refine_max_shift_m)
+        | (r < cfg.min_radius_m)
+        | (r > cfg.max_radius_m)
+    )
+    c[bad], r[bad] = c0[bad], r0[bad]
+    return c, r
 
 
 INPUT_FRAMES = ("camera", "ray")
@@ -262,7 +308,12 @@ class PointNetEstimator:
 
     def estimate(self, points: np.ndarray) -> GraspEstimate:
         unit, centre = self.run_unit(points)
-        return decode_pointnet(unit, centre, self.scale_m, self.cfg, self.input_frame)
+        g = decode_pointnet(unit, centre, self.scale_m, self.cfg, self.input_frame)
+        if self.cfg.refine and len(g):
+            ok = g.valid  # a filtered (e.g. tiny) sphere stays filtered
+            c, r = refine_spheres(np.asarray(points)[ok], g.centre_m[ok], g.radius_m[ok], self.cfg)
+            g.centre_m[ok], g.radius_m[ok] = c.astype(np.float32), r.astype(np.float32)
+        return g
 
 
 # ---------------------------------------------------------------------------------------------- RANSAC

@@ -31,6 +31,15 @@ PAPER_IOU = {
     "hough": {"normal": 0.81, "noise": 0.67, "outlier": 0.79, "clutter": 0.73, "combined": 0.63},
 }
 PAPER_ORIENTATION_DEG = {"normal": 3.2, "noise": 5.4, "outlier": 4.6, "clutter": 4.8, "combined": 5.5}
+# Rows of the tables beyond GRASP_METHODS: the network's own output, without the shipped refinement.
+EVAL_VARIANTS = {"pointnet_network": ("pointnet", {"refine": False})}
+DEFAULT_METHODS = ("pointnet", "pointnet_network", "ransac", "hough")
+METHOD_NAMES = {
+    "pointnet": "PointNet + refinement (shipped)",
+    "pointnet_network": "PointNet, network only",
+    "ransac": "RANSAC",
+    "hough": "HT",
+}
 IOU_THRESHOLD = 0.75
 ORIENTATION_THRESHOLD_DEG = 8.0
 EVAL_SEED = 2_000_000
@@ -162,7 +171,10 @@ def load_clouds(path: Path) -> dict:
 def evaluate_sets(sets: dict[str, dict], methods: tuple[str, ...], model: Path | None, threads: int) -> dict:
     from services.grasp_estimation.estimators import make_estimator
 
-    estimators = {m: make_estimator(m, model_path=model, intra_op_threads=threads) for m in methods}
+    estimators = {}
+    for m in methods:
+        base, opts = EVAL_VARIANTS.get(m, (m, {}))
+        estimators[m] = make_estimator(base, model_path=model, intra_op_threads=threads, **opts)
     results: dict[str, dict] = {m: {} for m in methods}
     prep: dict[str, dict] = {}
     timing: dict[str, float] = {m: 0.0 for m in methods}
@@ -184,7 +196,7 @@ def markdown_table(report: dict) -> str:
     res = report["results"]
     methods = list(res)
     base = [c for c in ("normal", "noise", "outlier", "clutter", "combined") if c in next(iter(res.values()))]
-    names = {"pointnet": "PointNet", "ransac": "RANSAC", "hough": "HT"}
+    names = METHOD_NAMES
     lines = [
         f"Measured by `{report['command']}` (n = {report['n_per_condition']} clouds per condition drawn, "
         f"rejected ones not scored; git {report['git_revision']}).",
@@ -197,7 +209,7 @@ def markdown_table(report: dict) -> str:
             cells = []
             for c in base:
                 ours = res[m][c]["iou3d"]
-                paper = PAPER_IOU.get(m, {}).get(c)
+                paper = PAPER_IOU.get(EVAL_VARIANTS.get(m, (m,))[0], {}).get(c)
                 cells.append(f"**{ours:.3f}** ({paper:.2f})" if paper is not None else f"**{ours:.3f}**")
             lines.append(f"| {names.get(m, m)} | " + " | ".join(cells) + " |")
         lines += [
@@ -209,7 +221,7 @@ def markdown_table(report: dict) -> str:
             cells = []
             for c in base:
                 ours = res[m][c]["orientation_error_deg"]
-                paper = PAPER_ORIENTATION_DEG.get(c) if m == "pointnet" else None
+                paper = PAPER_ORIENTATION_DEG.get(c) if m.startswith("pointnet") else None
                 cells.append(f"**{ours:.2f}** ({paper:.1f})" if paper is not None else f"**{ours:.2f}** (-)")
             lines.append(f"| {names.get(m, m)} | " + " | ".join(cells) + " |")
         lines += [
@@ -262,9 +274,14 @@ def plot_sweep(report: dict, path: Path) -> bool:
     if not sweep:
         return False
     sig = [float(c[len("noise_") : -2]) for c in sweep]
-    W, H, pad = 1000, 420, 60
+    W, H, pad = 1000, 460, 60
     img = np.full((H, W, 3), 255, np.uint8)
-    colours = {"pointnet": (200, 60, 30), "ransac": (30, 140, 30), "hough": (30, 30, 200)}
+    colours = {
+        "pointnet": (200, 60, 30),
+        "pointnet_network": (230, 160, 40),
+        "ransac": (30, 140, 30),
+        "hough": (30, 30, 200),
+    }
     panels = [("IoU_3D", "iou3d", 0.0, 1.0), ("orientation error (deg)", "orientation_error_deg", 0.0, None)]
     pw = (W - 3 * pad) // 2
     xs_log = np.log10(sig)
@@ -305,7 +322,7 @@ def plot_sweep(report: dict, path: Path) -> bool:
     cv2.putText(
         img,
         "noise sigma (mm), log scale",
-        (W // 2 - 110, H - 12),
+        (W // 2 - 110, H - 30),
         cv2.FONT_HERSHEY_SIMPLEX,
         0.5,
         (0, 0, 0),
@@ -316,7 +333,7 @@ def plot_sweep(report: dict, path: Path) -> bool:
         cv2.putText(
             img,
             m,
-            (W - 120, pad + 20 + 20 * i),
+            (pad + 230 * i, H - 8),
             cv2.FONT_HERSHEY_SIMPLEX,
             0.5,
             colours.get(m, (0, 0, 0)),
@@ -335,7 +352,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--seed", type=int, default=EVAL_SEED, help=f"first generator seed (default {EVAL_SEED})"
     )
-    parser.add_argument("--methods", default=",".join(GRASP_METHODS), help="comma-separated subset")
+    parser.add_argument(
+        "--methods",
+        default=",".join(DEFAULT_METHODS),
+        help=f"comma-separated, of {GRASP_METHODS} and {tuple(EVAL_VARIANTS)} (default: all)",
+    )
     parser.add_argument(
         "--model", type=Path, default=None, help="PointNet ONNX (default models/pointnet.onnx)"
     )
@@ -395,7 +416,7 @@ def run(args: argparse.Namespace) -> int:
         paper={"iou3d": PAPER_IOU, "orientation_error_deg": {"pointnet": PAPER_ORIENTATION_DEG}},
         thresholds={"iou3d": IOU_THRESHOLD, "orientation_error_deg": ORIENTATION_THRESHOLD_DEG},
     )
-    if "pointnet" in methods:
+    if any(m.startswith("pointnet") for m in methods):
         from services.runtime.onnx_meta import read_metadata
         from services.runtime.paths import models_dir
 
