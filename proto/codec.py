@@ -61,7 +61,8 @@ def _encode_value(value: typing.Any) -> typing.Any:
         arr = np.ascontiguousarray(value)
         if arr.dtype.byteorder == ">":
             arr = arr.astype(arr.dtype.newbyteorder("<"))
-        return {"dtype": arr.dtype.str, "shape": list(arr.shape), "data": arr.tobytes()}
+        # A memoryview packs as bin without an extra copy of the array (a 640x480 frame is 1.5 MB).
+        return {"dtype": arr.dtype.str, "shape": list(arr.shape), "data": memoryview(arr.reshape(-1)).cast("B")}
     if isinstance(value, list | tuple):
         return [_encode_value(v) for v in value]
     if isinstance(value, np.generic):
@@ -106,7 +107,7 @@ def _decode_array(raw: typing.Any, spec: ArraySpec | None, where: str) -> np.nda
     if spec is not None:
         if len(shape) != len(spec.shape) or any(w is not None and w != n for w, n in zip(spec.shape, shape)):
             raise DecodeError("bad_shape", f"{where}: shape {tuple(shape)} does not fit {spec.shape}")
-    if not isinstance(data, bytes):
+    if not isinstance(data, bytes | memoryview):  # memoryview: validating an outgoing message
         raise DecodeError("bad_array", f"{where}: data is not bin")
     np_dtype = np.dtype(dtype)
     if len(data) != n_elements * np_dtype.itemsize:
