@@ -16,7 +16,7 @@ import numpy as np
 
 from .config import CameraConfig
 from .scene import BACKDROP, FAR_WALL, GROUND, SKY, Scene
-from .textures import leaf_sheet, leaf_sheet_quantiles, noise_texture, texture_size
+from .textures import leaf_scale, leaf_sheet, leaf_sheet_quantiles, noise_texture, texture_size
 
 Roi = tuple[int, int, int, int]  # x0, y0, x1, y1 (exclusive), pixels
 
@@ -131,10 +131,10 @@ def raycast(scene: Scene, roi: Roi | None = None) -> Geometry:
         cv2.copyTo(np.full((h, w), GROUND, np.int32), g, obj)
         # Canopy foliage behind the apples: a baked sheet of overlapping leaves on a heightfield; whole
         # leaves drop out in clumps (their cover key below a threshold), leaving gaps to the far layers.
-        sheet = leaf_sheet(S)
+        sheet = leaf_sheet(S, leaf_scale(cam.fx))
         oy, ox = bg.offsets[8]
         sl = (slice(oy + Y0, oy + Y1), slice(ox + X0, ox + X1))
-        thr = leaf_sheet_quantiles(S)[round(100 * (1.0 - bg.backdrop_coverage))]
+        thr = leaf_sheet_quantiles(S, leaf_scale(cam.fx))[round(100 * (1.0 - bg.backdrop_coverage))]
         z_b = np.float32(bg.backdrop_z_m - 0.5 * bg.backdrop_amp_m) + np.float32(bg.backdrop_amp_m) * low
         z_b += sheet["depth_off_m"][sl]
         m = ((sheet["pixel_value"][sl] > thr) & (z_b < z)).view(np.uint8)

@@ -191,7 +191,7 @@ def render_scene(
 def warm_up(camera: CameraConfig | None = None) -> None:
     """Bake the cached textures for this camera size now (about a second, once per process), so a
     live camera's first frame is not slow."""
-    from .textures import background_albedo, leaf_sheet, leaf_sheet_quantiles, noise_texture
+    from .textures import background_albedo, leaf_scale, leaf_sheet, leaf_sheet_quantiles, noise_texture
 
     cam = camera or CameraConfig()
     S = texture_size(cam.width, cam.height)
@@ -200,8 +200,8 @@ def warm_up(camera: CameraConfig | None = None) -> None:
     white_noise("normal", S)
     white_noise("uniform", S)
     background_albedo(S)
-    leaf_sheet(S)
-    leaf_sheet_quantiles(S)
+    leaf_sheet(S, leaf_scale(cam.fx))
+    leaf_sheet_quantiles(S, leaf_scale(cam.fx))
 
 
 def render_frame(cfg: SceneConfig, seed: int) -> SynthFrame:

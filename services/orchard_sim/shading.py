@@ -13,7 +13,7 @@ import numpy as np
 
 from .raycast import Geometry, ray_axes
 from .scene import FAR_WALL, FIRST_OBJECT, GROUND, SKY, Scene
-from .textures import background_albedo, leaf_sheet, texture_size, white_noise
+from .textures import background_albedo, leaf_scale, leaf_sheet, texture_size, white_noise
 
 Vec = tuple[np.ndarray, np.ndarray, np.ndarray]
 
@@ -63,7 +63,7 @@ def shade(scene: Scene, geo: Geometry, rng: np.random.Generator, colour_noise: f
     baked = background_albedo(S)
     # Canopy backdrop: the baked leaf sheet (same offset as the ray cast), Lambert per leaf, light
     # through the blades when the sun is behind them.
-    sheet = leaf_sheet(S)
+    sheet = leaf_sheet(S, leaf_scale(cam.fx))
     oy8, ox8 = scene.background.offsets[8]
     sl8 = (slice(oy8 + Y0, oy8 + Y0 + h), slice(ox8 + X0, ox8 + X0 + w))
     nl = sheet["normal"] @ np.asarray(Ld, np.float32)
@@ -72,6 +72,7 @@ def shade(scene: Scene, geo: Geometry, rng: np.random.Generator, colour_noise: f
     chans = [
         sheet["albedo"][c][sl8] * (np.float32(amb[c] * 1.1) + np.float32(sun[c]) * lam) for c in range(3)
     ]
+
     def rows_of(m: np.ndarray) -> tuple[int, int] | None:
         """Row span holding mask pixels: layers are coloured only there."""
         rows = np.flatnonzero(m.any(axis=1))

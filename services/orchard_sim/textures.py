@@ -89,8 +89,13 @@ def background_albedo(size: int) -> dict[str, np.ndarray]:
     return out
 
 
+def leaf_scale(fx: float) -> float:
+    """Leaf-sheet blade size factor for a focal length (px): blades are 20-46 px at fx = 615."""
+    return float(np.clip(round(fx / 615.0 * 20) / 20, 0.25, 4.0))
+
+
 @lru_cache(maxsize=4)
-def leaf_sheet(size: int) -> dict[str, np.ndarray]:
+def leaf_sheet(size: int, scale: float = 1.0) -> dict[str, np.ndarray]:
     """A baked canopy of overlapping lens-shaped leaves (painter's order), for the foliage backdrop.
 
     id: (size, size) int32 leaf index per pixel, 0 = gap. value: (n + 1,) float32 per-leaf cover key
@@ -105,11 +110,11 @@ def leaf_sheet(size: int) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(31)
     mid = noise_texture("mid", size)
     area = size * size
-    n = int(2.6 * area / 420.0)  # mean blade area ~420 px: about 2.6 layers deep
+    n = int(2.6 * area / (420.0 * scale * scale))  # mean blade area ~420 px at scale 1: 2.6 layers deep
     ids = np.zeros((size, size), np.int32)
     cx = rng.uniform(-20, size + 20, n)
     cy = rng.uniform(-20, size + 20, n)
-    length = rng.uniform(20, 46, n)
+    length = rng.uniform(20, 46, n) * scale
     width = length * rng.uniform(0.36, 0.55, n)
     ang = rng.uniform(0, np.pi, n)
     # Lens outlines, all at once: half width (1 - t^2) along the blade.
@@ -145,7 +150,9 @@ def leaf_sheet(size: int) -> dict[str, np.ndarray]:
     hi = noise_texture("high", size)
     shade_px = (rib * edge * (0.9 + 0.2 * hi)).astype(np.float32)
     albedo = np.stack([base[ids, c].astype(np.float32) * shade_px for c in range(3)])
-    tilt = rng.uniform(-0.0012, 0.0012, n + 1).astype(np.float32)  # metres per pixel along the blade
+    tilt = (rng.uniform(-0.0012, 0.0012, n + 1) / scale).astype(
+        np.float32
+    )  # metres per pixel along the blade
     offset = rng.uniform(-0.03, 0.03, n + 1).astype(np.float32)
     depth_off = offset[ids] + tilt[ids] * along
     out = {
@@ -162,6 +169,6 @@ def leaf_sheet(size: int) -> dict[str, np.ndarray]:
 
 
 @lru_cache(maxsize=4)
-def leaf_sheet_quantiles(size: int) -> np.ndarray:
+def leaf_sheet_quantiles(size: int, scale: float = 1.0) -> np.ndarray:
     """101 quantiles of leaf_sheet pixel_value: threshold for a wanted backdrop coverage."""
-    return np.percentile(leaf_sheet(size)["pixel_value"][::4, ::4], np.arange(101)).astype(np.float32)
+    return np.percentile(leaf_sheet(size, scale)["pixel_value"][::4, ::4], np.arange(101)).astype(np.float32)
