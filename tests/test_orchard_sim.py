@@ -371,3 +371,26 @@ def test_show_draws_a_picture(tmp_path):
     img = draw_frame(f)
     assert img.shape == f.color.shape and not np.array_equal(img, f.color)
     assert frame_panel(f).shape == (480, 1280, 3)
+
+
+def test_cli_help_and_bench(tmp_path, capsys):
+    import json
+
+    from services.cli import main
+
+    for words in (["dataset", "synth"], ["dataset", "show"], ["bench", "synth"]):
+        with pytest.raises(SystemExit) as exc:
+            main([*words, "--help"])
+        assert exc.value.code == 0
+    out = tmp_path / "bench.json"
+    assert (
+        main(["bench", "synth", "--frames", "3", "--warmup", "1", "--clouds", "2", "--json", str(out)]) == 0
+    )
+    res = json.loads(out.read_text())
+    assert res["stages"]["total"]["median_ms"] > 0 and set(res["clouds"]) == set(CONDITIONS)
+    assert main(["dataset", "show", "seed:1", "--out", str(tmp_path / "a.png"), "--scale", "0.5"]) == 0
+    assert (tmp_path / "a.png").stat().st_size > 1000
+    assert main(["dataset", "show", str(tmp_path / "missing"), "--out", str(tmp_path / "b.png")]) == 2
+    assert (
+        main(["dataset", "synth", "--out", str(tmp_path / "s"), "--frames", "1", "--condition", "fog"]) == 2
+    )
