@@ -2,12 +2,14 @@
 
 Reports per-stage and end-to-end p50/p95/p99 latency, throughput, and CPU and peak RSS of every service,
 against the 0.32 s budget; writes JSON and a PNG chart. The first ``--warmup`` frames are left out of the
-latency figures (model warm-up), not out of the accounting.
+latency figures (model warm-up), not out of the accounting. ``--compare recognition=1,2`` runs the
+benchmark once per worker count and reports the throughput ratio.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import time
@@ -15,8 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from services.launcher.pipeline import Observer, Pipeline
+from services.launcher.pipeline import Observer, Pipeline, PipelineOptions
 from services.launcher.up import add_common_arguments, expected_instances, options_from_args, wait_live
+from services.runtime.accounting import trail_latency
 from services.runtime.metrics import BUDGET_S
 from services.runtime.plots import bar_chart
 
@@ -28,6 +31,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", type=int, default=60, help="frames to send (default 60)")
     p.add_argument(
         "--warmup", type=int, default=5, help="first frames left out of the latency figures (default 5)"
+    )
+    p.add_argument(
+        "--compare",
+        default="",
+        metavar="STAGE=A,B",
+        help="run once per worker count of STAGE (e.g. recognition=1,2) and report the fps ratio",
     )
     p.add_argument("--out", type=Path, default=Path("bench-pipeline.json"), help="JSON results")
     p.add_argument("--chart", type=Path, default=None, help="PNG chart (default: next to --out)")
@@ -51,10 +60,8 @@ def pct(values, qs=(50, 95, 99)) -> dict[str, float]:
     return {f"p{q}": float(np.percentile(a, q)) for q in qs} if a.size else {}
 
 
-def run(args: argparse.Namespace) -> int:
-    if args.rate_hz is None:
-        args.rate_hz = 10.0  # above the pipeline's capacity on 2 cores: measures throughput as well
-    opts = options_from_args(args)
+def measure(opts: PipelineOptions, frames: int, rate_hz: float, warmup: int) -> dict:
+    """Start the pipeline, send ``frames`` at ``rate_hz``, wait for every outcome, stop; the figures."""
     pipe = Pipeline(opts)
     obs = None
     try:
@@ -64,11 +71,11 @@ def run(args: argparse.Namespace) -> int:
         cpu0 = {p.instance: proc_stats(p.proc.pid)[0] for p in pipe.procs}
         t0 = time.monotonic()
         obs.ledger.expect_from(0)
-        pipe.start_camera([f"max_frames={args.frames}"])
-        deadline = t0 + 60 + args.frames * 2
-        while sum(obs.ledger.totals().values()) < args.frames and time.monotonic() < deadline:
-            if time.monotonic() - t0 > args.frames / args.rate_hz + 2:
-                obs.ledger.mark_expected(args.frames - 1)  # all were sent by now
+        pipe.start_camera([f"max_frames={frames}"])
+        deadline = t0 + 60 + frames * 2
+        while sum(obs.ledger.totals().values()) < frames and time.monotonic() < deadline:
+            if time.monotonic() - t0 > frames / rate_hz + 2:
+                obs.ledger.mark_expected(frames - 1)  # all were sent by now
             obs.ledger.expire()
             if pipe.dead():
                 raise RuntimeError(f"{pipe.dead()[0].instance} died; logs in {opts.log_dir}")
@@ -84,28 +91,25 @@ def run(args: argparse.Namespace) -> int:
             }
     finally:
         codes = pipe.stop()
-    # Latency of frames after the warm-up (frame ids are in order of capture).
-    keep = [i for i, msg in enumerate(obs.poses) if msg.header.frame_id >= args.warmup]
-    e2e = [obs.e2e_s[i] for i in keep]
-    stages: dict[str, list[float]] = {}
-    for i in keep:
-        from services.runtime.accounting import trail_latency
-
-        msg = obs.poses[i]
-        lat = trail_latency(msg.header, msg.header.stamp_ns + int(obs.e2e_s[i] * 1e9))
+        if obs is not None:
+            obs.close()
+    e2e, stages = [], {}
+    for msg, e2e_s in zip(obs.poses, obs.e2e_s):
+        if msg.header.frame_id < warmup:
+            continue
+        e2e.append(e2e_s)
+        lat = trail_latency(msg.header, msg.header.stamp_ns + int(e2e_s * 1e9))
         for s, v in lat.stages_s.items():
             stages.setdefault(s, []).append(v)
         stages.setdefault("bus", []).append(lat.transit_s)
     totals = obs.ledger.totals()
-    span = (obs.processed_at[-1] - obs.processed_at[0]) if len(obs.processed_at) > 1 else float("nan")
-    fps = (len(obs.processed_at) - 1) / span if len(obs.processed_at) > 1 else 0.0
-    n_apples = [sum(1 for g in msg.grasps) for msg in obs.poses]
+    span = (obs.processed_at[-1] - obs.processed_at[0]) if len(obs.processed_at) > 1 else 0.0
     e = pct(e2e)
-    report = {
+    return {
         "benchmark": "pipeline",
-        "frames_sent": args.frames,
-        "rate_hz": args.rate_hz,
-        "workers": opts.workers or {},
+        "frames_sent": frames,
+        "rate_hz": rate_hz,
+        "workers": dict(opts.workers),
         "processed": totals.get("processed", 0),
         "dropped": totals.get("dropped", 0),
         "lost": totals.get("lost", 0),
@@ -113,10 +117,10 @@ def run(args: argparse.Namespace) -> int:
         "e2e_p50_s": e.get("p50"),
         "e2e_p95_s": e.get("p95"),
         "e2e_p99_s": e.get("p99"),
-        "fps": fps,
+        "fps": (len(obs.processed_at) - 1) / span if span > 0 else 0.0,
         "frames_over_budget": int(sum(v > BUDGET_S for v in e2e)),
         "budget_s": BUDGET_S,
-        "grasps_per_frame_mean": float(np.mean(n_apples)) if n_apples else 0.0,
+        "fruits_per_frame_mean": float(np.mean([len(msg.grasps) for msg in obs.poses])) if obs.poses else 0.0,
         "stages": {s: pct(v) for s, v in stages.items()},
         "services": services,
         "exit_codes": codes,
@@ -124,38 +128,80 @@ def run(args: argparse.Namespace) -> int:
         "cpu_count": os.cpu_count(),
         "elapsed_s": elapsed_s,
     }
-    obs.close()
+
+
+def print_report(r: dict) -> None:
     print(
-        f"frames {args.frames} at {args.rate_hz} Hz, workers {opts.workers or 'one each'}: processed "
-        f"{report['processed']}, dropped {report['dropped']} {report['drops_by_reason']}, lost {report['lost']}"
+        f"frames {r['frames_sent']} at {r['rate_hz']} Hz, workers {r['workers'] or 'one each'}: processed "
+        f"{r['processed']}, dropped {r['dropped']} {r['drops_by_reason']}, lost {r['lost']}; "
+        f"{r['fruits_per_frame_mean']:.1f} fruits/frame"
     )
     print(f"{'stage':<18} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8}")
-    for s, v in report["stages"].items():
+    for s, v in r["stages"].items():
         print(f"{s:<18} {v['p50'] * 1e3:>8.1f} {v['p95'] * 1e3:>8.1f} {v['p99'] * 1e3:>8.1f}")
-    if e:
+    if r["e2e_p50_s"] is not None:
         print(
-            f"{'end to end':<18} {e['p50'] * 1e3:>8.1f} {e['p95'] * 1e3:>8.1f} {e['p99'] * 1e3:>8.1f}   "
-            f"(goal p50 <= {GOALS['e2e_p50_s'] * 1e3:.0f}, p99 <= {GOALS['e2e_p99_s'] * 1e3:.0f}; budget {BUDGET_S} s)"
+            f"{'end to end':<18} {r['e2e_p50_s'] * 1e3:>8.1f} {r['e2e_p95_s'] * 1e3:>8.1f} "
+            f"{r['e2e_p99_s'] * 1e3:>8.1f}   (goal p50 <= {GOALS['e2e_p50_s'] * 1e3:.0f}, "
+            f"p99 <= {GOALS['e2e_p99_s'] * 1e3:.0f}; budget {BUDGET_S * 1e3:.0f})"
         )
-    print(f"throughput {fps:.2f} frames/s; {report['frames_over_budget']} frame(s) over budget")
+    print(f"throughput {r['fps']:.2f} frames/s; {r['frames_over_budget']} frame(s) over budget")
     print(f"{'service':<22} {'cpu cores':>9} {'peak RSS MB':>12}")
-    for name, v in services.items():
+    for name, v in r["services"].items():
         print(f"{name:<22} {v['cpu_cores']:>9.2f} {v['peak_rss_mb']:>12.0f}")
-    args.out.write_text(json.dumps(report, indent=2))
-    chart = args.chart or args.out.with_suffix(".png")
-    labels = [*report["stages"], "end to end"]
+
+
+def draw(r: dict, chart: Path) -> None:
+    if r["e2e_p50_s"] is None:
+        return
+    labels = [*r["stages"], "end to end"]
     series = {
-        q: [report["stages"][s][q] * 1e3 for s in report["stages"]] + [e.get(q, 0) * 1e3]
+        q: [r["stages"][s][q] * 1e3 for s in r["stages"]] + [r[f"e2e_{q}_s"] * 1e3]
         for q in ("p50", "p95", "p99")
     }
-    if e:
-        bar_chart(
-            chart,
-            f"pomona pipeline latency, {fps:.1f} fps, {os.cpu_count()} cores",
-            labels,
-            series,
-            "ms",
-            line=(f"budget {BUDGET_S * 1e3:.0f} ms", BUDGET_S * 1e3),
-        )
-    print(f"wrote {args.out} and {chart}")
+    bar_chart(
+        chart,
+        f"pomona pipeline latency, {r['fps']:.1f} fps, {r['cpu_count']} cores",
+        labels,
+        series,
+        "ms",
+        line=(f"budget {BUDGET_S * 1e3:.0f} ms", BUDGET_S * 1e3),
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    rate_hz = args.rate_hz or 10.0  # above the pipeline's capacity on 2 cores: measures throughput as well
+    args.rate_hz = rate_hz
+    opts = options_from_args(args)
+    chart = args.chart or args.out.with_suffix(".png")
+    if not args.compare:
+        report = measure(opts, args.frames, rate_hz, args.warmup)
+        print_report(report)
+        draw(report, chart)
+        args.out.write_text(json.dumps(report, indent=2))
+        print(f"wrote {args.out} and {chart}")
+        return 0
+    stage, _, counts = args.compare.partition("=")
+    runs = []
+    for n in [int(c) for c in counts.split(",")]:
+        o = copy.deepcopy(opts)
+        o.workers[stage] = n
+        print(f"\n=== {stage} x{n} ===")
+        runs.append(measure(o, args.frames, rate_hz, args.warmup))
+        print_report(runs[-1])
+    base = runs[0]["fps"] or float("nan")
+    report = {
+        "benchmark": "pipeline-compare",
+        "stage": stage,
+        "runs": runs,
+        "fps": [r["fps"] for r in runs],
+        "fps_ratio": [r["fps"] / base for r in runs],
+    }
+    print(
+        f"\n{stage} workers {counts}: fps {', '.join(f'{r:.2f}' for r in report['fps'])}; "
+        f"ratio {', '.join(f'{x:.2f}' for x in report['fps_ratio'])}"
+    )
+    draw(runs[-1], chart)
+    args.out.write_text(json.dumps(report, indent=2))
+    print(f"wrote {args.out}")
     return 0
