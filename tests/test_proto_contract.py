@@ -187,16 +187,19 @@ def hostile_corpus() -> dict[str, bytes]:
 @pytest.mark.parametrize("case", sorted(hostile_corpus()))
 def test_hostile_corpus_rejected_fast_with_bounded_memory(case):
     payload = hostile_corpus()[case]
+    best_s = float("inf")
+    for _ in range(3):  # the best of three: a shared CI box may stall one run
+        t0 = time.perf_counter()
+        with pytest.raises(DecodeError):
+            codec.decode(payload, m.Frame)
+        best_s = min(best_s, time.perf_counter() - t0)
     tracemalloc.start()
-    t0 = time.perf_counter()
     with pytest.raises(DecodeError):
         codec.decode(payload, m.Frame)
-    elapsed_s = time.perf_counter() - t0
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
-    # Generous bounds for a shared CI box; the point is no 4 GiB allocation and no quadratic blow-up.
-    assert elapsed_s < 0.05, f"{case}: {elapsed_s * 1e3:.1f} ms"
-    assert peak < 16 * 1024 * 1024, f"{case}: peak {peak} bytes"
+    assert best_s < 0.010, f"{case}: {best_s * 1e3:.2f} ms"
+    assert peak < 4 * 1024 * 1024, f"{case}: peak {peak} bytes"  # no 4 GiB allocation, no blow-up
 
 
 @settings(max_examples=300, deadline=None)
