@@ -51,9 +51,11 @@ def run(args: argparse.Namespace) -> int:
     cfg = SceneConfig(camera=cam, dense_clutter=args.dense_clutter)
     S = texture_size(cam.width, cam.height)
     stages = {k: [] for k in ("sample", "raycast", "shade", "depth_model", "truth", "total")}
+    cpu_ms = []  # process CPU time per frame: the work one dedicated core does, whatever else runs
     n_apples = []
     truths = []
     for i in tqdm(range(args.warmup + args.frames), desc="frames", unit="frame"):
+        c0 = time.process_time()
         t0 = time.perf_counter()
         rng = np.random.default_rng(args.seed + i)
         scene = sample_scene(cfg, rng, S)
@@ -66,13 +68,16 @@ def run(args: argparse.Namespace) -> int:
         t4 = time.perf_counter()
         _, tr = apple_truth(scene, geo, cfg.max_angle_rad)
         t5 = time.perf_counter()
+        c5 = time.process_time()
         if i < args.warmup:
             continue
+        cpu_ms.append((c5 - c0) * 1000)
         for k, a, b in zip(stages, (t0, t1, t2, t3, t4, t0), (t1, t2, t3, t4, t5, t5)):
             stages[k].append((b - a) * 1000)
         n_apples.append(scene.apples.n)
         truths.extend(tr)
     frame_stats = {k: _stats(v) for k, v in stages.items()}
+    cpu_stats = _stats(cpu_ms)
     clouds = {}
     for cond in CONDITIONS:
         if args.clouds <= 0:
@@ -106,9 +111,12 @@ def run(args: argparse.Namespace) -> int:
         "opencv_threads": args.threads,
         "cpu_affinity": sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
         "stages": frame_stats,
+        "cpu_time_per_frame": cpu_stats,
+        "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
         "fps_at_median": 1000.0 / med if med > 0 else None,
         "target_ms": 50.0,
         "meets_target": med <= 50.0,
+        "meets_target_cpu_time": cpu_stats["median_ms"] <= 50.0,
         "clouds": clouds,
         "truth": truth_stats,
     }
@@ -117,7 +125,13 @@ def run(args: argparse.Namespace) -> int:
     for k, s in frame_stats.items():
         print(f"{k:<12} {s['median_ms']:>10.1f} {s['p90_ms']:>10.1f} {s['max_ms']:>10.1f}")
     print(
-        f"=> {result['fps_at_median']:.1f} fps at the median; target <= 50 ms: {'met' if result['meets_target'] else 'MISSED'}"
+        f"{'cpu time':<12} {cpu_stats['median_ms']:>10.1f} {cpu_stats['p90_ms']:>10.1f} {cpu_stats['max_ms']:>10.1f}"
+    )
+    load = result["load_average"][0] if result["load_average"] else float("nan")
+    print(
+        f"=> {result['fps_at_median']:.1f} fps at the median wall time; target <= 50 ms: "
+        f"{'met' if result['meets_target'] else 'MISSED'} (load average {load:.1f}: on a shared machine wall "
+        "time includes waiting for the core; cpu time is the work itself)"
     )
     if vis:
         print(
