@@ -160,7 +160,9 @@ def test_visible_centre_box_and_angles(frames):
 
 
 def test_visible_fraction_of_a_lone_apple_is_one():
-    cfg = SceneConfig(n_apples=(1, 1), n_leaves=(0, 0), n_branches=(0, 0), depth=DepthModelConfig.off())
+    cfg = SceneConfig(
+        n_apples=(1, 1), n_leaves=(0, 0), n_branches=(0, 0), n_twigs=(0, 0), depth=DepthModelConfig.off()
+    )
     seen = 0
     for s in range(12):
         f = render_frame(cfg, s)

@@ -87,7 +87,9 @@ class SceneConfig:
     """What a frame of the synthetic orchard contains.
 
     Apple centres lie 0.5-1.5 m from the camera (``canopy_distance_m`` bounds the centre depth z).
-    With ``dense_clutter`` apples hang in touching clusters (gap 0-``cluster_gap_m``).
+    With ``dense_clutter`` apples hang in touching clusters (gap 0-``cluster_gap_m``). Twigs (thin
+    cylinders) start at apples' stems and carry ``twig_leaf_share`` of the leaves; ``exposure`` is the
+    camera's auto-exposure gain on all light.
     ``max_angle_rad``: apples whose true grasp angles (geometry.approach_angles) exceed it have them
     clipped to it and ``AppleTruth.angles_clipped`` set (a heavily occluded apple's visible centre can
     sit far off the viewing ray).
@@ -106,6 +108,10 @@ class SceneConfig:
     leaf_length_m: tuple[float, float] = (0.06, 0.11)
     n_branches: tuple[int, int] = (0, 3)
     branch_radius_m: tuple[float, float] = (0.006, 0.025)
+    n_twigs: tuple[int, int] = (1, 6)
+    twig_radius_m: tuple[float, float] = (0.002, 0.005)
+    twig_leaf_share: float = 0.3
+    exposure: tuple[float, float] = (0.95, 1.45)
     backdrop_coverage: tuple[float, float] = (0.3, 0.9)
     background: bool = True
     sun_brightness: tuple[float, float] = (0.55, 1.35)

@@ -105,6 +105,8 @@ class Lighting:
     ambient: float
     sky_rgb: np.ndarray  # (3,)
     dapple: float  # 0..1 strength of canopy shadow dapples
+    exposure: float = 1.0  # camera gain on all light
+    foliage_tint: np.ndarray = field(default_factory=lambda: np.ones(3, np.float32))  # (3,) leaf colour gain
 
 
 @dataclass
@@ -210,7 +212,7 @@ def make_leaves(centre: np.ndarray, rng: np.random.Generator, length_m=(0.06, 0.
     width = length * rng.uniform(0.38, 0.55, n)
     g = rng.uniform(0.0, 1.0, n)
     rgb = np.stack(
-        [0.13 + 0.16 * g + rng.normal(0, 0.02, n), 0.33 + 0.25 * g + rng.normal(0, 0.03, n), 0.07 + 0.08 * g],
+        [0.15 + 0.18 * g + rng.normal(0, 0.02, n), 0.36 + 0.26 * g + rng.normal(0, 0.03, n), 0.07 + 0.08 * g],
         axis=-1,
     )
     return Leaves(
@@ -263,10 +265,24 @@ def make_branches(p0, p1, radius, rng: np.random.Generator) -> Branches:
     )
 
 
-def _sample_branches(cfg: SceneConfig, canopy_z: float, rng: np.random.Generator) -> Branches:
+def _sample_branches(cfg: SceneConfig, canopy_z: float, apples: Apples, rng: np.random.Generator) -> Branches:
+    """Branches (thick, across the view) then twigs (thin, from apples' stems or anywhere)."""
     cam = cfg.camera
     n = int(rng.integers(cfg.n_branches[0], cfg.n_branches[1] + 1))
     p0, p1, rad = [], [], []
+    for _ in range(int(rng.integers(cfg.n_twigs[0], cfg.n_twigs[1] + 1))):
+        if apples.n and rng.random() < 0.7:
+            i = int(rng.integers(apples.n))
+            a = apples.centre[i] + apples.up[i] * (apples.radius[i] - 0.004)  # from inside the stem cavity
+        else:
+            a = ray_of_pixel(cam, rng.uniform(0, 1) * cam.width, rng.uniform(0, 1) * cam.height) * canopy_z
+        d = _unit(rng.normal(size=3) * np.array([1.0, 0.6, 0.5]) + np.array([0.0, -0.6, 0.0]))
+        b = a + d * rng.uniform(0.12, 0.4)
+        if b[2] < 0.3:
+            continue
+        p0.append(a)
+        p1.append(b)
+        rad.append(rng.uniform(*cfg.twig_radius_m))
     for _ in range(n):
         z0 = canopy_z + rng.uniform(-0.1, 0.35)
         z1 = z0 + rng.uniform(-0.25, 0.25)
@@ -280,7 +296,25 @@ def _sample_branches(cfg: SceneConfig, canopy_z: float, rng: np.random.Generator
     return make_branches(np.reshape(p0, (-1, 3)), np.reshape(p1, (-1, 3)), np.asarray(rad), rng)
 
 
-def sample_lighting(rng: np.random.Generator, brightness=(0.55, 1.35)) -> Lighting:
+def _twig_leaves(cfg: SceneConfig, leaves: Leaves, branches: Branches, rng: np.random.Generator) -> Leaves:
+    """Move a share of the leaves onto the twigs (thin branches): leaves grow along them."""
+    twigs = np.flatnonzero(branches.radius <= cfg.twig_radius_m[1])
+    if not len(twigs) or not leaves.n:
+        return leaves
+    k = round(cfg.twig_leaf_share * leaves.n)
+    for j in rng.choice(leaves.n, size=min(k, leaves.n), replace=False):
+        t = int(rng.choice(twigs))
+        s = rng.uniform(0.1, 1.0) * branches.length[t]
+        p = branches.p0[t] + branches.axis[t] * s
+        # The blade's base sits on the twig: its centre half a blade away, along the blade axis.
+        e1 = leaves.e1[j]
+        if e1 @ branches.axis[t] < 0:
+            e1 = -e1
+        leaves.centre[j] = p + e1 * leaves.half_len[j] * 1.05
+    return leaves
+
+
+def sample_lighting(rng: np.random.Generator, brightness=(0.55, 1.35), exposure=(1.0, 1.0)) -> Lighting:
     # Sun somewhere in the upper hemisphere (-y is up in O), from in front or behind the camera.
     el = rng.uniform(0.15, 1.3)
     az = rng.uniform(-np.pi, np.pi)
@@ -294,6 +328,9 @@ def sample_lighting(rng: np.random.Generator, brightness=(0.55, 1.35)) -> Lighti
         ambient=float(rng.uniform(0.3, 0.48) * (0.8 + 0.6 * overcast)),
         sky_rgb=sky.astype(np.float32),
         dapple=float(rng.uniform(0.0, 0.6) * (1 - overcast)),
+        exposure=float(rng.uniform(*exposure)),
+        # From deep green to the yellow-green of sunlit orchard leaves.
+        foliage_tint=np.array([1.0, 1.0, 1.0]) + rng.uniform(0.0, 1.0) * np.array([0.45, 0.12, -0.05]),
     )
 
 
@@ -330,7 +367,9 @@ def sample_scene(cfg: SceneConfig, rng: np.random.Generator, tex_size: int) -> S
         varieties = [varieties[0]] * len(varieties)
     apples = make_apples(centres, radii, varieties, rng)
     leaves = _sample_leaves(cfg, apples, canopy_z, rng)
-    branches = _sample_branches(cfg, canopy_z, rng)
-    light = sample_lighting(rng, cfg.sun_brightness)
+    branches = _sample_branches(cfg, canopy_z, apples, rng)
+    leaves = _twig_leaves(cfg, leaves, branches, rng)
+    light = sample_lighting(rng, cfg.sun_brightness, cfg.exposure)
+    leaves.rgb = np.clip(leaves.rgb * light.foliage_tint.astype(np.float32), 0.0, 1.0).astype(np.float32)
     bg = sample_background(cfg, canopy_z, apples, rng, tex_size)
     return Scene(cfg.camera, apples, leaves, branches, bg, light)

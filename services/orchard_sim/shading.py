@@ -47,8 +47,10 @@ def shade(scene: Scene, geo: Geometry, rng: np.random.Generator, colour_noise: f
     high = geo.high.ravel()
     L = scene.light
     Ld = tuple(float(x) for x in L.sun_dir)
-    sun = tuple(float(x) * L.sun for x in (1.0, 0.97, 0.9))
-    amb = tuple(float(L.ambient * (0.6 + 0.4 * s / L.sky_rgb.max())) for s in L.sky_rgb)
+    ex = L.exposure
+    sun = tuple(float(x) * L.sun * ex for x in (1.0, 0.97, 0.9))
+    amb = tuple(float(L.ambient * ex * (0.6 + 0.4 * s / L.sky_rgb.max())) for s in L.sky_rgb)
+    tint = tuple(float(t) for t in L.foliage_tint)
     # Canopy shadow dapples: low-frequency modulation of the sun on everything near.
     if L.dapple > 0:
         dapple2 = np.float32(1.0) - np.float32(L.dapple) * np.clip((geo.low - 0.45) * 4.0, 0.0, 1.0)
@@ -70,7 +72,8 @@ def shade(scene: Scene, geo: Geometry, rng: np.random.Generator, colour_noise: f
     leaf_light = np.clip(nl, 0.0, None) + np.float32(0.3) * np.clip(-nl, 0.0, None)
     lam = leaf_light[sheet["id"][sl8]] * dapple2
     chans = [
-        sheet["albedo"][c][sl8] * (np.float32(amb[c] * 1.1) + np.float32(sun[c]) * lam) for c in range(3)
+        sheet["albedo"][c][sl8] * (np.float32(amb[c] * 1.1 * tint[c]) + np.float32(sun[c] * tint[c]) * lam)
+        for c in range(3)
     ]
 
     def rows_of(m: np.ndarray) -> tuple[int, int] | None:
@@ -91,7 +94,7 @@ def shade(scene: Scene, geo: Geometry, rng: np.random.Generator, colour_noise: f
     if span:
         r0, r1 = span
         for c in range(3):
-            gain = np.float32((amb[c] * 1.6 + 0.5 * sun[c]) * 0.8)
+            gain = np.float32((amb[c] * 1.6 + 0.5 * sun[c]) * 0.8 * tint[c])
             haze = np.float32(0.12 * L.sky_rgb[c] * (0.5 + 0.5 * L.ambient))
             cv2.copyTo(baked["wall"][c][sl][r0:r1] * gain + haze, m[r0:r1], chans[c][r0:r1])
     m = (obj2 == SKY).view(np.uint8)
@@ -99,7 +102,7 @@ def shade(scene: Scene, geo: Geometry, rng: np.random.Generator, colour_noise: f
     if span:
         r0, r1 = span
         t = np.clip(np.arange(Y0 + r0, Y0 + r1, dtype=np.float32) / cam.height, 0.0, 1.0)[:, None]
-        bright = np.float32(0.6 + 0.4 * min(L.sun, 1.2))
+        bright = np.float32((0.7 + 0.4 * min(L.sun, 1.2)) * ex)
         cloud = baked["cloud"][sl][r0:r1]
         for c in range(3):
             sky = (np.float32(L.sky_rgb[c]) * (1.0 - 0.35 * t) + np.float32(0.35) * t) * bright

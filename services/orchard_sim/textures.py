@@ -132,7 +132,7 @@ def leaf_sheet(size: int, scale: float = 1.0) -> dict[str, np.ndarray]:
     normal = rng.normal(size=(n + 1, 3)) + np.array([0.0, -0.3, -1.3])
     normal /= np.linalg.norm(normal, axis=1, keepdims=True)
     g = rng.uniform(0.0, 1.0, n + 1)
-    base = np.stack([0.09 + 0.14 * g, 0.24 + 0.22 * g, 0.05 + 0.07 * g], axis=1)
+    base = np.stack([0.11 + 0.16 * g, 0.28 + 0.24 * g, 0.05 + 0.07 * g], axis=1)
     base *= rng.uniform(0.75, 1.15, (n + 1, 1))
     base[0] = (0.03, 0.06, 0.02)  # gaps (never shown: they are not backdrop)
     # Distance from each pixel to its leaf's axis, for the midrib and tilt.
