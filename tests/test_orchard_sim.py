@@ -81,7 +81,7 @@ def test_camera_is_configurable():
 
 def test_masks_agree_with_depth(frames):
     """Every mask pixel lies on its apple's sphere and has a sensor depth near it unless dropped out."""
-    n_checked = 0
+    n_checked = n_read = 0
     for f in frames:
         sigma = DepthModelConfig().noise_sigma_at_1m_m
         for i, a in enumerate(f.apples):
@@ -95,9 +95,10 @@ def test_masks_agree_with_depth(frames):
             got = z_meas > 0
             tol = 5 * sigma * z_true**2 + 0.0006
             assert np.all(np.abs(z_meas[got] - z_true[got]) <= tol[got])
-            assert got.mean() > 0.5 or m.sum() < 40  # dropouts are a minority
             n_checked += int(m.sum())
+            n_read += int(got.sum())
     assert n_checked > 2000
+    assert n_read > 0.8 * n_checked  # holes are a minority (a blob hole may still eat most of one apple)
 
 
 def test_no_apple_pixels_outside_masks(frames):

@@ -115,7 +115,7 @@ class SceneConfig:
     backdrop_coverage: tuple[float, float] = (0.3, 0.9)
     background: bool = True
     sun_brightness: tuple[float, float] = (0.55, 1.35)
-    cluster_size: tuple[int, int] = (2, 6)
+    cluster_size: tuple[int, int] = (3, 7)
     cluster_gap_m: float = 0.002
     max_angle_rad: float = 0.7853981633974483
     colour_noise: float = 0.015

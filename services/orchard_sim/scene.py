@@ -173,17 +173,24 @@ def _free(c: np.ndarray, r: float, centres: list[np.ndarray], radii: list[float]
 
 
 def _sample_apple_positions(cfg: SceneConfig, n: int, canopy_z: float, rng: np.random.Generator):
+    """Apple centres (n', 3) and radii (n',), n' <= n (a crowded draw may place fewer).
+
+    Normal scenes: apples spread over the view, at least 4 mm apart. Dense clutter: clusters of
+    ``cluster_size`` apples, each new one touching (gap 0-cluster_gap_m) a member of its cluster.
+    """
     cam = cfg.camera
     zlo, zhi = cfg.canopy_distance_m
     centres: list[np.ndarray] = []
     radii: list[float] = []
+    cluster: list[int] = []  # indices of the current cluster's apples
+    target = 0
     tries = 0
     while len(centres) < n and tries < 60 * max(n, 1):
         tries += 1
         r = rng.uniform(*cfg.radius_m)
-        if cfg.dense_clutter and centres and rng.random() < 0.8:
-            # Touch an existing apple: clusters.
-            j = int(rng.integers(len(centres)))
+        grow = cfg.dense_clutter and cluster and len(cluster) < target
+        if grow:
+            j = cluster[int(rng.integers(len(cluster)))]
             d = _unit(rng.normal(size=3) * np.array([1.0, 1.0, 0.6]))
             c = centres[j] + d * (radii[j] + r + rng.uniform(0.0, cfg.cluster_gap_m))
         else:
@@ -199,6 +206,11 @@ def _sample_apple_positions(cfg: SceneConfig, n: int, canopy_z: float, rng: np.r
         if _free(c, r, centres, radii, gap):
             centres.append(c)
             radii.append(r)
+            if grow:
+                cluster.append(len(centres) - 1)
+            else:
+                cluster = [len(centres) - 1]
+                target = int(rng.integers(cfg.cluster_size[0], cfg.cluster_size[1] + 1))
     return np.asarray(centres, np.float64).reshape(-1, 3), np.asarray(radii, np.float64)
 
 
