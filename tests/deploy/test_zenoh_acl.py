@@ -9,16 +9,22 @@ issued at test time by the shipped make-certs.sh.
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from proto import codec
 from proto.v1 import keys
+from proto.v1 import messages as m
 from services.runtime.bus import ZenohBus
 from services.runtime.config import BusConfig
-from tests.deploy.conftest import DEPLOY, free_port
+from services.runtime.geometry import T_camera_grasp
+from tests.deploy.conftest import DEPLOY, REPO, child_env, free_port
 
 pytestmark = pytest.mark.integration
 
@@ -208,6 +214,109 @@ def test_no_client_certificate_no_session(net, tmp_path):
     plain.insert_json5("scouting/multicast/enabled", "false")
     with pytest.raises(zenoh.ZError):
         zenoh.open(plain).close()
+
+
+def fresh_grasps(frame_id: int) -> m.GraspPoses:
+    """One valid grasp in the default workspace, captured now (the pose consumer rejects stale poses)."""
+    now = time.time_ns()
+    trail = [m.StageStamp(stage="camera_ingest", instance="camera_ingest-0", recv_ns=now, pub_ns=now)]
+    header = m.make_header(m.GraspPoses.SCHEMA, ROBOT, CAMERA, frame_id, now, trail)
+    pos = np.array([0.01, -0.02, 0.76])
+    grasp = m.Grasp(
+        detection_index=0,
+        centre_m=np.array([0.01, -0.02, 0.8], np.float32),
+        radius_m=0.04,
+        position_m=pos.astype(np.float32),
+        theta_rad=0.0,
+        phi_rad=0.0,
+        T_camera_grasp=T_camera_grasp(pos, 0.0, 0.0),
+        method="pointnet",
+        score=0.9,
+    )
+    return m.GraspPoses(header=header, grasps=[grasp])
+
+
+def test_real_services_work_under_the_hardened_router(net, tmp_path):
+    """The ACL allows everything the real services do: camera_ingest, pose_consumer and arm_controller
+    run as processes on their hardened configs; the test plays a recognition worker and grasp estimation
+    (with their certificates). Frames reach the worker the camera dispatched to; a grasp pose becomes an
+    arm command and an arm status."""
+    procs = []
+    logs = []
+    try:
+        for service in ("arm_controller", "pose_consumer", "camera_ingest"):
+            cfg = localize(service, net.tls_dir, net.port, tmp_path)
+            log = open(tmp_path / f"{service}.log", "w")  # noqa: SIM115 - closed below
+            logs.append(log)
+            args = [
+                sys.executable,
+                "-m",
+                f"services.{service}",
+                "--set",
+                f'common.bus.config_file="{cfg}"',
+                "--set",
+                f'common.identity.instance="{service}-0"',
+                "--set",
+                f'common.identity.robot="{ROBOT}"',
+            ]
+            if service == "camera_ingest":
+                args += [
+                    "--set",
+                    "rate_hz=4.0",
+                    "--set",
+                    "synthetic.width=320",
+                    "--set",
+                    "synthetic.height=240",
+                ]
+            if service == "arm_controller":
+                args += ["--set", "sim.time_scale=0.05"]
+            procs.append(
+                subprocess.Popen(args, cwd=REPO, env=child_env(), stdout=log, stderr=subprocess.STDOUT)
+            )
+        operator = net.bus("operator")
+        live: set[str] = set()
+        operator.watch_liveliness(
+            keys.liveliness_pattern(ROBOT, "*"),
+            lambda key, alive: live.add(key.split("/")[-2]) if alive else live.discard(key.split("/")[-2]),
+        )
+        statuses = Inbox()
+        operator.subscribe(keys.ARM_STATUS.any_key(ROBOT, "*"), statuses)
+        # The test's recognition worker: announces itself, takes the frames dispatched to it.
+        worker = net.bus("recognition")
+        frames = Inbox()
+        worker.subscribe(keys.FRAME.worker_key(ROBOT, CAMERA, "recognition-0"), frames)
+        token = worker.declare_token(keys.liveliness_key(ROBOT, "recognition", "recognition-0"))
+        deadline = time.monotonic() + 60
+        while not {"arm_controller", "pose_consumer", "camera_ingest"} <= live:
+            dead = [p for p in procs if p.poll() is not None]
+            assert not dead, (tmp_path / "arm_controller.log").read_text()[-2000:]
+            assert time.monotonic() < deadline, f"services not live under the hardened router: {live}"
+            time.sleep(0.1)
+        while not frames.items:
+            assert time.monotonic() < deadline, "no frame reached the dispatched recognition worker"
+            time.sleep(0.1)
+        frame = codec.decode(frames.items[0][1], m.Frame)
+        assert frame.header.robot == ROBOT
+        grasp = net.bus("grasp_estimation")
+        frame_id = 0
+        while not statuses.items:
+            grasp.put(keys.GRASPS, keys.GRASPS.key(ROBOT, CAMERA), codec.encode(fresh_grasps(frame_id)))
+            frame_id += 1
+            assert time.monotonic() < deadline, "a grasp pose never became an arm command and status"
+            time.sleep(0.3)
+        status = codec.decode(statuses.items[0][1], m.ArmStatus)
+        assert status.state in ("accepted", "executing", "succeeded", "failed")
+        token.close()
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        for log in logs:
+            log.close()
 
 
 # -- static checks (no sessions) -----------------------------------------------------------------------
