@@ -13,7 +13,9 @@
 # certificates from the same CA, then move ca.key OFF the boxes. Keys are written mode 0600.
 # Certificates are valid for 825 days (DAYS=... to change). Needs the openssl command.
 set -eu
-[ $# -ge 1 ] || { sed -n '2,14p' "$0"; exit 2; }
+case ${1:-} in
+  ''|-h|--help) sed -n '2,14p' "$0"; [ $# -ge 1 ] && exit 0; exit 2 ;;
+esac
 out=$1; shift
 days=${DAYS:-825}
 mkdir -p "$out"
