@@ -7,6 +7,7 @@ import re
 import shlex
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -158,3 +159,69 @@ def test_systemd_analyze_verify(tmp_path):
         if line.strip():
             problems.append(line)
     assert out.returncode == 0 and not problems, "\n".join(problems)
+
+
+def test_notify_protocol_the_units_rely_on(tmp_path):
+    """Type=notify + WatchdogSec: a service run the way systemd runs it sends READY=1, then WATCHDOG=1
+    from its loop, and STOPPING=1 with exit code 0 within TimeoutStopSec of SIGTERM."""
+    import signal
+    import socket
+
+    from services.runtime.router import open_router
+    from tests.deploy.conftest import free_port
+
+    port = free_port()
+    router = open_router([f"tcp/127.0.0.1:{port}"])
+    sock_path = tmp_path / "notify.sock"
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(str(sock_path))
+    sock.settimeout(0.5)
+    env = child_env() | {"NOTIFY_SOCKET": str(sock_path), "WATCHDOG_USEC": "1000000"}
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "services.arm_controller",
+            "--config",
+            str(DEPLOY / "config" / "arm_controller.toml"),
+            "--set",
+            f'common.bus.connect=["tcp/127.0.0.1:{port}"]',
+        ],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    got: list[tuple[float, str]] = []
+
+    def receive_until(state: str, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                got.append((time.monotonic(), sock.recv(4096).decode()))
+            except TimeoutError:
+                continue
+            if got[-1][1] == state:
+                return
+        raise AssertionError(f"no {state} within {timeout_s} s; got {[s for _, s in got]}")
+
+    try:
+        receive_until("READY=1", 60)
+        t_ready = got[-1][0]
+        receive_until("WATCHDOG=1", 5)
+        receive_until("WATCHDOG=1", 5)
+        kicks = [t for t, s in got if s == "WATCHDOG=1"]
+        # Kicked at about half the watchdog period, after READY.
+        assert kicks[0] >= t_ready and kicks[1] - kicks[0] < 1.0  # within WatchdogSec
+        t_term = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        receive_until("STOPPING=1", 5)
+        assert proc.wait(5) == 0
+        assert time.monotonic() - t_term < 5.0  # the units' TimeoutStopSec
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+        sock.close()
+        router.close()
