@@ -54,7 +54,8 @@ class DepthModelConfig:
     """D435-like depth sensor model applied to the ray-cast depth. Every effect can be switched off.
 
     - noise: Gaussian along the ray, sigma = noise_sigma_at_1m_m * z**2 (z in metres), as stereo
-      disparity noise grows with the square of distance.
+      disparity noise grows with the square of distance. A share noise_correlated_share of it (in
+      amplitude) is correlated over about 1.5 px, as stereo matching over a window makes it.
     - edge holes: pixels at depth discontinuities larger than edge_jump_m (a band edge_width_px wide
       on the far side) lose their reading with probability edge_drop_prob.
     - dropout: independent pixels with probability dropout_prob, plus blob holes covering about
@@ -66,6 +67,7 @@ class DepthModelConfig:
     enabled: bool = True
     noise: bool = True
     noise_sigma_at_1m_m: float = 0.0015
+    noise_correlated_share: float = 0.6
     edge_holes: bool = True
     edge_jump_m: float = 0.03
     edge_width_px: int = 2

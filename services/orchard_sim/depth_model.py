@@ -40,6 +40,7 @@ def apply_depth_model(
     blob_noise: np.ndarray | None = None,
     normal: np.ndarray | None = None,
     uniform: np.ndarray | None = None,
+    smooth: np.ndarray | None = None,
 ) -> np.ndarray:
     """Sensor depth from true depth.
 
@@ -47,7 +48,8 @@ def apply_depth_model(
     blob_noise: optional (h, w) float32 in [0, 1], smooth noise whose top share becomes blob holes.
     normal, uniform: optional (h, w) float32 per-pixel standard-normal / uniform [0, 1) noise to use
       instead of drawing from rng (render_frame passes slices of cached noise: drawing is slow).
-      Edge holes use uniform, pixel dropout uses 1 - uniform.
+      Edge holes use uniform, pixel dropout uses 1 - uniform. smooth: optional (h, w) float32
+      spatially correlated unit Gaussian noise for the correlated share of the depth noise.
     Returns (h, w) uint16 millimetres, 0 = no reading.
     """
     z_m = np.asarray(z_m, np.float32)
@@ -62,6 +64,15 @@ def apply_depth_model(
     if cfg.noise and cfg.noise_sigma_at_1m_m > 0:
         if normal is None:
             normal = rng.standard_normal(z_m.shape, dtype=np.float32)
+        k = float(np.clip(cfg.noise_correlated_share, 0.0, 1.0))
+        if k > 0:
+            if smooth is None:
+                import cv2
+
+                smooth = cv2.GaussianBlur(rng.standard_normal(z_m.shape, dtype=np.float32), (0, 0), 1.5)
+                smooth /= max(float(smooth.std()), 1e-6)
+            # Unit variance mix of white and correlated noise (stereo matching smooths over a window).
+            normal = np.float32(np.sqrt(1 - k * k)) * normal + np.float32(k) * smooth
         with np.errstate(invalid="ignore"):
             z = z_m + np.float32(cfg.noise_sigma_at_1m_m) * z_m * z_m * normal  # inf stays inf (or nan)
     with np.errstate(invalid="ignore"):

@@ -151,7 +151,7 @@ def apple_truth(scene: Scene, geo: Geometry, max_angle_rad: float) -> tuple[np.n
 
 
 def depth_noise(scene: Scene, roi: Roi) -> dict[str, np.ndarray]:
-    """Slices of the cached noise textures the depth model uses for this scene (blob, normal, uniform)."""
+    """Slices of the cached noise textures the depth model uses for this scene (blob, normal, uniform, smooth)."""
     cam = scene.camera
     S = texture_size(cam.width, cam.height)
     X0, Y0, X1, Y1 = roi
@@ -161,6 +161,7 @@ def depth_noise(scene: Scene, roi: Roi) -> dict[str, np.ndarray]:
         ("blob_noise", 5, noise_texture("mid", S)),
         ("normal", 6, white_noise("normal", S)),
         ("uniform", 7, white_noise("uniform", S)),
+        ("smooth", 9, white_noise("smooth", S)),
     ):
         oy, ox = off[k]
         out[key] = tex[oy + Y0 : oy + Y1, ox + X0 : ox + X1]
@@ -199,6 +200,7 @@ def warm_up(camera: CameraConfig | None = None) -> None:
         noise_texture(band, S)
     white_noise("normal", S)
     white_noise("uniform", S)
+    white_noise("smooth", S)
     background_albedo(S)
     leaf_sheet(S, leaf_scale(cam.fx))
     leaf_sheet_quantiles(S, leaf_scale(cam.fx))

@@ -46,16 +46,21 @@ def texture_quantiles(band: str, size: int) -> np.ndarray:
 
 @lru_cache(maxsize=4)
 def white_noise(kind: str, size: int) -> np.ndarray:
-    """(size, size) float32 per-pixel noise: "normal" (standard Gaussian) or "uniform" ([0, 1)).
+    """(size, size) float32 per-pixel noise: "normal" (standard Gaussian), "uniform" ([0, 1)) or
+    "smooth" (Gaussian correlated over about 1.5 px, rescaled to unit standard deviation).
 
     Frames slice it at random offsets: per-pixel noise at the cost of a view, not a draw.
     """
-    rng = np.random.default_rng({"normal": 21, "uniform": 22}[kind])
-    out = (
-        rng.standard_normal((size, size), dtype=np.float32)
-        if kind == "normal"
-        else rng.random((size, size), dtype=np.float32)
-    )
+    rng = np.random.default_rng({"normal": 21, "uniform": 22, "smooth": 23}[kind])
+    if kind == "uniform":
+        out = rng.random((size, size), dtype=np.float32)
+    else:
+        out = rng.standard_normal((size, size), dtype=np.float32)
+    if kind == "smooth":
+        import cv2
+
+        out = cv2.GaussianBlur(out, (0, 0), 1.5)
+        out = (out / out.std()).astype(np.float32)
     out.setflags(write=False)
     return out
 
