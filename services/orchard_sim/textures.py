@@ -38,12 +38,6 @@ def noise_texture(band: str, size: int) -> np.ndarray:
     return out
 
 
-@lru_cache(maxsize=8)
-def texture_quantiles(band: str, size: int) -> np.ndarray:
-    """101 quantiles (0, 1, ..., 100 %) of a texture, to turn a coverage share into a threshold."""
-    return np.percentile(noise_texture(band, size)[::4, ::4], np.arange(101)).astype(np.float32)
-
-
 @lru_cache(maxsize=4)
 def white_noise(kind: str, size: int) -> np.ndarray:
     """(size, size) float32 per-pixel noise: "normal" (standard Gaussian), "uniform" ([0, 1)) or
@@ -69,24 +63,20 @@ def white_noise(kind: str, size: int) -> np.ndarray:
 def background_albedo(size: int) -> dict[str, np.ndarray]:
     """Baked planar (3, size, size) float32 RGB albedo of the background layers, from the noise bands.
 
-    "wall": distant foliage; "ground": grass and soil; "backdrop": canopy foliage (leaf-sized bright
-    and dark patches); "cloud": (size, size) cloud cover of the sky in [0, 1].
+    "wall": distant foliage; "ground": grass and soil; "cloud": (size, size) cloud cover of the sky
+    in [0, 1]. (The canopy backdrop is the leaf sheet.)
     """
     low, mid, high = (noise_texture(b, size) for b in ("low", "mid", "high"))
     g = 0.35 + 0.9 * high * mid
     s = np.clip((low - 0.3) * 2.0, 0.0, 1.0)
-    leafy = np.clip((high - 0.35) * 3.0, 0.0, 1.0)
-    wall, ground, backdrop = [], [], []
+    wall, ground = [], []
     for c in range(3):
         wall.append((0.11, 0.22, 0.09)[c] * (0.45 + 0.9 * g * (0.6 + 0.8 * low)))
         grass, soil = (0.22, 0.32, 0.10)[c], (0.38, 0.30, 0.20)[c]
         ground.append((grass * (1 - s) + soil * s) * (0.7 + 0.6 * high))
-        dark, light = (0.08, 0.19, 0.055)[c], (0.26, 0.46, 0.13)[c]
-        backdrop.append((dark * (1 - leafy) + light * leafy) * (0.8 + 0.4 * mid))
     out = {
         "wall": np.stack(wall).astype(np.float32),
         "ground": np.stack(ground).astype(np.float32),
-        "backdrop": np.stack(backdrop).astype(np.float32),
         "cloud": np.clip((mid - 0.55) * 2.5, 0.0, 1.0).astype(np.float32),
     }
     for v in out.values():
