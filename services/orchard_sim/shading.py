@@ -33,6 +33,49 @@ def _cols(a: np.ndarray, k: np.ndarray) -> Vec:
     return a[k, 0], a[k, 1], a[k, 2]
 
 
+def apple_shadows(scene: Scene, k: np.ndarray, P: Vec, Ld: tuple[float, float, float]) -> np.ndarray:
+    """(len(k),) float32 sun factor on apple pixels: 0.15 where a leaf, twig or other apple casts a shadow.
+
+    Shadow rays go from each apple point P (of apple k) towards the sun; only occluders near that
+    apple and on its sun side are tested, so the cost stays around a millisecond a frame.
+    """
+    out = np.ones(len(k), np.float32)
+    ap, lv = scene.apples, scene.leaves
+    L = np.asarray(Ld, np.float64)
+    order = np.argsort(k, kind="stable")
+    bounds = np.searchsorted(k[order], np.arange(ap.n + 1))
+    for i in range(ap.n):
+        sel = order[bounds[i] : bounds[i + 1]]
+        if not sel.size:
+            continue
+        c, r = ap.centre[i], ap.radius[i]
+        px, py, pz = P[0][sel], P[1][sel], P[2][sel]
+        lit = np.ones(sel.size, bool)
+        # Leaves within reach on the sun side.
+        rel = lv.centre - c
+        near = (np.linalg.norm(rel, axis=1) < r + 0.25) & (rel @ L > -r)
+        for j in np.flatnonzero(near):
+            n, lc = lv.normal[j], lv.centre[j]
+            nl = float(n @ L)
+            if abs(nl) < 1e-4:
+                continue
+            t = ((lc[0] - px) * n[0] + (lc[1] - py) * n[1] + (lc[2] - pz) * n[2]) / nl
+            qx, qy, qz = px + t * L[0] - lc[0], py + t * L[1] - lc[1], pz + t * L[2] - lc[2]
+            a = (qx * lv.e1[j, 0] + qy * lv.e1[j, 1] + qz * lv.e1[j, 2]) / lv.half_len[j]
+            b = (qx * lv.e2[j, 0] + qy * lv.e2[j, 1] + qz * lv.e2[j, 2]) / lv.half_wid[j]
+            lit &= ~((t > 0) & (np.abs(b) <= 1.0 - a * a))
+        # Neighbouring apples (clusters shade each other).
+        for j in range(ap.n):
+            cj, rj = ap.centre[j], ap.radius[j]
+            if j == i or np.linalg.norm(cj - c) > r + rj + 0.15 or (cj - c) @ L < -rj:
+                continue
+            ox, oy, oz = cj[0] - px, cj[1] - py, cj[2] - pz
+            b = ox * L[0] + oy * L[1] + oz * L[2]
+            lit &= ~((b > 0) & (b * b - (ox * ox + oy * oy + oz * oz - rj * rj) >= 0))
+        out[sel] = np.where(lit, np.float32(1.0), np.float32(0.15))
+    return out
+
+
 def shade(scene: Scene, geo: Geometry, rng: np.random.Generator, colour_noise: float = 0.015) -> np.ndarray:
     """(h, w, 3) uint8 RGB of the ray-cast window geo.roi. rng is unused (noise comes from textures)."""
     import cv2
@@ -114,9 +157,9 @@ def shade(scene: Scene, geo: Geometry, rng: np.random.Generator, colour_noise: f
         zz = z[idx]
         return dx_all[idx % w + X0] * zz, dy_all[idx // w + Y0] * zz, zz
 
-    def lit(idx, alb: Vec, n: Vec, P: Vec, ks: float = 0.0, squarings: int = 4) -> None:
-        """Write albedo alb lit along normal n (facing the camera) at pixels idx."""
-        d = dapple[idx]
+    def lit(idx, alb: Vec, n: Vec, P: Vec, ks: float = 0.0, squarings: int = 4, shadow=None) -> None:
+        """Write albedo alb lit along normal n (facing the camera) at pixels idx; shadow scales the sun."""
+        d = dapple[idx] if shadow is None else dapple[idx] * shadow
         lam = np.clip(_dot(n, Ld), 0.0, None) * d
         spec = None
         if ks > 0:
@@ -159,7 +202,7 @@ def shade(scene: Scene, geo: Geometry, rng: np.random.Generator, colour_noise: f
             (((base[c] + mix * (blush[c] - base[c])) * (1 - pole) + cavity[c] * pole) * grain)
             for c in range(3)
         )
-        lit(idx, alb, n, P, ks=0.45, squarings=5)
+        lit(idx, alb, n, P, ks=0.45, squarings=5, shadow=apple_shadows(scene, k, P, Ld))
 
     lv = scene.leaves
     l0 = scene.first_leaf
