@@ -34,7 +34,7 @@ def _cols(a: np.ndarray, k: np.ndarray) -> Vec:
 
 
 def apple_shadows(scene: Scene, k: np.ndarray, P: Vec, Ld: tuple[float, float, float]) -> np.ndarray:
-    """(len(k),) float32 sun factor on apple pixels: 0.15 where a leaf, twig or other apple casts a shadow.
+    """(len(k),) float32 sun factor on apple pixels: 0.15 where a leaf or another apple casts a shadow.
 
     Shadow rays go from each apple point P (of apple k) towards the sun; only occluders near that
     apple and on its sun side are tested, so the cost stays around a millisecond a frame.
