@@ -166,3 +166,20 @@ def test_refinement_pulls_a_nearby_sphere_onto_the_cap_and_ignores_clutter():
     far = centres + np.array([0, 0, 0.05])
     far_c, _ = refine_spheres(pts, far, radii, PointNetConfig())
     np.testing.assert_allclose(far_c, far)
+
+
+def test_roll_tta_undoes_its_rotations():
+    from services.grasp_estimation.estimators import _combine_rolls, _roll_rotations
+
+    lim = np.pi / 4
+    base = np.array([[0.1, -0.2, 0.5, 0.8, 0.1, -0.2], [0.0, 0.05, 0.4, 0.7, -0.3, 0.05]])
+    rolls = _roll_rotations(4)
+    d = geometry.approach_direction_optical(base[:, 4] * lim, base[:, 5] * lim)
+    per_roll = []
+    for R in rolls:  # what an exactly roll-equivariant network would answer on each rolled input
+        dk = d @ R.T
+        th, ph = geometry.approach_angles(np.zeros_like(dk), dk)
+        per_roll.append(
+            np.concatenate([base[:, :3] @ R.T, base[:, 3:4], th[:, None] / lim, ph[:, None] / lim], 1)
+        )
+    np.testing.assert_allclose(_combine_rolls(np.stack(per_roll), rolls), base, atol=1e-6)

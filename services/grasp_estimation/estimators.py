@@ -123,6 +123,9 @@ class PointNetConfig:
     refine_tukey_k: float = 2.5  # residuals beyond k x the robust residual scale get weight 0
     refine_min_scale_m: float = 0.0015  # floor of that scale (the sensor's noise)
     refine_max_shift_m: float = 0.015  # a refinement moving the centre further is dropped (network kept)
+    # Test-time augmentation (ray-frame models only): the cloud also rolled by 360°/k about its viewing ray
+    # k - 1 times, in the same onnxruntime call; the de-rotated predictions are averaged.
+    tta_rolls: int = 1
 
 
 def refine_spheres(
@@ -265,6 +268,33 @@ def decode_pointnet(
     )
 
 
+def _roll_rotations(k: int) -> np.ndarray:
+    a = 2.0 * np.pi * np.arange(k) / k
+    R = np.zeros((k, 3, 3))
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = (
+        np.cos(a),
+        -np.sin(a),
+        np.sin(a),
+        np.cos(a),
+        1.0,
+    )
+    return R
+
+
+def _combine_rolls(unit: np.ndarray, rolls: np.ndarray) -> np.ndarray:
+    """(k, N, 6) unit outputs on rolled inputs -> (N, 6): offsets and approach directions rotated back, averaged."""
+    lim = geometry.ANGLE_LIMIT_RAD
+    Rt = np.transpose(rolls, (0, 2, 1))[:, None]  # (k, 1, 3, 3)
+    offset = np.einsum("knij,knj->kni", Rt, unit[..., :3].astype(np.float64)).mean(axis=0)
+    d = geometry.approach_direction_optical(unit[..., 4] * lim, unit[..., 5] * lim)
+    d = np.einsum("knij,knj->kni", Rt, d).mean(axis=0)
+    theta, phi = geometry.approach_angles(np.zeros_like(d), d)
+    r = unit[..., 3].mean(axis=0)
+    return np.concatenate([offset, r[:, None], (theta / lim)[:, None], (phi / lim)[:, None]], axis=1).astype(
+        np.float32
+    )
+
+
 class PointNetEstimator:
     """PointNet on onnxruntime: ``network_input`` -> the model -> ``decode_pointnet`` (see the model card)."""
 
@@ -303,8 +333,14 @@ class PointNetEstimator:
         if len(pts) == 0:
             return np.zeros((0, 6), np.float32), np.zeros((0, 3), np.float32)
         centred, centre = network_input(pts, self.input_frame)
-        (unit,) = self.session.run(None, {self.input_name: centred})
-        return unit, centre
+        k = self.cfg.tta_rolls if self.input_frame == "ray" else 1
+        if k <= 1:
+            (unit,) = self.session.run(None, {self.input_name: centred})
+            return unit, centre
+        rolls = _roll_rotations(k)  # (k, 3, 3) about the ray (+z)
+        batch = np.einsum("kij,npj->knpi", rolls, centred).reshape(k * len(pts), *centred.shape[1:])
+        (unit,) = self.session.run(None, {self.input_name: np.ascontiguousarray(batch, dtype=np.float32)})
+        return _combine_rolls(unit.reshape(k, len(pts), 6), rolls), centre
 
     def estimate(self, points: np.ndarray) -> GraspEstimate:
         unit, centre = self.run_unit(points)
