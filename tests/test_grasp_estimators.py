@@ -183,3 +183,14 @@ def test_roll_tta_undoes_its_rotations():
             np.concatenate([base[:, :3] @ R.T, base[:, 3:4], th[:, None] / lim, ph[:, None] / lim], 1)
         )
     np.testing.assert_allclose(_combine_rolls(np.stack(per_roll), rolls), base, atol=1e-6)
+
+
+def test_refinement_keeps_the_start_on_very_noisy_clouds():
+    from services.grasp_estimation.estimators import refine_spheres
+
+    rng = np.random.default_rng(6)
+    pts, centres, radii = cap_batch(3, rng, noise=0.012)
+    start = centres + 0.002
+    c, r = refine_spheres(pts, start, radii, PointNetConfig())
+    np.testing.assert_allclose(c, start)
+    np.testing.assert_allclose(r, radii)

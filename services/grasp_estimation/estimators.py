@@ -123,6 +123,9 @@ class PointNetConfig:
     refine_tukey_k: float = 2.5  # residuals beyond k x the robust residual scale get weight 0
     refine_min_scale_m: float = 0.0015  # floor of that scale (the sensor's noise)
     refine_max_shift_m: float = 0.015  # a refinement moving the centre further is dropped (network kept)
+    # Beyond this robust residual scale the cloud is too noisy for a fit to beat the network (σ >= 5 mm in
+    # the noise sweep): the network's sphere is kept.
+    refine_max_scale_m: float = 0.005
     # Test-time augmentation (ray-frame models only): the cloud also rolled by 360°/k about its viewing ray
     # k - 1 times, in the same onnxruntime call; the de-rotated predictions are averaged.
     tta_rolls: int = 1
@@ -135,8 +138,9 @@ def refine_spheres(
 
     points (N, P, 3), centre_m (N, 3), radius_m (N,) metres in O -> refined (centre (N, 3), radius (N,)).
     Points far from the starting sphere (leaves, neighbours, outliers) get no weight, so the start must be
-    close (the network's prediction is); a fit that leaves the radius bounds or moves the centre by more than
-    ``refine_max_shift_m`` falls back to the start.
+    close (the network's prediction is); a fit that leaves the radius bounds, moves the centre by more than
+    ``refine_max_shift_m`` or ends with a robust residual scale above ``refine_max_scale_m`` falls back to
+    the start.
     """
     P = np.asarray(points, np.float64)
     c0 = np.asarray(centre_m, np.float64).reshape(-1, 3)
@@ -156,8 +160,11 @@ def refine_spheres(
         step = -np.linalg.solve(A, b[..., None])[..., 0]
         c += step[:, :3]
         r += step[:, 3]
+    resid = np.linalg.norm(P - c[:, None, :], axis=2) - r[:, None]
+    final_scale = 1.4826 * np.median(np.abs(resid), axis=1)
     bad = (
         ~np.isfinite(r)
+        | ~(final_scale <= cfg.refine_max_scale_m)
         | ~np.isfinite(c).all(axis=1)
         | (np.linalg.norm(c - c0, axis=1) > cfg.refine_max_shift_m)
         | (r < cfg.min_radius_m)
