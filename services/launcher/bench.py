@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from services.launcher.pipeline import Observer, Pipeline, PipelineOptions
-from services.launcher.up import add_common_arguments, expected_instances, options_from_args, wait_live
+from services.launcher.pipeline import PipelineOptions, pipeline_running
+from services.launcher.up import add_common_arguments, options_from_args
 from services.runtime.accounting import trail_latency
 from services.runtime.metrics import BUDGET_S
 from services.runtime.plots import bar_chart
@@ -62,15 +62,9 @@ def pct(values, qs=(50, 95, 99)) -> dict[str, float]:
 
 def measure(opts: PipelineOptions, frames: int, rate_hz: float, warmup: int) -> dict:
     """Start the pipeline, send ``frames`` at ``rate_hz``, wait for every outcome, stop; the figures."""
-    pipe = Pipeline(opts)
-    obs = None
-    try:
-        pipe.start_all()
-        obs = Observer(pipe.endpoint, opts.robot, opts.camera)
-        wait_live(pipe, obs, expected_instances(opts), timeout_s=120)
+    with pipeline_running(opts) as (pipe, obs):
         cpu0 = {p.instance: proc_stats(p.proc.pid)[0] for p in pipe.procs}
         t0 = time.monotonic()
-        obs.ledger.expect_from(0)
         pipe.start_camera([f"max_frames={frames}"])
         deadline = t0 + 60 + frames * 2
         while sum(obs.ledger.totals().values()) < frames and time.monotonic() < deadline:
@@ -89,10 +83,7 @@ def measure(opts: PipelineOptions, frames: int, rate_hz: float, warmup: int) -> 
                 "cpu_cores": (cpu_s - cpu0.get(p.instance, 0.0)) / elapsed_s,
                 "peak_rss_mb": rss_mb,
             }
-    finally:
         codes = pipe.stop()
-        if obs is not None:
-            obs.close()
     e2e, stages = [], {}
     for msg, e2e_s in zip(obs.poses, obs.e2e_s):
         if msg.header.frame_id < warmup:

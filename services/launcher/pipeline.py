@@ -16,6 +16,8 @@ import sys
 import threading
 import time
 from collections import Counter
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -308,3 +310,44 @@ class Observer:
         for h in self._handles:
             h.close()
         self.bus.close()
+
+
+def wait_live(pipe: Pipeline, obs: Observer, expected: dict[str, int], timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        missing = {s: n for s, n in expected.items() if obs.live.get(s, 0) < n}
+        if not missing:
+            return
+        dead = pipe.dead()
+        if dead:
+            p = dead[0]
+            raise RuntimeError(f"{p.instance} exited with code {p.proc.returncode}:\n{tail(p.log_path)}")
+        if time.monotonic() > deadline:
+            raise RuntimeError(
+                f"services not up after {timeout_s:.0f} s: {missing}; logs in {pipe.opts.log_dir}"
+            )
+        time.sleep(0.1)
+
+
+def expected_instances(opts: PipelineOptions) -> dict[str, int]:
+    return {s: opts.workers.get(s, 1) for s in SERVICES if s != "camera_ingest"}
+
+
+@contextmanager
+def pipeline_running(
+    opts: PipelineOptions, live_timeout_s: float = 120.0
+) -> Iterator[tuple[Pipeline, Observer]]:
+    """Router and every service but the camera up and live, an Observer counting from frame 0; then the
+    caller starts the camera. Everything is stopped on exit."""
+    pipe = Pipeline(opts)
+    obs = None
+    try:
+        pipe.start_all()
+        obs = Observer(pipe.endpoint, opts.robot, opts.camera)
+        wait_live(pipe, obs, expected_instances(opts), timeout_s=live_timeout_s)
+        obs.ledger.expect_from(0)
+        yield pipe, obs
+    finally:
+        if obs is not None:
+            obs.close()
+        pipe.stop()

@@ -15,7 +15,15 @@ import threading
 import time
 from pathlib import Path
 
-from services.launcher.pipeline import SERVICES, Observer, Pipeline, PipelineOptions, tail
+from services.launcher.pipeline import (
+    SERVICES,
+    Observer,
+    Pipeline,
+    PipelineOptions,
+    expected_instances,
+    tail,
+    wait_live,
+)
 from services.runtime.metrics import BUDGET_S
 
 
@@ -85,27 +93,6 @@ def options_from_args(args: argparse.Namespace) -> PipelineOptions:
         configs=configs,
         log_dir=args.log_dir,
     )
-
-
-def wait_live(pipe: Pipeline, obs: Observer, expected: dict[str, int], timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        missing = {s: n for s, n in expected.items() if obs.live.get(s, 0) < n}
-        if not missing:
-            return
-        dead = pipe.dead()
-        if dead:
-            p = dead[0]
-            raise RuntimeError(f"{p.instance} exited with code {p.proc.returncode}:\n{tail(p.log_path)}")
-        if time.monotonic() > deadline:
-            raise RuntimeError(
-                f"services not up after {timeout_s:.0f} s: {missing}; logs in {pipe.opts.log_dir}"
-            )
-        time.sleep(0.1)
-
-
-def expected_instances(opts: PipelineOptions) -> dict[str, int]:
-    return {s: opts.workers.get(s, 1) for s in SERVICES if s != "camera_ingest"}
 
 
 def summary(obs: Observer, frames_sent: int, elapsed_s: float) -> dict:

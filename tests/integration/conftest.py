@@ -52,3 +52,18 @@ def router_endpoint():
     finally:
         proc.terminate()
         proc.wait(10)
+
+
+def require_models() -> None:
+    from services.runtime.paths import models_dir
+
+    for name in ("dasnet.onnx", "pointnet.onnx"):
+        if not (models_dir() / name).is_file():
+            pytest.skip(f"{models_dir() / name} is missing: the shipped models are needed")
+
+
+def free_metrics_offset(start: int) -> int:
+    """An offset that moves every service's /metrics port (9101-9139) onto free ports."""
+    from services.launcher.pipeline import port_free
+
+    return next(o for o in range(start, 60000, 500) if all(port_free(p + o) for p in range(9101, 9140)))

@@ -19,12 +19,10 @@ from proto.v1 import keys
 from proto.v1 import messages as m
 from services.camera_ingest.config import SyntheticSourceConfig
 from services.camera_ingest.sources import synthetic_scene
-from services.launcher.pipeline import Observer, Pipeline, PipelineOptions, metrics_port, port_free
-from services.launcher.up import expected_instances, wait_live
+from services.launcher.pipeline import PipelineOptions, expected_instances, metrics_port, pipeline_running
 from services.runtime.bus import open_bus
 from services.runtime.config import BusConfig
-from services.runtime.paths import models_dir
-from tests.integration.conftest import free_port
+from tests.integration.conftest import free_metrics_offset, free_port, require_models
 
 pytestmark = pytest.mark.integration
 
@@ -51,32 +49,19 @@ def total(metrics: dict, name: str, **labels) -> float:
 
 @pytest.fixture(scope="module")
 def pipeline(tmp_path_factory):
-    for name in ("dasnet.onnx", "pointnet.onnx"):
-        if not (models_dir() / name).is_file():
-            pytest.skip(f"{models_dir() / name} is missing: the shipped models are needed")
-    offset = next(o for o in range(20000, 40000, 500) if all(port_free(p + o) for p in range(9101, 9140)))
+    require_models()
     opts = PipelineOptions(
         router_port=free_port(),
-        metrics_offset=offset,
+        metrics_offset=free_metrics_offset(20000),
         log_dir=tmp_path_factory.mktemp("logs"),
         sets={"camera_ingest": [f"rate_hz={RATE_HZ}"]},
     )
-    pipe = Pipeline(opts)
-    obs = None
-    try:
-        pipe.start_all()
-        obs = Observer(pipe.endpoint, opts.robot, opts.camera)
-        wait_live(pipe, obs, expected_instances(opts), timeout_s=120)
-        obs.ledger.expect_from(0)
+    with pipeline_running(opts) as (pipe, obs):
         pipe.start_camera([f"max_frames={N_FRAMES}"])
         deadline = time.monotonic() + 90
         while sum(obs.ledger.totals().values()) < N_FRAMES and time.monotonic() < deadline:
             time.sleep(0.2)
         yield pipe, obs, opts
-    finally:
-        if obs is not None:
-            obs.close()
-        pipe.stop()
 
 
 def test_every_frame_is_accounted_for(pipeline):

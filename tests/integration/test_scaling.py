@@ -10,10 +10,8 @@ import time
 
 import pytest
 
-from services.launcher.pipeline import Observer, Pipeline, PipelineOptions, port_free
-from services.launcher.up import expected_instances, wait_live
-from services.runtime.paths import models_dir
-from tests.integration.conftest import free_port
+from services.launcher.pipeline import PipelineOptions, pipeline_running
+from tests.integration.conftest import free_metrics_offset, free_port, require_models
 
 pytestmark = pytest.mark.integration
 
@@ -23,24 +21,15 @@ KILL_AFTER = 15
 
 
 def test_workers_share_frames_and_fail_over(tmp_path):
-    for name in ("dasnet.onnx", "pointnet.onnx"):
-        if not (models_dir() / name).is_file():
-            pytest.skip(f"{models_dir() / name} is missing: the shipped models are needed")
-    offset = next(o for o in range(20500, 40000, 500) if all(port_free(p + o) for p in range(9101, 9140)))
+    require_models()
     opts = PipelineOptions(
         router_port=free_port(),
-        metrics_offset=offset,
+        metrics_offset=free_metrics_offset(20500),
         log_dir=tmp_path,
         workers={"recognition": 2},
         sets={"camera_ingest": [f"rate_hz={RATE_HZ}"], "recognition": ["intra_op_threads=1"]},
     )
-    pipe = Pipeline(opts)
-    obs = None
-    try:
-        pipe.start_all()
-        obs = Observer(pipe.endpoint, opts.robot, opts.camera)
-        wait_live(pipe, obs, expected_instances(opts), timeout_s=120)
-        obs.ledger.expect_from(0)
+    with pipeline_running(opts) as (pipe, obs):
         pipe.start_camera([f"max_frames={N_FRAMES}"])
         deadline = time.monotonic() + 60
         while sum(obs.ledger.totals().values()) < KILL_AFTER and time.monotonic() < deadline:
@@ -76,7 +65,3 @@ def test_workers_share_frames_and_fail_over(tmp_path):
         for k in lost_ids:
             assert t0_ns + k / RATE_HZ * 1e9 <= kill_ns + 2_000_000_000, (k, lost_ids)
         assert totals.get("lost", 0) == len(lost_ids)
-    finally:
-        if obs is not None:
-            obs.close()
-        pipe.stop()
