@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-TARGETS_MS = {"preprocess": 10.0, "pointnet": 5.0}
+TARGETS_MS = {"preprocess": 10.0, "pointnet": 5.0, "pointnet_network": 5.0}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -72,9 +72,10 @@ def run(args: argparse.Namespace) -> int:
     batch = np.stack(kept)
     results = {}
     stages = [("preprocess", prep)]
-    for m in GRASP_METHODS:
+    for m in (*GRASP_METHODS, "pointnet_network"):
+        base, opts = ("pointnet", {"refine": False}) if m == "pointnet_network" else (m, {})
         try:
-            est = make_estimator(m, model_path=args.model, intra_op_threads=args.threads)
+            est = make_estimator(base, model_path=args.model, intra_op_threads=args.threads, **opts)
         except Exception as exc:  # a missing model must not hide the other timings
             print(f"pomona bench grasp: skipping {m}: {exc}", file=sys.stderr)
             continue
