@@ -87,8 +87,8 @@ def sphere_aabb_iou(centre_a: np.ndarray, radius_a, centre_b: np.ndarray, radius
     lo = np.maximum(ca - ra, cb - rb)
     hi = np.minimum(ca + ra, cb + rb)
     inter = np.prod(np.clip(hi - lo, 0.0, None), axis=-1)
-    vol_a = np.prod(2 * ra, axis=-1)
-    vol_b = np.prod(2 * rb, axis=-1)
+    vol_a = (2 * ra[..., 0]) ** 3
+    vol_b = (2 * rb[..., 0]) ** 3
     return inter / np.maximum(vol_a + vol_b - inter, 1e-18)
 
 
