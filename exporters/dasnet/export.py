@@ -41,7 +41,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def build(checkpoint: Path | None, random_config: str | None, weights: str = "ema"):
+def build(
+    checkpoint: Path | None, random_config: str | None, weights: str = "ema", input_size: int | None = None
+):
     """-> (torch DasnetExport in eval mode, DasnetConfig, checkpoint dict or None)."""
     import torch
 
@@ -55,6 +57,9 @@ def build(checkpoint: Path | None, random_config: str | None, weights: str = "em
         net.load_state_dict(ck[weights])
     elif random_config is not None:
         ck, cfg = None, load_config(random_config)
+        if input_size:
+            cfg.net.input_size = input_size
+            cfg.name = f"{cfg.name}_{input_size}"
         torch.manual_seed(0)
         net = Dasnet(cfg.net)
     else:
@@ -216,7 +221,9 @@ def run(args: argparse.Namespace) -> int:
     from services.runtime.paths import data_dir
 
     t0 = time.time()
-    wrap, cfg, ck = build(args.checkpoint, args.random_config, args.weights)
+    wrap, cfg, ck = build(
+        args.checkpoint, args.random_config, args.weights, getattr(args, "input_size", None)
+    )
     S = cfg.net.input_size
     to_onnx(wrap, S, args.out)
     diff = parity(wrap, args.out, S)

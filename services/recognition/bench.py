@@ -36,6 +36,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=Path("/tmp/pomona_bench_dasnet"),
         help="where the ResNet-50 random-weight models are written",
     )
+    parser.add_argument(
+        "--paper-sizes",
+        default="416,320",
+        help="network input sizes of the ResNet-50 configuration to time (comma separated)",
+    )
     parser.add_argument("--calib-images", type=int, default=16, help="real photos to calibrate the R50 int8")
 
 
@@ -88,17 +93,19 @@ def time_model(path: Path, frame: np.ndarray, threads: int, runs: int, warmup: i
     }
 
 
-def paper_models(work: Path, calib_images: int) -> list[Path]:
-    """Export the r50_paper config with random weights, fp32 and int8 (calibrated on real photos)."""
+def paper_models(work: Path, calib_images: int, sizes: list[int]) -> list[Path]:
+    """Export the r50_paper config with random weights at each input size, fp32 and int8 (calibrated on
+    real photos). Reuses files already in ``work``."""
     import argparse as _ap
 
     from exporters.dasnet import export
 
     work.mkdir(parents=True, exist_ok=True)
-    fp32, int8 = work / "dasnet_r50_paper.onnx", work / "dasnet_r50_paper_int8.onnx"
-    if not (fp32.exists() and int8.exists()):
-        export.run(
-            _ap.Namespace(
+    paths = []
+    for size in sizes:
+        fp32, int8 = work / f"dasnet_r50_paper_{size}.onnx", work / f"dasnet_r50_paper_{size}_int8.onnx"
+        if not (fp32.exists() and int8.exists()):
+            ns = _ap.Namespace(
                 checkpoint=None,
                 random_config="r50_paper",
                 out=fp32,
@@ -108,9 +115,11 @@ def paper_models(work: Path, calib_images: int) -> list[Path]:
                 score_threshold=0.5,
                 no_val=True,
                 data_dir=None,
+                input_size=size,
             )
-        )
-    return [fp32, int8]
+            export.run(ns)
+        paths += [fp32, int8]
+    return paths
 
 
 def run(args: argparse.Namespace) -> int:
@@ -123,7 +132,8 @@ def run(args: argparse.Namespace) -> int:
         paths = [p for p in (models_dir() / "dasnet.onnx", models_dir() / "dasnet_int8.onnx") if p.exists()]
     if not args.no_paper:
         try:
-            paths += paper_models(args.work_dir, args.calib_images)
+            sizes = [int(v) for v in str(args.paper_sizes).split(",") if v.strip()]
+            paths += paper_models(args.work_dir, args.calib_images, sizes)
         except ImportError as exc:
             print(f"skipping the ResNet-50 paper configuration (needs torch to export): {exc}")
     frame = test_frame()
