@@ -66,9 +66,10 @@ def _subscriber_main(endpoint_args: list[str]) -> None:
     out = sys.stdout
 
     def on_frame(key: str, payload: bytes) -> None:
+        arrived = time.time_ns()
         msg = codec.decode(payload, m.Frame)
         recv = time.time_ns()
-        out.write(f"{msg.header.frame_id} {msg.header.stamp_ns} {recv}\n")
+        out.write(f"{msg.header.frame_id} {msg.header.stamp_ns} {recv} {recv - arrived}\n")
         out.flush()
 
     bus.subscribe(KEY, on_frame)
@@ -117,10 +118,13 @@ def _run_topology(topology: str, args: argparse.Namespace) -> dict:
         period = 1.0 / args.rate_hz
         n_lat = args.frames
         t_next = time.perf_counter()
+        encode_ns = []
         for i in range(n_lat):
             frame.header.frame_id = i
             frame.header.stamp_ns = time.time_ns()
-            bus.put(keys.FRAME, KEY, codec.encode(frame))
+            payload = codec.encode(frame)
+            encode_ns.append(time.time_ns() - frame.header.stamp_ns)
+            bus.put(keys.FRAME, KEY, payload)
             t_next += period
             time.sleep(max(0.0, t_next - time.perf_counter()))
         time.sleep(0.5)
@@ -143,7 +147,7 @@ def _run_topology(topology: str, args: argparse.Namespace) -> dict:
             router.terminate()
             router.wait(10)
     rows = np.array([[int(x) for x in ln.split()] for ln in lines if ln.strip()], dtype=np.int64).reshape(
-        -1, 3
+        -1, 4
     )
     lat = rows[rows[:, 0] < n_lat]
     thr = rows[rows[:, 0] >= n_lat]
@@ -157,6 +161,9 @@ def _run_topology(topology: str, args: argparse.Namespace) -> dict:
         "hop_p50_ms": float(np.percentile(hop_ms, 50)),
         "hop_p90_ms": float(np.percentile(hop_ms, 90)),
         "hop_p99_ms": float(np.percentile(hop_ms, 99)),
+        # Where a hop's time goes: our encode (validate + pack) and strict decode, the rest is Zenoh.
+        "encode_p50_ms": float(np.percentile(encode_ns, 50)) / 1e6,
+        "decode_p50_ms": float(np.percentile(lat[:, 3], 50)) / 1e6,
         "throughput_sent_per_s": sent / send_s,
         "frames_per_s": (len(thr) - 1) / recv_span_s if len(thr) > 1 else 0.0,
         "throughput_received": len(thr),
@@ -176,14 +183,30 @@ def run(args: argparse.Namespace) -> int:
         "topologies": results,
         "cpu_count": os.cpu_count(),
     }
-    print(
-        f"{'topology':<9} {'bytes':>9} {'hop p50 ms':>11} {'p90 ms':>8} {'p99 ms':>8} {'recv fps':>9} {'sent fps':>9}"
+    head = (
+        "topology",
+        "bytes",
+        "hop p50 ms",
+        "p90 ms",
+        "p99 ms",
+        "encode ms",
+        "decode ms",
+        "recv fps",
+        "sent fps",
     )
+    print("".join(f"{h:>11}" for h in head))
     for r in results.values():
-        print(
-            f"{r['topology']:<9} {r['frame_bytes']:>9} {r['hop_p50_ms']:>11.3f} {r['hop_p90_ms']:>8.3f} "
-            f"{r['hop_p99_ms']:>8.3f} {r['frames_per_s']:>9.1f} {r['throughput_sent_per_s']:>9.1f}"
+        row = (
+            r["topology"],
+            r["frame_bytes"],
+            *(
+                f"{r[k]:.3f}"
+                for k in ("hop_p50_ms", "hop_p90_ms", "hop_p99_ms", "encode_p50_ms", "decode_p50_ms")
+            ),
+            f"{r['frames_per_s']:.1f}",
+            f"{r['throughput_sent_per_s']:.1f}",
         )
+        print("".join(f"{v:>11}" for v in row))
     verdict = "met" if main["hop_p50_ms"] <= 1.0 else "NOT met"
     print(f"target hop_p50_ms <= 1.0 ({main['topology']}): {verdict}")
     args.out.write_text(json.dumps(report, indent=2))
