@@ -122,10 +122,12 @@ def pipeline_and_prometheus(tmp_path):
             str(offset),
             "--log-dir",
             str(logs),
-            # Faster than recognition keeps up with on a CPU: some frames are dropped stale, so the
-            # drops panel has data as well.
             "--rate-hz",
             "8",
+            # Some frames without apples (the synthetic frames are seeded, so the same ones every run):
+            # recognition drops them as no_fruit, so the drops panel has data as well.
+            "--set",
+            "camera_ingest.synthetic.n_apples=[0, 7]",
         ],
         cwd=REPO,
         env=child_env(),
