@@ -321,6 +321,7 @@ def test_pose_consumer_checks_dedups_orders_and_accounts():
     }
     assert acc == {"processed": 8, "dropped": 1, "lost": 1}
     assert reg.get_sample_value("pomona_e2e_latency_seconds_count") == 8
+    assert reg.get_sample_value("pomona_live_instances", {"stage": "pose_consumer"}) == 1
     assert (
         pc.metrics.registry.get_sample_value(
             "pomona_bad_messages_total",

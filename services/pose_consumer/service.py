@@ -45,6 +45,18 @@ class PoseConsumer(Service):
         self._handles.append(self.bus.subscribe(keys.GRASPS.any_key(self.robot, "*"), self._on_grasps))
         self._handles.append(self.bus.subscribe(keys.DROPPED.any_key(self.robot, "*"), self._on_dropped))
         self._handles.append(self.bus.subscribe(keys.ARM_STATUS.any_key(self.robot, "*"), self._on_status))
+        self._live: set[str] = set()
+        self._handles.append(
+            self.bus.watch_liveliness(keys.liveliness_pattern(self.robot, "*"), self._on_live)
+        )
+
+    def _on_live(self, key: str, alive: bool) -> None:
+        """Keep ``pomona_live_instances{stage}`` = live instances of each service seen on the bus."""
+        with self._lock:
+            (self._live.add if alive else self._live.discard)(key)
+            service = key.split("/")[-2]
+            n = sum(1 for k in self._live if k.split("/")[-2] == service)
+        self.pipeline.live_instances.labels(service).set(n)
 
     def _decode(self, payload: bytes, cls: type, key: str):
         self.metrics.count_in()
