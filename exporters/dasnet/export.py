@@ -9,7 +9,6 @@ training photos. A model without a checkpoint (random weights, for timing) is ``
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -287,12 +286,4 @@ def run(args: argparse.Namespace) -> int:
             print(f"int8 validation at threshold {thr:.3f}: {m8}  (fp32 F1 {metrics['f1']})")
         write_metadata(args.int8, metadata(cfg, ck, thr, m8, extra8))
         print(f"wrote {args.int8} ({args.int8.stat().st_size / 1e6:.1f} MB)")
-    summary = {
-        "onnx": str(args.out),
-        "size_mb": size_mb,
-        "score_threshold": thr,
-        "metrics": metrics,
-        "parity": diff,
-    }
-    args.out.with_suffix(".export.json").write_text(json.dumps(summary, indent=2))
     return 0

@@ -62,9 +62,27 @@ class Tally:
     n_gt: int = 0
     images: int = 0
     mask_ious: list[float] = field(default_factory=list)
+    gt_side_px: list[np.ndarray] = field(default_factory=list)  # sqrt(box area) of each GT
+    gt_on_edge: list[np.ndarray] = field(default_factory=list)  # GT box touches the image border
+    gt_found: list[np.ndarray] = field(default_factory=list)
+    fp_best_iou: list[np.ndarray] = field(default_factory=list)  # best IoU of each false positive with any GT
 
-    def add(self, pred_boxes, pred_scores, gt_boxes, pred_masks=None, gt_masks=None) -> None:
+    def add(self, pred_boxes, pred_scores, gt_boxes, pred_masks=None, gt_masks=None, image_hw=None) -> None:
         tp, s, gi, order = match(pred_boxes, pred_scores, gt_boxes)
+        found = np.zeros(len(gt_boxes), bool)
+        found[gi[gi >= 0]] = True
+        self.gt_found.append(found)
+        g = np.asarray(gt_boxes, np.float64).reshape(-1, 4)
+        self.gt_side_px.append(
+            np.sqrt(np.clip(g[:, 2] - g[:, 0], 0, None) * np.clip(g[:, 3] - g[:, 1], 0, None))
+        )
+        if image_hw is not None:
+            H, W = image_hw
+            self.gt_on_edge.append((g[:, 0] < 2) | (g[:, 1] < 2) | (g[:, 2] > W - 2) | (g[:, 3] > H - 2))
+        best = (
+            box_iou(pred_boxes[order][~tp], gt_boxes).max(1) if len(gt_boxes) else np.zeros(int((~tp).sum()))
+        )
+        self.fp_best_iou.append(best)
         self.scores.append(s)
         self.tps.append(tp)
         self.n_gt += len(gt_boxes)
@@ -84,6 +102,36 @@ class Tally:
         recall = n_tp / self.n_gt if self.n_gt else 0.0
         f1 = 2 * precision * recall / (precision + recall) if precision + recall else 0.0
         return {"precision": precision, "recall": recall, "f1": f1, "tp": n_tp, "detections": n_det}
+
+    def breakdown(self) -> dict[str, object]:
+        """Recall by GT size (px) and by border contact; false positives by their best IoU with a GT."""
+        side = np.concatenate(self.gt_side_px) if self.gt_side_px else np.zeros(0)
+        found = np.concatenate(self.gt_found) if self.gt_found else np.zeros(0, bool)
+        out: dict[str, object] = {"recall_by_size_px": {}}
+        for lo, hi in ((0, 30), (30, 45), (45, 60), (60, 80), (80, 10000)):
+            m = (side >= lo) & (side < hi)
+            out["recall_by_size_px"][f"{lo}-{hi}"] = {
+                "n": int(m.sum()),
+                "recall": float(found[m].mean()) if m.any() else None,
+            }
+        if self.gt_on_edge:
+            edge = np.concatenate(self.gt_on_edge)
+            out["recall_on_border"] = {
+                "n": int(edge.sum()),
+                "recall": float(found[edge].mean()) if edge.any() else None,
+            }
+            out["recall_interior"] = {
+                "n": int((~edge).sum()),
+                "recall": float(found[~edge].mean()) if (~edge).any() else None,
+            }
+        fp = np.concatenate(self.fp_best_iou) if self.fp_best_iou else np.zeros(0)
+        out["false_positives"] = {
+            "n": len(fp),
+            "iou_0.3_0.5_near_miss": int(((fp >= 0.3) & (fp < 0.5)).sum()),
+            "iou_0.1_0.3": int(((fp >= 0.1) & (fp < 0.3)).sum()),
+            "iou_below_0.1_background": int((fp < 0.1).sum()),
+        }
+        return out
 
     def best_threshold(self, grid=None) -> tuple[float, dict[str, float]]:
         grid = np.round(np.arange(0.05, 0.95, 0.025), 3) if grid is None else grid
@@ -169,7 +217,12 @@ def run(args: argparse.Namespace) -> int:
         tally.add(res.boxes_xyxy, res.scores, gt)
         k = res.scores >= thr
         tally_thr.add(
-            res.boxes_xyxy[k], res.scores[k], gt, res.masks[k] if gt_masks is not None else None, gt_masks
+            res.boxes_xyxy[k],
+            res.scores[k],
+            gt,
+            res.masks[k] if gt_masks is not None else None,
+            gt_masks,
+            image_hw=img.shape[:2],
         )
     m = tally_thr.at(thr)
     out = {
@@ -186,6 +239,7 @@ def run(args: argparse.Namespace) -> int:
         "detections": m["detections"],
         "true_positives": m["tp"],
         "paper_table3": PAPER_TABLE3,
+        "breakdown_at_threshold": tally_thr.breakdown(),
     }
     if args.sweep:
         out["sweep"] = {f"{t:.3f}": tally.at(float(t)) for t in np.round(np.arange(0.1, 0.91, 0.05), 2)}
@@ -202,6 +256,25 @@ def run(args: argparse.Namespace) -> int:
     if args.sweep:
         for t, v in out["sweep"].items():
             print(f"  threshold {t}: P {v['precision']:.3f} R {v['recall']:.3f} F1 {v['f1']:.3f}")
+    bd = out["breakdown_at_threshold"]
+    print(
+        "recall by apple size (sqrt box area, px): "
+        + ", ".join(
+            f"{k}: {v['recall']:.3f} (n={v['n']})"
+            for k, v in bd["recall_by_size_px"].items()
+            if v["recall"] is not None
+        )
+    )
+    if "recall_on_border" in bd and bd["recall_on_border"]["recall"] is not None:
+        print(
+            f"recall on the image border {bd['recall_on_border']['recall']:.3f} (n={bd['recall_on_border']['n']}), "
+            f"interior {bd['recall_interior']['recall']:.3f} (n={bd['recall_interior']['n']})"
+        )
+    fpb = bd["false_positives"]
+    print(
+        f"false positives {fpb['n']}: near misses IoU 0.3-0.5 {fpb['iou_0.3_0.5_near_miss']}, "
+        f"IoU 0.1-0.3 {fpb['iou_0.1_0.3']}, background (IoU < 0.1) {fpb['iou_below_0.1_background']}"
+    )
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(out, indent=2))
