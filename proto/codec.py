@@ -62,7 +62,11 @@ def _encode_value(value: typing.Any) -> typing.Any:
         if arr.dtype.byteorder == ">":
             arr = arr.astype(arr.dtype.newbyteorder("<"))
         # A memoryview packs as bin without an extra copy of the array (a 640x480 frame is 1.5 MB).
-        return {"dtype": arr.dtype.str, "shape": list(arr.shape), "data": memoryview(arr.reshape(-1)).cast("B")}
+        return {
+            "dtype": arr.dtype.str,
+            "shape": list(arr.shape),
+            "data": memoryview(arr.reshape(-1)).cast("B"),
+        }
     if isinstance(value, list | tuple):
         return [_encode_value(v) for v in value]
     if isinstance(value, np.generic):

@@ -36,9 +36,9 @@ def test_orientation_error_and_aabb_iou():
     assert np.isclose(g.sphere_aabb_iou(c, 0.04, c, 0.04), 1.0)
     # Same centre, radius 0.04 vs 0.05: (0.08^3) / (0.1^3).
     assert np.isclose(g.sphere_aabb_iou(c, 0.04, c, 0.05), 0.512)
-    assert g.sphere_aabb_iou(c, 0.04, c + [1, 0, 0], 0.04) == 0.0
+    assert g.sphere_aabb_iou(c, 0.04, c + np.array([1.0, 0, 0]), 0.04) == 0.0
     # Shifted by half a box along x: overlap is half of one box.
-    iou = g.sphere_aabb_iou(c, 0.04, c + [0.04, 0, 0], 0.04)
+    iou = g.sphere_aabb_iou(c, 0.04, c + np.array([0.04, 0, 0]), 0.04)
     assert np.isclose(iou, 0.5 / 1.5)
 
 

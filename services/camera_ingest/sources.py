@@ -38,7 +38,12 @@ def synthetic_scene(cfg: SyntheticSourceConfig):
 
     scale = cfg.width / 640.0
     camera = CameraConfig(
-        width=cfg.width, height=cfg.height, fx=615.0 * scale, fy=615.0 * scale, cx=cfg.width / 2, cy=cfg.height / 2
+        width=cfg.width,
+        height=cfg.height,
+        fx=615.0 * scale,
+        fy=615.0 * scale,
+        cx=cfg.width / 2,
+        cy=cfg.height / 2,
     )
     return SceneConfig(camera=camera, n_apples=tuple(cfg.n_apples), dense_clutter=cfg.dense_clutter)
 
