@@ -11,14 +11,7 @@ from services.cli import main as pomona
 from services.grasp_estimation.evaluate import load_clouds
 from services.runtime import geometry
 from services.runtime.paths import data_dir, models_dir
-
-
-def sphere_cap(centre, radius, n, rng):
-    centre = np.asarray(centre, np.float64)
-    v = rng.normal(size=(4 * n, 3))
-    v /= np.linalg.norm(v, axis=1, keepdims=True)
-    p = centre + radius * v
-    return p[np.sum(v * p, axis=1) < 0][:n].astype(np.float32)
+from tests.clouds import sphere_cap
 
 
 def write_clouds(path, n=4, seed=0, counts=True):

@@ -12,16 +12,9 @@ from exporters.pointnet.augment import AugmentConfig, augment_batch
 from exporters.pointnet.pool import sample_points
 from services.runtime import geometry
 from services.runtime.paths import models_dir
+from tests.clouds import sphere_cap
 
 torch = pytest.importorskip("torch")
-
-
-def sphere_cap(centre, radius, n, rng):
-    centre = np.asarray(centre, np.float64)
-    v = rng.normal(size=(4 * n, 3))
-    v /= np.linalg.norm(v, axis=1, keepdims=True)
-    p = centre + radius * v
-    return p[np.sum(v * p, axis=1) < 0][:n].astype(np.float32)
 
 
 def cap_set(n, rng, n_points=200):

@@ -12,16 +12,7 @@ from services.cloud_processing.preprocess import (
     preprocess_fruit,
     reject_outliers,
 )
-
-
-def sphere_cap(centre, radius, n, rng, noise=0.0):
-    """Points on the camera-facing half of a sphere (camera at the origin). (n, 3) float32."""
-    centre = np.asarray(centre, np.float64)
-    v = rng.normal(size=(4 * n, 3))
-    v /= np.linalg.norm(v, axis=1, keepdims=True)
-    p = centre + radius * v
-    p = p[np.sum(v * p, axis=1) < 0][:n]
-    return (p + rng.normal(scale=noise, size=p.shape)).astype(np.float32)
+from tests.clouds import sphere_cap
 
 
 def test_points_from_mask_backprojects_with_intrinsics():

@@ -26,6 +26,7 @@ from services.runtime.bus import FakeBus, FakeHub, key_matches
 from services.runtime.config import CommonConfig, IdentityConfig
 from services.runtime.geometry import default_T_base_camera
 from services.runtime.service import Dispatcher
+from tests.clouds import sphere_cap
 
 ROBOT, CAMERA = "harvester1", "cam0"
 
@@ -204,19 +205,11 @@ def test_cloud_processing_joins_depth_and_rejects_by_reason():
     assert codec.decode(drops[-1][1], m.FrameDropped).reason == "no_depth"
 
 
-def sphere_cloud(centre, radius, n=200, seed=0) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    v = rng.normal(size=(n * 4, 3))
-    v /= np.linalg.norm(v, axis=1, keepdims=True)
-    v = v[v[:, 2] < -0.2][:n]  # the cap facing the camera
-    return (np.asarray(centre) + radius * v).astype(np.float32)
-
-
 def test_grasp_estimation_ransac_publishes_base_frame_poses():
     hub = FakeHub()
     out = collect(hub, keys.GRASPS.any_key())
     svc = started(GraspEstimation(GraspEstimationConfig(common=common("g1"), method="ransac"), FakeBus(hub)))
-    pts = sphere_cloud([0.05, 0.0, 0.9], 0.04)
+    pts = sphere_cap([0.05, 0.0, 0.9], 0.04, 200, np.random.default_rng(0))
     clouds = m.FruitClouds(
         header=m.make_header(m.FruitClouds.SCHEMA, ROBOT, CAMERA, 3, time.time_ns()),
         clouds=[
