@@ -7,31 +7,12 @@ package needed) and refuse a model whose metadata does not match what they expec
 from __future__ import annotations
 
 import json
-import subprocess
 from pathlib import Path
+
+from services.runtime.paths import git_revision  # noqa: F401  (re-exported for the exporters)
 
 # Pinned once for every export (detectron2 style). onnxruntime >= 1.16 runs opset 17.
 ONNX_OPSET = 17
-
-
-def git_revision(repo: Path | None = None) -> str:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"],
-            cwd=repo or Path(__file__).resolve().parents[1],
-            capture_output=True,
-            text=True,
-            check=True,
-        )
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=repo or Path(__file__).resolve().parents[1],
-            capture_output=True,
-            text=True,
-        ).stdout.strip()
-        return out.stdout.strip() + ("-dirty" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def write_metadata(onnx_path: Path, metadata: dict[str, object]) -> None:

@@ -17,7 +17,7 @@ from exporters.dasnet.data import (
     read_yolo_labels,
     split_by_photo,
 )
-from services.recognition.evaluate import Tally, box_iou, match
+from services.offline.eval_recognition import Tally, box_iou, match
 from services.recognition.model import letterbox, nms, paste_mask, postprocess
 from services.runtime.paths import data_dir
 

@@ -338,8 +338,8 @@ def test_dataset_round_trip(tmp_path):
     import argparse
     import json
 
+    from services.offline.dataset_synth import add_arguments, run
     from services.orchard_sim import load_clouds, load_frame
-    from services.orchard_sim.cli_synth import add_arguments, run
     from services.orchard_sim.io import rle_decode
 
     p = argparse.ArgumentParser()

@@ -8,7 +8,6 @@ float32 (K, 4) xyxy in pixels of the image they belong to.
 from __future__ import annotations
 
 import math
-import random
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,8 +16,16 @@ import numpy as np
 
 from exporters.dasnet.config import AugConfig, NetConfig
 
+# re-exported: the readers live with the torch-free offline tools
+from services.offline.datasets import (  # noqa: F401
+    list_yolo_pairs,
+    photo_id,
+    read_rgb,
+    read_yolo_labels,
+    split_by_photo,
+)
+
 LETTERBOX_FILL = 114  # grey padding, also what services.recognition.model pads with
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 
 
 @dataclass
@@ -29,63 +36,6 @@ class Sample:
     boxes_xyxy: np.ndarray
     instance_ids: np.ndarray | None = None
     name: str = ""
-
-
-def photo_id(name: str) -> str:
-    """Source photo of an AppleBBCH81 crop: the first two '_' parts (``DSC_1042_17kv1r16k_3`` -> ``DSC_1042``)."""
-    parts = Path(name).stem.split("_")
-    return "_".join(parts[:2])
-
-
-def list_yolo_pairs(images_dir: Path, labels_dir: Path) -> list[tuple[Path, Path]]:
-    """(image, label) pairs; an image without a label file is an error (it would count as 'no apple')."""
-    if not images_dir.is_dir():
-        raise FileNotFoundError(f"{images_dir}: images folder not found")
-    if not labels_dir.is_dir():
-        raise FileNotFoundError(f"{labels_dir}: labels folder not found")
-    pairs = []
-    for img in sorted(p for p in images_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES):
-        lab = labels_dir / (img.stem + ".txt")
-        if not lab.is_file():
-            raise FileNotFoundError(f"{lab}: label file missing for image {img.name}")
-        pairs.append((img, lab))
-    return pairs
-
-
-def split_by_photo(names: list[str], val_photos: int, seed: int) -> tuple[list[str], list[str]]:
-    """Seeded split of the source photos: returns (train_photos, val_photos), each sorted."""
-    photos = sorted({photo_id(n) for n in names})
-    if not 0 < val_photos < len(photos):
-        raise ValueError(f"val_photos={val_photos}: need 0 < val_photos < {len(photos)} source photos")
-    rng = random.Random(seed)
-    val = sorted(rng.sample(photos, val_photos))
-    train = sorted(set(photos) - set(val))
-    return train, val
-
-
-def read_yolo_labels(path: Path, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
-    """YOLO ``cls cx cy w h`` (normalised) -> (boxes (K, 4) float32 xyxy px, class_ids (K,) int32)."""
-    rows = []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
-        if not line.strip():
-            continue
-        parts = line.split()
-        if len(parts) != 5:
-            raise ValueError(f"{path}:{lineno}: expected 'cls cx cy w h', got {line!r}")
-        rows.append([float(v) for v in parts])
-    if not rows:
-        return np.zeros((0, 4), np.float32), np.zeros((0,), np.int32)
-    a = np.asarray(rows, np.float64)
-    cx, cy, w, h = a[:, 1] * width, a[:, 2] * height, a[:, 3] * width, a[:, 4] * height
-    boxes = np.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], 1).astype(np.float32)
-    return boxes, a[:, 0].astype(np.int32)
-
-
-def read_rgb(path: Path) -> np.ndarray:
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise ValueError(f"{path}: not a readable image")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
 def load_real(pairs: list[tuple[Path, Path]]) -> list[Sample]:

@@ -152,8 +152,8 @@ def val_tally(onnx_path: Path, val_photos: list[str], data_root: Path, threads: 
     """Evaluate an ONNX file on the validation photos through DasnetModel.detect (low threshold)."""
     from tqdm import tqdm
 
-    from exporters.dasnet.data import list_yolo_pairs, photo_id, read_rgb, read_yolo_labels
-    from services.recognition.evaluate import Tally
+    from services.offline.datasets import list_yolo_pairs, photo_id, read_rgb, read_yolo_labels
+    from services.offline.eval_recognition import Tally
     from services.recognition.model import DasnetModel
 
     model = DasnetModel.load(onnx_path, intra_op_threads=threads, score_threshold=0.05)
@@ -176,7 +176,7 @@ def quantize_int8(
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
-    from exporters.dasnet.data import list_yolo_pairs, photo_id, read_rgb
+    from services.offline.datasets import list_yolo_pairs, photo_id, read_rgb
     from services.recognition.model import letterbox
 
     root = data_root / "applebbch81"
@@ -216,7 +216,7 @@ def quantize_int8(
 
 def run(args: argparse.Namespace) -> int:
     from exporters.onnx_common import write_metadata
-    from services.recognition.evaluate import PAPER_TABLE3
+    from services.offline.eval_recognition import PAPER_TABLE3
     from services.runtime.paths import data_dir
 
     t0 = time.time()
@@ -259,7 +259,7 @@ def run(args: argparse.Namespace) -> int:
             import tempfile
 
             # random weights: calibrate on real photos anyway (no split), so timing sees a real int8 graph
-            from exporters.dasnet.data import list_yolo_pairs, photo_id
+            from services.offline.datasets import list_yolo_pairs, photo_id
 
             root = data_root / "applebbch81"
             photos = sorted({photo_id(p[0].name) for p in list_yolo_pairs(root / "images", root / "labels")})

@@ -39,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _real_split(data_root: Path, cfg):
-    from exporters.dasnet.data import list_yolo_pairs, photo_id, split_by_photo
+    from services.offline.datasets import list_yolo_pairs, photo_id, split_by_photo
 
     root = data_root / "applebbch81"
     pairs = list_yolo_pairs(root / "images", root / "labels")
@@ -74,7 +74,7 @@ def validate(model_eval, val_samples, cfg, max_images: int = 0):
     import torch
 
     from exporters.dasnet.model import DasnetExport
-    from services.recognition.evaluate import Tally
+    from services.offline.eval_recognition import Tally
     from services.recognition.model import letterbox, postprocess
 
     wrap = DasnetExport(model_eval).eval()

@@ -162,7 +162,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _iter_yolo(args, meta):
     # exporters.dasnet.data is numpy + OpenCV only (no torch): safe on the harvester box
-    from exporters.dasnet.data import list_yolo_pairs, photo_id, read_rgb, read_yolo_labels
+    from services.offline.datasets import list_yolo_pairs, photo_id, read_rgb, read_yolo_labels
 
     pairs = list_yolo_pairs(args.images, args.labels)
     if args.split != "all":

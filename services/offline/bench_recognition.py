@@ -1,10 +1,14 @@
 """Dasnet latency on onnxruntime CPU (2 threads by default): p50/p99 of ``DasnetModel.detect`` on a 640x480
 frame (letterbox + graph + threshold/NMS/mask paste) and of the graph alone, fp32 and int8.
 
-Models: the shipped ``models/dasnet.onnx`` (+ ``dasnet_int8.onnx`` when present) and the paper's ResNet-50
-configuration (``exporters/dasnet/configs/r50_paper.toml``) with random weights, exported on the fly to
-``--work-dir`` (needs torch) and statically quantised (QDQ, per-channel) on real photos. Random weights are
-fine for timing only. Writes a JSON with one row per model.
+Models: the shipped ``models/dasnet.onnx`` (+ ``dasnet_int8.onnx`` when present), and, when they are in
+``--paper-dir``, the paper's ResNet-50 configuration with random weights (timing only). This command runs
+on the box without torch; the ResNet-50 files are made on a training machine by the torch side::
+
+    pomona export dasnet --random-config r50_paper --input-size 416 \
+        --out DIR/dasnet_r50_paper_416.onnx --int8 DIR/dasnet_r50_paper_416_int8.onnx --no-val
+
+Writes a JSON with one row per model.
 """
 
 from __future__ import annotations
@@ -29,19 +33,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="time this ONNX file (repeatable; default: the shipped models)",
     )
-    parser.add_argument("--no-paper", action="store_true", help="skip the ResNet-50 paper configuration")
     parser.add_argument(
-        "--work-dir",
+        "--paper-dir",
         type=Path,
         default=Path("/tmp/pomona_bench_dasnet"),
-        help="where the ResNet-50 random-weight models are written",
+        help="folder with dasnet_r50_paper_<size>[_int8].onnx (see the module doc); rows for absent files are skipped",
     )
     parser.add_argument(
         "--paper-sizes",
         default="416,320",
         help="network input sizes of the ResNet-50 configuration to time (comma separated)",
     )
-    parser.add_argument("--calib-images", type=int, default=16, help="real photos to calibrate the R50 int8")
 
 
 def test_frame() -> np.ndarray:
@@ -93,33 +95,16 @@ def time_model(path: Path, frame: np.ndarray, threads: int, runs: int, warmup: i
     }
 
 
-def paper_models(work: Path, calib_images: int, sizes: list[int]) -> list[Path]:
-    """Export the r50_paper config with random weights at each input size, fp32 and int8 (calibrated on
-    real photos). Reuses files already in ``work``."""
-    import argparse as _ap
-
-    from exporters.dasnet import export
-
-    work.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for size in sizes:
-        fp32, int8 = work / f"dasnet_r50_paper_{size}.onnx", work / f"dasnet_r50_paper_{size}_int8.onnx"
-        if not (fp32.exists() and int8.exists()):
-            ns = _ap.Namespace(
-                checkpoint=None,
-                random_config="r50_paper",
-                out=fp32,
-                weights="ema",
-                int8=int8,
-                calib_images=calib_images,
-                score_threshold=0.5,
-                no_val=True,
-                data_dir=None,
-                input_size=size,
-            )
-            export.run(ns)
-        paths += [fp32, int8]
-    return paths
+def paper_models(paper_dir: Path, sizes: list[int]) -> list[Path]:
+    """The ResNet-50 random-weight files present in ``paper_dir`` (fp32 and int8 per input size)."""
+    names = [f"dasnet_r50_paper_{size}{suffix}.onnx" for size in sizes for suffix in ("", "_int8")]
+    found = [paper_dir / n for n in names if (paper_dir / n).is_file()]
+    if len(found) < len(names):
+        print(
+            f"ResNet-50 rows: {len(found)} of {len(names)} files found in {paper_dir} "
+            "(export them with the torch side, see `pomona bench recognition --help`)"
+        )
+    return found
 
 
 def run(args: argparse.Namespace) -> int:
@@ -130,12 +115,8 @@ def run(args: argparse.Namespace) -> int:
     paths = list(args.model or [])
     if not paths:
         paths = [p for p in (models_dir() / "dasnet.onnx", models_dir() / "dasnet_int8.onnx") if p.exists()]
-    if not args.no_paper:
-        try:
-            sizes = [int(v) for v in str(args.paper_sizes).split(",") if v.strip()]
-            paths += paper_models(args.work_dir, args.calib_images, sizes)
-        except ImportError as exc:
-            print(f"skipping the ResNet-50 paper configuration (needs torch to export): {exc}")
+    sizes = [int(v) for v in str(args.paper_sizes).split(",") if v.strip()]
+    paths += paper_models(args.paper_dir, sizes)
     frame = test_frame()
     rows = [time_model(p, frame, args.threads, args.runs, args.warmup) for p in tqdm(paths, desc="bench")]
     targets = {"shipped_fp32_p50_ms": 60.0, "r50_int8_p50_ms": 120.0}

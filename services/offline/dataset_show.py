@@ -32,10 +32,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def load(spec: str, index: int, dense_clutter: bool = False):
-    from .io import load_frame
+    from services.orchard_sim.io import load_frame
 
     if spec.startswith("seed:"):
-        from . import SceneConfig, render_frame
+        from services.orchard_sim import SceneConfig, render_frame
 
         return render_frame(SceneConfig(dense_clutter=dense_clutter), int(spec[5:]))
     p = Path(spec)
@@ -51,9 +51,9 @@ def load(spec: str, index: int, dense_clutter: bool = False):
 
 
 def _clouds_picture(spec: str, index: int):
-    from .clouds import CONDITIONS, make_fruit_clouds
-    from .draw import clouds_grid
-    from .io import load_clouds
+    from services.orchard_sim.clouds import CONDITIONS, make_fruit_clouds
+    from services.orchard_sim.draw import clouds_grid
+    from services.orchard_sim.io import load_clouds
 
     if spec.startswith("clouds:"):
         seed = int(spec[7:])
@@ -70,7 +70,7 @@ def _clouds_picture(spec: str, index: int):
 def run(args: argparse.Namespace) -> int:
     import cv2
 
-    from .draw import frame_panel
+    from services.orchard_sim.draw import frame_panel
 
     try:
         if args.frame.startswith("clouds:") or args.frame.endswith(".npz"):

@@ -59,9 +59,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from . import CONDITIONS, CameraConfig, CloudSetConfig, DepthModelConfig, SceneConfig, make_fruit_clouds
-    from .io import coco_entries, save_clouds, save_frame, write_coco, write_dataset_json
-    from .render import render_frame
+    from services.orchard_sim import (
+        CONDITIONS,
+        CameraConfig,
+        CloudSetConfig,
+        DepthModelConfig,
+        SceneConfig,
+        make_fruit_clouds,
+    )
+    from services.orchard_sim.io import coco_entries, save_clouds, save_frame, write_coco, write_dataset_json
+    from services.orchard_sim.render import render_frame
 
     conds = list(CONDITIONS) if "all" in args.condition else list(args.condition)
     bad = [c for c in conds if c not in CONDITIONS]

@@ -38,13 +38,13 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from . import CONDITIONS, CameraConfig, SceneConfig, make_fruit_clouds
-    from .depth_model import apply_depth_model
-    from .raycast import raycast
-    from .render import apple_truth, depth_noise
-    from .scene import sample_scene
-    from .shading import shade
-    from .textures import texture_size
+    from services.orchard_sim import CONDITIONS, CameraConfig, SceneConfig, make_fruit_clouds
+    from services.orchard_sim.depth_model import apply_depth_model
+    from services.orchard_sim.raycast import raycast
+    from services.orchard_sim.render import apple_truth, depth_noise
+    from services.orchard_sim.scene import sample_scene
+    from services.orchard_sim.shading import shade
+    from services.orchard_sim.textures import texture_size
 
     cv2.setNumThreads(args.threads)
     cam = CameraConfig(width=args.width, height=args.height, cx=args.width / 2, cy=args.height / 2)

@@ -393,7 +393,7 @@ def _command_line(args: argparse.Namespace) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from exporters.onnx_common import git_revision
+    from services.runtime.paths import git_revision
 
     methods = tuple(m for m in args.methods.split(",") if m)
     t0 = time.perf_counter()
@@ -428,14 +428,14 @@ def run(args: argparse.Namespace) -> int:
             "scale_m": meta.get("scale_m"),
         }
     if args.kinect:
-        from services.grasp_estimation.kinect_check import kinect_check
+        from services.offline.kinect_check import kinect_check
 
         report["kinect"] = kinect_check(model_path=args.model)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2))
     md = markdown_table(report)
     if "kinect" in report:
-        from services.grasp_estimation.kinect_check import kinect_markdown
+        from services.offline.kinect_check import kinect_markdown
 
         md += "\n" + kinect_markdown(report["kinect"])
     md_path = args.md or args.out.with_suffix(".md")

@@ -1,0 +1,130 @@
+"""The package layout rules: the box runs without torch, and stage packages hold only their service.
+
+- No module under ``services/`` or ``proto/`` imports ``exporters`` or ``torch``, at any indentation
+  (imports inside functions count: they run when a command does).
+- A stage package (one with ``__main__.py``) holds no evaluation, benchmark or dataset tool.
+- The box-side commands run with torch made unimportable.
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+FORBIDDEN_ON_THE_BOX = ("exporters", "torch", "torchvision", "onnx")  # onnx: the export package, not runtime
+
+
+def _imported_modules(path: Path) -> list[tuple[int, str]]:
+    tree = ast.parse(path.read_text(), filename=str(path))
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found += [(node.lineno, alias.name) for alias in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            found.append((node.lineno, node.module))
+    return found
+
+
+def test_no_box_module_imports_the_torch_side():
+    offenders = []
+    for top in ("services", "proto"):
+        for path in sorted((REPO / top).rglob("*.py")):
+            for lineno, module in _imported_modules(path):
+                if module.split(".")[0] in FORBIDDEN_ON_THE_BOX:
+                    offenders.append(f"{path.relative_to(REPO)}:{lineno}: imports {module}")
+    assert not offenders, "\n".join(offenders)
+
+
+def test_the_scan_sees_imports_inside_functions(tmp_path):
+    probe = tmp_path / "probe.py"
+    probe.write_text("def f():\n    if True:\n        from exporters.dasnet import export\n")
+    assert (3, "exporters.dasnet") in _imported_modules(probe)
+
+
+def test_stage_packages_hold_only_their_service():
+    stages = [p.parent for p in (REPO / "services").glob("*/__main__.py")]
+    assert len(stages) >= 6, stages
+    offline_like = []
+    for stage in stages:
+        for path in stage.glob("*.py"):
+            if path.stem.startswith(("eval", "bench", "dataset", "kinect", "train", "export")):
+                offline_like.append(str(path.relative_to(REPO)))
+    assert not offline_like, (
+        f"offline tools inside stage packages (move them to services/offline): {offline_like}"
+    )
+
+
+def _torch_blocked_env(tmp_path: Path) -> dict[str, str]:
+    """An environment in which ``import torch`` fails, for this process's children."""
+    blocker = tmp_path / "blocker" / "torch"
+    blocker.mkdir(parents=True)
+    (blocker / "__init__.py").write_text("raise ImportError('torch is not installed on the harvester box')\n")
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(blocker.parent), str(REPO), env.get("PYTHONPATH", "")])
+    return env
+
+
+def _pomona(args: list[str], env: dict[str, str], timeout_s: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli", "--log-level", "WARNING", *args],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+    )
+
+
+def _require_models() -> None:
+    from services.runtime.paths import models_dir
+
+    for name in ("dasnet.onnx", "pointnet.onnx"):
+        if not (models_dir() / name).is_file():
+            pytest.skip(f"{models_dir() / name} is missing")
+
+
+def test_the_blocker_blocks(tmp_path):
+    env = _torch_blocked_env(tmp_path)
+    r = subprocess.run([sys.executable, "-c", "import torch"], env=env, capture_output=True, text=True)
+    assert r.returncode != 0 and "harvester box" in r.stderr
+
+
+def test_box_commands_run_without_torch(tmp_path):
+    _require_models()
+    import cv2
+
+    from services.orchard_sim import SceneConfig, render_frame
+
+    env = _torch_blocked_env(tmp_path)
+    frame = render_frame(SceneConfig(n_apples=(5, 5)), seed=3)
+    cv2.imwrite(str(tmp_path / "c.png"), cv2.cvtColor(frame.color, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(tmp_path / "d.png"), frame.depth_mm)
+    (tmp_path / "k.json").write_text(json.dumps(frame.camera.as_dict()))
+    t = str(tmp_path)
+    commands = {
+        "infer": f"infer --color {t}/c.png --depth {t}/d.png --intrinsics {t}/k.json --out {t}/r.json",
+        "eval recognition": f"eval recognition --synthetic 2 --out {t}/e.json",
+        "bench recognition": f"bench recognition --runs 2 --warmup 1 --paper-dir {t}/none --out {t}/b.json",
+    }
+    for name, args in commands.items():
+        r = _pomona(args.split(), env)
+        assert r.returncode == 0, (
+            f"pomona {name} failed without torch:\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}"
+        )
+
+
+@pytest.mark.integration
+def test_pipeline_runs_without_torch(tmp_path):
+    _require_models()
+    env = _torch_blocked_env(tmp_path)
+    r = _pomona(["up", "--frames", "5"], env, timeout_s=240)
+    assert r.returncode == 0, (
+        f"pomona up --frames 5 failed without torch:\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}"
+    )
