@@ -6,7 +6,9 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 SUDO   := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 # libusb: open3d's runtime dependency. prometheus: promtool and the server the integration tests start.
-APT_PACKAGES := libusb-1.0-0 prometheus
+# chromium: the headless browser the monitor page's Playwright test drives (Playwright cannot download
+# its own browsers here).
+APT_PACKAGES := libusb-1.0-0 prometheus chromium
 
 .PHONY: up test system lint clean
 

@@ -17,6 +17,8 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("up",), "services.launcher.up", "start the whole pipeline on this machine (embedded defaults)"),
     (("router",), "services.runtime.router", "run a Zenoh router (the hub services connect to)"),
     (("echo",), "services.runtime.echo", "subscribe to a key expression and print decoded messages"),
+    (("record",), "services.recorder.record", "record the bus into an MCAP file (raw messages, per key)"),
+    (("replay",), "services.recorder.replay", "publish an MCAP recording back onto the bus"),
     (("infer",), "services.infer", "run the whole chain on one RGB-D frame, no bus"),
     (("dataset", "synth"), "services.offline.dataset_synth", "generate a synthetic RGB-D orchard data set"),
     (

@@ -41,12 +41,26 @@ class RealSenseSourceConfig:
 
 
 @dataclass
+class McapSourceConfig:
+    """Frames of a ``pomona record`` file (re-processing a session with today's models).
+
+    ``camera``: only frames of this camera (empty: every camera in the file). Frames are re-stamped with
+    the time they are read, like a live capture.
+    """
+
+    path: str = ""
+    camera: str = ""
+    loop: bool = False
+
+
+@dataclass
 class CameraIngestConfig:
     common: CommonConfig = field(default_factory=CommonConfig)
-    source: str = "synthetic"  # synthetic | folder | realsense
+    source: str = "synthetic"  # synthetic | folder | realsense | mcap
     rate_hz: float = 5.0
     max_frames: int = 0  # 0: run until stopped
     T_base_camera: list[list[float]] = field(default_factory=list)  # empty: not sent
     synthetic: SyntheticSourceConfig = field(default_factory=SyntheticSourceConfig)
     folder: FolderSourceConfig = field(default_factory=FolderSourceConfig)
     realsense: RealSenseSourceConfig = field(default_factory=RealSenseSourceConfig)
+    mcap: McapSourceConfig = field(default_factory=McapSourceConfig)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,6 +13,8 @@ import numpy as np
 
 from proto.v1 import messages as m
 from services.camera_ingest.config import FolderSourceConfig, RealSenseSourceConfig, SyntheticSourceConfig
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -210,6 +213,67 @@ class RealSenseSource:
         self.pipeline.stop()
 
 
+class McapSource:
+    """The recorded ``Frame`` messages of an MCAP file, in log-time order, decoded strictly."""
+
+    def __init__(self, cfg) -> None:
+        from services.recorder.mcap_io import RecordingError
+
+        self.cfg = cfg
+        self.path = Path(cfg.path)
+        self._iter = None
+        try:
+            self._restart()
+            self._first = next(self._iter, None)
+        except RecordingError as exc:
+            raise SourceError(f"mcap source: {exc}") from None
+        if self._first is None:
+            raise SourceError(
+                f"mcap source: {self.path} holds no frames"
+                + (f" of camera {cfg.camera}" if cfg.camera else "")
+            )
+
+    def _restart(self) -> None:
+        from proto import codec
+        from proto.errors import DecodeError
+        from proto.v1 import keys
+        from services.recorder.mcap_io import read_messages
+
+        def frames():
+            for msg in read_messages(self.path):
+                if keys.topic_for_key(msg.key) is not keys.FRAME:
+                    continue
+                try:
+                    frame = codec.decode(msg.payload, m.Frame)
+                except DecodeError as exc:
+                    log.warning("mcap source: %s at log time %d skipped: %s", msg.key, msg.log_ns, exc)
+                    continue
+                if self.cfg.camera and frame.header.camera != self.cfg.camera:
+                    continue
+                yield frame
+
+        self._iter = frames()
+
+    def read(self) -> RawFrame | None:
+        from services.recorder.mcap_io import RecordingError
+
+        try:
+            frame, self._first = self._first or next(self._iter, None), None
+            if frame is None and self.cfg.loop:
+                self._restart()
+                frame = next(self._iter, None)
+        except RecordingError as exc:  # damaged: every frame before the damage was sent; stop here
+            log.error("mcap source: %s", exc)
+            return None
+        if frame is None:
+            return None
+        return RawFrame(frame.color, frame.depth, frame.depth_scale_m, frame.intrinsics, time.time_ns())
+
+    def close(self) -> None:
+        if self._iter is not None:
+            self._iter.close()
+
+
 def make_source(kind: str, cfg) -> Source:
     if kind == "synthetic":
         return SyntheticSource(cfg.synthetic)
@@ -217,4 +281,6 @@ def make_source(kind: str, cfg) -> Source:
         return FolderSource(cfg.folder)
     if kind == "realsense":
         return RealSenseSource(cfg.realsense)
-    raise SourceError(f"camera_ingest: unknown source {kind!r} (synthetic, folder or realsense)")
+    if kind == "mcap":
+        return McapSource(cfg.mcap)
+    raise SourceError(f"camera_ingest: unknown source {kind!r} (synthetic, folder, realsense or mcap)")

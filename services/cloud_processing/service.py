@@ -63,7 +63,6 @@ class CloudProcessing(Stage):
             n_points=cfg.n_points,
             min_points=cfg.min_points,
         )
-        self.rng = np.random.default_rng(cfg.seed)
         self.depth = DepthCache(cfg.depth_cache_frames)
 
     def load(self) -> None:
@@ -87,8 +86,11 @@ class CloudProcessing(Stage):
         if (det.image_height, det.image_width) != frame.depth.shape:
             self.report_drop(det.header, "bad_input", "detections size does not match the depth image")
             return
+        # Seeded per frame: a frame's points (and so its grasps) do not depend on which frames came before
+        # or which worker took it, so re-processing a recording reproduces them.
+        rng = np.random.default_rng([self.cfg.seed, det.header.frame_id])
         clouds, rejected = fruit_clouds(
-            frame.depth, frame.depth_scale_m, frame.intrinsics, det.instances, self.pre, self.rng
+            frame.depth, frame.depth_scale_m, frame.intrinsics, det.instances, self.pre, rng
         )
         for r in rejected:
             self.metrics.reject_fruit(r.reason)

@@ -62,6 +62,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--frames", type=int, default=0, help="run this many frames, print a summary, exit (0: until Ctrl-C)"
     )
     p.add_argument("--summary", type=Path, default=None, help="also write the summary as JSON here")
+    p.add_argument(
+        "--source",
+        default=None,
+        help="camera source: synthetic, folder, realsense, or a FILE.mcap recording to re-process",
+    )
 
 
 def options_from_args(args: argparse.Namespace) -> PipelineOptions:
@@ -132,8 +137,19 @@ def print_summary(s: dict) -> None:
         )
 
 
+def source_sets(source: str) -> list[str]:
+    """camera_ingest --set values for ``--source`` (an ``.mcap`` file: re-process a recording)."""
+    if source.endswith(".mcap"):
+        if not Path(source).is_file():
+            raise SystemExit(f"--source {source}: no such recording")
+        return ['source="mcap"', f'mcap.path="{Path(source).resolve()}"']
+    return [f'source="{source}"']
+
+
 def run(args: argparse.Namespace) -> int:
     opts = options_from_args(args)
+    if args.source:
+        opts.sets.setdefault("camera_ingest", []).extend(source_sets(args.source))
     pipe = Pipeline(opts)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):

@@ -1,0 +1,120 @@
+"""Publish a recording back onto the bus in log-time order, at recorded pace or as fast as the bus takes.
+
+Every message goes out reliable, with blocking congestion control and one priority, so ``--speed 0``
+delivers each message in order instead of dropping under a burst (frames are best-effort live).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+from proto.v1 import keys
+from services.recorder.mcap_io import RecordingDamagedError, RecordingError, check_file, read_messages
+from services.runtime.bus import Bus, key_matches, open_bus
+from services.runtime.config import BusConfig
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("file", type=Path, help="the MCAP recording")
+    p.add_argument(
+        "--speed", type=float, default=1.0, help="1: recorded pace, 2: twice as fast, 0: as fast as possible"
+    )
+    p.add_argument(
+        "--topics",
+        nargs="+",
+        default=None,
+        metavar="KEYEXPR",
+        help="only these keys / key expressions (default: all), e.g. 'pomona/*/*/frame/**'",
+    )
+    p.add_argument("--loop", action="store_true", help="start again at the end (until Ctrl-C)")
+    p.add_argument(
+        "--connect", action="append", default=None, help="zenoh endpoint (default tcp/127.0.0.1:7447)"
+    )
+    p.add_argument("--mode", default="client", help="zenoh mode: client or peer (default client)")
+    p.add_argument("--summary-json", type=Path, default=None, help='write {"sent": n, "skipped": n}')
+
+
+def replay_topic(key: str) -> keys.Topic | None:
+    topic = keys.topic_for_key(key)
+    if topic is None:
+        return None
+    return keys.Topic(topic.name, topic.message, keys.Delivery.RELIABLE, "DATA")
+
+
+class Replayer:
+    def __init__(self, bus: Bus, path: Path, speed: float = 1.0, topics: list[str] | None = None) -> None:
+        self.bus, self.path, self.speed, self.topics = bus, Path(path), speed, topics
+        self.sent = 0
+        self.skipped = 0  # not a Pomona topic (no QoS to publish it with)
+        self.filtered = 0  # left out by --topics
+        self.stop_event = threading.Event()
+        self._wanted_keys: dict[str, bool] = {}
+
+    def run_once(self) -> None:
+        t0_wall, t0_log = None, None
+        for msg in read_messages(self.path):
+            if self.stop_event.is_set():
+                return
+            if not self._wanted(msg.key):
+                self.filtered += 1
+                continue
+            topic = replay_topic(msg.key)
+            if topic is None:
+                self.skipped += 1
+                continue
+            if self.speed > 0:
+                if t0_wall is None:
+                    t0_wall, t0_log = time.monotonic(), msg.log_ns
+                due = t0_wall + (msg.log_ns - t0_log) / 1e9 / self.speed
+                delay = due - time.monotonic()
+                if delay > 0 and self.stop_event.wait(delay):
+                    return
+            self.bus.put(topic, msg.key, msg.payload)
+            self.sent += 1
+
+    def _wanted(self, key: str) -> bool:
+        if self.topics is None:
+            return True
+        if key not in self._wanted_keys:
+            self._wanted_keys[key] = any(t == key or key_matches(t, key) for t in self.topics)
+        return self._wanted_keys[key]
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.speed < 0:
+        print("pomona replay: --speed must be >= 0", file=sys.stderr)
+        return 2
+    try:
+        check_file(args.file)
+        bus = open_bus(BusConfig(mode=args.mode, connect=args.connect or BusConfig().connect))
+    except (RecordingError, ConnectionError) as exc:
+        print(f"pomona replay: {exc}", file=sys.stderr)
+        return 2
+    rep = Replayer(bus, args.file, args.speed, args.topics)
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: rep.stop_event.set())
+    code = 0
+    try:
+        while True:
+            rep.run_once()
+            if not args.loop or rep.stop_event.is_set():
+                break
+    except RecordingDamagedError as exc:
+        print(f"pomona replay: {exc}", file=sys.stderr)
+        code = 1
+    except RecordingError as exc:
+        print(f"pomona replay: {exc}", file=sys.stderr)
+        code = 2
+    finally:
+        time.sleep(0.2)  # let the last reliable messages leave before the session closes
+        bus.close()
+    print(f"sent {rep.sent}, skipped {rep.skipped + rep.filtered} ({rep.filtered} left out by --topics)")
+    if args.summary_json:
+        args.summary_json.write_text(json.dumps({"sent": rep.sent, "skipped": rep.skipped + rep.filtered}))
+    return code

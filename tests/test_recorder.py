@@ -1,0 +1,186 @@
+"""pomona record/replay storage: raw bytes, channels, schemas, gaps, splitting, damaged files (FakeBus)."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import time
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pytest
+
+pytest.importorskip("mcap", reason="the mcap package is needed: pip install -e '.[dev]'")
+
+from proto import codec
+from proto.v1 import keys
+from proto.v1 import messages as m
+from services.camera_ingest.config import McapSourceConfig
+from services.camera_ingest.sources import McapSource, SourceError
+from services.recorder.mcap_io import (
+    RecordingDamagedError,
+    RecordingError,
+    read_messages,
+    read_metadata,
+)
+from services.recorder.record import Recorder, effective_configs
+from services.runtime.bus import FakeBus
+
+ROBOT, CAMERA = "harvester1", "cam0"
+
+
+def make_frame(frame_id: int, h: int = 480, w: int = 640) -> m.Frame:
+    rng = np.random.default_rng(frame_id)
+    stamp = 1_700_000_000_000_000_000 + frame_id * 200_000_000
+    trail = [m.StageStamp(stage="camera_ingest", instance="c-0", recv_ns=stamp, pub_ns=stamp + 5_000_000)]
+    return m.Frame(
+        header=m.make_header(m.Frame.SCHEMA, ROBOT, CAMERA, frame_id, stamp, trail),
+        color=rng.integers(0, 256, (h, w, 3), dtype=np.uint8),  # noise: chunks compress honestly
+        depth=rng.integers(300, 2000, (h, w), dtype=np.uint16),
+        intrinsics=m.CameraIntrinsics(fx=615.0, fy=615.0, cx=w / 2, cy=h / 2, width=w, height=h),
+    )
+
+
+def make_dropped(frame_id: int) -> m.FrameDropped:
+    header = m.make_header(m.FrameDropped.SCHEMA, ROBOT, CAMERA, frame_id, 1_700_000_000_000_000_000)
+    return m.FrameDropped(header=header, stage="recognition", reason="stale")
+
+
+def record(path: Path, frame_ids, **kwargs) -> tuple[Recorder, list[tuple[str, bytes]]]:
+    bus = FakeBus()
+    rec = Recorder(bus, path, metadata={"pomona": {"git_revision": "test"}}, **kwargs)
+    rec.start()
+    sent = []
+    for fid in frame_ids:
+        for topic, msg, key in (
+            (keys.FRAME, make_frame(fid), keys.FRAME.worker_key(ROBOT, CAMERA, "recognition-0")),
+            (keys.DROPPED, make_dropped(fid), keys.DROPPED.key(ROBOT, CAMERA)),
+        ):
+            payload = codec.encode(msg)
+            bus.put(topic, key, payload)
+            sent.append((key, payload))
+    rec.stop()
+    return rec, sent
+
+
+def test_messages_are_stored_raw_in_order_with_header_times(tmp_path):
+    rec, sent = record(tmp_path / "s.mcap", range(6))
+    got = list(read_messages(tmp_path / "s.mcap"))
+    assert [(g.key, g.payload) for g in got] == sent  # bytes unchanged, order kept
+    frames = [g for g in got if keys.topic_for_key(g.key) is keys.FRAME]
+    assert [g.sequence for g in frames] == list(range(6))
+    for g in frames:
+        header = codec.decode(g.payload, m.Frame).header
+        assert g.publish_ns == header.trail[-1].pub_ns
+        assert g.schema == "pomona.Frame"
+    assert all(a.log_ns <= b.log_ns for a, b in itertools.pairwise(got))
+    assert rec.summary() == {
+        "channels": {
+            keys.DROPPED.key(ROBOT, CAMERA): 6,
+            keys.FRAME.worker_key(ROBOT, CAMERA, "recognition-0"): 6,
+        },
+        "missed": 0,
+    }
+
+
+def test_schemas_are_json_schemas_and_the_file_names_its_revision_and_configs(tmp_path):
+    from mcap.reader import make_reader
+
+    path = tmp_path / "s.mcap"
+    bus = FakeBus()
+    rec = Recorder(
+        bus, path, metadata={"pomona": {"git_revision": "abc123"}, "configs": effective_configs(None)}
+    )
+    rec.start()
+    bus.put(keys.FRAME, keys.FRAME.key(ROBOT, CAMERA), codec.encode(make_frame(0, 8, 8)))
+    rec.stop()
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        (channel,) = summary.channels.values()
+        schema = summary.schemas[channel.schema_id]
+        assert (channel.message_encoding, schema.encoding, schema.name) == (
+            "msgpack",
+            "jsonschema",
+            "pomona.Frame",
+        )
+        jsonschema.Draft202012Validator.check_schema(json.loads(schema.data))
+        assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
+    meta = read_metadata(path)
+    assert meta["pomona"]["git_revision"] == "abc123"
+    assert json.loads(meta["configs"]["camera_ingest"])["rate_hz"] == 5.0
+
+
+def test_missed_frames_are_counted_per_camera(tmp_path):
+    rec, _ = record(tmp_path / "s.mcap", [0, 1, 4, 5, 9])
+    assert rec.summary()["missed"] == 5  # 2, 3, 6, 7, 8
+    assert "missed frames harvester1/cam0: 5" in rec.report()
+
+
+def test_split_by_bytes_gives_complete_files(tmp_path):
+    rec, sent = record(tmp_path / "s.mcap", range(6), max_bytes=3_000_000)  # ~2 frames a file
+    assert len(rec.files) >= 3
+    assert all(p.name.startswith("s_") for p in rec.files)
+    got = [(g.key, g.payload) for p in rec.files for g in read_messages(p)]
+    assert got == sent
+
+
+def chunk_ends(path: Path) -> list[int]:
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as fh:
+        idx = sorted(make_reader(fh).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    return [c.chunk_start_offset + c.chunk_length for c in idx]
+
+
+def test_a_truncated_file_yields_every_message_before_the_cut_then_one_error_line(tmp_path):
+    _, sent = record(tmp_path / "s.mcap", range(8))
+    data = (tmp_path / "s.mcap").read_bytes()
+    ends = chunk_ends(tmp_path / "s.mcap")
+    cut = (ends[4] + ends[5]) // 2  # in the middle of the 6th chunk
+    (tmp_path / "cut.mcap").write_bytes(data[:cut])
+    got = []
+    with pytest.raises(RecordingDamagedError) as err:
+        for g in read_messages(tmp_path / "cut.mcap"):
+            got.append((g.key, g.payload))
+    # Each frame fills its own chunk; the small FrameDropped messages share the chunk of the next frame.
+    assert len(got) >= 5 and got == sent[: len(got)]
+    assert err.value.n_read == len(got)
+    assert str(tmp_path / "cut.mcap") in str(err.value) and "\n" not in str(err.value)
+
+
+def test_a_corrupt_chunk_yields_every_message_before_it(tmp_path):
+    _, sent = record(tmp_path / "s.mcap", range(8))
+    data = bytearray((tmp_path / "s.mcap").read_bytes())
+    ends = chunk_ends(tmp_path / "s.mcap")
+    middle = (ends[3] + ends[4]) // 2
+    data[middle : middle + 64] = bytes(64)
+    (tmp_path / "bad.mcap").write_bytes(bytes(data))
+    got = []
+    with pytest.raises(RecordingDamagedError):
+        for g in read_messages(tmp_path / "bad.mcap"):
+            got.append((g.key, g.payload))
+    assert len(got) >= 4 and got == sent[: len(got)]
+
+
+def test_not_an_mcap_file_is_named(tmp_path):
+    (tmp_path / "x.mcap").write_bytes(b"hello world, not mcap")
+    with pytest.raises(RecordingError, match="not an MCAP file"):
+        list(read_messages(tmp_path / "x.mcap"))
+    with pytest.raises(RecordingError, match="no such recording"):
+        list(read_messages(tmp_path / "missing.mcap"))
+
+
+def test_the_mcap_camera_source_gives_the_recorded_frames(tmp_path):
+    record(tmp_path / "s.mcap", range(3))
+    src = McapSource(McapSourceConfig(path=str(tmp_path / "s.mcap")))
+    for fid in range(3):
+        raw = src.read()
+        ref = make_frame(fid)
+        assert np.array_equal(raw.color, ref.color) and np.array_equal(raw.depth, ref.depth)
+        assert raw.intrinsics.fx == ref.intrinsics.fx
+        assert abs(raw.stamp_ns - time.time_ns()) < 5e9  # re-stamped like a live capture
+    assert src.read() is None
+    with pytest.raises(SourceError, match="no frames of camera other"):
+        McapSource(McapSourceConfig(path=str(tmp_path / "s.mcap"), camera="other"))
