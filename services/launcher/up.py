@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 from services.launcher.pipeline import (
+    REPO,
     SERVICES,
     Observer,
     Pipeline,
@@ -24,6 +25,7 @@ from services.launcher.pipeline import (
     tail,
     wait_live,
 )
+from services.monitor.launch import start_monitor, stop_monitor
 from services.runtime.metrics import BUDGET_S
 
 
@@ -66,6 +68,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--source",
         default=None,
         help="camera source: synthetic, folder, realsense, or a FILE.mcap recording to re-process",
+    )
+    p.add_argument("--no-monitor", action="store_true", help="do not start the monitor web page")
+    p.add_argument(
+        "--monitor-port", type=int, default=8080, help="port of the monitor page on 127.0.0.1 (default 8080)"
     )
 
 
@@ -157,10 +163,16 @@ def run(args: argparse.Namespace) -> int:
     tty = sys.stdout.isatty()
     t_start = time.monotonic()
     obs = None
+    monitor = None
     code = 0
     try:
         print(f"starting the pipeline (logs in {opts.log_dir}) ...", flush=True)
         pipe.start_all()
+        if not args.no_monitor:
+            monitor, note = start_monitor(
+                pipe.endpoint, args.monitor_port, opts.log_dir / "monitor.log", REPO, pipe.env
+            )
+            print(note, flush=True)
         obs = Observer(pipe.endpoint, opts.robot, opts.camera)
         wait_live(pipe, obs, expected_instances(opts), timeout_s=90)
         camera_sets = [f"max_frames={args.frames}"] if args.frames else []
@@ -204,6 +216,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"pomona up: {exc}", file=sys.stderr)
         code = 1
     finally:
+        stop_monitor(monitor)
         codes = pipe.stop()
         if obs is not None:
             obs.ledger.expire(final=True) if args.frames else None

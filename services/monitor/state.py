@@ -1,0 +1,213 @@
+"""What the monitor knows, fed by bus callbacks; :meth:`MonitorState.snapshot` is the page's JSON."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import Counter, OrderedDict, deque
+
+import numpy as np
+
+from proto import codec
+from proto.errors import DecodeError
+from proto.v1 import keys
+from proto.v1 import messages as m
+from services.runtime.accounting import CameraLedgers, trail_latency
+from services.runtime.bus import Bus
+from services.runtime.metrics import BUDGET_S
+
+WINDOW_S = 60.0  # the latency chart's span
+FPS_WINDOW_S = 5.0
+KEEP_FRAMES = 6  # raw frame payloads kept (bytes only: nothing is decoded until a browser asks)
+
+
+class MonitorState:
+    """Subscribes to one robot's camera: frames, detections, grasps, drops, liveliness."""
+
+    def __init__(self, bus: Bus, robot: str = "harvester1", camera: str = "cam0") -> None:
+        self.robot, self.camera = robot, camera
+        self.ledgers = CameraLedgers()
+        self.ledger = self.ledgers.for_camera(camera)
+        self._lock = threading.Lock()
+        self._frames: OrderedDict[int, bytes] = OrderedDict()
+        self._detections: OrderedDict[int, bytes] = OrderedDict()
+        self._poses: OrderedDict[int, m.GraspPoses] = OrderedDict()
+        self._latency: deque = deque()  # (wall time s, e2e s, {stage: s})
+        self._processed_at: deque = deque()
+        self._live_keys: set[str] = set()
+        self.n_messages: Counter = Counter()
+        self.bad: Counter = Counter()
+        self.grasps_valid = 0
+        self._overlay: tuple[int, bytes] | None = None
+        self._handles = [
+            bus.subscribe(keys.FRAME.any_key(robot, camera), self._on_frame),
+            bus.subscribe(keys.DETECTIONS.any_key(robot, camera), self._on_detections),
+            bus.subscribe(keys.GRASPS.any_key(robot, camera), self._on_grasps),
+            bus.subscribe(keys.DROPPED.any_key(robot, camera), self._on_dropped),
+            bus.watch_liveliness(keys.liveliness_pattern(robot, "*"), self._on_live),
+        ]
+
+    # -- bus callbacks: short, no decoding of frames ---------------------------------------------------
+    @staticmethod
+    def _frame_id(payload: bytes) -> int | None:
+        # The header is the first field; a partial unpack of a 1.5 MB frame would still copy the arrays,
+        # so frame ids are read from the small messages and frames are matched by them lazily.
+        import msgpack
+
+        try:
+            unpacker = msgpack.Unpacker(raw=False, max_buffer_size=len(payload) + 1)
+            unpacker.feed(payload)
+            n = unpacker.read_map_header()
+            for _ in range(n):
+                if unpacker.unpack() == "header":
+                    header = unpacker.unpack()
+                    fid = header.get("frame_id") if isinstance(header, dict) else None
+                    return fid if isinstance(fid, int) else None
+                unpacker.skip()
+        except Exception:
+            return None
+        return None
+
+    def _keep(self, store: OrderedDict, fid: int, item) -> None:
+        store[fid] = item
+        store.move_to_end(fid)
+        while len(store) > KEEP_FRAMES:
+            store.popitem(last=False)
+
+    def _on_frame(self, key: str, payload: bytes) -> None:
+        fid = self._frame_id(payload)
+        with self._lock:
+            self.n_messages["frame"] += 1
+            if fid is None:
+                self.bad["frame"] += 1
+                return
+            self._keep(self._frames, fid, payload)
+
+    def _on_detections(self, key: str, payload: bytes) -> None:
+        fid = self._frame_id(payload)
+        with self._lock:
+            self.n_messages["detections"] += 1
+            if fid is not None:
+                self._keep(self._detections, fid, payload)
+
+    def _on_grasps(self, key: str, payload: bytes) -> None:
+        now_ns = time.time_ns()
+        try:
+            msg = codec.decode(payload, m.GraspPoses)
+        except DecodeError as exc:
+            with self._lock:
+                self.bad[f"grasps:{exc.reason}"] += 1
+            return
+        if self.ledgers.resolve(msg.header, "processed") is None:
+            return
+        lat = trail_latency(msg.header, now_ns)
+        stages = dict(lat.stages_s, bus=lat.transit_s)
+        with self._lock:
+            self.n_messages["grasps"] += 1
+            self._latency.append((now_ns / 1e9, lat.e2e_s, stages))
+            self._processed_at.append(time.monotonic())
+            self.grasps_valid += sum(g.valid for g in msg.grasps)
+            self._keep(self._poses, msg.header.frame_id, msg)
+
+    def _on_dropped(self, key: str, payload: bytes) -> None:
+        try:
+            msg = codec.decode(payload, m.FrameDropped)
+        except DecodeError as exc:
+            with self._lock:
+                self.bad[f"dropped:{exc.reason}"] += 1
+            return
+        with self._lock:
+            self.n_messages["dropped"] += 1
+        self.ledgers.resolve(msg.header, "dropped", msg.stage, msg.reason)
+
+    def _on_live(self, key: str, alive: bool) -> None:
+        with self._lock:
+            (self._live_keys.add if alive else self._live_keys.discard)(key)
+
+    # -- readers ------------------------------------------------------------------------------------
+    def _trim(self) -> None:
+        now_wall, now = time.time(), time.monotonic()
+        while self._latency and now_wall - self._latency[0][0] > WINDOW_S:
+            self._latency.popleft()
+        while self._processed_at and now - self._processed_at[0] > FPS_WINDOW_S:
+            self._processed_at.popleft()
+
+    def snapshot(self) -> dict:
+        self.ledgers.expire()
+        totals = self.ledger.totals()
+        with self._lock:
+            self._trim()
+            lat = list(self._latency)
+            recent = list(self._processed_at)
+            live = Counter(k.split("/")[-2] for k in self._live_keys)
+            overlay_id = self._overlay_candidate()
+            grasps_valid = self.grasps_valid
+            messages = dict(self.n_messages)
+        fps = (len(recent) - 1) / max(1e-6, recent[-1] - recent[0]) if len(recent) >= 2 else 0.0
+        e2e = np.array([e for _, e, _ in lat])
+        stage_names = sorted({s for _, _, st in lat for s in st})
+        stages = {s: float(np.median([st[s] for _, _, st in lat if s in st])) for s in stage_names}
+        now = time.time()
+        return {
+            "robot": self.robot,
+            "camera": self.camera,
+            "budget_s": BUDGET_S,
+            "window_s": WINDOW_S,
+            "frames": {
+                "accounted": sum(totals.values()),
+                "processed": totals.get("processed", 0),
+                "dropped": totals.get("dropped", 0),
+                "lost": totals.get("lost", 0),
+            },
+            "drops_by_reason": dict(sorted(self.ledger.drops_by_reason().items())),
+            "fps": round(fps, 2),
+            "e2e_s": (
+                {f"p{q}": float(np.percentile(e2e, q)) for q in (50, 95, 99)} | {"n": int(e2e.size)}
+                if e2e.size
+                else {"n": 0}
+            ),
+            "over_budget": int((e2e > BUDGET_S).sum()),
+            "latency": [[round(t - now, 3), round(e, 4)] for t, e, _ in lat],
+            "stages_s": stages,
+            "live": dict(sorted(live.items())),
+            "grasps_valid": grasps_valid,
+            "messages": messages,
+            "overlay_frame_id": overlay_id,
+        }
+
+    def _overlay_candidate(self) -> int | None:
+        """The newest frame that has its frame payload and its outcome (grasps) or at least detections."""
+        for store in (self._poses, self._detections):
+            for fid in reversed(store):
+                if fid in self._frames:
+                    return fid
+        return next(reversed(self._frames), None)
+
+    def overlay_jpeg(self) -> tuple[int, bytes] | None:
+        """(frame id, JPEG) of the newest drawable frame; drawn once per frame, whatever the page rate."""
+        from services.monitor.draw import draw_overlay, encode_jpeg
+
+        with self._lock:
+            fid = self._overlay_candidate()
+            if fid is None:
+                return None
+            if self._overlay is not None and self._overlay[0] == fid:
+                return self._overlay
+            frame_b = self._frames[fid]
+            det_b = self._detections.get(fid)
+            poses = self._poses.get(fid)
+        try:
+            frame = codec.decode(frame_b, m.Frame)
+            det = codec.decode(det_b, m.Detections) if det_b is not None else None
+        except DecodeError as exc:
+            with self._lock:
+                self.bad[f"overlay:{exc.reason}"] += 1
+            return None
+        jpeg = encode_jpeg(draw_overlay(frame, det, poses))
+        with self._lock:
+            self._overlay = (fid, jpeg)
+        return self._overlay
+
+    def close(self) -> None:
+        for h in self._handles:
+            h.close()

@@ -1,0 +1,107 @@
+"""``pomona monitor``: the live web page (aiohttp; one static page polling ``/api/state``).
+
+Binds 127.0.0.1 unless ``--host`` says otherwise. Endpoints: ``/`` the page, ``/api/state`` the JSON
+snapshot, ``/frame.jpg`` the newest frame with its detections and grasps drawn.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import signal
+import sys
+from pathlib import Path
+
+from services.runtime.bus import open_bus
+from services.runtime.config import BusConfig
+
+PAGE = Path(__file__).with_name("index.html")
+DEFAULT_PORT = 8080
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"HTTP port (default {DEFAULT_PORT})")
+    p.add_argument(
+        "--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)"
+    )
+    p.add_argument(
+        "--connect", action="append", default=None, help="zenoh endpoint (default tcp/127.0.0.1:7447)"
+    )
+    p.add_argument("--mode", default="client", help="zenoh mode: client or peer (default client)")
+    p.add_argument("--robot", default="harvester1", help="robot to watch (default harvester1)")
+    p.add_argument("--camera", default="cam0", help="camera to watch (default cam0)")
+
+
+def make_app(state):
+    from aiohttp import web
+
+    async def index(_request):
+        return web.Response(text=PAGE.read_text(), content_type="text/html")
+
+    async def api_state(_request):
+        snap = await asyncio.get_running_loop().run_in_executor(None, state.snapshot)
+        return web.Response(text=json.dumps(snap), content_type="application/json")
+
+    async def frame(_request):
+        out = await asyncio.get_running_loop().run_in_executor(None, state.overlay_jpeg)
+        if out is None:
+            return web.Response(status=404, text="no frame yet")
+        fid, jpeg = out
+        return web.Response(
+            body=jpeg,
+            content_type="image/jpeg",
+            headers={"X-Frame-Id": str(fid), "Cache-Control": "no-store"},
+        )
+
+    app = web.Application()
+    app.add_routes([web.get("/", index), web.get("/api/state", api_state), web.get("/frame.jpg", frame)])
+    return app
+
+
+async def serve(state, host: str, port: int, stop: asyncio.Event, ready=None) -> None:
+    from aiohttp import web
+
+    runner = web.AppRunner(make_app(state), access_log=None)
+    await runner.setup()
+    site = web.TCPSite(runner, host, port)
+    await site.start()
+    if ready is not None:
+        ready()
+    try:
+        await stop.wait()
+    finally:
+        await runner.cleanup()
+
+
+def run(args: argparse.Namespace) -> int:
+    from services.monitor.state import MonitorState
+
+    try:
+        bus = open_bus(BusConfig(mode=args.mode, connect=args.connect or BusConfig().connect))
+    except ConnectionError as exc:
+        print(f"pomona monitor: {exc}", file=sys.stderr)
+        return 2
+    state = MonitorState(bus, args.robot, args.camera)
+
+    async def main() -> int:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, stop.set)
+        url = f"http://{args.host}:{args.port}"
+        try:
+            await serve(state, args.host, args.port, stop, lambda: print(f"monitor on {url}", flush=True))
+        except OSError as exc:
+            print(
+                f"pomona monitor: cannot listen on {args.host}:{args.port}: {exc.strerror or exc}",
+                file=sys.stderr,
+            )
+            return 2
+        return 0
+
+    try:
+        return asyncio.run(main())
+    finally:
+        state.close()
+        bus.close()
