@@ -29,6 +29,11 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     ),
     (("eval", "recognition"), "services.offline.eval_recognition", "precision/recall/F1/mask IoU of Dasnet"),
     (("eval", "grasp"), "services.offline.eval_grasp", "the paper's Tables 1-2: IoU_3D, orientation"),
+    (
+        ("eval", "harvest"),
+        "services.offline.eval_harvest",
+        "closed-loop harvest of K simulated trees: picks, yield",
+    ),
     (("bench", "bus"), "services.offline.bench_bus", "Zenoh hop latency and throughput of a 640x480 Frame"),
     (("bench", "synth"), "services.offline.bench_synth", "synthetic frame generation speed"),
     (

@@ -99,4 +99,27 @@ def samples() -> dict[str, object]:
         "ArmStatus": m.ArmStatus(
             header=header(m.ArmStatus.SCHEMA), command_id=3, state="succeeded", reason="", duration_s=2.5
         ),
+        "SimTruth": m.SimTruth(
+            header=header(m.SimTruth.SCHEMA),
+            scene_seed=1000,
+            station=0,
+            T_base_camera=np.eye(4),
+            apples=[
+                m.TrueApple(
+                    apple_id=4,
+                    centre_m=np.array([0.8, 0.1, 1.05]),
+                    radius_m=0.04,
+                    grasp_position_m=np.array([0.77, 0.1, 1.05]),
+                    approach=np.array([1.0, 0.0, 0.0]),
+                    visible_fraction=0.7,
+                    n_visible_px=2100,
+                    angles_clipped=False,
+                )
+            ],
+        ),
+        "FruitTracks": m.FruitTracks(
+            header=header(m.FruitTracks.SCHEMA),
+            fruits=[m.TrackedFruit(detection_index=0, fruit_id=12, position_m=np.array([0.8, 0.1, 1.05]))],
+            n_counted=5,
+        ),
     }

@@ -46,8 +46,12 @@ GRASPS = Topic("grasps", m.GraspPoses, Delivery.RELIABLE, "INTERACTIVE_HIGH")
 DROPPED = Topic("dropped", m.FrameDropped, Delivery.RELIABLE, "DATA")
 ARM_COMMAND = Topic("arm/command", m.ArmCommand, Delivery.RELIABLE, "REAL_TIME")
 ARM_STATUS = Topic("arm/status", m.ArmStatus, Delivery.RELIABLE, "INTERACTIVE_HIGH")
+# The pose consumer's persistent fruit ids per processed frame (dashboards, evaluation).
+FRUIT_TRACKS = Topic("fruit/tracks", m.FruitTracks, Delivery.RELIABLE, "DATA")
+# Simulation only: the synthetic camera's truth per frame (the simulated arm judges picks against it).
+SIM_TRUTH = Topic("sim/truth", m.SimTruth, Delivery.RELIABLE, "DATA")
 
-TOPICS = (FRAME, DETECTIONS, CLOUDS, GRASPS, DROPPED, ARM_COMMAND, ARM_STATUS)
+TOPICS = (FRAME, DETECTIONS, CLOUDS, GRASPS, DROPPED, ARM_COMMAND, ARM_STATUS, FRUIT_TRACKS, SIM_TRUTH)
 
 
 def liveliness_key(robot: str, service: str, instance: str) -> str:

@@ -162,6 +162,7 @@ class Detections:
     image_height: int
     instances: list[Instance] = field(default_factory=list)
     model: str = ""
+    T_base_camera: np.ndarray | None = array_field("<f8", (4, 4), default=None)  # the Frame's, passed on
 
 
 @dataclass(kw_only=True)
@@ -194,6 +195,7 @@ class FruitClouds:
     clouds: list[FruitCloud] = field(default_factory=list)
     rejected: list[RejectedFruit] = field(default_factory=list)
     n_detections: int = 0
+    T_base_camera: np.ndarray | None = array_field("<f8", (4, 4), default=None)  # the Frame's, passed on
 
 
 @dataclass(kw_only=True)
@@ -282,7 +284,82 @@ class ArmStatus:
 
 ARM_STATES = ("accepted", "executing", "succeeded", "failed", "rejected")
 
-MESSAGE_TYPES = (Frame, Detections, FruitClouds, GraspPoses, FrameDropped, ArmCommand, ArmStatus)
+
+@dataclass(kw_only=True)
+class TrueApple:
+    """The generator's truth of one apple of the simulated tree, robot base frame, metres.
+
+    ``apple_id`` is stable for the tree's life. ``grasp_position_m`` is the mean of the apple's true
+    visible surface points in this frame (the grasp position the estimator is trained to find);
+    ``approach`` the unit vector from it to the centre (the way the gripper moves in).
+    ``visible_fraction`` as orchard_sim.AppleTruth (0 when hidden).
+    """
+
+    apple_id: int
+    centre_m: np.ndarray = array_field("<f8", (3,))
+    radius_m: float = 0.0
+    grasp_position_m: np.ndarray = array_field("<f8", (3,))
+    approach: np.ndarray = array_field("<f8", (3,))
+    visible_fraction: float = 0.0
+    n_visible_px: int = 0
+    angles_clipped: bool = False
+
+
+@dataclass(kw_only=True)
+class SimTruth:
+    """Simulation only: what the synthetic camera's frame ``header.frame_id`` really shows.
+
+    Every apple still on the tree (picked ones are gone), in the robot base frame. The simulated arm
+    judges picks against it; evaluation tools score the loop with it. A real camera never sends it.
+    ``station`` is the platform stop (tree index) the frame was taken at, -1 while moving.
+    """
+
+    SCHEMA = "pomona.SimTruth"
+
+    header: Header
+    scene_seed: int
+    station: int = 0
+    T_base_camera: np.ndarray = array_field("<f8", (4, 4))
+    apples: list[TrueApple] = field(default_factory=list)
+
+
+@dataclass(kw_only=True)
+class TrackedFruit:
+    """One grasp of a GraspPoses message and the persistent fruit id the tracker gave it.
+
+    ``position_m`` is the fruit's sphere centre in the robot base frame (the tracker's estimate).
+    """
+
+    detection_index: int
+    fruit_id: int
+    position_m: np.ndarray = array_field("<f8", (3,))
+
+
+@dataclass(kw_only=True)
+class FruitTracks:
+    """The pose consumer's fruit tracking for one processed frame (same header frame id).
+
+    ``n_counted`` is the number of distinct fruits counted so far (the yield estimate).
+    """
+
+    SCHEMA = "pomona.FruitTracks"
+
+    header: Header
+    fruits: list[TrackedFruit] = field(default_factory=list)
+    n_counted: int = 0
+
+
+MESSAGE_TYPES = (
+    Frame,
+    Detections,
+    FruitClouds,
+    GraspPoses,
+    FrameDropped,
+    ArmCommand,
+    ArmStatus,
+    SimTruth,
+    FruitTracks,
+)
 
 
 def make_header(schema: str, robot: str, camera: str, frame_id: int, stamp_ns: int, trail=None) -> Header:

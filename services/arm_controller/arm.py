@@ -28,13 +28,32 @@ class ArmController(Protocol):
 
 class SimulatedArm:
     """Executes picks with realistic timing (travel at a set speed, grasp/detach, retreat) and a seeded
-    success rate; sleeps ``time_scale`` times the simulated duration."""
+    success rate; sleeps ``time_scale`` times the simulated duration. With the synthetic world's truth
+    (``observe_truth``) a pick also fails when its pose is off the real apple (``judge.judge_pick``)."""
 
     def __init__(self, cfg: SimArmConfig, sleep=time.sleep) -> None:
         self.cfg = cfg
         self._rng = np.random.default_rng(cfg.seed)
         self._sleep = sleep
         self.picks: list[np.ndarray] = []
+        self.truth: list | None = None  # the latest SimTruth's apples, base frame
+
+    def observe_truth(self, apples: list) -> None:
+        self.truth = list(apples)
+
+    def _judge(self, T_base_grasp: np.ndarray) -> str | None:
+        if self.truth is None:
+            return None
+        from services.arm_controller.judge import judge_pick
+
+        reason, _ = judge_pick(
+            T_base_grasp,
+            self.truth,
+            self.cfg.max_position_error_m,
+            np.deg2rad(self.cfg.max_approach_error_deg),
+            self.cfg.match_m,
+        )
+        return reason
 
     def pick(self, T_base_grasp: np.ndarray, radius_m: float) -> PickResult:
         target = np.asarray(T_base_grasp, float)[:3, 3]
@@ -42,8 +61,11 @@ class SimulatedArm:
         duration_s = travel_s + self.cfg.grasp_detach_s + self.cfg.retreat_drop_s
         self._sleep(duration_s * self.cfg.time_scale)
         self.picks.append(target)
-        ok = bool(self._rng.random() < self.cfg.success_rate)
-        return PickResult(ok, "" if ok else "detach_failed", duration_s)
+        mechanical_ok = bool(self._rng.random() < self.cfg.success_rate)  # drawn always: seeded sequence
+        reason = self._judge(T_base_grasp)
+        if reason is not None:
+            return PickResult(False, reason, duration_s)
+        return PickResult(mechanical_ok, "" if mechanical_ok else "detach_failed", duration_s)
 
     def close(self) -> None:
         pass

@@ -16,6 +16,10 @@ class SimArmConfig:
     success_rate: float = 0.9
     time_scale: float = 1.0  # < 1 runs faster than real time (tests)
     seed: int = 0
+    # Judged against the synthetic camera's truth (sim/truth) when it is on the bus:
+    max_position_error_m: float = 0.015  # grasp position vs the true visible-surface centre
+    max_approach_error_deg: float = 20.0  # approach direction vs the true one
+    match_m: float = 0.03  # the target is the apple whose surface is this near the grasp position
 
 
 @dataclass

@@ -33,6 +33,16 @@ class ArmControllerService(Service):
         if self.arm is None:
             self.arm = make_arm(self.cfg.arm, self.cfg.sim, self.cfg.ur)
         self._handles.append(self.bus.subscribe(keys.ARM_COMMAND.any_key(self.robot, "*"), self._on_command))
+        if hasattr(self.arm, "observe_truth"):  # the simulated arm judges picks against the synthetic world
+            self._handles.append(self.bus.subscribe(keys.SIM_TRUTH.any_key(self.robot, "*"), self._on_truth))
+
+    def _on_truth(self, key: str, payload: bytes) -> None:
+        try:
+            truth = codec.decode(payload, m.SimTruth)
+        except DecodeError as exc:
+            self.metrics.bad(exc.reason)
+            return
+        self.arm.observe_truth(truth.apples)
 
     def _status(self, cmd: m.ArmCommand, state: str, reason: str = "", duration_s: float = 0.0) -> None:
         status = m.ArmStatus(

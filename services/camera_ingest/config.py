@@ -7,11 +7,25 @@ from services.runtime.config import CommonConfig
 
 @dataclass
 class SyntheticSourceConfig:
+    """``mode = "random"`` (default): frame k is ``render_frame(scene, seed + k)``, a new scene every frame
+    (throughput, benchmarks). ``mode = "tree"``: one persistent tree per station (scene seed ``seed + k``
+    for station k) seen over many frames with camera jitter, optionally from a platform driving along
+    the row; the Frame carries the camera's pose, the camera publishes the truth on ``sim/truth`` and
+    takes an apple off the tree when the arm reports its pick succeeded (the closed loop)."""
+
     seed: int = 0  # frame k is render_frame(scene, seed + k): reproducible, so tests can rebuild the truth
     width: int = 640
     height: int = 480
     n_apples: list[int] = field(default_factory=lambda: [5, 7])  # the paper's benchmark frames hold 5-7
     dense_clutter: bool = False
+    mode: str = "random"  # random | tree
+    jitter_rot_rad: float = 0.003  # tree mode: camera shake per frame (std per axis)
+    jitter_shift_m: float = 0.002
+    platform_speed_m_s: float = 0.0  # tree mode: 0 = parked at station 0
+    station_spacing_m: float = 2.0  # along the row (base +y), one tree per station
+    station_dwell_s: float = 60.0
+    n_stations: int = 1
+    pick_match_m: float = 0.03  # a succeeded pick removes the apple whose surface is this near its position
 
 
 @dataclass

@@ -6,6 +6,7 @@ import time
 import numpy as np
 
 from proto import codec
+from proto.errors import DecodeError
 from proto.v1 import keys
 from proto.v1 import messages as m
 from services.camera_ingest.config import CameraIngestConfig
@@ -49,14 +50,63 @@ class CameraIngest(Service):
             self.source = make_source(self.cfg.source, self.cfg)
         self.dispatcher = Dispatcher(self.bus, self.robot, "recognition")
         self._handles.append(self.dispatcher)
+        self._pick_positions: dict[int, np.ndarray] = {}  # command id -> grasp position, base frame
+        self.removed_apples: list[int] = []
+        if hasattr(self.source, "remove_picked"):
+            # The closed loop, over the bus: what the arm reports as picked leaves the simulated tree.
+            self._handles.append(
+                self.bus.subscribe(keys.ARM_COMMAND.any_key(self.robot, "*"), self._on_command)
+            )
+            self._handles.append(
+                self.bus.subscribe(keys.ARM_STATUS.any_key(self.robot, "*"), self._on_status)
+            )
+
+    def _on_command(self, key: str, payload: bytes) -> None:
+        cmd = self.decode_or_count(payload, m.ArmCommand, key)
+        if cmd is not None:
+            self._pick_positions[cmd.command_id] = np.asarray(cmd.T_base_grasp, float)[:3, 3]
+            while len(self._pick_positions) > 256:
+                self._pick_positions.pop(next(iter(self._pick_positions)))
+
+    def _on_status(self, key: str, payload: bytes) -> None:
+        status = self.decode_or_count(payload, m.ArmStatus, key)
+        if status is None or status.state != "succeeded":
+            return
+        p = self._pick_positions.pop(status.command_id, None)
+        if p is None:
+            self.metrics.bad("unknown_command")
+            log.warning("arm reports command %d succeeded, which this camera never saw", status.command_id)
+            return
+        apple_id = self.source.remove_picked(p)
+        if apple_id is None:
+            log.warning(
+                "pick %d succeeded at %s but no apple of the tree is there", status.command_id, p.round(3)
+            )
+        else:
+            self.removed_apples.append(apple_id)
+
+    def decode_or_count(self, payload: bytes, cls: type, key: str):
+        try:
+            return codec.decode(payload, cls)
+        except DecodeError as exc:
+            self.metrics.bad(exc.reason)
+            log.warning("bad %s on %s: %s", cls.__name__, key, exc)
+            return None
 
     def publish_one(self) -> bool:
         raw = self.source.read()
         if raw is None:
             return False
         t0 = time.perf_counter()
-        frame = build_frame(raw, self.robot, self.camera, self.frame_id, self.instance, self.T_base_camera)
+        T_base_camera = raw.T_base_camera if raw.T_base_camera is not None else self.T_base_camera
+        frame = build_frame(raw, self.robot, self.camera, self.frame_id, self.instance, T_base_camera)
         self.frame_id += 1
+        if raw.truth is not None:
+            truth = raw.truth
+            truth.header = m.make_header(
+                m.SimTruth.SCHEMA, self.robot, self.camera, frame.header.frame_id, raw.stamp_ns
+            )
+            self.bus.put(keys.SIM_TRUTH, self.key(keys.SIM_TRUTH), codec.encode(truth))
         payload = codec.encode(frame)
         worker = self.dispatcher.choose(frame.header.frame_id)
         if worker is None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +25,8 @@ class RawFrame:
     depth_scale_m: float
     intrinsics: m.CameraIntrinsics
     stamp_ns: int  # capture time
+    T_base_camera: np.ndarray | None = None  # (4, 4) the camera's pose at capture when the source knows it
+    truth: m.SimTruth | None = None  # simulation only (header filled in by the service)
 
 
 class Source(Protocol):
@@ -77,6 +80,116 @@ class SyntheticSource:
             m.CameraIntrinsics(fx=c.fx, fy=c.fy, cx=c.cx, cy=c.cy, width=c.width, height=c.height),
             stamp_ns,
         )
+
+    def close(self) -> None:
+        pass
+
+
+class TreeSource:
+    """The closed-loop synthetic camera: persistent trees (one per platform station, scene seed
+    ``seed + k``), rendered each frame from a jittered camera pose, with the truth of every frame.
+
+    ``remove_picked`` (called from bus threads) takes the apple nearest a succeeded pick off the tree.
+    ``clock`` gives seconds since the start (the platform's schedule); tests inject one.
+    """
+
+    def __init__(
+        self, cfg: SyntheticSourceConfig, T_base_camera: np.ndarray | None = None, clock=None
+    ) -> None:
+        from services.orchard_sim import warm_up
+        from services.orchard_sim.tree import Platform
+        from services.runtime.geometry import default_T_base_camera
+
+        self.cfg = cfg
+        self.scene = synthetic_scene(cfg)
+        self.camera = self.scene.camera
+        warm_up(self.camera)
+        self.mount = (
+            np.asarray(T_base_camera, float) if T_base_camera is not None else default_T_base_camera()
+        )
+        self.platform = Platform(
+            cfg.platform_speed_m_s, cfg.station_spacing_m, cfg.station_dwell_s, cfg.n_stations
+        )
+        self.trees: dict[int, object] = {}
+        self.rng = np.random.default_rng(cfg.seed)
+        self._lock = threading.Lock()
+        t0 = time.monotonic()
+        self.clock = clock or (lambda: time.monotonic() - t0)
+        self.index = 0
+
+    def _station_pose(self, k: int) -> np.ndarray:
+        T = self.mount.copy()
+        T[1, 3] += k * self.platform.spacing_m
+        return T
+
+    def tree(self, k: int):
+        from services.orchard_sim.tree import make_tree
+
+        if k not in self.trees:
+            tree = make_tree(self.scene, self.cfg.seed + k, self._station_pose(k))
+            tree.apple_ids += 1000 * k  # unique over the row
+            self.trees[k] = tree
+        return self.trees[k]
+
+    def read(self) -> RawFrame:
+        from services.orchard_sim.tree import jitter_pose, render_tree
+
+        stamp_ns = time.time_ns()
+        y_m, station = self.platform.at(self.clock())
+        nearest = min(max(round(y_m / self.platform.spacing_m), 0), max(self.platform.n_stations - 1, 0))
+        T = self.mount.copy()
+        T[1, 3] += y_m
+        T = jitter_pose(T, self.rng, self.cfg.jitter_rot_rad, self.cfg.jitter_shift_m)
+        with self._lock:
+            tree = self.tree(nearest)
+            ids = tree.apple_ids.copy()
+            f = render_tree(tree, T, self.scene, self.rng)
+        self.index += 1
+        R, t = T[:3, :3], T[:3, 3]
+        apples = []
+        for apple_id, a in zip(ids, f.apples):
+            c = R @ a.centre_m + t
+            v = R @ a.visible_centre_m + t
+            d = c - v
+            apples.append(
+                m.TrueApple(
+                    apple_id=int(apple_id),
+                    centre_m=c,
+                    radius_m=float(a.radius_m),
+                    grasp_position_m=v,
+                    approach=d / max(float(np.linalg.norm(d)), 1e-12),
+                    visible_fraction=float(a.visible_fraction),
+                    n_visible_px=int(a.n_visible_px),
+                    angles_clipped=bool(a.angles_clipped),
+                )
+            )
+        truth = m.SimTruth(
+            header=m.make_header(m.SimTruth.SCHEMA, "", "", 0, stamp_ns),
+            scene_seed=int(tree.seed),
+            station=int(station),
+            T_base_camera=T,
+            apples=apples,
+        )
+        c = self.camera
+        return RawFrame(
+            f.color,
+            f.depth_mm,
+            0.001,
+            m.CameraIntrinsics(fx=c.fx, fy=c.fy, cx=c.cx, cy=c.cy, width=c.width, height=c.height),
+            stamp_ns,
+            T_base_camera=T,
+            truth=truth,
+        )
+
+    def remove_picked(self, p_base_m: np.ndarray) -> int | None:
+        """Take off the apple (of any tree) whose surface is within ``pick_match_m`` of the point."""
+        with self._lock:
+            for tree in self.trees.values():
+                apple_id = tree.nearest(p_base_m, self.cfg.pick_match_m)
+                if apple_id is not None:
+                    tree.remove(apple_id)
+                    return apple_id
+        return None
 
     def close(self) -> None:
         pass
@@ -275,7 +388,11 @@ class McapSource:
 
 
 def make_source(kind: str, cfg) -> Source:
+    if kind == "synthetic" and cfg.synthetic.mode == "tree":
+        return TreeSource(cfg.synthetic, np.array(cfg.T_base_camera, float) if cfg.T_base_camera else None)
     if kind == "synthetic":
+        if cfg.synthetic.mode != "random":
+            raise SourceError(f"camera_ingest: synthetic.mode {cfg.synthetic.mode!r} is not random or tree")
         return SyntheticSource(cfg.synthetic)
     if kind == "folder":
         return FolderSource(cfg.folder)

@@ -103,5 +103,6 @@ class CloudProcessing(Stage):
                 clouds=clouds,
                 rejected=rejected,
                 n_detections=len(det.instances),
+                T_base_camera=det.T_base_camera,
             )
         )

@@ -70,7 +70,9 @@ class GraspEstimation(Stage):
         grasps: list[m.Grasp] = []
         if clouds:
             est = self.estimator.estimate(np.stack([c.points for c in clouds]).astype(np.float32))
-            grasps = grasps_from_estimate(clouds, est, self.T_base_camera)
+            # The camera's pose per frame when the Frame carried it (odometry), else the fixed mounting.
+            T_base_camera = msg.T_base_camera if msg.T_base_camera is not None else self.T_base_camera
+            grasps = grasps_from_estimate(clouds, est, T_base_camera)
             for g in grasps:
                 for flag in g.flags:
                     self.metrics.reject_fruit(flag)

@@ -21,6 +21,18 @@ class PoseChecks:
     max_angle_rad: float = 0.7853981633974483  # pi/4
     same_fruit_m: float = 0.03  # a new pose this close to a known target is the same fruit
     remember_s: float = 30.0  # how long a picked/sent fruit is remembered for de-duplication
+    max_attempts: int = 3  # picks of one fruit in all (a failed pick leaves it on the tree)
+
+
+@dataclass
+class TrackingConfig:
+    """Fruit tracking in the base frame (services.pose_consumer.tracking)."""
+
+    gate_m: float = 0.05  # a fruit's position moves less than this between frames
+    max_missed: int = 10  # frames a fruit may go unseen (occlusion) before its track ends
+    confirm_hits: int = 2  # frames a fruit must be seen in to be counted
+    min_radius_m: float = 0.015  # spheres outside these bounds are not fruit (not tracked, not counted)
+    max_radius_m: float = 0.08
 
 
 @dataclass
@@ -28,6 +40,7 @@ class PoseConsumerConfig:
     common: CommonConfig = field(default_factory=CommonConfig)
     workspace: WorkspaceConfig = field(default_factory=WorkspaceConfig)
     checks: PoseChecks = field(default_factory=PoseChecks)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
     T_base_camera: list[list[float]] = field(default_factory=list)  # empty: geometry.default_T_base_camera()
     max_queue: int = 32
     command_timeout_s: float = 15.0

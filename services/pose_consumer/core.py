@@ -33,38 +33,46 @@ def check_grasp(
 
 @dataclass
 class Target:
-    target_id: int
+    target_id: int  # the tracker's fruit id (sent as ArmCommand.target_id)
     T_base_grasp: np.ndarray  # (4, 4)
     radius_m: float
     seen_s: float  # monotonic time of the latest pose of this fruit
     stamp_ns: int  # capture time of the latest pose
     state: str = "queued"  # queued | sent | done
+    attempts: int = 0  # picks sent for this fruit
+    picked: bool = False
 
 
 class TargetBook:
-    """Fruits known to the arm side. A pose within ``same_fruit_m`` of a known fruit is that fruit:
-    a queued one is refreshed, a sent or picked one is a duplicate and is not sent again."""
+    """Fruits known to the arm side, by fruit id. A pose of a fruit that is in flight or picked is a
+    duplicate and is never sent again, whatever its id: a pose within ``same_fruit_m`` of such a fruit
+    is that fruit too. A failed pick leaves the fruit on the tree: it is queued again, up to
+    ``max_attempts`` picks in all."""
 
-    def __init__(self, checks: PoseChecks, max_queue: int) -> None:
+    def __init__(self, checks: PoseChecks, max_queue: int, max_attempts: int = 3) -> None:
         self.checks = checks
         self.max_queue = max_queue
+        self.max_attempts = max_attempts
         self.targets: list[Target] = []
-        self._next_id = 1
 
-    def offer(self, T_base_grasp: np.ndarray, radius_m: float, now_s: float, stamp_ns: int) -> str | None:
+    def offer(
+        self, fruit_id: int, T_base_grasp: np.ndarray, radius_m: float, now_s: float, stamp_ns: int
+    ) -> str | None:
         """Add or refresh a fruit; returns a rejection reason (``duplicate``, ``queue_full``) or None."""
         self.forget(now_s)
         p = T_base_grasp[:3, 3]
-        for t in self.targets:
-            if np.linalg.norm(t.T_base_grasp[:3, 3] - p) <= self.checks.same_fruit_m:
-                if t.state == "queued":
-                    t.T_base_grasp, t.radius_m, t.seen_s, t.stamp_ns = T_base_grasp, radius_m, now_s, stamp_ns
-                    return None
-                return "duplicate"
+        near = [
+            t for t in self.targets if np.linalg.norm(t.T_base_grasp[:3, 3] - p) <= self.checks.same_fruit_m
+        ]
+        same = [t for t in self.targets if t.target_id == fruit_id]
+        if any(t.state != "queued" for t in (*same, *near)):
+            return "duplicate"
+        for t in (*same, *near):
+            t.T_base_grasp, t.radius_m, t.seen_s, t.stamp_ns = T_base_grasp, radius_m, now_s, stamp_ns
+            return None
         if sum(t.state == "queued" for t in self.targets) >= self.max_queue:
             return "queue_full"
-        self.targets.append(Target(self._next_id, T_base_grasp, radius_m, now_s, stamp_ns))
-        self._next_id += 1
+        self.targets.append(Target(fruit_id, T_base_grasp, radius_m, now_s, stamp_ns))
         return None
 
     def forget(self, now_s: float) -> None:
@@ -72,7 +80,11 @@ class TargetBook:
             t
             for t in self.targets
             if (t.state == "sent")
-            or (t.state == "queued" and now_s - t.seen_s <= self.checks.max_age_s * 5)
+            # A fruit that failed a pick keeps its attempt count while it is remembered.
+            or (
+                t.state == "queued"
+                and now_s - t.seen_s <= (self.checks.remember_s if t.attempts else self.checks.max_age_s * 5)
+            )
             or (t.state == "done" and now_s - t.seen_s <= self.checks.remember_s)
         ]
 
@@ -83,7 +95,17 @@ class TargetBook:
             return None
         return min(fresh, key=lambda t: float(np.linalg.norm(t.T_base_grasp[:3, 3])))
 
-    def finish(self, target_id: int, now_s: float) -> None:
+    def send(self, target: Target) -> None:
+        target.state = "sent"
+        target.attempts += 1
+
+    def finish(self, target_id: int, now_s: float, picked: bool = True) -> None:
+        """The arm is done with a fruit's pick: picked, or failed (queued again while attempts remain;
+        it waits for a pose newer than the failure)."""
         for t in self.targets:
-            if t.target_id == target_id:
-                t.state, t.seen_s = "done", now_s
+            if t.target_id == target_id and t.state == "sent":
+                t.picked = picked
+                if picked or t.attempts >= self.max_attempts:
+                    t.state, t.seen_s = "done", now_s
+                else:
+                    t.state, t.seen_s = "queued", now_s - self.checks.max_age_s - 1.0

@@ -12,6 +12,7 @@ from proto.v1 import keys
 from proto.v1 import messages as m
 from services.pose_consumer.config import PoseConsumerConfig
 from services.pose_consumer.core import TargetBook, check_grasp
+from services.pose_consumer.tracking import FruitTracker
 from services.runtime.accounting import CameraLedgers, trail_latency
 from services.runtime.bus import Bus
 from services.runtime.geometry import default_T_base_camera
@@ -34,7 +35,10 @@ class PoseConsumer(Service):
         )
         self.pipeline = pipeline_metrics(self.metrics.registry)
         self.ledgers = CameraLedgers(lost_after_s=cfg.lost_after_s)
-        self.book = TargetBook(cfg.checks, cfg.max_queue)
+        self.book = TargetBook(cfg.checks, cfg.max_queue, cfg.checks.max_attempts)
+        tc = cfg.tracking
+        self.tracker = FruitTracker(tc.gate_m, tc.max_missed, tc.confirm_hits)
+        self.pipeline.arm_picks.labels("succeeded")  # exported from the start: picks per minute reads 0
         self._lock = threading.Lock()
         self._in_flight: tuple[int, int, float] | None = None  # (command_id, target_id, sent monotonic s)
         self._next_command = 1
@@ -103,16 +107,65 @@ class PoseConsumer(Service):
         self._take_poses(msg, lat.e2e_s)
         self.metrics.observe_processing(time.perf_counter() - t0)
 
+    def _track(self, msg: m.GraspPoses) -> tuple[list[int], list[np.ndarray], m.FruitTracks]:
+        """Base-frame poses of the message's grasps and their fruit ids (0: not a trackable fruit)."""
+        tc = self.cfg.tracking
+        poses, centres, rows = [], [], []
+        for g in msg.grasps:
+            T = g.T_base_grasp if g.T_base_grasp is not None else self.T_base_camera @ g.T_camera_grasp
+            poses.append(T)
+            # The sphere centre in the base frame: the grasp's camera pose gives the camera's.
+            c = np.full(3, np.nan)
+            if np.isfinite(T).all() and np.isfinite(g.T_camera_grasp).all():
+                R_cg, t_cg = g.T_camera_grasp[:3, :3], g.T_camera_grasp[:3, 3]
+                # centre in the grasp frame, then in the base frame (rigid transforms: R^-1 = R^T)
+                c_grasp = R_cg.T @ (g.centre_m.astype(np.float64) - t_cg)
+                c = T[:3, :3] @ c_grasp + T[:3, 3]
+            if np.isfinite(c).all() and tc.min_radius_m <= g.radius_m <= tc.max_radius_m:
+                centres.append(c)
+                rows.append(len(poses) - 1)
+        before = self.tracker.n_counted
+        ids = self.tracker.update(np.reshape(centres, (-1, 3)))
+        if self.tracker.n_counted > before:
+            self.pipeline.fruits_counted.inc(self.tracker.n_counted - before)
+        fruit_ids = [0] * len(poses)
+        for row, fid in zip(rows, ids):
+            fruit_ids[row] = int(fid)
+        tracks = m.FruitTracks(
+            header=m.make_header(
+                m.FruitTracks.SCHEMA,
+                msg.header.robot,
+                msg.header.camera,
+                msg.header.frame_id,
+                msg.header.stamp_ns,
+            ),
+            fruits=[
+                m.TrackedFruit(
+                    detection_index=msg.grasps[row].detection_index, fruit_id=int(fid), position_m=c
+                )
+                for row, fid, c in zip(rows, ids, centres)
+            ],
+            n_counted=self.tracker.n_counted,
+        )
+        return fruit_ids, poses, tracks
+
     def _take_poses(self, msg: m.GraspPoses, age_s: float) -> None:
         now = time.monotonic()
         with self._lock:
-            for g in msg.grasps:
-                T = g.T_base_grasp if g.T_base_grasp is not None else self.T_base_camera @ g.T_camera_grasp
+            fruit_ids, poses, tracks = self._track(msg)
+            for g, T, fruit_id in zip(msg.grasps, poses, fruit_ids):
                 reason = check_grasp(g, T, age_s, self.cfg.checks, self.cfg.workspace)
+                if reason is None and fruit_id == 0:
+                    reason = "not_tracked"
                 if reason is None:
-                    reason = self.book.offer(T, g.radius_m, now, msg.header.stamp_ns)
+                    reason = self.book.offer(fruit_id, T, g.radius_m, now, msg.header.stamp_ns)
                 if reason is not None:
                     self.pipeline.poses_rejected.labels(reason).inc()
+        self.bus.put(
+            keys.FRUIT_TRACKS,
+            keys.FRUIT_TRACKS.key(msg.header.robot, msg.header.camera),
+            codec.encode(tracks),
+        )
 
     # -- the arm ---------------------------------------------------------------------------------
     def _on_status(self, key: str, payload: bytes) -> None:
@@ -121,7 +174,7 @@ class PoseConsumer(Service):
             return
         with self._lock:
             if self._in_flight and self._in_flight[0] == msg.command_id:
-                self.book.finish(self._in_flight[1], time.monotonic())
+                self.book.finish(self._in_flight[1], time.monotonic(), picked=msg.state == "succeeded")
                 self._in_flight = None
         self.pipeline.arm_picks.labels(
             msg.state if msg.state != "failed" else f"failed_{msg.reason or 'unknown'}"
@@ -138,12 +191,12 @@ class PoseConsumer(Service):
                     "arm command %d timed out after %.1f s", self._in_flight[0], self.cfg.command_timeout_s
                 )
                 self.pipeline.arm_picks.labels("timeout").inc()
-                self.book.finish(self._in_flight[1], now)
+                self.book.finish(self._in_flight[1], now, picked=False)
                 self._in_flight = None
             target = self.book.next_target(now)
             if target is None:
                 return
-            target.state = "sent"
+            self.book.send(target)
             command_id = self._next_command
             self._next_command += 1
             self._in_flight = (command_id, target.target_id, now)

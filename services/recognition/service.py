@@ -71,5 +71,6 @@ class Recognition(Stage):
                 image_height=h,
                 instances=detections_message(frame.header, result, (h, w), ""),
                 model=str(self.model.path.name),
+                T_base_camera=frame.T_base_camera,
             )
         )

@@ -53,6 +53,7 @@ FRAMES_ACCOUNTED = "pomona_frames_accounted_total"
 POSES_REJECTED = "pomona_poses_rejected_total"
 ARM_PICKS = "pomona_arm_picks_total"
 LIVE_INSTANCES = "pomona_live_instances"
+FRUITS_COUNTED = "pomona_fruits_counted_total"
 BUDGET_GAUGE = "pomona_latency_budget_seconds"
 
 
@@ -148,6 +149,7 @@ class PipelineMetrics:
     poses_rejected: Counter
     arm_picks: Counter
     live_instances: Gauge
+    fruits_counted: Counter
 
 
 def pipeline_metrics(registry: CollectorRegistry) -> PipelineMetrics:
@@ -187,5 +189,10 @@ def pipeline_metrics(registry: CollectorRegistry) -> PipelineMetrics:
         ),
         live_instances=Gauge(
             LIVE_INSTANCES, "Live service instances seen on the bus", ("stage",), registry=registry
+        ),
+        fruits_counted=Counter(
+            FRUITS_COUNTED.removesuffix("_total"),
+            "Distinct fruits the tracker has counted (the yield estimate)",
+            registry=registry,
         ),
     )

@@ -1,0 +1,493 @@
+"""The closed loop on K simulated trees: how many reachable apples the robot picks, how fast, how cleanly.
+
+``pomona eval harvest --trees K --seconds S --out FILE.json [--seed N] [--time-scale X] [--plot FILE.png]``
+
+For each tree k (scene seed ``seed + k``) it starts the real pipeline (router and every service as its
+own process, the shipped models, the simulated arm) with the synthetic camera in ``tree`` mode: one
+persistent tree seen from a shaking camera, apples taken off the tree when the arm reports a pick
+succeeded, the truth of every frame on ``sim/truth`` (the simulated arm judges each pick against it).
+It listens on the bus like an operator (sim/truth, fruit/tracks, arm/command, arm/status, and the
+frame ledger) and stops a tree after S seconds, or earlier once no reachable, visible apple is left
+and the arm is idle.
+
+Definitions (base frame; see ``score_tree``):
+- visible: the apple's visible fraction reached ``VISIBLE_FRACTION`` in some frame at the station;
+- reachable: its true grasp position lies in the pose consumer's workspace box and its true grasp
+  angles are within the ±45° the method can represent (not clipped);
+- picked: an arm pick reported succeeded that the world matched to the apple (it left the tree);
+- double attempt: a pick command for an apple already picked or with a pick still in flight;
+- yield count error: |fruits counted by the tracker - visible apples| / visible apples, all trees;
+- id switches: per true apple, changes of the fruit id the tracker gave it, frame to frame;
+  per 100 tracks (distinct fruit ids matched to a true apple).
+
+Writes FILE.json (keys ``reachable``, ``picked``, ``failed_by_reason``, ``double_attempts``,
+``picks_per_minute``, ``share_picked``, ``yield_count_error``, ``id_switches_per_100``, plus
+``per_tree``, ``missed_by_stage``, ``frames``, ``goals``) and a per-tree bar chart (FILE.png).
+Missed reachable apples are charged to a stage: ``not_detected`` (no track ever matched it:
+recognition or cloud rejection), ``not_commanded`` (tracked, never sent: pose checks or time),
+``grasp_error`` (its last pick failed position_off / approach_off / no_fruit), ``arm_failure``
+(detach_failed), ``timing`` (a pick still in flight at the end).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import socket
+import sys
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+VISIBLE_FRACTION = 0.5
+MATCH_SURFACE_M = 0.03  # a command / track belongs to the apple whose surface is this near
+GOALS = {"share_picked": 0.90, "double_attempts": 0, "yield_count_error": 0.05, "id_switches_per_100": 1.0}
+
+
+@dataclass
+class TreeLog:
+    """Everything the bus told about one tree's run (decoded messages, in arrival order)."""
+
+    truths: dict[int, object] = field(default_factory=dict)  # frame id -> SimTruth
+    tracks: dict[int, object] = field(default_factory=dict)  # frame id -> FruitTracks
+    commands: list[tuple[float, object]] = field(default_factory=list)  # (monotonic s, ArmCommand)
+    statuses: list[tuple[float, object]] = field(default_factory=list)  # (monotonic s, terminal ArmStatus)
+    n_counted: int = 0
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+
+def _nearest_apple(
+    p: np.ndarray, apples: dict[int, tuple[np.ndarray, float]], max_surface_m: float
+) -> int | None:
+    if not apples:
+        return None
+    ids = list(apples)
+    c = np.stack([apples[i][0] for i in ids])
+    r = np.array([apples[i][1] for i in ids])
+    d = np.linalg.norm(c - p, axis=1) - r
+    j = int(np.argmin(d))
+    return ids[j] if d[j] <= max_surface_m else None
+
+
+def score_tree(log: TreeLog, workspace_min_m, workspace_max_m, elapsed_s: float) -> dict:
+    """The figures of one tree from its log (pure; unit-tested without the bus)."""
+    lo, hi = np.asarray(workspace_min_m, float), np.asarray(workspace_max_m, float)
+    apples: dict[int, tuple[np.ndarray, float]] = {}  # every apple seen: id -> (centre, radius); static
+    visible: set[int] = set()
+    reachable: set[int] = set()
+    for fid in sorted(log.truths):
+        for a in log.truths[fid].apples:
+            apples[a.apple_id] = (np.asarray(a.centre_m, float), float(a.radius_m))
+            if a.visible_fraction >= VISIBLE_FRACTION:
+                visible.add(a.apple_id)
+                p = np.asarray(a.grasp_position_m, float)
+                if not a.angles_clipped and np.all(p >= lo) and np.all(p <= hi):
+                    reachable.add(a.apple_id)
+    reachable &= visible
+
+    # Tracks: which fruit ids each true apple got, frame by frame.
+    ids_of: dict[int, list[int]] = {}
+    for fid in sorted(log.tracks):
+        truth = log.truths.get(fid)
+        present = {a.apple_id: apples[a.apple_id] for a in truth.apples} if truth is not None else apples
+        for f in log.tracks[fid].fruits:
+            apple_id = _nearest_apple(np.asarray(f.position_m, float), present, MATCH_SURFACE_M)
+            if apple_id is not None:
+                ids_of.setdefault(apple_id, []).append(int(f.fruit_id))
+    switches = sum(sum(1 for a, b in itertools.pairwise(seq) if a != b) for seq in ids_of.values())
+    n_tracks = len({i for seq in ids_of.values() for i in seq})
+
+    # Picks: each command matched to an apple; its terminal status.
+    status_of = {s.command_id: s for _, s in log.statuses}
+    picked: set[int] = set()
+    in_flight: dict[int, int] = {}  # apple id -> command id
+    double = 0
+    failed: Counter = Counter()
+    last_failure: dict[int, str] = {}
+    commanded: set[int] = set()
+    events = sorted(
+        [(t, 0, c) for t, c in log.commands] + [(t, 1, s) for t, s in log.statuses],
+        key=lambda e: (e[0], e[1]),
+    )
+    target_of: dict[int, int | None] = {}
+    for _, kind, msg in events:
+        if kind == 0:
+            apple_id = _nearest_apple(np.asarray(msg.T_base_grasp, float)[:3, 3], apples, MATCH_SURFACE_M)
+            target_of[msg.command_id] = apple_id
+            if apple_id is None:
+                continue
+            commanded.add(apple_id)
+            if apple_id in picked or apple_id in in_flight:
+                double += 1
+            in_flight[apple_id] = msg.command_id
+        else:
+            apple_id = target_of.get(msg.command_id)
+            if apple_id is not None and in_flight.get(apple_id) == msg.command_id:
+                del in_flight[apple_id]
+            if msg.state == "succeeded":
+                if apple_id is not None:
+                    picked.add(apple_id)
+            else:
+                reason = msg.reason or msg.state
+                failed[reason] += 1
+                if apple_id is not None:
+                    last_failure[apple_id] = reason
+    n_succeeded = sum(1 for _, s in log.statuses if s.state == "succeeded")
+    unresolved = [c.command_id for _, c in log.commands if c.command_id not in status_of]
+
+    missed: Counter = Counter()
+    for apple_id in reachable - picked:
+        if apple_id in in_flight:
+            missed["timing"] += 1
+        elif apple_id not in ids_of:
+            missed["not_detected"] += 1
+        elif apple_id not in commanded:
+            missed["not_commanded"] += 1
+        elif last_failure.get(apple_id) == "detach_failed":
+            missed["arm_failure"] += 1
+        else:
+            missed["grasp_error"] += 1
+    return {
+        "apples": len(apples),
+        "visible": len(visible),
+        "reachable": len(reachable),
+        "picked": len(picked & reachable),
+        "picked_any": len(picked),
+        "succeeded_reports": n_succeeded,
+        "commands": len(log.commands),
+        "unresolved_commands": len(unresolved),
+        "failed_by_reason": dict(failed),
+        "double_attempts": double,
+        "counted": int(log.n_counted),
+        "tracks": n_tracks,
+        "id_switches": switches,
+        "missed_by_stage": dict(missed),
+        "elapsed_s": elapsed_s,
+    }
+
+
+def summarise(per_tree: list[dict]) -> dict:
+    reach = sum(t["reachable"] for t in per_tree)
+    picked = sum(t["picked"] for t in per_tree)
+    visible = sum(t["visible"] for t in per_tree)
+    counted = sum(t["counted"] for t in per_tree)
+    tracks = sum(t["tracks"] for t in per_tree)
+    minutes = sum(t["elapsed_s"] for t in per_tree) / 60.0
+    failed: Counter = Counter()
+    missed: Counter = Counter()
+    for t in per_tree:
+        failed.update(t["failed_by_reason"])
+        missed.update(t["missed_by_stage"])
+    out = {
+        "reachable": reach,
+        "picked": picked,
+        "failed_by_reason": dict(failed),
+        "double_attempts": sum(t["double_attempts"] for t in per_tree),
+        "picks_per_minute": sum(t["picked_any"] for t in per_tree) / minutes if minutes > 0 else 0.0,
+        "share_picked": picked / reach if reach else 0.0,
+        "yield_count_error": abs(counted - visible) / visible if visible else 0.0,
+        "id_switches_per_100": 100.0 * sum(t["id_switches"] for t in per_tree) / tracks if tracks else 0.0,
+        "missed_by_stage": dict(missed),
+        "min_share_picked_per_tree": min(
+            (t["picked"] / t["reachable"] for t in per_tree if t["reachable"]), default=0.0
+        ),
+    }
+    out["goals"] = {
+        "share_picked_per_station>=0.90": out["min_share_picked_per_tree"] >= GOALS["share_picked"],
+        "double_attempts==0": out["double_attempts"] == 0,
+        "yield_count_error<=0.05": out["yield_count_error"] <= GOALS["yield_count_error"],
+        "id_switches_per_100<=1": out["id_switches_per_100"] <= GOALS["id_switches_per_100"],
+    }
+    return out
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _free_metrics_offset() -> int:
+    from services.launcher.pipeline import METRICS_PORTS, metrics_port, port_free
+
+    for offset in range(23000, 40000, 1000):
+        if all(port_free(metrics_port(s, 0, offset)) for s in METRICS_PORTS):
+            return offset
+    raise RuntimeError("no free block of /metrics ports")
+
+
+class Listener:
+    """Decodes the loop's topics into a TreeLog (bus callbacks)."""
+
+    def __init__(self, bus, robot: str, log: TreeLog) -> None:
+        from proto import codec
+        from proto.errors import DecodeError
+        from proto.v1 import keys
+        from proto.v1 import messages as m
+
+        self.log = log
+        self.bad = 0
+
+        def on(cls, store):
+            def cb(key: str, payload: bytes) -> None:
+                try:
+                    msg = codec.decode(payload, cls)
+                except DecodeError:
+                    self.bad += 1
+                    return
+                with log.lock:
+                    store(msg)
+
+            return cb
+
+        def status(s):
+            if s.state in ("succeeded", "failed", "rejected"):
+                log.statuses.append((time.monotonic(), s))
+
+        def tracks(t):
+            log.tracks[t.header.frame_id] = t
+            log.n_counted = max(log.n_counted, t.n_counted)
+
+        self.handles = [
+            bus.subscribe(
+                keys.SIM_TRUTH.any_key(robot, "*"),
+                on(m.SimTruth, lambda t: log.truths.__setitem__(t.header.frame_id, t)),
+            ),
+            bus.subscribe(keys.FRUIT_TRACKS.any_key(robot, "*"), on(m.FruitTracks, tracks)),
+            bus.subscribe(
+                keys.ARM_COMMAND.any_key(robot, "*"),
+                on(m.ArmCommand, lambda c: log.commands.append((time.monotonic(), c))),
+            ),
+            bus.subscribe(keys.ARM_STATUS.any_key(robot, "*"), on(m.ArmStatus, status)),
+        ]
+
+    def close(self) -> None:
+        for h in self.handles:
+            h.close()
+
+
+def _done(log: TreeLog, lo, hi, quiet_frames: int = 8) -> bool:
+    """No reachable visible apple in the last frames' truth, and no pick in flight."""
+    with log.lock:
+        ids = sorted(log.truths)[-quiet_frames:]
+        if len(ids) < quiet_frames:
+            return False
+        resolved = {s.command_id for _, s in log.statuses}
+        if any(c.command_id not in resolved for _, c in log.commands):
+            return False
+        for fid in ids:
+            for a in log.truths[fid].apples:
+                p = np.asarray(a.grasp_position_m)
+                if (
+                    a.visible_fraction >= VISIBLE_FRACTION
+                    and not a.angles_clipped
+                    and np.all(p >= lo)
+                    and np.all(p <= hi)
+                ):
+                    return False
+    return True
+
+
+def run_tree(k: int, args, workspace) -> tuple[dict, dict]:
+    from tqdm import tqdm
+
+    from services.launcher.pipeline import PipelineOptions, pipeline_running
+
+    seed = args.seed + k
+    opts = PipelineOptions(
+        router_port=_free_port(),
+        metrics_offset=_free_metrics_offset(),
+        log_dir=args.log_dir / f"tree{k}",
+        sets={
+            "camera_ingest": [
+                'synthetic.mode="tree"',
+                f"synthetic.seed={seed}",
+                f"rate_hz={args.rate_hz}",
+            ],
+            "arm_controller": [f"sim.time_scale={args.time_scale}", f"sim.seed={seed}"],
+            "pose_consumer": [f"checks.max_age_s={args.max_age_s}"],
+        },
+    )
+    lo, hi = np.asarray(workspace.min_xyz_m), np.asarray(workspace.max_xyz_m)
+    log = TreeLog()
+    with pipeline_running(opts) as (pipe, obs):
+        listener = Listener(obs.bus, opts.robot, log)
+        t0 = time.monotonic()
+        pipe.start_camera()
+        bar = tqdm(
+            total=int(args.seconds),
+            desc=f"tree {k} (seed {seed})",
+            unit="s",
+            leave=False,
+            disable=not sys.stderr.isatty(),
+        )
+        while time.monotonic() - t0 < args.seconds:
+            time.sleep(1.0)
+            bar.update(1)
+            with log.lock:
+                ok = sum(1 for _, s in log.statuses if s.state == "succeeded")
+            bar.set_postfix(frames=len(log.truths), picks=ok)
+            dead = pipe.dead()
+            if dead:
+                raise RuntimeError(
+                    f"{dead[0].instance} exited with {dead[0].proc.returncode}; see {dead[0].log_path}"
+                )
+            if time.monotonic() - t0 > 10 and _done(log, lo, hi):
+                break
+        bar.close()
+        elapsed_s = time.monotonic() - t0
+        # Stop the camera, then let the frames in flight resolve: every frame must be accounted for.
+        cam = next(p for p in pipe.procs if p.service == "camera_ingest")
+        cam.proc.terminate()
+        cam.proc.wait(10)
+        with log.lock:
+            last = max(log.truths, default=-1)
+        if last >= 0:
+            obs.ledger.mark_expected(last)
+        deadline = time.monotonic() + 20
+        while obs.ledger.pending() and time.monotonic() < deadline:
+            obs.ledgers.expire()
+            time.sleep(0.2)
+        obs.ledgers.expire(final=True)
+        frames = dict(obs.ledger.totals())
+        frames["published"] = last + 1
+        frames["drops_by_reason"] = obs.ledger.drops_by_reason()
+        listener.close()
+    row = score_tree(log, lo, hi, elapsed_s)
+    row["tree"] = k
+    row["seed"] = seed
+    return row, frames
+
+
+def table(per_tree: list[dict], total: dict) -> str:
+    head = f"{'tree':>4} {'seed':>5} {'apples':>6} {'visible':>7} {'reach':>5} {'picked':>6} {'failed':>6} {'double':>6} {'counted':>7} {'idsw':>4} {'time s':>6}"
+    lines = [head, "-" * len(head)]
+    for t in per_tree:
+        lines.append(
+            f"{t['tree']:>4} {t['seed']:>5} {t['apples']:>6} {t['visible']:>7} {t['reachable']:>5} {t['picked']:>6} "
+            f"{sum(t['failed_by_reason'].values()):>6} {t['double_attempts']:>6} {t['counted']:>7} {t['id_switches']:>4} "
+            f"{t['elapsed_s']:>6.0f}"
+        )
+    lines.append("")
+    g = total["goals"]
+    lines += [
+        f"share of reachable visible apples picked: {total['share_picked']:.1%} (lowest tree {total['min_share_picked_per_tree']:.1%}; goal >= 90 %) {'ok' if g['share_picked_per_station>=0.90'] else 'MISSED'}",
+        f"double attempts: {total['double_attempts']} (goal 0) {'ok' if g['double_attempts==0'] else 'MISSED'}",
+        f"yield count error: {total['yield_count_error']:.1%} (goal <= 5 %) {'ok' if g['yield_count_error<=0.05'] else 'MISSED'}",
+        f"id switches per 100 tracks: {total['id_switches_per_100']:.2f} (goal <= 1) {'ok' if g['id_switches_per_100<=1'] else 'MISSED'}",
+        f"picks per minute: {total['picks_per_minute']:.2f}",
+        f"failed picks by reason: {total['failed_by_reason'] or 'none'}",
+        f"missed reachable apples by stage: {total['missed_by_stage'] or 'none'}",
+    ]
+    return "\n".join(lines)
+
+
+def plot(per_tree: list[dict], path: Path) -> None:
+    from services.runtime.plots import bar_chart
+
+    bar_chart(
+        path,
+        "Closed-loop harvest per tree (apples)",
+        [f"tree {t['tree']} (seed {t['seed']})" for t in per_tree],
+        {
+            "visible": [float(t["visible"]) for t in per_tree],
+            "reachable": [float(t["reachable"]) for t in per_tree],
+            "picked": [float(t["picked"]) for t in per_tree],
+            "failed picks": [float(sum(t["failed_by_reason"].values())) for t in per_tree],
+            "counted (yield)": [float(t["counted"]) for t in per_tree],
+        },
+        "apples",
+    )
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--trees", type=int, default=3, help="trees (stations) to harvest, one pipeline run each (default 3)"
+    )
+    p.add_argument(
+        "--seconds",
+        type=float,
+        default=150.0,
+        help="most seconds per tree; a tree ends earlier when done (default 150)",
+    )
+    p.add_argument("--out", type=Path, required=True, help="results JSON")
+    p.add_argument(
+        "--plot", type=Path, default=None, help="per-tree bar chart (default: next to --out, .png)"
+    )
+    p.add_argument(
+        "--seed", type=int, default=100, help="scene seed of tree 0; tree k uses seed + k (default 100)"
+    )
+    p.add_argument("--rate-hz", type=float, default=3.0, help="camera frame rate (default 3)")
+    p.add_argument(
+        "--time-scale",
+        type=float,
+        default=1.0,
+        help="simulated arm speed-up: 0.5 picks twice as fast (default 1: real time)",
+    )
+    p.add_argument(
+        "--max-age-s", type=float, default=1.0, help="pose consumer: oldest pose it executes (default 1.0)"
+    )
+    p.add_argument(
+        "--log-dir",
+        type=Path,
+        default=Path("runs/eval_harvest"),
+        help="service logs (default runs/eval_harvest)",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from services.pose_consumer.config import WorkspaceConfig
+    from services.runtime.paths import models_dir
+
+    if args.trees < 1 or args.seconds <= 0:
+        print("eval harvest: --trees must be >= 1 and --seconds > 0", file=sys.stderr)
+        return 2
+    missing = [n for n in ("dasnet.onnx", "pointnet.onnx") if not (models_dir() / n).is_file()]
+    if missing:
+        print(f"eval harvest: the shipped models are not in {models_dir()}: {missing}", file=sys.stderr)
+        return 2
+    workspace = WorkspaceConfig()
+    t0 = time.monotonic()
+    per_tree, frames = [], []
+    for k in range(args.trees):
+        row, fr = run_tree(k, args, workspace)
+        per_tree.append(row)
+        frames.append(fr)
+        print(
+            f"tree {k}: {row['picked']}/{row['reachable']} reachable picked in {row['elapsed_s']:.0f} s, frames {fr}"
+        )
+    total = summarise(per_tree)
+    total["per_tree"] = per_tree
+    total["frames"] = frames
+    total["wall_s"] = time.monotonic() - t0
+    total["config"] = {
+        "trees": args.trees,
+        "seconds": args.seconds,
+        "seed": args.seed,
+        "rate_hz": args.rate_hz,
+        "time_scale": args.time_scale,
+        "max_age_s": args.max_age_s,
+        "visible_fraction": VISIBLE_FRACTION,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(total, indent=2))
+    plot_path = args.plot or args.out.with_suffix(".png")
+    plot(per_tree, plot_path)
+    print(table(per_tree, total))
+    print(f"wrote {args.out} and {plot_path} ({total['wall_s']:.0f} s)")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="pomona eval harvest", description=__doc__.splitlines()[0])
+    add_arguments(p)
+    return run(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,196 @@
+"""Pure cores of the closed loop: the persistent tree, fruit tracking, the target book, pick judging."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from proto.v1 import messages as m
+from services.arm_controller.judge import judge_pick
+from services.pose_consumer.config import PoseChecks
+from services.pose_consumer.core import TargetBook
+from services.pose_consumer.tracking import FruitTracker
+from services.runtime.geometry import default_T_base_camera
+
+
+# -- tracking ------------------------------------------------------------------------------------
+def _fruits(n: int = 6, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    out: list[np.ndarray] = []
+    while len(out) < n:  # at least 8 cm apart, like apples of 3-5 cm radius
+        p = rng.uniform([0.6, -0.5, 0.6], [1.3, 0.5, 1.5])
+        if all(np.linalg.norm(p - q) > 0.08 for q in out):
+            out.append(p)
+    return np.array(out)
+
+
+def test_ids_stable_under_noise_and_shuffled_order():
+    truth = _fruits()
+    tr = FruitTracker(gate_m=0.05, max_missed=3, confirm_hits=2)
+    rng = np.random.default_rng(1)
+    first = tr.update(truth + rng.normal(0, 0.01, truth.shape))
+    assert len(set(first)) == len(truth)
+    for _ in range(30):
+        order = rng.permutation(len(truth))
+        ids = tr.update(truth[order] + rng.normal(0, 0.01, truth.shape))
+        assert list(ids) == list(first[order])
+    assert tr.n_counted == len(truth)
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_occlusion_for_k_frames_keeps_the_id(k):
+    truth = _fruits(4)
+    tr = FruitTracker(gate_m=0.05, max_missed=3, confirm_hits=2)
+    ids = tr.update(truth)
+    tr.update(truth)
+    for _ in range(k):  # fruit 0 hidden
+        assert list(tr.update(truth[1:])) == list(ids[1:])
+    assert list(tr.update(truth)) == list(ids)
+    assert tr.n_counted == 4
+
+
+def test_longer_occlusion_ends_the_track_and_a_new_fruit_gets_a_new_id():
+    truth = _fruits(3)
+    tr = FruitTracker(gate_m=0.05, max_missed=2, confirm_hits=2)
+    ids = tr.update(truth)
+    for _ in range(3):
+        tr.update(truth[1:])
+    again = tr.update(truth)
+    assert again[0] not in ids and list(again[1:]) == list(ids[1:])
+    new = np.vstack([truth, [[1.6, 0.8, 1.9]]])
+    more = tr.update(new)
+    assert more[3] not in set(ids) | set(again)
+
+
+def test_single_sighting_is_not_counted():
+    tr = FruitTracker(confirm_hits=2)
+    tr.update(_fruits(3))
+    assert tr.n_counted == 0
+    tr.update(_fruits(3))
+    assert tr.n_counted == 3
+
+
+# -- target book ---------------------------------------------------------------------------------
+def _T(p) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = p
+    return T
+
+
+def test_book_never_resends_a_fruit_in_flight_or_picked_whatever_its_id():
+    book = TargetBook(PoseChecks(), max_queue=8)
+    assert book.offer(1, _T([1.0, 0.0, 1.0]), 0.04, 0.0, 0) is None
+    t = book.next_target(0.1)
+    book.send(t)
+    assert book.offer(1, _T([1.0, 0.0, 1.0]), 0.04, 0.2, 0) == "duplicate"
+    assert book.offer(7, _T([1.01, 0.0, 1.0]), 0.04, 0.2, 0) == "duplicate"  # same place, new id
+    assert book.next_target(0.3) is None
+    book.finish(1, 0.5, picked=True)
+    assert book.offer(1, _T([1.0, 0.0, 1.0]), 0.04, 0.6, 0) == "duplicate"
+    assert book.offer(9, _T([1.0, 0.02, 1.0]), 0.04, 0.6, 0) == "duplicate"
+    assert book.next_target(0.7) is None
+
+
+def test_book_retries_a_failed_fruit_after_a_new_pose_up_to_max_attempts():
+    book = TargetBook(PoseChecks(), max_queue=8, max_attempts=2)
+    book.offer(3, _T([1.0, 0.0, 1.0]), 0.04, 0.0, 0)
+    book.send(book.next_target(0.0))
+    book.finish(3, 1.0, picked=False)
+    assert book.next_target(1.0) is None  # waits for a pose newer than the failure
+    assert book.offer(3, _T([1.0, 0.0, 1.0]), 0.04, 1.1, 0) is None
+    t = book.next_target(1.1)
+    assert t is not None and t.target_id == 3
+    book.send(t)
+    book.finish(3, 2.0, picked=False)
+    assert book.offer(3, _T([1.0, 0.0, 1.0]), 0.04, 2.1, 0) == "duplicate"  # given up
+
+
+def test_book_takes_the_nearest_fresh_fruit():
+    book = TargetBook(PoseChecks(), max_queue=8)
+    book.offer(1, _T([1.5, 0.0, 1.0]), 0.04, 0.0, 0)
+    book.offer(2, _T([0.8, 0.0, 1.0]), 0.04, 0.0, 0)
+    assert book.next_target(0.1).target_id == 2
+
+
+# -- judging a simulated pick --------------------------------------------------------------------
+def _apple(apple_id=4, centre=(1.0, 0.0, 1.0), r=0.04):
+    c = np.asarray(centre, float)
+    return m.TrueApple(
+        apple_id=apple_id,
+        centre_m=c,
+        radius_m=r,
+        grasp_position_m=c - np.array([r * 0.7, 0.0, 0.0]),
+        approach=np.array([1.0, 0.0, 0.0]),
+        visible_fraction=0.8,
+        n_visible_px=1000,
+    )
+
+
+def _grasp(p, yaw_deg=0.0) -> np.ndarray:
+    a = np.deg2rad(yaw_deg)
+    T = np.eye(4)
+    T[:3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
+    T[:3, 3] = p
+    return T
+
+
+@pytest.mark.parametrize(
+    ("offset", "yaw_deg", "reason"),
+    [
+        ((0.0, 0.0, 0.0), 0.0, None),
+        ((0.0, 0.012, 0.0), 15.0, None),
+        ((0.0, 0.02, 0.0), 0.0, "position_off"),
+        ((0.0, 0.0, 0.0), 25.0, "approach_off"),
+        ((0.0, 0.3, 0.0), 0.0, "no_fruit"),
+    ],
+)
+def test_judge_pick(offset, yaw_deg, reason):
+    a = _apple()
+    got, apple_id = judge_pick(
+        _grasp(a.grasp_position_m + offset, yaw_deg),
+        [a, _apple(5, (1.0, 0.5, 1.0))],
+        0.015,
+        np.deg2rad(20),
+        0.03,
+    )
+    assert got == reason
+    assert apple_id == (None if reason == "no_fruit" else 4)
+
+
+# -- the persistent tree ---------------------------------------------------------------------------
+def test_tree_renders_like_a_frame_and_keeps_apples_in_the_base_frame():
+    from services.camera_ingest.config import SyntheticSourceConfig
+    from services.camera_ingest.sources import synthetic_scene
+    from services.orchard_sim import render_frame
+    from services.orchard_sim.tree import jitter_pose, make_tree, render_tree
+
+    cfg = synthetic_scene(SyntheticSourceConfig(width=160, height=120))
+    T0 = default_T_base_camera()
+    tree = make_tree(cfg, 5, T0)
+    ref = render_frame(cfg, 5)
+    f = render_tree(tree, T0, cfg, np.random.default_rng(0))
+    assert np.array_equal(ref.instance_ids, f.instance_ids)
+    rng = np.random.default_rng(1)
+    T = jitter_pose(T0, rng, 0.003, 0.002)
+    g = render_tree(tree, T, cfg, rng)
+    for a, b in zip(f.apples, g.apples):  # the same apples, seen from a shaken camera
+        ca = T0[:3, :3] @ a.centre_m + T0[:3, 3]
+        cb = T[:3, :3] @ b.centre_m + T[:3, 3]
+        assert np.allclose(ca, cb, atol=1e-9)
+    victim = int(tree.apple_ids[0])
+    assert tree.nearest(tree.centres_m[0], 0.0) == victim
+    assert tree.nearest(tree.centres_m[0] + [0.0, 0.0, 5.0], 0.03) is None
+    assert tree.remove(victim) and not tree.remove(victim)
+    assert len(render_tree(tree, T0, cfg, rng).apples) == len(ref.apples) - 1
+
+
+def test_platform_schedule():
+    from services.orchard_sim.tree import Platform
+
+    p = Platform(speed_m_s=0.5, spacing_m=2.0, dwell_s=10.0, n_stations=3)
+    assert p.at(5.0) == (0.0, 0)
+    y, s = p.at(12.0)
+    assert s == -1 and y == pytest.approx(1.0)
+    assert p.at(15.0) == (2.0, 1)
+    assert p.at(100.0) == (4.0, 2)
+    assert Platform().at(50.0) == (0.0, 0)
