@@ -293,7 +293,7 @@ def _done(log: TreeLog, lo, hi, quiet_frames: int = 8) -> bool:
     return True
 
 
-def run_tree(k: int, args, workspace) -> tuple[dict, dict]:
+def run_tree(k: int, args, workspace) -> tuple[dict, dict, TreeLog]:
     from tqdm import tqdm
 
     from services.launcher.pipeline import PipelineOptions, pipeline_running
@@ -361,7 +361,7 @@ def run_tree(k: int, args, workspace) -> tuple[dict, dict]:
     row = score_tree(log, lo, hi, elapsed_s)
     row["tree"] = k
     row["seed"] = seed
-    return row, frames
+    return row, frames, log
 
 
 def table(per_tree: list[dict], total: dict) -> str:
@@ -455,7 +455,7 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     per_tree, frames = [], []
     for k in range(args.trees):
-        row, fr = run_tree(k, args, workspace)
+        row, fr, _ = run_tree(k, args, workspace)
         per_tree.append(row)
         frames.append(fr)
         print(

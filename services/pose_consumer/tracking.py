@@ -26,7 +26,7 @@ class Track:
 @dataclass
 class FruitTracker:
     gate_m: float = 0.05
-    max_missed: int = 10
+    max_missed: int = 60
     confirm_hits: int = 2
     smoothing: float = 0.5  # weight of the new observation
     tracks: list[Track] = field(default_factory=list)

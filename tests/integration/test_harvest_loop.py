@@ -1,0 +1,40 @@
+"""A short closed-loop harvest with real processes on 127.0.0.1 (the shipped models, the simulated arm).
+
+One persistent tree, the arm 10x faster than real time, about 20 s of camera: picks leave the tree,
+no apple is attempted twice, and every camera frame is accounted for. About 40 s on 2 busy cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import pytest
+
+from services.offline.eval_harvest import run_tree
+from services.pose_consumer.config import WorkspaceConfig
+from tests.integration.conftest import require_models
+
+pytestmark = pytest.mark.integration
+
+
+def test_short_closed_loop(tmp_path):
+    require_models()
+    args = argparse.Namespace(
+        seed=100, rate_hz=3.0, time_scale=0.1, max_age_s=1.0, seconds=20.0, log_dir=tmp_path / "logs"
+    )
+    row, frames, log = run_tree(0, args, WorkspaceConfig())
+    published = frames["published"]
+    assert published >= 20
+    # Every frame ends processed or dropped with a reason; none lost.
+    assert frames.get("processed", 0) + frames.get("dropped", 0) == published, frames
+    assert frames.get("lost", 0) == 0, frames
+    # One FruitTracks per processed frame, one SimTruth per frame.
+    assert len(log.tracks) == frames.get("processed", 0)
+    assert len(log.truths) == published
+    # The loop closes: succeeded picks took apples off the tree, failed ones left them.
+    assert row["succeeded_reports"] >= 1, row
+    assert row["picked_any"] == row["succeeded_reports"], row
+    last = log.truths[max(log.truths)]
+    assert len(last.apples) == row["apples"] - row["picked_any"], row
+    assert row["double_attempts"] == 0, row
+    assert row["unresolved_commands"] == 0, row

@@ -1,0 +1,142 @@
+"""The closed loop's service logic on the fake bus: tree camera + truth + removal, judged arm, tracking."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from proto import codec
+from proto.v1 import keys
+from proto.v1 import messages as m
+from services.arm_controller.arm import SimulatedArm
+from services.arm_controller.config import ArmControllerConfig, SimArmConfig
+from services.arm_controller.service import ArmControllerService
+from services.camera_ingest.config import CameraIngestConfig, SyntheticSourceConfig
+from services.camera_ingest.service import CameraIngest
+from services.camera_ingest.sources import TreeSource
+from services.pose_consumer.config import PoseConsumerConfig
+from services.pose_consumer.service import PoseConsumer
+from services.runtime.bus import FakeBus, FakeHub
+from tests.test_services_fakebus import CAMERA, ROBOT, collect, common, grasp_poses, started
+
+
+def _T(p) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = p
+    return T
+
+
+def _status(command_id: int, state: str, reason: str = "") -> bytes:
+    return codec.encode(
+        m.ArmStatus(
+            header=m.make_header(m.ArmStatus.SCHEMA, ROBOT, CAMERA, command_id, time.time_ns()),
+            command_id=command_id,
+            state=state,
+            reason=reason,
+        )
+    )
+
+
+def _command(command_id: int, T: np.ndarray) -> bytes:
+    return codec.encode(
+        m.ArmCommand(
+            header=m.make_header(m.ArmCommand.SCHEMA, ROBOT, CAMERA, command_id, time.time_ns()),
+            command_id=command_id,
+            target_id=command_id,
+            T_base_grasp=T,
+            radius_m=0.04,
+        )
+    )
+
+
+def test_tree_camera_sends_pose_and_truth_and_takes_off_picked_apples():
+    hub = FakeHub()
+    truths = collect(hub, keys.SIM_TRUTH.any_key())
+    frames = collect(hub, keys.FRAME.any_key())
+    syn = SyntheticSourceConfig(mode="tree", width=160, height=120, seed=3, n_apples=[5, 7])
+    cfg = CameraIngestConfig(common=common("c1"), synthetic=syn)
+    cam = started(CameraIngest(cfg, FakeBus(hub), source=TreeSource(syn, clock=lambda: 0.0)))
+    assert cam.publish_one() and cam.publish_one()
+    t0, t1 = (codec.decode(p, m.SimTruth) for _, p in truths)
+    f1 = codec.decode(frames[1][1], m.Frame)
+    assert t1.header.frame_id == f1.header.frame_id == 1
+    assert np.array_equal(f1.T_base_camera, t1.T_base_camera)
+    assert not np.array_equal(t0.T_base_camera, t1.T_base_camera)  # the camera shakes
+    ids = [a.apple_id for a in t0.apples]
+    assert ids == [a.apple_id for a in t1.apples] and len(ids) >= 5
+    for a, b in zip(t0.apples, t1.apples):  # the same tree in the base frame
+        assert np.allclose(a.centre_m, b.centre_m, atol=1e-9)
+    # A failed pick leaves the apple; a succeeded one at another apple's grasp point takes that one off.
+    akey, skey = keys.ARM_COMMAND.key(ROBOT, CAMERA), keys.ARM_STATUS.key(ROBOT, CAMERA)
+    a, b = t1.apples[0], t1.apples[1]
+    hub.deliver(akey, _command(1, _T(a.grasp_position_m)))
+    hub.deliver(skey, _status(1, "failed", "detach_failed"))
+    hub.deliver(akey, _command(2, _T(b.grasp_position_m)))
+    hub.deliver(skey, _status(2, "succeeded"))
+    hub.deliver(skey, _status(99, "succeeded"))  # never commanded: counted, nothing removed
+    assert cam.publish_one()
+    left = [x.apple_id for x in codec.decode(truths[-1][1], m.SimTruth).apples]
+    assert a.apple_id in left and b.apple_id not in left and len(left) == len(ids) - 1
+    assert cam.removed_apples == [b.apple_id]
+    bad = cam.metrics.registry.get_sample_value(
+        "pomona_bad_messages_total", {"service": cam.name, "instance": cam.instance, "reason": "unknown_command"}
+    )
+    assert bad == 1
+
+
+def test_simulated_arm_judges_picks_against_the_truth():
+    hub = FakeHub()
+    statuses = collect(hub, keys.ARM_STATUS.any_key())
+    arm = SimulatedArm(SimArmConfig(time_scale=0.0, success_rate=1.0))
+    svc = started(ArmControllerService(ArmControllerConfig(common=common("a1")), FakeBus(hub), arm=arm))
+    c = np.array([1.0, 0.0, 1.0])
+    truth = m.SimTruth(
+        header=m.make_header(m.SimTruth.SCHEMA, ROBOT, CAMERA, 0, time.time_ns()),
+        scene_seed=1,
+        T_base_camera=np.eye(4),
+        apples=[
+            m.TrueApple(
+                apple_id=7,
+                centre_m=c,
+                radius_m=0.04,
+                grasp_position_m=c - [0.03, 0.0, 0.0],
+                approach=np.array([1.0, 0.0, 0.0]),
+                visible_fraction=0.9,
+            )
+        ],
+    )
+    hub.deliver(keys.SIM_TRUTH.key(ROBOT, CAMERA), codec.encode(truth))
+    results = []
+    for i, p in enumerate((c - [0.03, 0.0, 0.0], c - [0.03, 0.02, 0.0], c + [0.0, 0.5, 0.0]), start=1):
+        hub.deliver(keys.ARM_COMMAND.key(ROBOT, CAMERA), _command(i, _T(p)))
+        svc.step()
+        s = codec.decode(statuses[-1][1], m.ArmStatus)
+        results.append((s.state, s.reason))
+    assert results == [("succeeded", ""), ("failed", "position_off"), ("failed", "no_fruit")]
+
+
+def test_pose_consumer_tracks_fruit_ids_and_counts_them():
+    hub = FakeHub()
+    tracks = collect(hub, keys.FRUIT_TRACKS.any_key())
+    commands = collect(hub, keys.ARM_COMMAND.any_key())
+    pc = started(PoseConsumer(PoseConsumerConfig(common=common("p1"), lost_after_s=0.0), FakeBus(hub)))
+    gkey = keys.GRASPS.key(ROBOT, CAMERA)
+    a, b = [0.0, 0.0, 0.8], [0.2, 0.0, 1.0]
+    rng = np.random.default_rng(0)
+    for fid in range(5):
+        pts = [np.add(a, rng.normal(0, 0.005, 3)), np.add(b, rng.normal(0, 0.005, 3))]
+        order = [1, 0] if fid % 2 else [0, 1]
+        hub.deliver(gkey, codec.encode(grasp_poses(fid, [pts[i] for i in order])))
+    got = [codec.decode(p, m.FruitTracks) for _, p in tracks]
+    assert [t.header.frame_id for t in got] == list(range(5))
+    by_index = [{f.detection_index: f.fruit_id for f in t.fruits} for t in got]
+    id_a, id_b = by_index[0][0], by_index[0][1]
+    assert id_a != id_b
+    for fid, ids in enumerate(by_index):
+        assert (ids[0], ids[1]) == ((id_b, id_a) if fid % 2 else (id_a, id_b))
+    assert got[-1].n_counted == 2
+    assert pc.metrics.registry.get_sample_value("pomona_fruits_counted_total") == 2
+    pc.step()
+    cmd = codec.decode(commands[0][1], m.ArmCommand)
+    assert cmd.target_id == id_a  # the nearer fruit, sent with its fruit id
