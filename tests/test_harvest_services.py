@@ -80,7 +80,8 @@ def test_tree_camera_sends_pose_and_truth_and_takes_off_picked_apples():
     assert a.apple_id in left and b.apple_id not in left and len(left) == len(ids) - 1
     assert cam.removed_apples == [b.apple_id]
     bad = cam.metrics.registry.get_sample_value(
-        "pomona_bad_messages_total", {"service": cam.name, "instance": cam.instance, "reason": "unknown_command"}
+        "pomona_bad_messages_total",
+        {"service": cam.name, "instance": cam.instance, "reason": "unknown_command"},
     )
     assert bad == 1
 
@@ -108,7 +109,8 @@ def test_simulated_arm_judges_picks_against_the_truth():
     )
     hub.deliver(keys.SIM_TRUTH.key(ROBOT, CAMERA), codec.encode(truth))
     results = []
-    for i, p in enumerate((c - [0.03, 0.0, 0.0], c - [0.03, 0.02, 0.0], c + [0.0, 0.5, 0.0]), start=1):
+    offsets = np.array([[-0.03, 0.0, 0.0], [-0.03, -0.02, 0.0], [0.0, 0.5, 0.0]])
+    for i, p in enumerate(c + offsets, start=1):
         hub.deliver(keys.ARM_COMMAND.key(ROBOT, CAMERA), _command(i, _T(p)))
         svc.step()
         s = codec.decode(statuses[-1][1], m.ArmStatus)
