@@ -19,6 +19,11 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("echo",), "services.runtime.echo", "subscribe to a key expression and print decoded messages"),
     (("record",), "services.recorder.record", "record the bus into an MCAP file (raw messages, per key)"),
     (("replay",), "services.recorder.replay", "publish an MCAP recording back onto the bus"),
+    (
+        ("export-foxglove",),
+        "services.recorder.foxglove",
+        "copy a recording with Foxglove image, annotation and 3D scene channels added",
+    ),
     (("monitor",), "services.monitor.web", "live web page of the running pipeline (127.0.0.1:8080)"),
     (("infer",), "services.infer", "run the whole chain on one RGB-D frame, no bus"),
     (("dataset", "synth"), "services.offline.dataset_synth", "generate a synthetic RGB-D orchard data set"),

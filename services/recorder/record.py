@@ -63,6 +63,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="folder of <service>.toml configs the pipeline runs with (stored in the file; default: embedded)",
     )
     p.add_argument(
+        "--foxglove", action="store_true", help="also write Foxglove image, annotation and 3D scene channels"
+    )
+    p.add_argument(
         "--summary-json", type=Path, default=None, help='write {"channels": {key: n}, "missed": n}'
     )
 
@@ -240,6 +243,10 @@ class Recorder:
                 lines.append(f"missed frames {cam}: {n} (ids {min(ids)}..{max(ids)}, {len(ids)} recorded)")
         else:
             lines.append("missed frames: 0 (no frames recorded)")
+        if self._foxglove is not None:
+            lines.append(
+                f"Foxglove messages derived: {self._foxglove.written} ({self._foxglove.bad} undecodable)"
+            )
         if self.dropped_behind:
             lines.append(f"dropped by the recorder (writer behind): {self.dropped_behind}")
         for key, n in sorted(self.undecodable.items()):
@@ -267,7 +274,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"pomona record: {exc}", file=sys.stderr)
         return 2
     try:
-        rec = Recorder(bus, args.out, args.key, args.max_bytes, args.max_seconds, metadata)
+        rec = Recorder(bus, args.out, args.key, args.max_bytes, args.max_seconds, metadata, args.foxglove)
         rec.start()
     except OSError as exc:
         print(f"pomona record: {args.out}: {exc.strerror or exc}", file=sys.stderr)

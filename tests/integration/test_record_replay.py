@@ -199,4 +199,29 @@ def test_reprocessing_the_recording_reproduces_the_recorded_grasps(session, tmp_
         if len(a):
             d = np.linalg.norm(a[:, None] - b[None], axis=2).min(axis=1)
             worst_mm = max(worst_mm, float(d.max()) * 1000)
+    print(f"re-processing: {len(both)} of {len(recorded)} recorded poses compared, worst {worst_mm:.4f} mm")
     assert worst_mm <= 1.0, f"a re-processed fruit moved {worst_mm:.2f} mm"
+
+
+def test_export_foxglove_adds_one_image_per_frame_and_one_scene_per_pose(session):
+    from mcap.reader import make_reader
+
+    out = session["tmp"] / "foxglove.mcap"
+    r = subprocess.run(
+        cli("export-foxglove", str(session["path"]), "--out", str(out)),
+        cwd=REPO,
+        env=child_env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr
+    with open(out, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    counts = {summary.channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()}
+    raw = session["summary"]["channels"]
+    assert {k: n for k, n in counts.items() if not k.startswith("/foxglove/")} == raw
+    n_frames = sum(n for k, n in raw.items() if keys.topic_for_key(k) is keys.FRAME)
+    n_poses = sum(n for k, n in raw.items() if keys.topic_for_key(k) is keys.GRASPS)
+    assert counts["/foxglove/harvester1/cam0/image"] == n_frames
+    assert counts["/foxglove/harvester1/cam0/scene"] == n_poses
