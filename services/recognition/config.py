@@ -12,3 +12,8 @@ class RecognitionConfig:
     intra_op_threads: int = 2
     score_threshold: float = -1.0  # < 0: the threshold stored in the model's metadata
     max_age_s: float = 1.0  # a frame older than this on arrival is dropped as stale
+    # Any frame size: the frame is resized by the scale the model was trained at (model metadata), then
+    # "native" runs it whole (dynamic-shape models), "tiles" in overlapping input_size tiles merged by one
+    # NMS; "auto" = native when the model allows it, else tiles.
+    inference: str = "auto"
+    tile_overlap_px: int = 96  # network px shared by neighbouring tiles (>= the largest apple there)

@@ -1,9 +1,11 @@
 """Dasnet runtime on onnxruntime: load the shipped model and THE pre/post-processing used by the service,
 ``pomona infer`` and ``pomona eval recognition`` alike (what is evaluated is what is served).
 
-The ONNX graph takes the letterboxed uint8 RGB image (1, S, S, 3) and returns decoded candidates (boxes in
-network pixels, scores, class ids, SPRNet mask logits); ``letterbox`` and ``postprocess`` here do the rest:
-resize + pad, score threshold, NMS, mapping back to the input image and mask pasting.
+The ONNX graph takes a uint8 RGB image (1, h, w, 3) (fixed S x S, or any size for dynamic-shape exports)
+and returns decoded candidates (boxes in network pixels, scores, class ids, SPRNet mask logits). The frame
+is resized by the scale the model was trained at (``frame_scale_from_metadata``) and run whole or in
+overlapping tiles (``DasnetModel``); ``postprocess`` / ``merge_tiles`` do the rest: score threshold, NMS,
+mapping back to the frame and mask pasting at full resolution.
 """
 
 from __future__ import annotations
@@ -49,6 +51,20 @@ def letterbox(color_rgb: np.ndarray, size: int) -> tuple[np.ndarray, float]:
     w, h = max(1, round(W * scale)), max(1, round(H * scale))
     interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
     out = np.full((size, size, 3), LETTERBOX_FILL, np.uint8)
+    out[:h, :w] = cv2.resize(color_rgb, (w, h), interpolation=interp) if (w, h) != (W, H) else color_rgb
+    return out, scale
+
+
+def resize_to_scale(color_rgb: np.ndarray, scale: float, multiple: int = 32) -> tuple[np.ndarray, float]:
+    """(H, W, 3) uint8 -> (h', w', 3) uint8 resized by ``scale`` and padded (grey 114, bottom/right) to a
+    multiple of ``multiple`` px, and the scale (network px = image px * scale)."""
+    if color_rgb.ndim != 3 or color_rgb.shape[2] != 3 or color_rgb.dtype != np.uint8:
+        raise ValueError(f"color image must be (H, W, 3) uint8 RGB, got {color_rgb.shape} {color_rgb.dtype}")
+    H, W = color_rgb.shape[:2]
+    w, h = max(1, round(W * scale)), max(1, round(H * scale))
+    interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+    hp, wp = -(-h // multiple) * multiple, -(-w // multiple) * multiple
+    out = np.full((hp, wp, 3), LETTERBOX_FILL, np.uint8)
     out[:h, :w] = cv2.resize(color_rgb, (w, h), interpolation=interp) if (w, h) != (W, H) else color_rgb
     return out, scale
 
@@ -131,10 +147,107 @@ def postprocess(
     return RecognitionResult(b.reshape(-1, 4), s, c, masks)
 
 
-class DasnetModel:
-    """Dasnet on onnxruntime (CPU). Build with ``DasnetModel.load``; call ``detect`` per colour frame."""
+def frame_scale_from_metadata(meta: dict[str, object]) -> float:
+    """Network px per camera-frame px the model was trained at: ``image_scale`` in the metadata, or for
+    the first (letterbox) models, which were trained on 640-px crops letterboxed to ``input_size``:
+    input_size / anchor_ref_px (320 / 640 = 0.5)."""
+    if float(meta.get("image_scale", 0) or 0) > 0:
+        return float(meta["image_scale"])
+    cfg = meta.get("config") or {}
+    ref = float(((cfg.get("net") or {}) if isinstance(cfg, dict) else {}).get("anchor_ref_px", 640.0))
+    return int(meta["input_size"]) / ref
 
-    def __init__(self, session, metadata: dict[str, object], path: Path, score_threshold: float | None):
+
+def tile_origins(length: int, tile: int, overlap: int) -> list[int]:
+    """Start offsets of tiles of ``tile`` px covering ``length`` px with at least ``overlap`` px shared by
+    neighbours, spread evenly; one tile at 0 when it fits."""
+    if length <= tile:
+        return [0]
+    n = -(-(length - overlap) // (tile - overlap))
+    return [round(i * (length - tile) / (n - 1)) for i in range(n)] if n > 1 else [0]
+
+
+def _ioa(box: np.ndarray, others: np.ndarray) -> np.ndarray:
+    """Intersection of ``box`` (4,) with each of ``others`` (N, 4), over the area of ``box``."""
+    ix0 = np.maximum(box[0], others[:, 0])
+    iy0 = np.maximum(box[1], others[:, 1])
+    ix1 = np.minimum(box[2], others[:, 2])
+    iy1 = np.minimum(box[3], others[:, 3])
+    inter = np.maximum(ix1 - ix0, 0) * np.maximum(iy1 - iy0, 0)
+    return inter / max(float((box[2] - box[0]) * (box[3] - box[1])), 1e-9)
+
+
+def merge_tiles(
+    boxes: np.ndarray,
+    scores: np.ndarray,
+    cut: np.ndarray,
+    tile_ids: np.ndarray,
+    nms_iou: float,
+    cover_ioa: float = 0.5,
+    join_ioa: float = 0.3,
+) -> list[list[int]]:
+    """One NMS over the candidates of all tiles, with boxes cut by an interior tile edge merged.
+
+    boxes (N, 4) xyxy in one frame; scores (N,); cut (N,) bool: the box touches an edge its tile shares with
+    a neighbour; tile_ids (N,). Whole boxes go through NMS. A cut box mostly inside (intersection over its
+    own area >= cover_ioa) a kept whole box is the same apple seen truncated: dropped. Cut boxes left (an
+    apple wider than the overlap, cut in every tile) are joined with cut boxes of other tiles they overlap
+    (>= join_ioa of the smaller) into their union. Returns groups of candidate indices, best first; a group
+    of several is one detection whose box is their union.
+    """
+    whole = np.nonzero(~cut)[0]
+    keep = whole[nms(boxes[whole], scores[whole], nms_iou)] if len(whole) else np.zeros(0, np.int64)
+    groups = [[int(i)] for i in keep]
+    kept_boxes = boxes[keep]
+    rest = [int(i) for i in np.nonzero(cut)[0][np.argsort(-scores[cut], kind="stable")]]
+    rest = [i for i in rest if not (len(kept_boxes) and _ioa(boxes[i], kept_boxes).max() >= cover_ioa)]
+    if rest:
+        r = np.asarray(rest)
+        rest = [int(i) for i in r[nms(boxes[r], scores[r], nms_iou)]]  # same-tile duplicates
+    used: set[int] = set()
+    for i in rest:
+        if i in used:
+            continue
+        used.add(i)
+        group, union = [i], boxes[i].copy()
+        for j in rest:
+            if j in used or tile_ids[j] == tile_ids[i]:
+                continue
+            a = max(_ioa(boxes[j], union[None])[0], _ioa(union, boxes[j][None])[0])
+            if a >= join_ioa:
+                group.append(j)
+                used.add(j)
+                union = np.concatenate(
+                    [np.minimum(union[:2], boxes[j][:2]), np.maximum(union[2:], boxes[j][2:])]
+                )
+        groups.append(group)
+    # best first by the group's best score
+    groups.sort(key=lambda g: -float(scores[g].max()))
+    return groups
+
+
+INFERENCE_MODES = ("auto", "native", "tiles")
+
+
+class DasnetModel:
+    """Dasnet on onnxruntime (CPU). Build with ``DasnetModel.load``; call ``detect`` per colour frame.
+
+    Any frame size: the frame is resized by the scale the model was trained at (``frame_scale``, network px
+    per frame px) and then either run whole ("native", models exported with dynamic height/width) or cut
+    into overlapping ``input_size`` tiles whose candidates go through one NMS with cut boxes merged
+    ("tiles", any model). "auto" picks native when the model allows it. An apple of a given pixel size thus
+    looks the same to the network at 640x480, 1280x720 or 1920x1080.
+    """
+
+    def __init__(
+        self,
+        session,
+        metadata: dict[str, object],
+        path: Path,
+        score_threshold: float | None,
+        inference: str = "auto",
+        tile_overlap_px: int = 96,
+    ):
         self.session = session
         self.metadata = metadata
         self.path = path
@@ -145,7 +258,20 @@ class DasnetModel:
         self.nms_iou = float(metadata["nms_iou"])
         self.max_detections = int(metadata["max_detections"])
         self.classes = list(metadata["classes"])
-        self._input_name = session.get_inputs()[0].name
+        self.frame_scale = frame_scale_from_metadata(metadata)
+        inp = session.get_inputs()[0]
+        self._input_name = inp.name
+        self.dynamic = not all(isinstance(d, int) for d in inp.shape[1:3])
+        if inference not in INFERENCE_MODES:
+            raise ValueError(f"inference mode {inference!r}: expected one of {INFERENCE_MODES}")
+        if inference == "native" and not self.dynamic:
+            raise ModelMetadataError(f"{path}: fixed input {inp.shape}: 'native' needs a dynamic-shape model")
+        self.mode = ("native" if self.dynamic else "tiles") if inference == "auto" else inference
+        if not 0 <= tile_overlap_px < self.input_size:
+            raise ValueError(
+                f"tile_overlap_px={tile_overlap_px}: must be in [0, input_size={self.input_size})"
+            )
+        self.tile_overlap_px = int(tile_overlap_px)
 
     @classmethod
     def load(
@@ -153,6 +279,8 @@ class DasnetModel:
         path: Path | None = None,
         intra_op_threads: int = 2,
         score_threshold: float | None = None,
+        inference: str = "auto",
+        tile_overlap_px: int = 96,
     ) -> DasnetModel:
         """Open an exported Dasnet (default ``models_dir() / "dasnet.onnx"``).
 
@@ -173,25 +301,97 @@ class DasnetModel:
         sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         shape = sess.get_inputs()[0].shape
         S = int(meta["input_size"])
-        if list(shape) != [1, S, S, 3]:
+        fixed = [d for d in shape[1:3] if isinstance(d, int)]
+        if len(shape) != 4 or shape[3] != 3 or any(d != S for d in fixed):
             raise ModelMetadataError(f"{path}: input shape {shape} does not match metadata input_size {S}")
-        return cls(sess, meta, path, score_threshold)
+        return cls(sess, meta, path, score_threshold, inference, tile_overlap_px)
+
+    def plan(self, image_hw: tuple[int, int]) -> list[tuple[int, int, int, int]]:
+        """Windows the frame is run in, (x0, y0, x1, y1) in network px of the resized frame."""
+        H, W = image_hw
+        h, w = max(1, round(H * self.frame_scale)), max(1, round(W * self.frame_scale))
+        if self.mode == "native":
+            return [(0, 0, w, h)]
+        S, ov = self.input_size, self.tile_overlap_px
+        return [(x, y, x + S, y + S) for y in tile_origins(h, S, ov) for x in tile_origins(w, S, ov)]
 
     def raw(self, color_rgb: np.ndarray) -> tuple[list[np.ndarray], float]:
-        """Letterbox + graph: ([boxes, scores, class_ids, mask_logits], scale)."""
-        img, scale = letterbox(color_rgb, self.input_size)
+        """Resize by the model's frame scale + graph (native mode, or one tile): ([boxes, scores,
+        class_ids, mask_logits], scale); boxes in network px of the resized frame."""
+        if self.mode == "native":
+            img, scale = resize_to_scale(color_rgb, self.frame_scale)
+        else:
+            img, scale = resize_to_scale(color_rgb, self.frame_scale)
+            S = self.input_size
+            pad = np.full((S, S, 3), LETTERBOX_FILL, np.uint8)
+            pad[: min(S, img.shape[0]), : min(S, img.shape[1])] = img[:S, :S]
+            img = pad
         outs = self.session.run(None, {self._input_name: img[None]})
         return outs, scale
 
     def detect(self, color_rgb: np.ndarray, with_masks: bool = True) -> RecognitionResult:
         """color (H, W, 3) uint8 RGB, any size -> RecognitionResult in that image's pixels."""
-        outs, scale = self.raw(color_rgb)
-        return postprocess(
-            *outs,
-            scale=scale,
-            image_hw=color_rgb.shape[:2],
-            score_threshold=self.score_threshold,
-            nms_iou=self.nms_iou,
-            max_detections=self.max_detections,
-            with_masks=with_masks,
-        )
+        H, W = color_rgb.shape[:2]
+        windows = self.plan((H, W))
+        if len(windows) == 1:
+            outs, scale = self.raw(color_rgb)
+            return postprocess(
+                *outs,
+                scale=scale,
+                image_hw=(H, W),
+                score_threshold=self.score_threshold,
+                nms_iou=self.nms_iou,
+                max_detections=self.max_detections,
+                with_masks=with_masks,
+            )
+        return self._detect_tiles(color_rgb, windows, with_masks)
+
+    def _detect_tiles(self, color_rgb, windows, with_masks: bool) -> RecognitionResult:
+        H, W = color_rgb.shape[:2]
+        img, scale = resize_to_scale(color_rgb, self.frame_scale)
+        h, w = max(1, round(H * scale)), max(1, round(W * scale))
+        S, edge_px = self.input_size, 2.0
+        parts = []
+        for t, (x0, y0, x1, y1) in enumerate(windows):
+            tile = np.full((S, S, 3), LETTERBOX_FILL, np.uint8)
+            crop = img[y0 : min(y1, h), x0 : min(x1, w)]
+            tile[: crop.shape[0], : crop.shape[1]] = crop
+            b, sc, c, ml = self.session.run(None, {self._input_name: tile[None]})
+            sel = np.nonzero(sc >= self.score_threshold)[0]
+            if len(sel) > 1000:
+                sel = sel[np.argsort(-sc[sel])[:1000]]
+            bb = b[sel].astype(np.float32) + np.array([x0, y0, x0, y0], np.float32)
+            # touches an edge shared with a neighbour tile (not the frame border)
+            cut = (
+                ((bb[:, 0] <= x0 + edge_px) & (x0 > 0))
+                | ((bb[:, 1] <= y0 + edge_px) & (y0 > 0))
+                | ((bb[:, 2] >= x1 - edge_px) & (x1 < w))
+                | ((bb[:, 3] >= y1 - edge_px) & (y1 < h))
+            )
+            parts.append((bb, sc[sel].astype(np.float32), c[sel], ml[sel], cut, np.full(len(sel), t)))
+        raw_b = np.concatenate([p[0] for p in parts]) / scale
+        sc = np.concatenate([p[1] for p in parts])
+        cls = np.concatenate([p[2] for p in parts])
+        logits = np.concatenate([p[3] for p in parts])
+        cut = np.concatenate([p[4] for p in parts])
+        tids = np.concatenate([p[5] for p in parts])
+        clipped = raw_b.copy()
+        clipped[:, [0, 2]] = clipped[:, [0, 2]].clip(0, W)
+        clipped[:, [1, 3]] = clipped[:, [1, 3]].clip(0, H)
+        groups = merge_tiles(clipped, sc, cut, tids, self.nms_iou)[: self.max_detections]
+        out_b = np.zeros((len(groups), 4), np.float32)
+        for k, g in enumerate(groups):
+            out_b[k, :2] = clipped[g, :2].min(0)
+            out_b[k, 2:] = clipped[g, 2:].max(0)
+        best = [g[int(np.argmax(sc[g]))] for g in groups]
+        out_s = sc[best] if groups else np.zeros(0, np.float32)
+        out_c = cls[best].astype(np.int32) if groups else np.zeros(0, np.int32)
+        if with_masks:
+            M = round(float(np.sqrt(logits.shape[1]))) if len(logits) else 0
+            masks = np.zeros((len(groups), H, W), bool)
+            for k, g in enumerate(groups):
+                for i in g:  # a merged detection's mask is the union of its pieces' masks
+                    masks[k] |= paste_mask(logits[i].reshape(M, M), raw_b[i], H, W)
+        else:
+            masks = np.zeros((len(groups), 0, 0), bool)
+        return RecognitionResult(out_b, out_s.astype(np.float32), out_c, masks)

@@ -51,8 +51,16 @@ class Recognition(Stage):
                 path,
                 intra_op_threads=self.cfg.intra_op_threads,
                 score_threshold=None if self.cfg.score_threshold < 0 else self.cfg.score_threshold,
+                inference=self.cfg.inference,
+                tile_overlap_px=self.cfg.tile_overlap_px,
             )
-            log.info("loaded %s (input %s px)", path, self.model.input_size)
+            log.info(
+                "loaded %s (input %s px, frame scale %.3f, %s)",
+                path,
+                self.model.input_size,
+                self.model.frame_scale,
+                self.model.mode,
+            )
 
     def process(self, frame: m.Frame, recv_ns: int) -> None:
         age_s = (time.time_ns() - frame.header.stamp_ns) / 1e9

@@ -1,0 +1,163 @@
+"""Any-resolution recognition: the frame is resized by the model's frame scale and run whole or in tiles;
+boxes cut by a tile seam are merged, not duplicated.
+
+The geometry is tested with a stand-in session (finds pure-red disks, like a perfect detector) so that
+the assertions are exact; the shipped model is then run on one synthetic orchard frame at three sizes.
+"""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from services.recognition.model import DasnetModel, frame_scale_from_metadata, merge_tiles, tile_origins
+from services.runtime.paths import models_dir
+
+META = {
+    "model": "dasnet",
+    "format_version": 1,
+    "input_size": 320,
+    "classes": ["apple"],
+    "mask_size": 8,
+    "score_threshold": 0.5,
+    "nms_iou": 0.5,
+    "max_detections": 100,
+    "config": {"net": {"anchor_ref_px": 640.0}},
+}
+
+
+class _Input:
+    def __init__(self, shape):
+        self.shape, self.name = shape, "image_u8"
+
+
+class RedDiskSession:
+    """onnxruntime stand-in: every pure-red blob of the input is one candidate (score 0.9, full mask)."""
+
+    def __init__(self, dynamic: bool):
+        self.calls: list[tuple[int, int]] = []
+        self.dynamic = dynamic
+
+    def get_inputs(self):
+        return [_Input([1, "h", "w", 3] if self.dynamic else [1, 320, 320, 3])]
+
+    def run(self, _names, feeds):
+        img = feeds["image_u8"][0]
+        self.calls.append(img.shape[:2])
+        red = ((img[..., 0] > 200) & (img[..., 1] < 60) & (img[..., 2] < 60)).astype(np.uint8)
+        _n, _, stats, _ = cv2.connectedComponentsWithStats(red, connectivity=8)
+        boxes = np.asarray([[x, y, x + w, y + h] for x, y, w, h, _ in stats[1:]], np.float32).reshape(-1, 4)
+        k = len(boxes)
+        return [boxes, np.full(k, 0.9, np.float32), np.zeros(k, np.int64), np.full((k, 64), 5.0, np.float32)]
+
+
+def _model(dynamic: bool, mode: str = "auto", overlap: int = 96) -> DasnetModel:
+    return DasnetModel(RedDiskSession(dynamic), dict(META), Path("stand-in.onnx"), None, mode, overlap)
+
+
+def _frame(h: int, w: int, disks: list[tuple[int, int, int]]) -> np.ndarray:
+    img = np.full((h, w, 3), (40, 110, 40), np.uint8)
+    for cx, cy, r in disks:
+        cv2.circle(img, (cx, cy), r, (255, 0, 0), -1)
+    return img
+
+
+def test_frame_scale_follows_the_model():
+    assert frame_scale_from_metadata(META) == 0.5  # 640-px crops letterboxed to 320
+    assert frame_scale_from_metadata(dict(META, image_scale=0.8)) == 0.8
+
+
+def test_tile_origins_cover_with_overlap():
+    assert tile_origins(240, 320, 96) == [0]
+    for length in (321, 540, 960, 1537):
+        xs = tile_origins(length, 320, 96)
+        assert xs[0] == 0 and xs[-1] + 320 == length
+        assert all(b - a <= 320 - 96 for a, b in itertools.pairwise(xs))
+
+
+@pytest.mark.parametrize("hw", [(480, 640), (720, 1280), (1080, 1920)])
+@pytest.mark.parametrize("dynamic", [False, True])
+def test_an_apple_is_found_the_same_at_every_frame_size(hw, dynamic):
+    h, w = hw
+    model = _model(dynamic)
+    r = model.detect(_frame(h, w, [(w // 3, h // 2, 24), (w - 60, 40, 14)]))
+    assert model.mode == ("native" if dynamic else "tiles")
+    assert len(r) == 2
+    order = np.argsort(r.boxes_xyxy[:, 0])
+    got = r.boxes_xyxy[order]
+    want = np.array([[w // 3 - 24, h // 2 - 24, w // 3 + 25, h // 2 + 25], [w - 74, 26, w - 45, 55]])
+    assert np.abs(got - want).max() <= 3.0  # resize by 0.5 and back: a pixel or two
+    assert r.masks.shape == (2, h, w)  # masks pasted back at the full frame resolution
+    # the network sees the apple at frame px * 0.5 at any frame size
+    net_h = round(h * 0.5)
+    if dynamic:
+        assert model.session.calls == [(-(-net_h // 32) * 32, -(-round(w * 0.5) // 32) * 32)]
+    else:
+        assert all(c == (320, 320) for c in model.session.calls)
+
+
+def test_a_box_across_a_tile_seam_is_reported_once():
+    model = _model(dynamic=False)
+    h, w = 1080, 1920
+    xs = tile_origins(round(w * 0.5), 320, 96)
+    seam_x = int((xs[1] + 320) / 0.5)  # right edge of tile 0, in frame px: inside tile 1's overlap
+    r = model.detect(_frame(h, w, [(seam_x, 300, 30)]))
+    assert len(r) == 1
+    assert np.abs(r.boxes_xyxy[0] - [seam_x - 30, 270, seam_x + 31, 331]).max() <= 3.0
+    assert r.masks[0].sum() > 0.9 * np.pi * 30**2
+
+
+def test_an_apple_wider_than_the_overlap_is_merged_not_duplicated():
+    model = _model(dynamic=False, overlap=16)
+    xs = tile_origins(round(1920 * 0.5), 320, 16)
+    seam_x = int((xs[1] + 8) / 0.5)  # the middle of the overlap; radius 60 frame px = 30 net px > 16
+    r = model.detect(_frame(1080, 1920, [(seam_x, 500, 60)]))
+    assert len(r) == 1
+    assert np.abs(r.boxes_xyxy[0] - [seam_x - 60, 440, seam_x + 61, 561]).max() <= 3.0
+
+
+def test_merge_tiles_groups():
+    boxes = np.array([[100, 0, 140, 40], [100, 0, 120, 40], [300, 0, 340, 40]], np.float32)
+    scores = np.array([0.8, 0.9, 0.7], np.float32)
+    cut = np.array([False, True, False])
+    groups = merge_tiles(boxes, scores, cut, np.array([1, 0, 1]), 0.5)
+    assert groups == [[0], [2]]  # the truncated view inside the whole one is dropped
+    both_cut = merge_tiles(boxes[:2], scores[:2], np.array([True, True]), np.array([1, 0]), 0.5)
+    assert both_cut == [[1, 0]]  # one apple: the union of its two pieces
+
+
+def test_native_mode_needs_a_dynamic_model():
+    with pytest.raises(ValueError, match="native"):
+        _model(dynamic=False, mode="native")
+
+
+@pytest.mark.skipif(not (models_dir() / "dasnet.onnx").is_file(), reason="models/dasnet.onnx not shipped")
+def test_shipped_model_finds_the_same_apples_in_a_larger_frame():
+    from services.orchard_sim import SceneConfig, render_frame
+
+    frame = render_frame(SceneConfig(), 100010)
+    model = DasnetModel.load(intra_op_threads=1)
+    small = model.detect(frame.color, with_masks=False)
+    assert len(small) >= 5
+    h, w = frame.color.shape[:2]
+    for H, W in ((720, 1280), (1080, 1920)):
+        big = np.full((H, W, 3), 114, np.uint8)
+        oy, ox = (H - h) // 2, (W - w) // 2 + 37  # not on a tile boundary
+        big[oy : oy + h, ox : ox + w] = frame.color
+        r = model.detect(big, with_masks=False)
+        inside = (r.boxes_xyxy[:, 0] >= ox - 2) & (r.boxes_xyxy[:, 2] <= ox + w + 2)
+        shifted = r.boxes_xyxy[inside] - [ox, oy, ox, oy]
+        matched = 0
+        for b in small.boxes_xyxy:
+            ix = np.clip(np.minimum(b[2], shifted[:, 2]) - np.maximum(b[0], shifted[:, 0]), 0, None)
+            iy = np.clip(np.minimum(b[3], shifted[:, 3]) - np.maximum(b[1], shifted[:, 1]), 0, None)
+            inter = ix * iy
+            area = (b[2] - b[0]) * (b[3] - b[1]) + (shifted[:, 2] - shifted[:, 0]) * (
+                shifted[:, 3] - shifted[:, 1]
+            )
+            matched += bool(len(shifted) and (inter / (area - inter)).max() >= 0.5)
+        assert matched >= 0.8 * len(small), (H, W, matched, len(small))
