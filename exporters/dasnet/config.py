@@ -29,6 +29,13 @@ class NetConfig:
     anchors_px: tuple[float, float, float] = (32.0, 80.0, 160.0)
     anchor_ref_px: float = 640.0
     aspp_dilations: tuple[int, int, int] = (1, 2, 4)
+    # Network px per camera-frame px the model is trained and run at (any frame size: resized by this, then
+    # run at native shape or in tiles). 0 = the original letterbox models: input_size / anchor_ref_px
+    # (640-px crops letterboxed to input_size).
+    image_scale: float = 0.0
+
+    def frame_scale(self) -> float:
+        return self.image_scale if self.image_scale > 0 else self.input_size / self.anchor_ref_px
 
     def scaled_anchors_px(self) -> list[float]:
         """Anchor side per level (C3, C4, C5) in network-input pixels."""
@@ -45,6 +52,15 @@ class AugConfig:
     brightness: tuple[float, float] = (0.8, 1.2)
     min_box_px: float = 3.0  # boxes smaller than this after augmentation are dropped
     min_visible_frac: float = 0.35  # boxes cut by the crop to less than this fraction are dropped
+    # Below: off by default (the shipped model's first leg); configs/small_ft.toml turns them on.
+    scale_log_uniform: bool = False  # draw the scale log-uniformly in [scale_min, scale_max]
+    mosaic_p: float = 0.0  # probability of a 2x2 mosaic of four views (more apples cut by an edge)
+    red_to_yellow_green_p: float = 0.0  # re-hue red apple pixels to a yellow/green variety
+    red_target_hue: tuple[float, float] = (18.0, 45.0)  # OpenCV hue (0..180) range of that variety
+    hue_jitter: float = 0.0  # +- OpenCV hue units, whole image
+    contrast: tuple[float, float] = (1.0, 1.0)
+    blur_p: float = 0.0
+    blur_sigma: tuple[float, float] = (0.5, 1.5)
 
 
 @dataclass
@@ -58,6 +74,9 @@ class LossConfig:
     w_mask: float = 1.0
     # Real photos have boxes only: their mask target is the ellipse inscribed in the box, weighted down.
     w_mask_real_ellipse: float = 0.3
+    # IoU-aware confidence (quality focal loss): a positive's confidence target is
+    # (1 - q) + q * IoU(pred, gt), so well-placed boxes outrank near misses. 0 = hard target 1.
+    obj_iou_target: float = 0.0
 
 
 @dataclass

@@ -36,6 +36,7 @@ class Sample:
     boxes_xyxy: np.ndarray
     instance_ids: np.ndarray | None = None
     name: str = ""
+    px_scale: float = 1.0  # camera-frame px per px of ``image`` (> 1 once pre-shrunk for training)
 
 
 def load_real(pairs: list[tuple[Path, Path]]) -> list[Sample]:
@@ -64,27 +65,41 @@ def ellipse_mask(size: int) -> np.ndarray:
 
 
 def augment(
-    sample: Sample, size: int, mask_size: int, aug: AugConfig | None, rng: np.random.Generator
+    sample: Sample,
+    size: int | tuple[int, int],
+    mask_size: int,
+    aug: AugConfig | None,
+    rng: np.random.Generator,
+    base_scale: float | None = None,
+    colour: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """One random view of ``sample`` as a (size, size) network image.
+    """One random view of ``sample`` as a network image of ``size`` (square side, or (width, height)).
 
     The paper's augmentations: random crop, scale 0.8-1.2, horizontal flip, rotation +-10 deg, saturation
-    and brightness 0.8-1.2 in HSV. ``aug=None`` gives the plain letterbox (evaluation view).
-    Returns image (size, size, 3) uint8, boxes (K, 4) float32 xyxy px, mask targets (K, M, M) float32,
+    and brightness 0.8-1.2 in HSV; plus the optional ones of ``AugConfig`` (log-uniform zoom, red apples
+    re-hued to yellow/green, hue jitter, contrast, blur). ``aug=None`` gives the plain letterbox (evaluation
+    view). ``base_scale`` (network px per px of ``sample.image``) replaces the letterbox scale
+    size / max(H, W): the model's fixed frame scale, so a zoom of 1 keeps apples at the size they have in
+    the camera frame times the model's scale.
+    Returns image (h, w, 3) uint8, boxes (K, 4) float32 xyxy px, mask targets (K, M, M) float32,
     has_true_mask (K,) bool.
     """
     img = sample.image
     H, W = img.shape[:2]
-    base = size / max(H, W)
+    Wo, Ho = (size, size) if isinstance(size, int) else size
+    base = base_scale if base_scale is not None else min(Wo, Ho) / max(H, W)
     if aug is None:
         s, ang, flip = base, 0.0, False
         tx, ty = 0.0, 0.0
     else:
-        s = base * rng.uniform(aug.scale_min, aug.scale_max)
+        if aug.scale_log_uniform:
+            s = base * float(np.exp(rng.uniform(np.log(aug.scale_min), np.log(aug.scale_max))))
+        else:
+            s = base * rng.uniform(aug.scale_min, aug.scale_max)
         ang = rng.uniform(-aug.rotate_deg, aug.rotate_deg)
         flip = rng.random() < aug.hflip_p
         # random crop: place the scaled image anywhere that keeps it overlapping the window well
-        span_x, span_y = size - W * s, size - H * s
+        span_x, span_y = Wo - W * s, Ho - H * s
         tx = rng.uniform(min(0.0, span_x), max(0.0, span_x))
         ty = rng.uniform(min(0.0, span_y), max(0.0, span_y))
     # affine: flip (about image centre) -> rotate+scale about image centre -> translate to window
@@ -98,23 +113,20 @@ def augment(
     out = cv2.warpAffine(
         img,
         M,
-        (size, size),
-        flags=cv2.INTER_LINEAR,
+        (Wo, Ho),
+        flags=cv2.INTER_AREA if s < 0.7 else cv2.INTER_LINEAR,
         borderMode=cv2.BORDER_CONSTANT,
         borderValue=(LETTERBOX_FILL,) * 3,
     )
-    if aug is not None:
-        hsv = cv2.cvtColor(out, cv2.COLOR_RGB2HSV).astype(np.float32)
-        hsv[..., 1] *= rng.uniform(*aug.saturation)
-        hsv[..., 2] *= rng.uniform(*aug.brightness)
-        out = cv2.cvtColor(np.clip(hsv, 0, 255).astype(np.uint8), cv2.COLOR_HSV2RGB)
+    if aug is not None and colour:
+        out = colour_augment(out, aug, rng)
     min_px = aug.min_box_px if aug else 2.0
     min_vis = aug.min_visible_frac if aug else 0.0
     if sample.instance_ids is not None:
         ids = cv2.warpAffine(
             sample.instance_ids.astype(np.int32).astype(np.float32),
             M,
-            (size, size),
+            (Wo, Ho),
             flags=cv2.INTER_NEAREST,
             borderMode=cv2.BORDER_CONSTANT,
             borderValue=0,
@@ -137,7 +149,9 @@ def augment(
     hw = np.sqrt((ra * math.cos(a)) ** 2 + (rb * math.sin(a)) ** 2)
     hh = np.sqrt((ra * math.sin(a)) ** 2 + (rb * math.cos(a)) ** 2)
     full = np.stack([cn[:, 0] - hw, cn[:, 1] - hh, cn[:, 0] + hw, cn[:, 1] + hh], 1)
-    clipped = np.clip(full, 0, size)
+    clipped = np.stack(
+        [full[:, 0].clip(0, Wo), full[:, 1].clip(0, Ho), full[:, 2].clip(0, Wo), full[:, 3].clip(0, Ho)], 1
+    )
     area_full = np.maximum((full[:, 2] - full[:, 0]) * (full[:, 3] - full[:, 1]), 1e-6)
     wc, hc = clipped[:, 2] - clipped[:, 0], clipped[:, 3] - clipped[:, 1]
     keep = (wc >= min_px) & (hc >= min_px) & (wc * hc / area_full >= min_vis)
@@ -147,7 +161,7 @@ def augment(
 
 
 def _targets_from_instances(out, ids, n, sample, M, mask_size, min_px, min_vis):
-    size = out.shape[0]
+    Ho, Wo = out.shape[:2]
     area_src = np.bincount(sample.instance_ids.ravel(), minlength=n + 1)[1:].astype(np.float64)
     area_src *= abs(np.linalg.det(M[:, :2]))
     boxes, masks = [], []
@@ -169,8 +183,64 @@ def _targets_from_instances(out, ids, n, sample, M, mask_size, min_px, min_vis):
             np.zeros((0, mask_size, mask_size), np.float32),
             np.zeros(0, bool),
         )
-    b = np.asarray(boxes, np.float32).clip(0, size)
+    b = np.asarray(boxes, np.float32)
+    b[:, [0, 2]] = b[:, [0, 2]].clip(0, Wo)
+    b[:, [1, 3]] = b[:, [1, 3]].clip(0, Ho)
     return out, b, np.stack(masks).astype(np.float32), np.ones(len(b), bool)
+
+
+def colour_augment(img: np.ndarray, aug: AugConfig, rng: np.random.Generator) -> np.ndarray:
+    """Photometric part of ``augment`` on an RGB uint8 image: red apple pixels re-hued to a yellow/green
+    variety (leaves keep their colour), hue jitter, saturation, brightness, contrast, Gaussian blur."""
+    hsv = cv2.cvtColor(img, cv2.COLOR_RGB2HSV).astype(np.float32)
+    h = hsv[..., 0]
+    if aug.red_to_yellow_green_p > 0 and rng.random() < aug.red_to_yellow_green_p:
+        # red = hue near 0/180 with some saturation; keep each pixel's offset (shading, blush streaks)
+        rel = (h + 20.0) % 180.0 - 20.0
+        red = (rel < 14.0) & (hsv[..., 1] > 60.0)
+        target = rng.uniform(*aug.red_target_hue)
+        h[red] = (target + 0.6 * rel[red]) % 180.0
+        hsv[..., 1][red] *= rng.uniform(0.7, 1.0)
+    if aug.hue_jitter > 0:
+        hsv[..., 0] = (h + rng.uniform(-aug.hue_jitter, aug.hue_jitter)) % 180.0
+    hsv[..., 1] *= rng.uniform(*aug.saturation)
+    hsv[..., 2] *= rng.uniform(*aug.brightness)
+    out = cv2.cvtColor(np.clip(hsv, 0, 255).astype(np.uint8), cv2.COLOR_HSV2RGB)
+    c = rng.uniform(*aug.contrast)
+    if c != 1.0:
+        mean = out.reshape(-1, 3).mean(0)
+        out = np.clip((out.astype(np.float32) - mean) * c + mean, 0, 255).astype(np.uint8)
+    if aug.blur_p > 0 and rng.random() < aug.blur_p:
+        out = cv2.GaussianBlur(out, (0, 0), rng.uniform(*aug.blur_sigma))
+    return out
+
+
+def mosaic(
+    samples: list[Sample],
+    size: int,
+    mask_size: int,
+    aug: AugConfig,
+    rng: np.random.Generator,
+    frame_scale: float | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """2x2 mosaic of four random views (one per sample) around a random centre; every view is an
+    ``augment`` of its own quadrant, so boxes and masks are exact (an apple cut by a quadrant edge is cut as
+    by a frame border). ``frame_scale``: network px per camera-frame px (None: letterbox each view).
+    Same returns as ``augment`` for a (size, size) image."""
+    cx = int(rng.uniform(0.3, 0.7) * size)
+    cy = int(rng.uniform(0.3, 0.7) * size)
+    canvas = np.full((size, size, 3), LETTERBOX_FILL, np.uint8)
+    boxes, masks, true_m = [], [], []
+    regions = [(0, 0, cx, cy), (cx, 0, size, cy), (0, cy, cx, size), (cx, cy, size, size)]
+    for smp, (x0, y0, x1, y1) in zip(samples, regions):
+        base = None if frame_scale is None else frame_scale * smp.px_scale
+        im, bx, mk, tm = augment(smp, (x1 - x0, y1 - y0), mask_size, aug, rng, base, colour=False)
+        canvas[y0:y1, x0:x1] = im
+        boxes.append(bx + np.array([x0, y0, x0, y0], np.float32))
+        masks.append(mk)
+        true_m.append(tm)
+    canvas = colour_augment(canvas, aug, rng)
+    return canvas, np.concatenate(boxes), np.concatenate(masks), np.concatenate(true_m)
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""Dasnet training loss: focal loss on confidence over every cell, GIoU on the boxes, BCE on classes and
+"""Dasnet training loss: focal loss on confidence over every cell (optionally IoU-aware: quality focal), GIoU on the boxes, BCE on classes and
 BCE + Dice on the SPRNet masks of the positives (true masks weight 1, inscribed-ellipse targets of box-only
 photos weight ``w_mask_real_ellipse``)."""
 
@@ -15,9 +15,19 @@ from exporters.dasnet.model import STRIDES
 def focal_loss(logits, target, alpha: float, gamma: float):
     p = torch.sigmoid(logits)
     ce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
-    p_t = p * target + (1 - p) * (1 - target)
+    # |target - p|^gamma: the focal modulation for hard targets, the quality focal loss for soft ones
     a_t = alpha * target + (1 - alpha) * (1 - target)
-    return (a_t * (1 - p_t) ** gamma * ce).sum()
+    return (a_t * (target - p).abs() ** gamma * ce).sum()
+
+
+def iou_xyxy(a, b):
+    """a, b (N, 4) xyxy -> (N,) IoU."""
+    ix0, iy0 = torch.max(a[:, 0], b[:, 0]), torch.max(a[:, 1], b[:, 1])
+    ix1, iy1 = torch.min(a[:, 2], b[:, 2]), torch.min(a[:, 3], b[:, 3])
+    inter = (ix1 - ix0).clamp(min=0) * (iy1 - iy0).clamp(min=0)
+    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
+    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    return inter / (area_a + area_b - inter + 1e-7)
 
 
 def giou(a, b):
@@ -55,7 +65,12 @@ def dasnet_loss(outs, anchors, assigns: list[Assignment], gt_boxes, gt_masks, gt
             w = anchor * (2 * sig[:, 3]) ** 2
             h = anchor * (2 * sig[:, 4]) ** 2
             pred = torch.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], 1)
-            l_box = l_box + (1 - giou(pred, gt_boxes[gt])).sum()
+            g = giou(pred, gt_boxes[gt])
+            l_box = l_box + (1 - g).sum()
+            if cfg.obj_iou_target > 0:
+                q = cfg.obj_iou_target
+                iou = iou_xyxy(pred.detach(), gt_boxes[gt]).clamp(0.0, 1.0)
+                obj_t[b, gy, gx] = (1 - q) + q * iou
             cls_logit = cls[b, :, gy, gx]
             cls_t = torch.zeros_like(cls_logit)
             cls_t[:, 0] = 1.0  # one class (apple); class ids of multi-class data would go here

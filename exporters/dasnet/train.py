@@ -20,6 +20,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--out", type=Path, default=None, help="run folder (default /tmp/pomona_runs/dasnet_<name>)"
     )
     parser.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
+    parser.add_argument(
+        "--init",
+        type=Path,
+        default=None,
+        help="start from these weights (a checkpoint, or the fp16 file models/dasnet_weights.fp16.pt)",
+    )
     parser.add_argument("--epochs", type=int, default=None, help="override train.epochs")
     parser.add_argument("--max-iters-per-epoch", type=int, default=None, help="override (smoke runs)")
     parser.add_argument("--synth-frames", type=int, default=None, help="override train.synth_frames")
@@ -49,16 +55,18 @@ def _real_split(data_root: Path, cfg):
     return tr, va, train_ph, val_ph
 
 
-def shrink(samples, max_side: int):
-    """Pre-shrink (INTER_AREA, like the runtime letterbox) so the random warp only rescales mildly."""
+def shrink(samples, max_side: int = 0, factor: float = 0.0):
+    """Pre-shrink (INTER_AREA, like the runtime letterbox) so the random warp only rescales mildly: to
+    ``max_side`` (letterbox models) or by ``factor`` (fixed-frame-scale models)."""
     import cv2
     import numpy as np
 
     for s in samples:
         H, W = s.image.shape[:2]
-        f = max_side / max(H, W)
+        f = factor if factor > 0 else max_side / max(H, W)
         if f >= 1:
             continue
+        s.px_scale /= f
         size = (round(W * f), round(H * f))
         s.image = cv2.resize(s.image, size, interpolation=cv2.INTER_AREA)
         s.boxes_xyxy = (s.boxes_xyxy * np.float32(f)).astype(np.float32)
@@ -75,13 +83,16 @@ def validate(model_eval, val_samples, cfg, max_images: int = 0):
 
     from exporters.dasnet.model import DasnetExport
     from services.offline.eval_recognition import Tally
-    from services.recognition.model import letterbox, postprocess
+    from services.recognition.model import letterbox, postprocess, resize_to_scale
 
     wrap = DasnetExport(model_eval).eval()
     tally = Tally()
     with torch.no_grad():
         for s in val_samples[: max_images or None]:
-            img, scale = letterbox(s.image_full, cfg.net.input_size)
+            if cfg.net.image_scale > 0:  # native shape at the model's frame scale, as the runtime runs it
+                img, scale = resize_to_scale(s.image_full, cfg.net.image_scale)
+            else:
+                img, scale = letterbox(s.image_full, cfg.net.input_size)
             outs = [o.numpy() for o in wrap(torch.from_numpy(img[None]))]
             r = postprocess(
                 *outs,
@@ -107,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from exporters.dasnet.config import load_config
-    from exporters.dasnet.data import assign, augment, load_real, load_synth_cache
+    from exporters.dasnet.data import assign, augment, load_real, load_synth_cache, mosaic
     from exporters.dasnet.loss import dasnet_loss
     from exporters.dasnet.model import STRIDES, Dasnet, count_parameters, normalise
     from services.runtime.paths import data_dir
@@ -134,7 +145,9 @@ def run(args: argparse.Namespace) -> int:
     data_root = args.data_dir or data_dir()
     tr_pairs, va_pairs, train_ph, val_ph = _real_split(data_root, cfg)
     t0 = time.time()
-    real = shrink(load_real(tr_pairs), int(np.ceil(nc.input_size * cfg.aug.scale_max)))
+    max_side = int(np.ceil(nc.input_size * cfg.aug.scale_max))
+    shrink_factor = nc.image_scale * cfg.aug.scale_max if nc.image_scale > 0 else 0.0
+    real = shrink(load_real(tr_pairs), max_side, shrink_factor)
     val = load_real(va_pairs)
     for s in val:
         s.image_full, s.boxes_full = s.image, s.boxes_xyxy
@@ -145,7 +158,7 @@ def run(args: argparse.Namespace) -> int:
             print(
                 f"warning: synth_frames={tc.synth_frames} but no frames in {tc.synth_cache}: real photos only"
             )
-        shrink(synth, int(np.ceil(nc.input_size * cfg.aug.scale_max)))
+        shrink(synth, max_side, shrink_factor)
     print(
         f"data: {len(real)} real train crops ({len(train_ph)} photos), {len(val)} val crops ({len(val_ph)} "
         f"photos), {len(synth)} synthetic frames in the pool; loaded in {time.time() - t0:.0f} s"
@@ -158,12 +171,29 @@ def run(args: argparse.Namespace) -> int:
     opt = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     start_epoch, it_global, elapsed_prev = 0, 0, 0.0
     ckpt_path = out / "last.pt"
+    history: list[dict] = []
+    if args.init is not None and not (args.resume and ckpt_path.is_file()):
+        ck0 = torch.load(args.init, map_location="cpu", weights_only=False)
+        state = ck0.get("weights_fp16") or ck0.get("ema") or ck0["model"]
+        state = {k: (v.float() if v.is_floating_point() else v) for k, v in state.items()}
+        model.load_state_dict(state)
+        ema.load_state_dict(state)
+        history = [
+            *list(ck0.get("history", [])),
+            {
+                "from": str(args.init),
+                "config": cfg.name,
+                "leg_started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            },
+        ]
+        print(f"initialised from {args.init}")
     if args.resume and ckpt_path.is_file():
         ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         model.load_state_dict(ck["model"])
         ema.load_state_dict(ck["ema"])
         opt.load_state_dict(ck["opt"])
         start_epoch, it_global, elapsed_prev = ck["epoch"] + 1, ck["iters"], ck.get("train_seconds", 0.0)
+        history = ck.get("history", [])
         rng = np.random.default_rng(tc.seed + start_epoch)
         print(f"resumed from {ckpt_path} at epoch {start_epoch}")
     print(
@@ -192,7 +222,16 @@ def run(args: argparse.Namespace) -> int:
             for k in order[bi * tc.batch_size : (bi + 1) * tc.batch_size]:
                 kind, idx = items[k]
                 sample = real[idx] if kind == "r" else synth[idx]
-                im, bx, mk, true_m = augment(sample, nc.input_size, M, cfg.aug, rng)
+                base = nc.image_scale * sample.px_scale if nc.image_scale > 0 else None
+                if cfg.aug.mosaic_p > 0 and rng.random() < cfg.aug.mosaic_p:
+                    pool = real if kind == "r" else synth
+                    others = [pool[int(j)] for j in rng.integers(0, len(pool), 3)]
+                    quad = [sample, *others]
+                    # quadrant views share the frame scale of their own sample
+                    frame_scale = nc.image_scale if nc.image_scale > 0 else None
+                    im, bx, mk, true_m = mosaic(quad, nc.input_size, M, cfg.aug, rng, frame_scale)
+                else:
+                    im, bx, mk, true_m = augment(sample, nc.input_size, M, cfg.aug, rng, base)
                 imgs.append(im)
                 boxes_l.append(bx)
                 masks_l.append(mk.reshape(len(mk), M * M))
@@ -246,6 +285,7 @@ def run(args: argparse.Namespace) -> int:
                 "train_seconds": train_seconds,
                 "split": {"train_photos": train_ph, "val_photos": val_ph, "seed": tc.split_seed},
                 "synth_frames_pool": len(synth),
+                "history": history,
             },
             ckpt_path.with_suffix(".tmp"),
         )
