@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import struct
 import types
 import typing
 from dataclasses import dataclass
@@ -54,6 +55,48 @@ def array_field(dtype: str, shape: tuple[int | None, ...], **kwargs: typing.Any)
 # ---------------------------------------------------------------- encoding
 
 
+_MAP16 = struct.Struct(">BH")  # also array16 and bin16 headers: a type byte and a big-endian length
+_MAP32 = struct.Struct(">BI")
+_DOUBLE = struct.Struct(">Bd")
+_INTS = [
+    (0, 1 << 8, struct.Struct(">BB"), 0xCC),
+    (0, 1 << 16, struct.Struct(">BH"), 0xCD),
+    (0, 1 << 32, struct.Struct(">BI"), 0xCE),
+    (0, 1 << 64, struct.Struct(">BQ"), 0xCF),
+    (-(1 << 7), 0, struct.Struct(">Bb"), 0xD0),
+    (-(1 << 15), 0, struct.Struct(">Bh"), 0xD1),
+    (-(1 << 31), 0, struct.Struct(">Bi"), 0xD2),
+    (-(1 << 63), 0, struct.Struct(">Bq"), 0xD3),
+]
+
+
+def _packb(value: typing.Any) -> bytes:
+    """A scalar as ``msgpack.packb(value, use_bin_type=True)`` writes it (tests check they agree)."""
+    if value is None:
+        return b"\xc0"
+    if value is True:
+        return b"\xc3"
+    if value is False:
+        return b"\xc2"
+    if isinstance(value, str):
+        b = value.encode("utf-8")
+        n = len(b)
+        if n < 32:
+            return bytes((0xA0 | n,)) + b
+        return (
+            bytes((0xD9, n)) if n < 256 else _MAP16.pack(0xDA, n) if n < 65536 else _MAP32.pack(0xDB, n)
+        ) + b
+    if isinstance(value, int):
+        if -32 <= value < 128:
+            return bytes((value & 0xFF,))
+        for lo, hi, st, code in _INTS:
+            if lo <= value < hi:
+                return st.pack(code, value)
+    if isinstance(value, float):
+        return _DOUBLE.pack(0xCB, value)
+    return msgpack.packb(value, use_bin_type=True)  # out-of-range ints etc.: msgpack's own error
+
+
 def _encode_value(value: typing.Any) -> typing.Any:
     if dataclasses.is_dataclass(value):
         return {f.name: _encode_value(getattr(value, f.name)) for f in dataclasses.fields(value)}
@@ -74,11 +117,44 @@ def _encode_value(value: typing.Any) -> typing.Any:
     return value
 
 
+def _pack(value: typing.Any, out: list) -> None:
+    """Append ``value``'s msgpack encoding to ``out`` as chunks (the bytes ``msgpack.packb`` writes).
+
+    Containers and bin headers are written here and bin data is appended as the caller's memoryview, so
+    ``b"".join(out)`` copies a frame's pixels once (``msgpack.packb`` copies them two or three times).
+    """
+    if isinstance(value, dict):
+        n = len(value)
+        out.append(
+            bytes((0x80 | n,)) if n < 16 else _MAP16.pack(0xDE, n) if n < 65536 else _MAP32.pack(0xDF, n)
+        )
+        for k, v in value.items():
+            out.append(_packb(k))
+            _pack(v, out)
+    elif isinstance(value, list):
+        n = len(value)
+        out.append(
+            bytes((0x90 | n,)) if n < 16 else _MAP16.pack(0xDC, n) if n < 65536 else _MAP32.pack(0xDD, n)
+        )
+        for v in value:
+            _pack(v, out)
+    elif isinstance(value, memoryview | bytes):
+        n = value.nbytes if isinstance(value, memoryview) else len(value)
+        out.append(
+            bytes((0xC4, n)) if n < 256 else _MAP16.pack(0xC5, n) if n < 65536 else _MAP32.pack(0xC6, n)
+        )
+        out.append(value)
+    else:
+        out.append(_packb(value))
+
+
 def encode(message: typing.Any) -> bytes:
     """Message dataclass -> msgpack bytes. Validates first, so a bad message never leaves the process."""
     tree = _encode_value(message)
     _decode_message(tree, type(message), "")
-    return msgpack.packb(tree, use_bin_type=True)
+    out: list = []
+    _pack(tree, out)
+    return b"".join(out)
 
 
 # ---------------------------------------------------------------- decoding
@@ -121,6 +197,9 @@ def _decode_array(raw: typing.Any, spec: ArraySpec | None, where: str) -> np.nda
             f"(needs {n_elements * np_dtype.itemsize})",
         )
     arr = np.frombuffer(data, dtype=np_dtype).reshape(shape)
+    if not arr.flags.aligned:  # a view at an odd offset of the payload: copy, so no consumer meets it
+        arr = arr.copy()
+        arr.flags.writeable = False
     if np_dtype.kind == "f" and not np.isfinite(arr).all():
         raise DecodeError("non_finite", f"{where}: NaN or infinity in a float array")
     return arr
@@ -185,40 +264,145 @@ def _decode_message(raw: typing.Any, cls: type, where: str) -> typing.Any:
     return message
 
 
+MAX_DEPTH = 32  # the schema nests a handful of levels; deeper is hostile
+MAX_ITEMS = 1 << 18  # msgpack objects in one message; a real one has a few thousand at most
+
+_U16, _U32, _U64 = struct.Struct(">H"), struct.Struct(">I"), struct.Struct(">Q")
+_I8, _I16, _I32, _I64 = struct.Struct(">b"), struct.Struct(">h"), struct.Struct(">i"), struct.Struct(">q")
+_F32, _F64 = struct.Struct(">f"), struct.Struct(">d")
+# Fixed-width scalars: type byte -> (struct, width)
+_SCALARS = {
+    0xCA: (_F32, 4),
+    0xCB: (_F64, 8),
+    0xCC: (None, 1),
+    0xCD: (_U16, 2),
+    0xCE: (_U32, 4),
+    0xCF: (_U64, 8),
+    0xD0: (_I8, 1),
+    0xD1: (_I16, 2),
+    0xD2: (_I32, 4),
+    0xD3: (_I64, 8),
+}
+
+
+class _MalformedError(ValueError):
+    pass
+
+
+class _Reader:
+    """A strict msgpack reader over a read-only buffer; ``bin`` values come out as views, not copies.
+
+    The same limits as the unpacker it replaces (bin, str, array and map lengths, no ext types), plus a
+    nesting depth and a total object count.
+    """
+
+    __slots__ = ("buf", "items", "pos")
+
+    def __init__(self, buf: memoryview) -> None:
+        self.buf, self.pos, self.items = buf, 0, 0
+
+    def _take(self, n: int) -> int:
+        start = self.pos
+        if start + n > len(self.buf):
+            raise _MalformedError("truncated")
+        self.pos = start + n
+        return start
+
+    def _length(self, width: int) -> int:
+        start = self._take(width)
+        buf = self.buf
+        return buf[start] if width == 1 else (_U16 if width == 2 else _U32).unpack_from(buf, start)[0]
+
+    def _str(self, n: int) -> str:
+        if n > MAX_STR_LEN:
+            raise _MalformedError(f"{n} exceeds max_str_len({MAX_STR_LEN})")
+        start = self._take(n)
+        return str(self.buf[start : start + n], "utf-8")
+
+    def _bin(self, n: int) -> memoryview:
+        if n > MAX_BIN_BYTES:
+            raise _MalformedError(f"{n} exceeds max_bin_len({MAX_BIN_BYTES})")
+        start = self._take(n)
+        return self.buf[start : start + n]
+
+    def value(self, depth: int = 0) -> typing.Any:
+        self.items += 1
+        if self.items > MAX_ITEMS:
+            raise _MalformedError(f"more than {MAX_ITEMS} objects")
+        b = self.buf[self._take(1)]
+        if b < 0x80:
+            return b
+        if b >= 0xE0:
+            return b - 0x100
+        if 0xA0 <= b <= 0xBF:
+            return self._str(b & 0x1F)
+        if b <= 0x9F:
+            if depth >= MAX_DEPTH:
+                raise _MalformedError(f"nesting deeper than {MAX_DEPTH}")
+            if b <= 0x8F:
+                return self._map(b & 0x0F, depth)
+            return [self.value(depth + 1) for _ in range(b & 0x0F)]
+        if b == 0xC0:
+            return None
+        if b == 0xC2:
+            return False
+        if b == 0xC3:
+            return True
+        scalar = _SCALARS.get(b)
+        if scalar is not None:
+            st, width = scalar
+            start = self._take(width)
+            return self.buf[start] if st is None else st.unpack_from(self.buf, start)[0]
+        if 0xC4 <= b <= 0xC6:
+            return self._bin(self._length(1 << (b - 0xC4)))
+        if 0xD9 <= b <= 0xDB:
+            return self._str(self._length(1 << (b - 0xD9)))
+        if b in (0xDC, 0xDD, 0xDE, 0xDF):
+            n = self._length(2 if b in (0xDC, 0xDE) else 4)
+            if depth >= MAX_DEPTH:
+                raise _MalformedError(f"nesting deeper than {MAX_DEPTH}")
+            if b >= 0xDE:
+                return self._map(n, depth)
+            if n > MAX_ARRAY_LEN:
+                raise _MalformedError(f"{n} exceeds max_array_len({MAX_ARRAY_LEN})")
+            return [self.value(depth + 1) for _ in range(n)]
+        raise _MalformedError(f"type byte 0x{b:02x} (ext types and 0xc1 are not allowed)")
+
+    def _map(self, n: int, depth: int) -> dict:
+        if n > MAX_MAP_LEN:
+            raise _MalformedError(f"{n} exceeds max_map_len({MAX_MAP_LEN})")
+        out = {}
+        for _ in range(n):
+            key = self.value(depth + 1)
+            if isinstance(key, memoryview):
+                key = bytes(key)
+            elif not isinstance(key, str):
+                raise _MalformedError(f"{type(key).__name__} is not allowed for map key")
+            out[key] = self.value(depth + 1)
+        return out
+
+
 def decode(payload: bytes | bytearray | memoryview, cls: type) -> typing.Any:
-    """msgpack bytes -> a ``cls`` message, or :class:`DecodeError`. Never anything else."""
+    """msgpack bytes -> a ``cls`` message, or :class:`DecodeError`. Never anything else.
+
+    Arrays of the message are read-only views into ``payload`` (no copy; an array at an unaligned offset
+    is copied), so a caller passing a ``bytearray`` must not change it afterwards.
+    """
     if len(payload) > MAX_MESSAGE_BYTES:
         raise DecodeError("too_large", f"{len(payload)} bytes exceed {MAX_MESSAGE_BYTES}")
     try:
-        raw = msgpack.unpackb(
-            payload,
-            raw=False,
-            use_list=True,
-            strict_map_key=True,
-            max_bin_len=MAX_BIN_BYTES,
-            max_str_len=MAX_STR_LEN,
-            max_array_len=MAX_ARRAY_LEN,
-            max_map_len=MAX_MAP_LEN,
-            max_ext_len=0,
-        )
-    except (
-        ValueError,
-        msgpack.UnpackException,
-        TypeError,
-        OverflowError,
-        MemoryError,
-        RecursionError,
-    ) as exc:
-        # ExtraData, FormatError, StackError and "exceeds max_*_len" are all ValueError subclasses.
+        buf = memoryview(payload).cast("B").toreadonly()
+        reader = _Reader(buf)
+        raw = reader.value()
+        if reader.pos != len(buf):
+            raise _MalformedError(f"{len(buf) - reader.pos} bytes of extra data")
+    except (_MalformedError, ValueError, TypeError, struct.error) as exc:
         raise DecodeError("not_msgpack", f"{type(exc).__name__}: {exc}"[:300]) from None
     header = raw.get("header") if isinstance(raw, dict) else None
     schema = getattr(cls, "SCHEMA", None)
     if schema is not None and isinstance(header, dict) and header.get("schema") != schema:
         raise DecodeError("wrong_schema", f"schema {header.get('schema')!r} where {schema!r} is expected")
-    try:
-        return _decode_message(raw, cls, "")
-    except RecursionError:
-        raise DecodeError("wrong_type", "nesting too deep") from None
+    return _decode_message(raw, cls, "")
 
 
 def validate(message: typing.Any) -> None:

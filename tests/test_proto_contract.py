@@ -240,3 +240,27 @@ def test_keys_are_versioned_and_resolvable():
         assert keys.topic_for_key(key) is topic
         assert keys.topic_for_key(topic.worker_key("r", "c", "w1")) is topic
     assert keys.topic_for_key("other/thing") is None
+
+
+@pytest.mark.parametrize("name", sorted(TYPES))
+def test_encoder_writes_what_msgpack_writes(name):
+    """The chunked encoder is byte-for-byte msgpack.packb of the same tree (the wire did not change)."""
+    msg = samples()[name]
+    assert codec.encode(msg) == msgpack.packb(codec._encode_value(msg), use_bin_type=True)
+
+
+def test_decoded_arrays_are_read_only_views_of_the_payload():
+    payload = bytearray(codec.encode(samples()["Frame"]))
+    frame = codec.decode(payload, m.Frame)
+    assert not frame.color.flags.writeable and not frame.depth.flags.writeable
+    assert np.shares_memory(frame.color, np.frombuffer(payload, np.uint8))
+    with pytest.raises(ValueError):
+        frame.color[0, 0, 0] = 1
+
+
+def test_decoder_limits_nesting_and_object_count():
+    with pytest.raises(DecodeError, match="nesting"):
+        codec.decode(b"\x91" * (codec.MAX_DEPTH + 1) + b"\x00", m.Frame)
+    many = msgpack.packb({"x": [[0] * 4000] * 70}, use_bin_type=True)  # 280k objects under an unknown key
+    with pytest.raises(DecodeError, match="objects"):
+        codec.decode(many, m.Frame)

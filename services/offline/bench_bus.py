@@ -1,10 +1,18 @@
-"""Benchmark: one-way hop latency and throughput of a 640x480 RGB-D Frame between two processes.
+"""Benchmark: one-way hop of a 640x480 RGB-D Frame between two processes, Pomona beside raw Zenoh.
 
 The publisher (this process) and the subscriber (a child process) talk over real Zenoh sessions on
 127.0.0.1, either directly (``peer``: the subscriber listens, the publisher connects) or through a Zenoh
-router in a third process (``router``: the deployed topology). Hop latency = subscriber's decode finished
-minus the publisher's time just before encoding, so it includes encode, transport and strict decode.
-Both clocks are the same host's ``time.time_ns``.
+router in a third process (``router``: the deployed topology). Four ways of moving the same payload take
+turns frame by frame in the same sessions, so they share the box's load:
+
+- ``pomona``: ``codec.encode`` + ``ZenohBus.put`` (a shared-memory buffer) -> ``to_bytes`` + strict decode;
+- ``pomona_bytes``: the same with shared memory off (plain bytes, what another host gets);
+- ``raw_bytes``: raw Zenoh ``put`` of a ready ``bytes`` object of the same size -> ``to_bytes``;
+- ``raw_shm``: raw Zenoh, a shared-memory buffer filled from that ``bytes`` object -> ``to_bytes``.
+
+Hop = the receiver's time when it holds the result (a decoded Frame, or the bytes) minus the sender's
+time before encoding (Pomona) or before ``put``/allocation (raw). Both clocks are the host's ``time_ns``.
+The ratio Pomona/raw is taken between p50s of the same run.
 """
 
 from __future__ import annotations
@@ -24,14 +32,21 @@ from proto import codec
 from proto.v1 import keys
 from proto.v1 import messages as m
 
-KEY = keys.FRAME.key("bench", "cam0")
+MODES = ("pomona", "pomona_bytes", "raw_bytes", "raw_shm")
+GOAL_RATIO = 1.25  # Pomona's hop p50 / raw Zenoh's
+
+
+def key_of(mode: str) -> str:
+    return keys.FRAME.key("bench", mode.replace("_", "-"))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=Path("bench-bus.json"), help="JSON results file")
-    p.add_argument("--frames", type=int, default=300, help="frames for the latency run (default 300)")
+    p.add_argument(
+        "--frames", type=int, default=200, help="frames per mode for the latency run (default 200)"
+    )
     p.add_argument("--rate-hz", type=float, default=30.0, help="send rate of the latency run (default 30)")
-    p.add_argument("--throughput-s", type=float, default=3.0, help="seconds of the flat-out run (default 3)")
+    p.add_argument("--throughput-s", type=float, default=2.0, help="seconds of the flat-out run (default 2)")
     p.add_argument("--topology", choices=["router", "peer", "both"], default="both")
 
 
@@ -52,8 +67,8 @@ def make_frame(frame_id: int, rng: np.random.Generator) -> m.Frame:
 
 
 def _subscriber_main(endpoint_args: list[str]) -> None:
-    """Child: decode every frame, print one JSON line per frame: frame_id, send_ns, recv_ns."""
-    from services.runtime.bus import open_bus
+    """Child: one line per sample: mode, seq, send_ns, done_ns, work_ns (decode, or to_bytes for raw)."""
+    from services.runtime.bus import ZenohBus
     from services.runtime.config import BusConfig
 
     mode, role, endpoint = endpoint_args
@@ -62,24 +77,42 @@ def _subscriber_main(endpoint_args: list[str]) -> None:
         connect=[endpoint] if role == "connect" else [],
         listen=[endpoint] if role == "listen" else [],
     )
-    bus = open_bus(cfg)
+    bus = ZenohBus(cfg)
     out = sys.stdout
 
-    def on_frame(key: str, payload: bytes) -> None:
-        arrived = time.time_ns()
-        msg = codec.decode(payload, m.Frame)
-        recv = time.time_ns()
-        out.write(f"{msg.header.frame_id} {msg.header.stamp_ns} {recv} {recv - arrived}\n")
-        out.flush()
+    def on_pomona(name: str):
+        def cb(key: str, payload: bytes) -> None:
+            t0 = time.time_ns()
+            msg = codec.decode(payload, m.Frame)
+            done = time.time_ns()
+            out.write(f"{name} {msg.header.frame_id} {msg.header.stamp_ns} {done} {done - t0}\n")
 
-    bus.subscribe(KEY, on_frame)
+        return cb
+
+    def on_raw(name: str):
+        def cb(sample) -> None:
+            arrived = time.time_ns()
+            data = sample.payload.to_bytes()
+            done = time.time_ns()
+            seq, sent = np.frombuffer(sample.attachment.to_bytes(), "<i8")
+            assert len(data) > 0
+            out.write(f"{name} {seq} {sent} {done} {done - arrived}\n")
+
+        return cb
+
+    subs = [bus.subscribe(key_of(name), on_pomona(name)) for name in ("pomona", "pomona_bytes")]
+    subs += [bus.session.declare_subscriber(key_of(name), on_raw(name)) for name in ("raw_bytes", "raw_shm")]
     print("READY", flush=True)
     sys.stdin.read()  # parent closes stdin to stop us
+    out.flush()
     bus.close()
+    os._exit(0)  # zenoh's threads can hold interpreter exit
 
 
 def _run_topology(topology: str, args: argparse.Namespace) -> dict:
-    from services.runtime.bus import open_bus
+    import zenoh
+
+    from services.runtime.bus import ZenohBus
     from services.runtime.config import BusConfig
 
     port = free_port()
@@ -109,65 +142,95 @@ def _run_topology(topology: str, args: argparse.Namespace) -> dict:
     )
     assert child.stdout is not None and child.stdin is not None
     assert child.stdout.readline().strip() == "READY"
-    bus = open_bus(pub_cfg)
+    bus = ZenohBus(pub_cfg)
+    plain = ZenohBus(BusConfig(**{**pub_cfg.__dict__, "shm_threshold_bytes": 0}))
+    if bus.shm_provider is None:
+        print("note: no zenoh shared memory here; 'pomona' and 'raw_shm' go as plain bytes")
     rng = np.random.default_rng(0)
     frame = make_frame(0, rng)
-    time.sleep(1.0)  # let the sessions meet and the subscription propagate
-    try:
-        # Latency: a steady rate, well under saturation.
-        period = 1.0 / args.rate_hz
-        n_lat = args.frames
-        t_next = time.perf_counter()
-        encode_ns = []
-        for i in range(n_lat):
-            frame.header.frame_id = i
-            frame.header.stamp_ns = time.time_ns()
+    raw_payload = codec.encode(frame)  # the same size; raw modes send it as it is
+    raw_pubs = {name: bus._publisher(keys.FRAME, key_of(name)) for name in ("raw_bytes", "raw_shm")}
+    shm = bus.shm_provider
+    encode_ns: dict[str, list[int]] = {"pomona": [], "pomona_bytes": []}
+    time.sleep(1.0)  # let the sessions meet and the subscriptions propagate
+
+    def send(mode: str, seq: int) -> None:
+        t0 = time.time_ns()
+        if mode in encode_ns:
+            frame.header.frame_id, frame.header.stamp_ns = seq, t0
             payload = codec.encode(frame)
-            encode_ns.append(time.time_ns() - frame.header.stamp_ns)
-            bus.put(keys.FRAME, KEY, payload)
-            t_next += period
-            time.sleep(max(0.0, t_next - time.perf_counter()))
+            encode_ns[mode].append(time.time_ns() - t0)
+            (bus if mode == "pomona" else plain).put(keys.FRAME, key_of(mode), payload)
+            return
+        attachment = np.array([seq, t0], "<i8").tobytes()
+        if mode == "raw_shm" and shm is not None:
+            buf = shm.alloc(len(raw_payload), zenoh.shm.GarbageCollect())
+            buf[:] = raw_payload
+            raw_pubs[mode].put(buf, attachment=attachment)
+        else:
+            raw_pubs[mode].put(raw_payload, attachment=attachment)
+
+    try:
+        # Latency: a steady rate well under saturation, the four modes taking turns.
+        period = 1.0 / args.rate_hz
+        t_next = time.perf_counter()
+        for i in range(args.frames):
+            for mode in MODES:
+                send(mode, i)
+                t_next += period
+                time.sleep(max(0.0, t_next - time.perf_counter()))
         time.sleep(0.5)
-        # Throughput: flat out, frames topic QoS (congestion drops).
+        # Throughput: Pomona flat out, frames topic QoS (congestion drops).
         t0 = time.perf_counter()
         sent = 0
         while time.perf_counter() - t0 < args.throughput_s:
-            frame.header.frame_id = n_lat + sent
-            frame.header.stamp_ns = time.time_ns()
-            bus.put(keys.FRAME, KEY, codec.encode(frame))
+            send("pomona", args.frames + sent)
             sent += 1
         send_s = time.perf_counter() - t0
         time.sleep(1.0)
+        shm_puts, shm_fallbacks = bus.shm_puts, bus.shm_fallbacks
     finally:
         bus.close()
+        plain.close()
         child.stdin.close()
         lines = child.stdout.read().split("\n")
         child.wait(10)
         if router is not None:
             router.terminate()
             router.wait(10)
-    rows = np.array([[int(x) for x in ln.split()] for ln in lines if ln.strip()], dtype=np.int64).reshape(
-        -1, 4
-    )
-    lat = rows[rows[:, 0] < n_lat]
-    thr = rows[rows[:, 0] >= n_lat]
-    hop_ms = (lat[:, 2] - lat[:, 1]) / 1e6
-    recv_span_s = (thr[-1, 2] - thr[0, 2]) / 1e9 if len(thr) > 1 else float("nan")
-    return {
-        "topology": topology,
-        "frame_bytes": len(codec.encode(frame)),
-        "latency_frames_sent": n_lat,
-        "latency_frames_received": len(lat),
-        "hop_p50_ms": float(np.percentile(hop_ms, 50)),
-        "hop_p90_ms": float(np.percentile(hop_ms, 90)),
-        "hop_p99_ms": float(np.percentile(hop_ms, 99)),
-        # Where a hop's time goes: our encode (validate + pack) and strict decode, the rest is Zenoh.
-        "encode_p50_ms": float(np.percentile(encode_ns, 50)) / 1e6,
-        "decode_p50_ms": float(np.percentile(lat[:, 3], 50)) / 1e6,
-        "throughput_sent_per_s": sent / send_s,
-        "frames_per_s": (len(thr) - 1) / recv_span_s if len(thr) > 1 else 0.0,
-        "throughput_received": len(thr),
-    }
+    rows: dict[str, list[list[int]]] = {mode: [] for mode in MODES}
+    for ln in lines:
+        parts = ln.split()
+        if len(parts) == 5:
+            rows[parts[0]].append([int(x) for x in parts[1:]])
+    result: dict = {"topology": topology, "frame_bytes": len(raw_payload), "shm_puts": shm_puts}
+    result["shm_fallbacks"] = shm_fallbacks
+    for mode in MODES:
+        a = np.array(rows[mode], np.int64).reshape(-1, 4)
+        lat = a[a[:, 0] < args.frames]
+        hop_ms = (lat[:, 2] - lat[:, 1]) / 1e6
+        r = {
+            "sent": args.frames,
+            "received": len(lat),
+            "hop_p50_ms": float(np.percentile(hop_ms, 50)) if len(lat) else float("nan"),
+            "hop_p90_ms": float(np.percentile(hop_ms, 90)) if len(lat) else float("nan"),
+            "hop_p99_ms": float(np.percentile(hop_ms, 99)) if len(lat) else float("nan"),
+            # The receiver's own work: strict decode (Pomona, after the bus's to_bytes), to_bytes (raw).
+            "receive_p50_ms": float(np.percentile(lat[:, 3], 50)) / 1e6 if len(lat) else float("nan"),
+        }
+        if mode in encode_ns:
+            r["encode_p50_ms"] = float(np.percentile(encode_ns[mode], 50)) / 1e6
+        if mode == "pomona":
+            thr = a[a[:, 0] >= args.frames]
+            span_s = (thr[-1, 2] - thr[0, 2]) / 1e9 if len(thr) > 1 else float("nan")
+            r["throughput_sent_per_s"] = sent / send_s
+            r["frames_per_s"] = (len(thr) - 1) / span_s if len(thr) > 1 else 0.0
+        result[mode] = r
+    p50 = {mode: result[mode]["hop_p50_ms"] for mode in MODES}
+    result["ratio_pomona_to_raw_bytes"] = p50["pomona"] / p50["raw_bytes"]
+    result["ratio_pomona_to_raw_shm"] = p50["pomona"] / p50["raw_shm"]
+    result["ratio_pomona_bytes_to_raw_bytes"] = p50["pomona_bytes"] / p50["raw_bytes"]
+    return result
 
 
 def run(args: argparse.Namespace) -> int:
@@ -176,39 +239,44 @@ def run(args: argparse.Namespace) -> int:
     main = results.get("router", next(iter(results.values())))
     report = {
         "benchmark": "bus",
-        "hop_p50_ms": main["hop_p50_ms"],
-        "hop_p99_ms": main["hop_p99_ms"],
-        "frames_per_s": main["frames_per_s"],
-        "target_hop_p50_ms": 1.0,
+        "hop_p50_ms": main["pomona"]["hop_p50_ms"],
+        "hop_p99_ms": main["pomona"]["hop_p99_ms"],
+        "raw_bytes_hop_p50_ms": main["raw_bytes"]["hop_p50_ms"],
+        "raw_shm_hop_p50_ms": main["raw_shm"]["hop_p50_ms"],
+        "ratio_pomona_to_raw_bytes": main["ratio_pomona_to_raw_bytes"],
+        "ratio_pomona_to_raw_shm": main["ratio_pomona_to_raw_shm"],
+        "frames_per_s": main["pomona"]["frames_per_s"],
+        "goal_ratio": GOAL_RATIO,
         "topologies": results,
         "cpu_count": os.cpu_count(),
+        "loadavg": os.getloadavg(),
     }
-    head = (
-        "topology",
-        "bytes",
-        "hop p50 ms",
-        "p90 ms",
-        "p99 ms",
-        "encode ms",
-        "decode ms",
-        "recv fps",
-        "sent fps",
-    )
-    print("".join(f"{h:>11}" for h in head))
+    head = ("topology", "mode", "received", "hop p50 ms", "p90 ms", "p99 ms", "encode ms", "decode/copy")
+    print("".join(f"{h:>13}" for h in head))
     for r in results.values():
-        row = (
-            r["topology"],
-            r["frame_bytes"],
-            *(
-                f"{r[k]:.3f}"
-                for k in ("hop_p50_ms", "hop_p90_ms", "hop_p99_ms", "encode_p50_ms", "decode_p50_ms")
-            ),
-            f"{r['frames_per_s']:.1f}",
-            f"{r['throughput_sent_per_s']:.1f}",
+        for mode in MODES:
+            x = r[mode]
+            enc = f"{x['encode_p50_ms']:.3f}" if "encode_p50_ms" in x else "-"
+            row = (
+                r["topology"],
+                mode,
+                f"{x['received']}/{x['sent']}",
+                *(f"{x[k]:.3f}" for k in ("hop_p50_ms", "hop_p90_ms", "hop_p99_ms")),
+                enc,
+                f"{x['receive_p50_ms']:.3f}",
+            )
+            print("".join(f"{v:>13}" for v in row))
+        print(
+            f"{r['topology']}: {r['frame_bytes']} bytes; pomona/raw_bytes {r['ratio_pomona_to_raw_bytes']:.2f}, "
+            f"pomona/raw_shm {r['ratio_pomona_to_raw_shm']:.2f}, pomona_bytes/raw_bytes "
+            f"{r['ratio_pomona_bytes_to_raw_bytes']:.2f}; flat out {r['pomona']['frames_per_s']:.0f} "
+            f"frames/s received; {r['shm_puts']} shm puts, {r['shm_fallbacks']} fallbacks"
         )
-        print("".join(f"{v:>11}" for v in row))
-    verdict = "met" if main["hop_p50_ms"] <= 1.0 else "NOT met"
-    print(f"target hop_p50_ms <= 1.0 ({main['topology']}): {verdict}")
+    for name in ("raw_bytes", "raw_shm"):
+        ratio = main[f"ratio_pomona_to_{name}"]
+        verdict = "met" if ratio <= GOAL_RATIO else "NOT met"
+        print(f"goal pomona/{name} p50 <= {GOAL_RATIO} ({main['topology']}): {ratio:.2f} {verdict}")
+    print(f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())} on {os.cpu_count()} cores")
     args.out.write_text(json.dumps(report, indent=2))
     print(f"wrote {args.out}")
     return 0

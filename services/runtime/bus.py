@@ -53,6 +53,27 @@ def zenoh_config(cfg: BusConfig):
     return conf
 
 
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters
+
+
+def keep_big_buffers(max_bytes: int = 64 * 1024 * 1024) -> bool:
+    """Let glibc serve payload-sized buffers (a 1.5 MB frame) from its heap and reuse them.
+
+    By default every such ``bytes`` is a fresh mmap: ~400 page faults per frame on each side of a hop,
+    about as much time as the copy itself. Returns False where this is not glibc (nothing changes).
+    """
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        return bool(
+            libc.mallopt(_M_MMAP_THRESHOLD, max_bytes) and libc.mallopt(_M_TRIM_THRESHOLD, 2 * max_bytes)
+        )
+    except (OSError, AttributeError):
+        return False
+
+
 class _Handle:
     def __init__(self, close: Callable[[], None]) -> None:
         self._close = close
@@ -71,11 +92,17 @@ class ZenohBus:
         import zenoh
 
         self._zenoh = zenoh
+        keep_big_buffers()
         # A client started before its router (systemd, the launcher) retries instead of failing at once.
         deadline = time.monotonic() + cfg.open_timeout_s
+        conf = zenoh_config(cfg)
+        try:
+            shm_enabled = json.loads(conf.get_json("transport/shared_memory/enabled"))
+        except Exception:  # a zenoh without the key: let the provider decide
+            shm_enabled = True
         while True:
             try:
-                self.session = zenoh.open(zenoh_config(cfg))
+                self.session = zenoh.open(conf)
                 break
             except zenoh.ZError as exc:
                 if time.monotonic() > deadline:
@@ -86,6 +113,23 @@ class ZenohBus:
                 time.sleep(0.2)
         self._publishers: dict[str, object] = {}
         self._lock = threading.Lock()
+        self.shm_threshold_bytes = cfg.shm_threshold_bytes
+        self.shm_provider = self._shm_provider(cfg, shm_enabled)
+        self.shm_puts = 0  # payloads sent in a shared-memory buffer
+        self.shm_fallbacks = 0  # big payloads that went as plain bytes because the pool was full
+
+    def _shm_provider(self, cfg: BusConfig, enabled: bool):
+        """A shared-memory pool, or None (turned off, off in the zenoh config, or not available here)."""
+        if cfg.shm_threshold_bytes <= 0:
+            return None
+        if not enabled:
+            log.info("zenoh shared memory is off in the config: frames go as plain bytes")
+            return None
+        try:
+            return self._zenoh.shm.ShmProvider.default_backend(cfg.shm_pool_bytes)
+        except Exception as exc:  # no /dev/shm, a zenoh built without shm, ...
+            log.warning("no zenoh shared memory (%s): frames go as plain bytes", exc)
+            return None
 
     def _publisher(self, topic: Topic, key: str):
         with self._lock:
@@ -104,7 +148,19 @@ class ZenohBus:
             return pub
 
     def put(self, topic: Topic, key: str, payload: bytes) -> None:
-        self._publisher(topic, key).put(payload)
+        pub = self._publisher(topic, key)
+        if self.shm_provider is not None and len(payload) >= self.shm_threshold_bytes:
+            try:
+                # Never blocks: a full pool (slow subscribers holding buffers) means one plain put.
+                buf = self.shm_provider.alloc(len(payload), self._zenoh.shm.GarbageCollect())
+            except self._zenoh.ZError:
+                self.shm_fallbacks += 1
+            else:
+                buf[:] = payload  # slice assignment from bytes: the one copy (a memoryview is refused)
+                pub.put(buf)
+                self.shm_puts += 1
+                return
+        pub.put(payload)
 
     def subscribe(self, key_expr: str, callback: Callback) -> Closeable:
         def on_sample(sample) -> None:

@@ -31,6 +31,11 @@ class BusConfig:
     lease_ms: int = 1000
     open_timeout_s: float = 15.0  # keep retrying to reach the router this long at start-up
     config_file: str = ""  # a full zenoh JSON5 config; when set, it wins over the fields above
+    # Payloads this big or bigger (frames) go out in a Zenoh shared-memory buffer: a subscriber on the
+    # same host maps it instead of receiving a copy over TCP. 0 turns it off; Zenoh falls back to a copy
+    # by itself for a remote subscriber or one with shared memory off.
+    shm_threshold_bytes: int = 64 * 1024
+    shm_pool_bytes: int = 48 * 1024 * 1024  # room for ~30 frames of 640x480 RGB-D in flight
 
 
 @dataclass

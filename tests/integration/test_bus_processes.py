@@ -66,3 +66,41 @@ def test_frames_cross_processes_bit_exact_and_slow_consumer_skips_stale(router_e
     assert len(ids) < 20, f"processed {len(ids)} of 40: frames were queued, not skipped"
     assert ids[-1] >= 37, f"last processed frame {ids[-1]}: the newest frame should win"
     assert stale > 0
+
+
+@pytest.mark.parametrize(
+    ("bus_cfg", "via_shm"),
+    [({}, True), ({"shm_threshold_bytes": 0}, False), ({"shm_pool_bytes": 1024 * 1024}, False)],
+    ids=["shared_memory", "shm_off", "pool_too_small_falls_back"],
+)
+def test_frames_bit_exact_with_and_without_shared_memory(router_endpoint, bus_cfg, via_shm):
+    consumer = subprocess.Popen(
+        [sys.executable, "-m", "tests.integration.frame_consumer", router_endpoint, "0.0"],
+        cwd=REPO,
+        env=child_env(),
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert consumer.stdout.readline().strip() == "READY"
+    bus = open_bus(BusConfig(mode="client", connect=[router_endpoint], **bus_cfg))
+    sent = {}
+    try:
+        time.sleep(1.0)
+        key = keys.FRAME.key("it", "cam0")
+        for i in range(8):
+            f = frame(i)
+            sent[i] = hashlib.sha256(f.color.tobytes() + f.depth.tobytes()).hexdigest()
+            bus.put(keys.FRAME, key, codec.encode(f))
+            time.sleep(0.1)
+        time.sleep(1.0)
+        shm_puts, fallbacks = bus.shm_puts, bus.shm_fallbacks
+    finally:
+        bus.close()
+        out, _ = consumer.communicate("", timeout=20)
+    processed = [ln.split() for ln in out.strip().splitlines() if not ln.startswith("STALE")]
+    assert len(processed) >= 6, f"only {len(processed)} of 8 frames arrived"
+    for i, digest in processed:
+        assert digest == sent[int(i)], f"frame {i} not bit-exact"
+    assert shm_puts == (8 if via_shm else 0)
+    assert fallbacks == (8 if "shm_pool_bytes" in bus_cfg else 0)
