@@ -5,7 +5,6 @@ import queue
 import time
 
 from proto import codec
-from proto.errors import DecodeError
 from proto.v1 import keys
 from proto.v1 import messages as m
 from services.arm_controller.arm import ArmController, make_arm
@@ -32,16 +31,13 @@ class ArmControllerService(Service):
     def setup(self) -> None:
         if self.arm is None:
             self.arm = make_arm(self.cfg.arm, self.cfg.sim, self.cfg.ur)
-        self._handles.append(self.bus.subscribe(keys.ARM_COMMAND.any_key(self.robot, "*"), self._on_command))
+        self.subscribe(keys.ARM_COMMAND, keys.ARM_COMMAND.any_key(self.robot, "*"), self._on_command)
         if hasattr(self.arm, "observe_truth"):  # the simulated arm judges picks against the synthetic world
-            self._handles.append(self.bus.subscribe(keys.SIM_TRUTH.any_key(self.robot, "*"), self._on_truth))
+            self.subscribe(
+                keys.SIM_TRUTH, keys.SIM_TRUTH.any_key(self.robot, "*"), self._on_truth, count_in=False
+            )
 
-    def _on_truth(self, key: str, payload: bytes) -> None:
-        try:
-            truth = codec.decode(payload, m.SimTruth)
-        except DecodeError as exc:
-            self.metrics.bad(exc.reason)
-            return
+    def _on_truth(self, truth: m.SimTruth, key: str, recv_ns: int) -> None:
         self.arm.observe_truth(truth.apples)
 
     def _status(self, cmd: m.ArmCommand, state: str, reason: str = "", duration_s: float = 0.0) -> None:
@@ -59,14 +55,7 @@ class ArmControllerService(Service):
         )
         self.metrics.count_out()
 
-    def _on_command(self, key: str, payload: bytes) -> None:
-        self.metrics.count_in()
-        try:
-            cmd = codec.decode(payload, m.ArmCommand)
-        except DecodeError as exc:
-            self.metrics.bad(exc.reason)
-            log.warning("bad ArmCommand on %s: %s", key, exc)
-            return
+    def _on_command(self, cmd: m.ArmCommand, key: str, recv_ns: int) -> None:
         try:
             self._commands.put_nowait(cmd)
         except queue.Full:

@@ -7,8 +7,6 @@ from collections import OrderedDict
 
 import numpy as np
 
-from proto import codec
-from proto.errors import DecodeError
 from proto.v1 import keys
 from proto.v1 import messages as m
 from services.cloud_processing.config import CloudProcessingConfig
@@ -68,14 +66,9 @@ class CloudProcessing(Stage):
     def load(self) -> None:
         import open3d  # noqa: F401  (import once at start-up, not on the first frame)
 
-        self._handles.append(self.bus.subscribe(keys.FRAME.any_key(self.robot, self.camera), self._on_frame))
+        self.subscribe(keys.FRAME, keys.FRAME.any_key(self.robot, self.camera), self._on_frame)
 
-    def _on_frame(self, key: str, payload: bytes) -> None:
-        try:
-            frame = codec.decode(payload, m.Frame)
-        except DecodeError as exc:
-            self.metrics.bad(exc.reason)  # recognition reports the frame itself; here we only count
-            return
+    def _on_frame(self, frame: m.Frame, key: str, recv_ns: int) -> None:
         self.depth.put(frame)
 
     def process(self, det: m.Detections, recv_ns: int) -> None:

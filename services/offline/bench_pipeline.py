@@ -83,6 +83,7 @@ def measure(opts: PipelineOptions, frames: int, rate_hz: float, warmup: int) -> 
                 "cpu_cores": (cpu_s - cpu0.get(p.instance, 0.0)) / elapsed_s,
                 "peak_rss_mb": rss_mb,
             }
+        bus_bytes = bus_received_bytes(pipe)
         codes = pipe.stop()
     e2e, stages = [], {}
     for msg, e2e_s in zip(obs.poses, obs.e2e_s):
@@ -118,7 +119,40 @@ def measure(opts: PipelineOptions, frames: int, rate_hz: float, warmup: int) -> 
         "goals": GOALS,
         "cpu_count": os.cpu_count(),
         "elapsed_s": elapsed_s,
+        "bus_received_bytes_per_frame": {t: b / frames for t, b in bus_bytes.items()},
     }
+
+
+# -- bus bytes per frame: what every process received, from its pomona_bus_received_bytes_total ------
+def bus_received_bytes(pipe) -> dict[str, float]:
+    """Payload bytes received from the bus by all services together, by topic (and ``total``), read from
+    each live service's /metrics. A frame delivered to two subscribers counts twice: that is the cost."""
+    from urllib.request import urlopen
+
+    from prometheus_client.parser import text_string_to_metric_families
+
+    from services.runtime.metrics import BUS_RECEIVED_BYTES
+
+    by_topic: dict[str, float] = {}
+    for p in pipe.procs:
+        if p.proc.poll() is not None:
+            continue
+        with urlopen(f"http://127.0.0.1:{p.metrics_port}/metrics", timeout=5) as resp:
+            text = resp.read().decode()
+        for family in text_string_to_metric_families(text):
+            for sample in family.samples:
+                if sample.name == BUS_RECEIVED_BYTES:
+                    topic = sample.labels["topic"]
+                    by_topic[topic] = by_topic.get(topic, 0.0) + sample.value
+    by_topic["total"] = sum(by_topic.values())
+    return by_topic
+
+
+def print_bus_bytes(r: dict) -> None:
+    per = r.get("bus_received_bytes_per_frame") or {}
+    if per:
+        detail = ", ".join(f"{t} {b / 1e3:.1f}" for t, b in sorted(per.items()) if t != "total")
+        print(f"bus bytes received per frame sent, all services: {per['total'] / 1e3:.1f} kB ({detail})")
 
 
 def print_report(r: dict) -> None:
@@ -140,6 +174,7 @@ def print_report(r: dict) -> None:
     print(f"{'service':<22} {'cpu cores':>9} {'peak RSS MB':>12}")
     for name, v in r["services"].items():
         print(f"{name:<22} {v['cpu_cores']:>9.2f} {v['peak_rss_mb']:>12.0f}")
+    print_bus_bytes(r)
 
 
 def draw(r: dict, chart: Path) -> None:

@@ -7,7 +7,6 @@ import time
 import numpy as np
 
 from proto import codec
-from proto.errors import DecodeError
 from proto.v1 import keys
 from proto.v1 import messages as m
 from services.pose_consumer.config import PoseConsumerConfig
@@ -46,9 +45,9 @@ class PoseConsumer(Service):
         self.arm_results: dict[str, int] = {}
 
     def setup(self) -> None:
-        self._handles.append(self.bus.subscribe(keys.GRASPS.any_key(self.robot, "*"), self._on_grasps))
-        self._handles.append(self.bus.subscribe(keys.DROPPED.any_key(self.robot, "*"), self._on_dropped))
-        self._handles.append(self.bus.subscribe(keys.ARM_STATUS.any_key(self.robot, "*"), self._on_status))
+        self.subscribe(keys.GRASPS, keys.GRASPS.any_key(self.robot, "*"), self._on_grasps)
+        self.subscribe(keys.DROPPED, keys.DROPPED.any_key(self.robot, "*"), self._on_dropped)
+        self.subscribe(keys.ARM_STATUS, keys.ARM_STATUS.any_key(self.robot, "*"), self._on_status)
         self._live: set[str] = set()
         self._handles.append(
             self.bus.watch_liveliness(keys.liveliness_pattern(self.robot, "*"), self._on_live)
@@ -62,26 +61,13 @@ class PoseConsumer(Service):
             n = sum(1 for k in self._live if k.split("/")[-2] == service)
         self.pipeline.live_instances.labels(service).set(n)
 
-    def _decode(self, payload: bytes, cls: type, key: str):
-        self.metrics.count_in()
-        try:
-            return codec.decode(payload, cls)
-        except DecodeError as exc:
-            self.metrics.bad(exc.reason)
-            log.warning("bad %s on %s: %s", cls.__name__, key, exc)
-            return None
-
     # -- frame accounting and latency ------------------------------------------------------------
-    def _on_dropped(self, key: str, payload: bytes) -> None:
-        msg = self._decode(payload, m.FrameDropped, key)
-        if msg is not None and self.ledgers.resolve(msg.header, "dropped", msg.stage, msg.reason):
+    def _on_dropped(self, msg: m.FrameDropped, key: str, recv_ns: int) -> None:
+        if self.ledgers.resolve(msg.header, "dropped", msg.stage, msg.reason):
             self.pipeline.accounted.labels("dropped", msg.stage, msg.reason).inc()
 
-    def _on_grasps(self, key: str, payload: bytes) -> None:
+    def _on_grasps(self, msg: m.GraspPoses, key: str, recv_ns: int) -> None:
         t0 = time.perf_counter()
-        msg: m.GraspPoses | None = self._decode(payload, m.GraspPoses, key)
-        if msg is None:
-            return
         now_ns = time.time_ns()
         if self.ledgers.resolve(msg.header, "processed") is None:
             return  # a duplicate delivery: already accounted for
@@ -168,9 +154,8 @@ class PoseConsumer(Service):
         )
 
     # -- the arm ---------------------------------------------------------------------------------
-    def _on_status(self, key: str, payload: bytes) -> None:
-        msg: m.ArmStatus | None = self._decode(payload, m.ArmStatus, key)
-        if msg is None or msg.state not in TERMINAL:
+    def _on_status(self, msg: m.ArmStatus, key: str, recv_ns: int) -> None:
+        if msg.state not in TERMINAL:
             return
         with self._lock:
             if self._in_flight and self._in_flight[0] == msg.command_id:

@@ -55,6 +55,7 @@ ARM_PICKS = "pomona_arm_picks_total"
 LIVE_INSTANCES = "pomona_live_instances"
 FRUITS_COUNTED = "pomona_fruits_counted_total"
 BUDGET_GAUGE = "pomona_latency_budget_seconds"
+BUS_RECEIVED_BYTES = "pomona_bus_received_bytes_total"
 
 
 @dataclass
@@ -72,6 +73,7 @@ class ServiceMetrics:
     processing: Histogram
     in_progress: Gauge
     last_processed: Gauge
+    bus_received: Counter
 
     def labels(self) -> dict[str, str]:
         return {"service": self.service, "instance": self.instance}
@@ -131,6 +133,12 @@ def service_metrics(service: str, instance: str, registry: CollectorRegistry | N
         ),
         in_progress=Gauge(IN_PROGRESS, "Messages being processed now", sl, registry=reg),
         last_processed=Gauge(LAST_PROCESSED, "Unix time of the last processed message", sl, registry=reg),
+        bus_received=Counter(
+            BUS_RECEIVED_BYTES.removesuffix("_total"),
+            "Payload bytes this instance received from the bus, by topic",
+            (*sl, "topic"),
+            registry=reg,
+        ),
     )
     m.messages_in.labels(service, instance)
     m.messages_out.labels(service, instance)

@@ -20,6 +20,7 @@ import signal
 import socket
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from proto import codec
@@ -211,6 +212,39 @@ class Service:
         return 0
 
     # -- helpers for subclasses ------------------------------------------------------------------
+    def subscribe(
+        self,
+        topic: keys.Topic,
+        key_expr: str,
+        on_message: Callable[[object, str, int], None],
+        on_bad: Callable[[DecodeError], None] | None = None,
+        count_in: bool = True,
+    ) -> None:
+        """The one decode -> count -> log path of every subscription.
+
+        Each payload's bytes are counted (``pomona_bus_received_bytes_total{topic}``) and the message
+        counted in (unless ``count_in`` is False: side inputs), then decoded strictly as ``topic.message``: a bad one is counted by reason, logged
+        and skipped (``on_bad`` sees the error); a good one goes to ``on_message(message, key, recv_ns)``.
+        """
+        received = self.metrics.bus_received.labels(self.name, self.instance, topic.name)
+
+        def on_payload(key: str, payload: bytes) -> None:
+            recv_ns = time.time_ns()
+            received.inc(len(payload))
+            if count_in:
+                self.metrics.count_in()
+            try:
+                message = codec.decode(payload, topic.message)
+            except DecodeError as exc:
+                self.metrics.bad(exc.reason)
+                log.warning("%s: bad %s on %s: %s", self.name, topic.name, key, exc)
+                if on_bad is not None:
+                    on_bad(exc)
+                return
+            on_message(message, key, recv_ns)
+
+        self._handles.append(self.bus.subscribe(key_expr, on_payload))
+
     def key(self, topic: keys.Topic) -> str:
         return topic.key(self.robot, self.camera)
 
@@ -254,22 +288,15 @@ class Stage(Service):
         if self._dispatcher is not None:
             self._handles.append(self._dispatcher)
         key = self.input_topic.worker_key(self.robot, self.camera, self.instance)
-        self._handles.append(self.bus.subscribe(key, self.on_payload))
+        self.subscribe(
+            self.input_topic, key, self.on_message, on_bad=lambda _exc: self.metrics.drop("bad_input")
+        )
         self.load()
 
     def load(self) -> None:
         """Load models and other heavy state (called once in setup)."""
 
-    def on_payload(self, key: str, payload: bytes) -> None:
-        recv_ns = time.time_ns()
-        self.metrics.count_in()
-        try:
-            message = codec.decode(payload, self.input_topic.message)
-        except DecodeError as exc:
-            self.metrics.bad(exc.reason)
-            self.metrics.drop("bad_input")
-            log.warning("%s: bad %s on %s: %s", self.name, self.input_topic.name, key, exc)
-            return
+    def on_message(self, message, key: str, recv_ns: int) -> None:
         replaced = self._slot.offer(Incoming(message, recv_ns, key))
         if replaced is not None:
             self.report_drop(replaced.message.header, "stale", "replaced by a newer message while busy")
