@@ -1,7 +1,8 @@
 """``pomona infer``: the whole chain in one process on one RGB-D frame, no bus.
 
 Colour image + 16-bit depth PNG (aligned to colour) + intrinsics JSON -> per fruit the box, score, sphere
-centre and radius, and grasp pose, as JSON. Uses the same functions the services run.
+centre and radius, and grasp pose, as JSON. Calls exactly what the services call (recognition's ``detections_message``, cloud processing's
+``fruit_clouds``, grasp estimation's ``grasps_from_estimate``).
 """
 
 from __future__ import annotations
@@ -67,22 +68,21 @@ def infer_frame(
     from services.cloud_processing.core import fruit_clouds
     from services.cloud_processing.preprocess import PreprocessConfig
     from services.grasp_estimation.service import grasps_from_estimate
+    from services.recognition.service import detections_message
 
+    frame = m.Frame(
+        header=m.make_header(m.Frame.SCHEMA, "infer", "infer", 0, time.time_ns()),
+        color=color,
+        depth=depth,
+        depth_scale_m=depth_scale_m,
+        intrinsics=intr,
+    )
     t0 = time.perf_counter()
     det = dasnet.detect(color)
+    detections = detections_message(frame, det, frame.header, dasnet.path.name)
     t1 = time.perf_counter()
-    instances = [
-        m.Instance(
-            box_xyxy=det.boxes_xyxy[i].astype(np.float32),
-            score=float(det.scores[i]),
-            class_id=int(det.class_ids[i]),
-            mask=m.PackedMask.from_full(det.masks[i]),
-        )
-        for i in range(len(det))
-    ]
-    clouds, rejected = fruit_clouds(
-        depth, depth_scale_m, intr, instances, PreprocessConfig(), np.random.default_rng(seed)
-    )
+    instances = detections.instances
+    clouds, rejected = fruit_clouds(detections, PreprocessConfig(), np.random.default_rng(seed))
     t2 = time.perf_counter()
     grasps = []
     if clouds:

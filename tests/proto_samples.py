@@ -1,4 +1,8 @@
-"""One deterministic sample of every v1 message, for round-trip tests and the golden fixtures."""
+"""Deterministic samples of every v1 message, for round-trip tests and the golden fixtures.
+
+A message's shape after an add-only change gets a sample of its own (``DetectionsWithDepth``), so that
+the fixture of the older shape keeps proving old payloads still decode.
+"""
 
 from __future__ import annotations
 
@@ -31,6 +35,8 @@ def samples() -> dict[str, object]:
     intr = m.CameraIntrinsics(fx=615.0, fy=615.0, cx=32.0, cy=24.0, width=64, height=48)
     mask = np.zeros((48, 64), bool)
     mask[10:20, 30:45] = True
+    depth = np.random.default_rng(8).integers(0, 2000, (48, 64), dtype=np.uint16)
+    mounting = np.array([[0, 0, 1, 0.1], [-1, 0, 0, 0], [0, -1, 0, 1.0], [0, 0, 0, 1]], np.float64)
     grasp = m.Grasp(
         detection_index=0,
         centre_m=np.array([0.01, -0.02, 0.8], np.float32),
@@ -67,6 +73,24 @@ def samples() -> dict[str, object]:
                 )
             ],
         ),
+        "DetectionsWithDepth": m.Detections(
+            header=header(m.Detections.SCHEMA),
+            image_width=64,
+            image_height=48,
+            model="dasnet-test",
+            instances=[
+                m.Instance(
+                    box_xyxy=np.array([29.5, 9.5, 45.0, 20.0], np.float32),
+                    score=0.9,
+                    class_id=0,
+                    mask=m.PackedMask.from_full(mask),
+                    depth=m.DepthCrop.under_box(depth, np.array([29.5, 9.5, 45.0, 20.0])),
+                )
+            ],
+            depth_scale_m=0.001,
+            intrinsics=intr,
+            T_base_camera=mounting,
+        ),
         "FruitClouds": m.FruitClouds(
             header=header(m.FruitClouds.SCHEMA),
             n_detections=2,
@@ -83,6 +107,23 @@ def samples() -> dict[str, object]:
                 )
             ],
             rejected=[m.RejectedFruit(detection_index=1, reason="too_few_points")],
+        ),
+        "FruitCloudsWithMounting": m.FruitClouds(
+            header=header(m.FruitClouds.SCHEMA),
+            n_detections=1,
+            clouds=[
+                m.FruitCloud(
+                    detection_index=0,
+                    points=np.random.default_rng(9).normal(0, 0.02, (200, 3)).astype(np.float32),
+                    centre_m=np.array([0.0, 0.0, 0.8], np.float32),
+                    n_raw=900,
+                    n_filtered=880,
+                    n_voxel=400,
+                    box_xyxy=np.array([30, 10, 45, 20], np.float32),
+                    score=0.9,
+                )
+            ],
+            T_base_camera=mounting,
         ),
         "GraspPoses": m.GraspPoses(header=header(m.GraspPoses.SCHEMA), grasps=[grasp]),
         "FrameDropped": m.FrameDropped(

@@ -38,23 +38,42 @@ def assert_same(a, b, path="msg"):
         assert a == b, path
 
 
+SAMPLES = sorted(samples())
+
+
 def test_every_type_has_a_sample():
-    assert set(samples()) == set(TYPES)
+    assert {type(msg).__name__ for msg in samples().values()} == set(TYPES)
 
 
-@pytest.mark.parametrize("name", sorted(TYPES))
+@pytest.mark.parametrize("name", SAMPLES)
 def test_round_trip(name):
     msg = samples()[name]
-    assert_same(codec.decode(codec.encode(msg), TYPES[name]), msg)
+    assert_same(codec.decode(codec.encode(msg), type(msg)), msg)
 
 
-@pytest.mark.parametrize("name", sorted(TYPES))
+@pytest.mark.parametrize("name", SAMPLES)
 def test_golden_fixture_still_decodes(name):
     """Fixtures written by an older build must keep decoding (regenerate only with a new version)."""
     path = FIXTURES / f"{name}.msgpack"
-    assert path.exists(), f"{path} missing: run `python -m tests.make_fixtures` once for a new type"
-    decoded = codec.decode(path.read_bytes(), TYPES[name])
-    assert_same(decoded, samples()[name])
+    assert path.exists(), f"{path} missing: run `python -m tests.make_fixtures` once for a new shape"
+    msg = samples()[name]
+    assert_same(codec.decode(path.read_bytes(), type(msg)), msg)
+
+
+def test_old_detections_decode_without_depth():
+    """A Detections written before the depth crops existed: no crops, no camera facts (defaults)."""
+    old = codec.decode((FIXTURES / "Detections.msgpack").read_bytes(), m.Detections)
+    assert old.intrinsics is None and old.T_base_camera is None and old.depth_scale_m == 0.001
+    assert all(inst.depth is None for inst in old.instances)
+
+
+def test_depth_crop_covers_the_box_and_keeps_the_pixels():
+    depth = np.arange(48 * 64, dtype=np.uint16).reshape(48, 64)
+    crop = m.DepthCrop.under_box(depth, np.array([29.5, 9.5, 45.0, 20.0]))
+    assert (crop.x0, crop.y0, crop.depth.shape) == (29, 9, (11, 16))
+    assert np.array_equal(crop.depth, depth[9:20, 29:45])
+    edge = m.DepthCrop.under_box(depth, np.array([60.2, -3.0, 70.0, 2.0]))
+    assert (edge.x0, edge.y0, edge.depth.shape) == (60, 0, (2, 4))
 
 
 def test_packed_mask_round_trip():
@@ -128,6 +147,18 @@ def _bad_mask_bytes(raw):
     raw["instances"][0]["mask"]["bits"] = {"dtype": "|u1", "shape": [3], "data": b"abc"}
 
 
+def _negative_crop_origin(raw):
+    raw["instances"][0]["depth"]["x0"] = -1
+
+
+def _crop_dtype(raw):
+    raw["instances"][0]["depth"]["depth"]["dtype"] = "<f4"
+
+
+def _intrinsics_size(raw):
+    raw["intrinsics"]["width"] = 65
+
+
 def _absurd_shape(raw):
     raw["color"]["shape"] = [100000, 100000, 3]
 
@@ -148,6 +179,9 @@ MUTATIONS = [
     ("ArmStatus", _bad_state, "bad_value"),
     ("Frame", _missing_header, "missing_field"),
     ("Detections", _bad_mask_bytes, "bad_value"),
+    ("DetectionsWithDepth", _negative_crop_origin, "bad_value"),
+    ("DetectionsWithDepth", _crop_dtype, "bad_array"),
+    ("DetectionsWithDepth", _intrinsics_size, "bad_value"),
     ("Frame", _absurd_shape, "too_large"),
     ("Frame", _wrong_schema, "wrong_schema"),
 ]
@@ -156,7 +190,7 @@ MUTATIONS = [
 @pytest.mark.parametrize(("name", "mutation", "reason"), MUTATIONS, ids=[m_[1].__name__ for m_ in MUTATIONS])
 def test_mutations_rejected_with_reason(name, mutation, reason):
     with pytest.raises(DecodeError) as err:
-        codec.decode(_mutate(name, mutation), TYPES[name])
+        codec.decode(_mutate(name, mutation), type(samples()[name]))
     assert err.value.reason == reason
 
 
@@ -213,7 +247,7 @@ def test_random_bytes_only_raise_decode_error(data):
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.sampled_from(sorted(TYPES)), st.data())
+@given(st.sampled_from(SAMPLES), st.data())
 def test_mutated_valid_messages_only_raise_decode_error(name, data):
     payload = bytearray(codec.encode(samples()[name]))
     for _ in range(data.draw(st.integers(1, 8))):
@@ -221,7 +255,7 @@ def test_mutated_valid_messages_only_raise_decode_error(name, data):
         payload[i] = data.draw(st.integers(0, 255))
     cut = data.draw(st.integers(0, len(payload)))
     try:
-        codec.decode(bytes(payload[:cut] if data.draw(st.booleans()) else payload), TYPES[name])
+        codec.decode(bytes(payload[:cut] if data.draw(st.booleans()) else payload), type(samples()[name]))
     except DecodeError:
         pass
 

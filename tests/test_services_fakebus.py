@@ -21,7 +21,7 @@ from services.pose_consumer.config import PoseConsumerConfig
 from services.pose_consumer.service import PoseConsumer
 from services.recognition.config import RecognitionConfig
 from services.recognition.model import RecognitionResult
-from services.recognition.service import Recognition
+from services.recognition.service import Recognition, detections_message
 from services.runtime.bus import FakeBus, FakeHub, key_matches
 from services.runtime.config import CommonConfig, IdentityConfig
 from services.runtime.geometry import default_T_base_camera
@@ -119,6 +119,11 @@ def test_recognition_latest_value_bad_input_and_no_fruit():
     assert codec.decode(drops[-1][1], m.FrameDropped).reason == "no_fruit"
     det = codec.decode(out[0][1], m.Detections)
     assert det.instances[0].mask.to_full(48, 64).sum() == 24 * 32
+    # The depth under the box and the frame's camera facts ride along.
+    crop = det.instances[0].depth
+    assert (crop.x0, crop.y0, crop.depth.shape) == (16, 12, (24, 32))
+    assert np.array_equal(crop.depth, frame_msg(2).depth[12:36, 16:48])
+    assert (det.intrinsics.fx, det.intrinsics.width, det.depth_scale_m) == (60.0, 64, 0.001)
     rec.close()
 
 
@@ -144,24 +149,27 @@ def test_no_live_worker_is_a_counted_drop():
 
 
 def detections_for(frame: m.Frame, masks: list[np.ndarray]) -> m.Detections:
-    return m.Detections(
-        header=m.make_header(
-            m.Detections.SCHEMA, ROBOT, CAMERA, frame.header.frame_id, frame.header.stamp_ns
-        ),
-        image_width=frame.color.shape[1],
-        image_height=frame.color.shape[0],
-        instances=[
-            m.Instance(box_xyxy=np.zeros(4, np.float32), score=0.9, mask=m.PackedMask.from_full(mk))
-            for mk in masks
-        ],
+    """What recognition sends for these masks (boxes = the masks' extents), through its own conversion."""
+    boxes = []
+    for mk in masks:
+        ys, xs = np.nonzero(mk)
+        boxes.append([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1] if ys.size else [0, 0, 0, 0])
+    result = RecognitionResult(
+        boxes_xyxy=np.array(boxes, np.float32).reshape(-1, 4),
+        scores=np.full(len(masks), 0.9, np.float32),
+        class_ids=np.zeros(len(masks), np.int32),
+        masks=np.array(masks, bool).reshape(len(masks), *frame.depth.shape),
     )
+    header = m.make_header(m.Detections.SCHEMA, ROBOT, CAMERA, frame.header.frame_id, frame.header.stamp_ns)
+    return detections_message(frame, result, header, "fake.onnx")
 
 
-def test_cloud_processing_joins_depth_and_rejects_by_reason():
+def test_cloud_processing_uses_the_depth_on_the_detections_and_rejects_by_reason():
     from services.orchard_sim import CameraConfig, SceneConfig, render_frame
 
     cam = CameraConfig()
     synth = render_frame(SceneConfig(camera=cam, n_apples=(3, 3)), seed=11)
+    mounting = default_T_base_camera()
     frame = m.Frame(
         header=m.make_header(m.Frame.SCHEMA, ROBOT, CAMERA, 7, time.time_ns()),
         color=synth.color,
@@ -169,25 +177,29 @@ def test_cloud_processing_joins_depth_and_rejects_by_reason():
         intrinsics=m.CameraIntrinsics(
             fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, width=cam.width, height=cam.height
         ),
+        T_base_camera=mounting,
     )
     hub = FakeHub()
     FakeBus(hub).declare_token(keys.liveliness_key(ROBOT, "grasp_estimation", "g1"))
     out = collect(hub, keys.CLOUDS.worker_key(ROBOT, CAMERA, "g1"))
     drops = collect(hub, keys.DROPPED.any_key())
     svc = started(CloudProcessing(CloudProcessingConfig(common=common("c1")), FakeBus(hub)))
+    # The frame itself is on the bus too, but cloud processing does not listen to it.
     hub.deliver(keys.FRAME.worker_key(ROBOT, CAMERA, "r1"), codec.encode(frame))
+    assert counter(svc, "pomona_messages_in_total") == 0
     masks = [synth.instance_ids == i + 1 for i in range(len(synth.apples))]
     tiny = np.zeros_like(masks[0])
     tiny[0, 0] = True
     empty = np.zeros_like(masks[0])
-    hub.deliver(
-        keys.DETECTIONS.worker_key(ROBOT, CAMERA, "c1"),
-        codec.encode(detections_for(frame, [*masks, tiny, empty])),
-    )
+    det = detections_for(frame, [*masks, tiny, empty])
+    payload = codec.encode(det)
+    hub.deliver(keys.DETECTIONS.worker_key(ROBOT, CAMERA, "c1"), payload)
     svc.step()
+    assert counter(svc, "pomona_bus_received_bytes_total", topic="detections") == len(payload)
     assert len(out) == 1, f"no clouds; drops: {[codec.decode(p, m.FrameDropped).reason for _, p in drops]}"
     msg = codec.decode(out[0][1], m.FruitClouds)
     assert msg.n_detections == len(masks) + 2
+    assert np.array_equal(msg.T_base_camera, mounting)
     reasons = {r.detection_index: r.reason for r in msg.rejected}
     assert reasons[len(masks) + 1] == "empty_mask"
     assert reasons[len(masks)] in ("too_few_points", "no_depth")
@@ -196,11 +208,16 @@ def test_cloud_processing_joins_depth_and_rejects_by_reason():
         assert c.points.shape == (200, 3)
         # The visible-surface centroid lies within one radius of the true centre.
         assert np.linalg.norm(c.centre_m - truth.centre_m) < truth.radius_m * 1.2
-    # Detections whose frame never arrived: dropped as no_depth after the wait, not kept forever.
-    svc.cfg.depth_wait_s = 0.01
-    hub.deliver(
-        keys.DETECTIONS.worker_key(ROBOT, CAMERA, "c1"), codec.encode(detections_for(frame_msg(99), []))
+    # Detections of the shape before the depth crops (no intrinsics, no crops): dropped as no_depth.
+    old = m.Detections(
+        header=m.make_header(m.Detections.SCHEMA, ROBOT, CAMERA, 8, time.time_ns()),
+        image_width=cam.width,
+        image_height=cam.height,
+        instances=[
+            m.Instance(box_xyxy=np.zeros(4, np.float32), score=0.9, mask=m.PackedMask.from_full(masks[0]))
+        ],
     )
+    hub.deliver(keys.DETECTIONS.worker_key(ROBOT, CAMERA, "c1"), codec.encode(old))
     svc.step()
     assert codec.decode(drops[-1][1], m.FrameDropped).reason == "no_depth"
 

@@ -125,6 +125,11 @@ class PackedMask:
         crop = np.ascontiguousarray(mask[y0:y1, x0:x1], dtype=bool)
         return cls(x0=x0, y0=y0, width=x1 - x0, height=y1 - y0, bits=np.packbits(crop.ravel()))
 
+    def to_crop(self) -> np.ndarray:
+        """The (height, width) bool crop; pixel (r, c) is (x0 + c, y0 + r) of the full image."""
+        n = self.width * self.height
+        return np.unpackbits(self.bits, count=n).reshape(self.height, self.width).astype(bool)
+
     def to_full(self, height: int, width: int) -> np.ndarray:
         """The (height, width) bool full-image mask; pixels outside the image are cut off."""
         full = np.zeros((height, width), dtype=bool)
@@ -138,13 +143,37 @@ class PackedMask:
 
 
 @dataclass(kw_only=True)
+class DepthCrop:
+    """The frame's aligned depth under one detection's box: ``depth`` (height, width) uint16 in units of the
+    frame's ``depth_scale_m`` (0 = no reading); ``depth[r, c]`` is frame pixel (x0 + c, y0 + r)."""
+
+    x0: int
+    y0: int
+    depth: np.ndarray = array_field("<u2", (None, None))
+
+    def check(self) -> None:
+        if self.x0 < 0 or self.y0 < 0:
+            raise ValueError("depth crop origin must be >= 0")
+
+    @classmethod
+    def under_box(cls, depth: np.ndarray, box_xyxy: np.ndarray) -> DepthCrop:
+        """The (H, W) depth pixels the box (x0, y0, x1, y1) touches: floor/ceil, clipped to the image."""
+        h, w = depth.shape
+        x0, y0 = min(max(int(np.floor(box_xyxy[0])), 0), w), min(max(int(np.floor(box_xyxy[1])), 0), h)
+        x1, y1 = min(max(int(np.ceil(box_xyxy[2])), x0), w), min(max(int(np.ceil(box_xyxy[3])), y0), h)
+        return cls(x0=x0, y0=y0, depth=np.ascontiguousarray(depth[y0:y1, x0:x1]))
+
+
+@dataclass(kw_only=True)
 class Instance:
-    """One detected fruit: box (x0, y0, x1, y1) in pixels of the frame, score in [0, 1], class, mask."""
+    """One detected fruit: box (x0, y0, x1, y1) in pixels of the frame, score in [0, 1], class, mask;
+    ``depth`` the frame's depth under the box (so cloud processing needs no copy of the frame)."""
 
     box_xyxy: np.ndarray = array_field("<f4", (4,))
     score: float = 0.0
     class_id: int = 0
     mask: PackedMask | None = None
+    depth: DepthCrop | None = None
 
     def check(self) -> None:
         if not 0.0 <= self.score <= 1.0:
@@ -153,7 +182,12 @@ class Instance:
 
 @dataclass(kw_only=True)
 class Detections:
-    """Dasnet's output for one frame. ``model`` names the model file/version that produced it."""
+    """Dasnet's output for one frame. ``model`` names the model file/version that produced it.
+
+    The frame's camera facts ride along for the stages after recognition: ``depth_scale_m``,
+    ``intrinsics`` and ``T_base_camera`` (the camera mounting, None when the camera does not know it),
+    copied from the Frame. Detections written before these fields existed decode with None/defaults.
+    """
 
     SCHEMA = "pomona.Detections"
 
@@ -163,6 +197,17 @@ class Detections:
     instances: list[Instance] = field(default_factory=list)
     model: str = ""
     T_base_camera: np.ndarray | None = array_field("<f8", (4, 4), default=None)  # the Frame's, passed on
+    depth_scale_m: float = 0.001
+    intrinsics: CameraIntrinsics | None = None
+
+    def check(self) -> None:
+        if not 0 < self.depth_scale_m < 1:
+            raise ValueError("depth_scale_m must be in (0, 1)")
+        if self.intrinsics is not None and (self.intrinsics.width, self.intrinsics.height) != (
+            self.image_width,
+            self.image_height,
+        ):
+            raise ValueError("intrinsics size does not match image_width x image_height")
 
 
 @dataclass(kw_only=True)

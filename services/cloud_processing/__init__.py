@@ -1,7 +1,7 @@
-"""Cloud processing: joins each frame's depth with its detections' masks and turns every fruit into a
-filtered, voxelised, 200-point cloud (``preprocess.preprocess_fruit``).
+"""Cloud processing: turns every detected fruit (its mask and the depth pixels under its box, both riding on
+the Detections) into a filtered, voxelised, 200-point cloud (``preprocess.preprocess_fruit``).
 
-Inputs: ``frame`` (all of them, to cache depth; bounded) and ``detections`` (its worker key).
+Input: ``detections`` only (its worker key): the frame itself never comes here.
 Output: ``clouds`` dispatched to one live grasp-estimation worker. Fruits without a usable cloud are
 listed as rejected with a reason; a frame with none left is reported dropped (``no_valid_cloud``).
 """

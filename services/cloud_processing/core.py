@@ -1,4 +1,5 @@
-"""Pure core of cloud processing: one frame's depth + detections -> clouds and rejections."""
+"""Pure core of cloud processing: one Detections message (masks + the depth under each box) -> clouds and
+rejections."""
 
 from __future__ import annotations
 
@@ -8,28 +9,47 @@ from proto.v1 import messages as m
 from services.cloud_processing.preprocess import PreprocessConfig, points_from_mask, preprocess_fruit
 
 
-def fruit_clouds(
-    depth: np.ndarray,
-    depth_scale_m: float,
-    intr: m.CameraIntrinsics,
-    instances: list[m.Instance],
-    cfg: PreprocessConfig,
-    rng: np.random.Generator,
-) -> tuple[list[m.FruitCloud], list[m.RejectedFruit]]:
-    """depth (H, W) uint16 in units of ``depth_scale_m``; masks from ``instances`` -> clouds in metres, O."""
-    h, w = depth.shape
+def points_from_crops(
+    mask: m.PackedMask, crop: m.DepthCrop, depth_scale_m: float, intr: m.CameraIntrinsics
+) -> np.ndarray:
+    """The masked pixels' depth crop back-projected: (M, 3) float32 metres in the optical frame O.
+
+    The mask's pixels outside the depth crop have no reading. The crop's offset moves the principal point
+    (u_frame = u_crop + x0), so the points are those of the full frame.
+    """
+    dh, dw = crop.depth.shape
+    window = np.zeros((dh, dw), bool)  # the mask, in the depth crop's pixels
+    mx0, my0 = mask.x0 - crop.x0, mask.y0 - crop.y0
+    bits = mask.to_crop()
+    r0, c0 = max(my0, 0), max(mx0, 0)
+    r1, c1 = min(my0 + mask.height, dh), min(mx0 + mask.width, dw)
+    if r1 > r0 and c1 > c0:
+        window[r0:r1, c0:c1] = bits[r0 - my0 : r1 - my0, c0 - mx0 : c1 - mx0]
     depth_mm = (
-        depth
+        crop.depth
         if depth_scale_m == 0.001
-        else np.round(depth.astype(np.float64) * depth_scale_m * 1000).astype(np.uint16)
+        else np.round(crop.depth.astype(np.float64) * depth_scale_m * 1000).astype(np.uint16)
     )
+    return points_from_mask(window, depth_mm, intr.fx, intr.fy, intr.cx - crop.x0, intr.cy - crop.y0)
+
+
+def fruit_clouds(
+    det: m.Detections, cfg: PreprocessConfig, rng: np.random.Generator
+) -> tuple[list[m.FruitCloud], list[m.RejectedFruit]]:
+    """Every instance with a mask and a depth crop -> a cloud (metres, O), or a rejection with a reason.
+
+    ``det.intrinsics`` must be set (recognition copies it from the Frame).
+    """
+    assert det.intrinsics is not None, "Detections without intrinsics"
     clouds, rejected = [], []
-    for i, inst in enumerate(instances):
-        mask = inst.mask.to_full(h, w) if inst.mask is not None else None
-        if mask is None or not mask.any():
+    for i, inst in enumerate(det.instances):
+        if inst.mask is None or inst.mask.width == 0 or inst.mask.height == 0:
             rejected.append(m.RejectedFruit(detection_index=i, reason="empty_mask"))
             continue
-        pts = points_from_mask(mask, depth_mm, intr.fx, intr.fy, intr.cx, intr.cy)
+        if inst.depth is None:
+            rejected.append(m.RejectedFruit(detection_index=i, reason="no_depth"))
+            continue
+        pts = points_from_crops(inst.mask, inst.depth, det.depth_scale_m, det.intrinsics)
         res = preprocess_fruit(pts, cfg, rng)
         if res.points is None:
             rejected.append(m.RejectedFruit(detection_index=i, reason=res.reject_reason or "rejected"))

@@ -4,6 +4,8 @@ import logging
 import time
 from pathlib import Path
 
+import numpy as np
+
 from proto.v1 import keys
 from proto.v1 import messages as m
 from services.recognition.config import RecognitionConfig
@@ -14,21 +16,33 @@ from services.runtime.service import Stage
 log = logging.getLogger(__name__)
 
 
-def detections_message(
-    header: m.Header, result, image_hw: tuple[int, int], model_name: str
-) -> list[m.Instance]:
-    """RecognitionResult -> wire instances with packed masks cropped to their extent."""
+def detections_message(frame: m.Frame, result, header: m.Header, model_name: str) -> m.Detections:
+    """RecognitionResult on ``frame`` -> the wire Detections: per instance the box, the score clamped to
+    [0, 1], the mask packed to its extent and the frame's depth under the box; the frame's camera facts
+    (depth scale, intrinsics, mounting) copied along. ``header`` is the outgoing header."""
+    h, w = frame.color.shape[:2]
     instances = []
     for i in range(len(result.scores)):
+        box = result.boxes_xyxy[i].astype(np.float32)
         instances.append(
             m.Instance(
-                box_xyxy=result.boxes_xyxy[i].astype("float32"),
+                box_xyxy=box,
                 score=float(min(max(result.scores[i], 0.0), 1.0)),
                 class_id=int(result.class_ids[i]),
                 mask=m.PackedMask.from_full(result.masks[i]),
+                depth=m.DepthCrop.under_box(frame.depth, box),
             )
         )
-    return instances
+    return m.Detections(
+        header=header,
+        image_width=w,
+        image_height=h,
+        instances=instances,
+        model=model_name,
+        depth_scale_m=frame.depth_scale_m,
+        intrinsics=frame.intrinsics,
+        T_base_camera=frame.T_base_camera,
+    )
 
 
 class Recognition(Stage):
@@ -71,14 +85,5 @@ class Recognition(Stage):
         if len(result.scores) == 0:
             self.report_drop(frame.header, "no_fruit")
             return
-        h, w = frame.color.shape[:2]
-        self.publish(
-            m.Detections(
-                header=self.stamp(frame.header, recv_ns, m.Detections.SCHEMA),
-                image_width=w,
-                image_height=h,
-                instances=detections_message(frame.header, result, (h, w), ""),
-                model=str(self.model.path.name),
-                T_base_camera=frame.T_base_camera,
-            )
-        )
+        header = self.stamp(frame.header, recv_ns, m.Detections.SCHEMA)
+        self.publish(detections_message(frame, result, header, str(self.model.path.name)))

@@ -150,15 +150,6 @@ def test_bad_input_is_counted_and_every_service_stays_up(pipeline):
             "data": np.full((h, w), np.nan, np.float32).tobytes(),
         }
         bus.put(keys.FRAME, keys.FRAME.worker_key(r, c, "recognition-0"), msgpack.packb(nan_depth))
-        zero = m.Frame(
-            header=m.make_header(m.Frame.SCHEMA, r, c, 10_000, time.time_ns()),
-            color=color,
-            depth=np.zeros((h, w), np.uint16),
-            intrinsics=intr,
-        )
-        bus.put(
-            keys.FRAME, keys.FRAME.any_key(r, c).replace("/**", ""), codec.encode(zero)
-        )  # depth cache only
         empty = m.Detections(
             header=m.make_header(m.Detections.SCHEMA, r, c, 10_000, time.time_ns()),
             image_width=w,
@@ -170,6 +161,7 @@ def test_bad_input_is_counted_and_every_service_stays_up(pipeline):
                     mask=m.PackedMask.from_full(np.zeros((h, w), bool)),
                 )
             ],
+            intrinsics=intr,
         )
         bus.put(keys.DETECTIONS, keys.DETECTIONS.worker_key(r, c, "cloud_processing-0"), codec.encode(empty))
         time.sleep(2.0)
