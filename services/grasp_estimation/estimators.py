@@ -308,12 +308,12 @@ class PointNetEstimator:
     method = "pointnet"
 
     def __init__(self, model_path: Path, intra_op_threads: int = 1, cfg: PointNetConfig = PointNetConfig()):
-        import onnxruntime as ort
-
-        from services.runtime.onnx_meta import ModelMetadataError, read_metadata, require
+        from services.runtime.onnx_meta import ModelMetadataError, require, session_metadata
+        from services.runtime.onnx_session import create_session
 
         self.model_path = Path(model_path)
-        self.meta = read_metadata(self.model_path)
+        self.session = create_session(self.model_path, intra_op_threads=intra_op_threads)
+        self.meta = session_metadata(self.session)
         require(self.meta, self.model_path, model=POINTNET_MODEL_NAME)
         for key in ("scale_m", "n_points"):
             if key not in self.meta:
@@ -326,10 +326,6 @@ class PointNetEstimator:
                 f"{self.model_path}: metadata field 'input_frame' is {self.input_frame!r}"
             )
         self.cfg = cfg
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = int(intra_op_threads)
-        opts.inter_op_num_threads = 1
-        self.session = ort.InferenceSession(str(self.model_path), opts, providers=["CPUExecutionProvider"])
         self.input_name = self.session.get_inputs()[0].name
 
     def run_unit(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

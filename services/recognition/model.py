@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from services.runtime.onnx_meta import ModelMetadataError, read_metadata, require
+from services.runtime.onnx_session import create_session
 from services.runtime.paths import models_dir
 
 LETTERBOX_FILL = 114
@@ -286,19 +287,13 @@ class DasnetModel:
 
         Raises ModelMetadataError when the file or its metadata is wrong.
         """
-        import onnxruntime as ort
-
         path = Path(path) if path is not None else models_dir() / "dasnet.onnx"
         meta = read_metadata(path)
         require(meta, path, model="dasnet", format_version=FORMAT_VERSION)
         for f in REQUIRED_FIELDS:
             if f not in meta:
                 raise ModelMetadataError(f"{path}: metadata field '{f}' is missing")
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = intra_op_threads
-        opts.inter_op_num_threads = 1
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        sess = create_session(path, intra_op_threads=intra_op_threads)
         shape = sess.get_inputs()[0].shape
         S = int(meta["input_size"])
         fixed = [d for d in shape[1:3] if isinstance(d, int)]

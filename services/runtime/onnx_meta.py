@@ -10,17 +10,9 @@ class ModelMetadataError(ValueError):
     """The model file is missing, unreadable, or its metadata is not what the service expects."""
 
 
-def read_metadata(onnx_path: Path) -> dict[str, object]:
-    import onnxruntime as ort
-
-    path = Path(onnx_path)
-    if not path.is_file():
-        raise ModelMetadataError(f"{path}: model file not found")
-    try:
-        sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    except Exception as exc:  # onnxruntime raises several unrelated types
-        raise ModelMetadataError(f"{path}: not a loadable ONNX model: {exc}") from exc
-    raw = sess.get_modelmeta().custom_metadata_map
+def session_metadata(session) -> dict[str, object]:
+    """The custom metadata of an open session, JSON values decoded."""
+    raw = session.get_modelmeta().custom_metadata_map
     meta: dict[str, object] = {}
     for key, value in raw.items():
         try:
@@ -28,6 +20,12 @@ def read_metadata(onnx_path: Path) -> dict[str, object]:
         except json.JSONDecodeError:
             meta[key] = value
     return meta
+
+
+def read_metadata(onnx_path: Path) -> dict[str, object]:
+    from services.runtime.onnx_session import create_session
+
+    return session_metadata(create_session(Path(onnx_path)))
 
 
 def require(meta: dict[str, object], path: Path, **expected: object) -> None:
