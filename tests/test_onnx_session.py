@@ -28,7 +28,7 @@ def test_missing_and_broken_files_are_named(tmp_path):
         create_session(tmp_path / "none.onnx")
     junk = tmp_path / "junk.onnx"
     junk.write_bytes(b"not a model")
-    with pytest.raises(ModelMetadataError, match="junk.onnx: not a loadable ONNX model"):
+    with pytest.raises(ModelMetadataError, match=r"junk\.onnx: not a loadable ONNX model"):
         create_session(junk)
 
 

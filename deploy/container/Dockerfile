@@ -20,6 +20,7 @@ WORKDIR /opt/pomona
 COPY pyproject.toml README.m[d] ./
 COPY proto proto
 COPY services services
+COPY deploy/pipeline.toml deploy/pipeline.toml
 # exporters/ (the torch side) is not copied: nothing under services/ or proto/ imports it.
 # Runtime dependencies only (the `train` extra would bring torch).
 RUN pip install --no-cache-dir .

@@ -1,8 +1,6 @@
+from services.camera_ingest.config import CameraIngestConfig
+from services.camera_ingest.service import CameraIngest
 from services.runtime.entry import service_main
 
 if __name__ == "__main__":
-    raise SystemExit(
-        service_main(
-            "services.camera_ingest.service:CameraIngest", "services.camera_ingest.config:CameraIngestConfig"
-        )
-    )
+    raise SystemExit(service_main(CameraIngest, CameraIngestConfig))

@@ -12,6 +12,7 @@ from proto.v1 import messages as m
 from services.camera_ingest.config import CameraIngestConfig
 from services.camera_ingest.sources import RawFrame, Source, make_source
 from services.runtime.bus import Bus
+from services.runtime.graph import load_pipeline
 from services.runtime.service import Dispatcher, Service
 
 log = logging.getLogger(__name__)
@@ -48,7 +49,9 @@ class CameraIngest(Service):
     def setup(self) -> None:
         if self.source is None:
             self.source = make_source(self.cfg.source, self.cfg)
-        self.dispatcher = Dispatcher(self.bus, self.robot, "recognition")
+        target = load_pipeline().dispatch_target(self.name)
+        assert target is not None, "deploy/pipeline.toml: camera_ingest must send to a scalable stage"
+        self.dispatcher = Dispatcher(self.bus, self.robot, target)
         self._handles.append(self.dispatcher)
         self._pick_positions: dict[int, np.ndarray] = {}  # command id -> grasp position, base frame
         self.removed_apples: list[int] = []
@@ -111,7 +114,7 @@ class CameraIngest(Service):
         worker = self.dispatcher.choose(frame.header.frame_id)
         if worker is None:
             self.bus.put(keys.FRAME, self.key(keys.FRAME), payload)
-            self.report_drop(frame.header, "no_worker", "no live recognition instance")
+            self.report_drop(frame.header, "no_worker", "no live instance of the next stage")
         else:
             self.bus.put(keys.FRAME, keys.FRAME.worker_key(self.robot, self.camera, worker), payload)
             self.metrics.count_out()

@@ -19,7 +19,6 @@ class CloudProcessing(Stage):
     name = "cloud_processing"
     input_topic = keys.DETECTIONS
     output_topic = keys.CLOUDS
-    downstream = "grasp_estimation"
 
     def __init__(self, cfg: CloudProcessingConfig, bus: Bus | None = None) -> None:
         super().__init__(cfg.common, bus)

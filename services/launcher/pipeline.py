@@ -30,30 +30,20 @@ from proto.v1 import messages as m
 from services.runtime.accounting import CameraLedgers, trail_latency
 from services.runtime.bus import open_bus
 from services.runtime.config import BusConfig
+from services.runtime.graph import load_pipeline
 
 log = logging.getLogger(__name__)
 
 REPO = Path(__file__).resolve().parents[2]
 
+# Every table below comes from the pipeline description (deploy/pipeline.toml, services.runtime.graph).
+GRAPH = load_pipeline()
 # Start order: consumers first, so the camera's first frame finds live workers.
-SERVICES = (
-    "arm_controller",
-    "pose_consumer",
-    "grasp_estimation",
-    "cloud_processing",
-    "recognition",
-    "camera_ingest",
-)
-SCALABLE = ("recognition", "cloud_processing", "grasp_estimation")
-# /metrics ports (deploy/prometheus/prometheus.yml scrapes these). Worker k of a stage: base + 10 * k.
-METRICS_PORTS = {
-    "camera_ingest": 9101,
-    "recognition": 9102,
-    "cloud_processing": 9103,
-    "grasp_estimation": 9104,
-    "pose_consumer": 9105,
-    "arm_controller": 9106,
-}
+SERVICES = tuple(reversed(GRAPH.names()))
+SCALABLE = tuple(s.name for s in GRAPH.stages if s.scalable)
+# /metrics ports (the Prometheus targets scrape these). Worker k of a stage: base + 10 * k.
+METRICS_PORTS = {s.name: s.metrics_port for s in GRAPH.stages}
+SOURCE = GRAPH.stages[0].name  # the stage without inputs (the camera): started last, by start_camera
 ROUTER_PORT = 7447
 
 
@@ -137,7 +127,7 @@ class Pipeline:
         args = [
             sys.executable,
             "-m",
-            f"services.{service}",
+            GRAPH.stage(service).module,
             "--set",
             f'common.bus.connect=["{self.endpoint}"]',
             "--set",
@@ -167,13 +157,13 @@ class Pipeline:
     def start_all(self, camera_sets: list[str] | None = None) -> None:
         self.start_router()
         for service in SERVICES:
-            if service == "camera_ingest":
+            if service == SOURCE:
                 continue
-            for k in range(self.opts.workers.get(service, 1) if service in SCALABLE else 1):
+            for k in range(instances(self.opts, service)):
                 self.start_service(service, k)
 
     def start_camera(self, camera_sets: list[str] | None = None) -> ServiceProcess:
-        return self.start_service("camera_ingest", 0, camera_sets)
+        return self.start_service(SOURCE, 0, camera_sets)
 
     def dead(self) -> list[ServiceProcess]:
         return [p for p in self.procs if p.proc.poll() is not None]
@@ -329,8 +319,14 @@ def wait_live(pipe: Pipeline, obs: Observer, expected: dict[str, int], timeout_s
         time.sleep(0.1)
 
 
+def instances(opts: PipelineOptions, service: str) -> int:
+    """Workers of ``service`` to start: ``opts.workers`` for a scalable stage, else the description's."""
+    spec = GRAPH.stage(service)
+    return opts.workers.get(service, spec.instances) if spec.scalable else spec.instances
+
+
 def expected_instances(opts: PipelineOptions) -> dict[str, int]:
-    return {s: opts.workers.get(s, 1) for s in SERVICES if s != "camera_ingest"}
+    return {s: instances(opts, s) for s in SERVICES if s != SOURCE}
 
 
 @contextmanager

@@ -49,7 +49,6 @@ class Recognition(Stage):
     name = "recognition"
     input_topic = keys.FRAME
     output_topic = keys.DETECTIONS
-    downstream = "cloud_processing"
 
     def __init__(self, cfg: RecognitionConfig, bus: Bus | None = None, model=None) -> None:
         super().__init__(cfg.common, bus)

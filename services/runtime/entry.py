@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 import logging
 import sys
 
@@ -11,15 +10,9 @@ from services.runtime.config import ConfigError, load_config, parse_set_options
 from services.runtime.logs import setup_logging
 
 
-def _load(path: str):
-    module, name = path.split(":")
-    return getattr(importlib.import_module(module), name)
-
-
-def service_main(service_path: str, config_path: str, argv: list[str] | None = None) -> int:
-    service_cls, config_cls = _load(service_path), _load(config_path)
+def service_main(service_cls: type, config_cls: type, argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
-        prog=f"python -m {service_path.split(':')[0].rsplit('.', 1)[0]}",
+        prog=f"python -m {service_cls.__module__.rsplit('.', 1)[0]}",
         description=(service_cls.__doc__ or sys.modules[service_cls.__module__].__doc__ or "").strip()
         or f"Pomona {service_cls.name} service",
     )

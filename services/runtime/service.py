@@ -29,6 +29,7 @@ from proto.v1 import keys
 from proto.v1 import messages as m
 from services.runtime.bus import Bus, Closeable, open_bus
 from services.runtime.config import CommonConfig
+from services.runtime.graph import load_pipeline
 from services.runtime.metrics import ServiceMetrics, service_metrics
 
 log = logging.getLogger(__name__)
@@ -270,21 +271,18 @@ class Service:
 class Stage(Service):
     """A pipeline stage: one latest-value input topic, processed one message at a time.
 
-    ``downstream`` names the service that consumes this stage's output; outputs are dispatched to one of
-    its live workers. Subclasses implement :meth:`process`.
+    Where the output goes comes from the pipeline description (``deploy/pipeline.toml``): when the stage
+    it sends to is scalable, each output goes to one of its live workers. Subclasses implement
+    :meth:`process`.
     """
 
     input_topic: keys.Topic
     output_topic: keys.Topic | None = None
-    downstream: str | None = None
 
     def setup(self) -> None:
         self._slot = LatestSlot()
-        self._dispatcher = (
-            Dispatcher(self.bus, self.robot, self.downstream)
-            if self.downstream and self.output_topic
-            else None
-        )
+        self.downstream = load_pipeline().dispatch_target(self.name) if self.output_topic else None
+        self._dispatcher = Dispatcher(self.bus, self.robot, self.downstream) if self.downstream else None
         if self._dispatcher is not None:
             self._handles.append(self._dispatcher)
         key = self.input_topic.worker_key(self.robot, self.camera, self.instance)

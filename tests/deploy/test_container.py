@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-from services.launcher.pipeline import METRICS_PORTS, SERVICES
+from services.launcher.pipeline import GRAPH, METRICS_PORTS, SERVICES
 from tests.deploy.conftest import DEPLOY, REPO, child_env, need_tool
 
 CONTAINER = DEPLOY / "container"
@@ -48,7 +48,7 @@ def test_compose_has_every_service_and_the_monitoring():
 def test_compose_command_runs(service):
     """The compose command line, with this checkout's config, is accepted by the service's entry point."""
     cmd = list(compose()["services"][service]["command"])
-    assert cmd[0] == f"services.{service}"
+    assert cmd[0] == GRAPH.stage(service).module
     assert cmd[1] == f"--config=/etc/pomona/{service}.toml"
     assert f"--set=common.metrics.port={METRICS_PORTS[service]}" in cmd
     cmd[1] = f"--config={DEPLOY / 'config' / f'{service}.toml'}"

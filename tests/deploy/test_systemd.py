@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from services.launcher.pipeline import METRICS_PORTS, SCALABLE, SERVICES, metrics_port
+from services.launcher.pipeline import GRAPH, METRICS_PORTS, SCALABLE, SERVICES, metrics_port
 from tests.deploy.conftest import DEPLOY, REPO, child_env, need_tool
 
 UNITS = DEPLOY / "systemd"
@@ -86,8 +86,8 @@ def test_service_unit(service):
         assert one(unit, "Install", "DefaultInstance") == "0"
 
     argv = shlex.split(one(unit, "Service", "ExecStart"))
-    assert argv[:3] == [VENV_PYTHON, "-m", f"services.{service}"]
-    assert importlib.util.find_spec(f"services.{service}.__main__") is not None
+    assert argv[:3] == [VENV_PYTHON, "-m", GRAPH.stage(service).module]
+    assert importlib.util.find_spec(f"{GRAPH.stage(service).module}.__main__") is not None
     config = argv[argv.index("--config") + 1]
     assert config == f"/etc/pomona/{service}.toml"
     assert (DEPLOY / "config" / f"{service}.toml").is_file()

@@ -1,5 +1,5 @@
 # Every Pomona service instance on this box: one group per service, labelled service=<name> (the alert
-# rules and dashboard group `up` by it). Ports: services/launcher/pipeline.py METRICS_PORTS, worker k
+# rules and dashboard group `up` by it). Ports: deploy/pipeline.toml (metrics_port), worker k
 # of a stage at base + 10 k; the systemd units use the same ports.
 #
 # Scaling a stage: after `systemctl enable --now pomona-recognition@1`, add "127.0.0.1:9112" to the

@@ -1,0 +1,135 @@
+"""deploy/pipeline.toml is the one description of the graph: the code and every deploy file agree with it,
+and no service spells another stage's name."""
+
+from __future__ import annotations
+
+import ast
+import importlib
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+
+from services.launcher import pipeline as launcher
+from services.runtime.graph import PipelineFileError, load_pipeline, parse_pipeline
+from services.runtime.service import Service, Stage
+from tests.deploy.conftest import DEPLOY, REPO
+
+GRAPH = load_pipeline()
+NAMES = GRAPH.names()
+
+
+def service_class(module: str) -> type:
+    mod = importlib.import_module(f"{module}.service")
+    found = [
+        v
+        for v in vars(mod).values()
+        if isinstance(v, type) and issubclass(v, Service) and v.__module__ == mod.__name__
+    ]
+    assert len(found) == 1, f"{module}.service: expected one Service subclass, found {found}"
+    return found[0]
+
+
+def test_the_shipped_description_is_the_one_loaded():
+    assert GRAPH.path == DEPLOY / "pipeline.toml"
+    assert NAMES[0] == launcher.SOURCE and not GRAPH.stage(launcher.SOURCE).inputs
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_each_stage_s_code_matches_its_entry(name):
+    spec = GRAPH.stage(name)
+    assert importlib.util.find_spec(f"{spec.module}.__main__") is not None
+    cls = service_class(spec.module)
+    assert cls.name == name
+    if issubclass(cls, Stage):
+        assert cls.input_topic in spec.input_topics(), f"{name}: reads {cls.input_topic.name}"
+        assert cls.output_topic is spec.output_topic(), f"{name}: writes {cls.output_topic}"
+
+
+def test_dispatch_targets_follow_the_description():
+    assert [GRAPH.dispatch_target(n) for n in NAMES] == [
+        GRAPH.stage(n).sends_to if GRAPH.stage(GRAPH.stage(n).sends_to).scalable else None for n in NAMES
+    ]
+    # Every scalable stage is fed by dispatch (otherwise its workers would each get every message).
+    fed = {GRAPH.dispatch_target(n) for n in NAMES}
+    assert {s.name for s in GRAPH.stages if s.scalable} <= fed
+
+
+def test_no_service_spells_another_stage_s_name():
+    offenders = []
+    for path in sorted((REPO / "services").rglob("*.py")):
+        rel = path.relative_to(REPO)
+        if len(rel.parts) < 3 or rel.parts[1] not in (*NAMES, "runtime") or rel.name == "graph.py":
+            continue  # the stages and their runtime; the CLI, offline tools and launcher name stages for users
+        own = rel.parts[1]
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Constant) and node.value in NAMES and node.value != own:
+                offenders.append(f"{rel}:{node.lineno}: {node.value!r}")
+    assert offenders == [], "stage names belong in deploy/pipeline.toml:\n" + "\n".join(offenders)
+
+
+def test_launcher_tables_come_from_the_description():
+    assert tuple(reversed(NAMES)) == launcher.SERVICES
+    assert {s.name: s.metrics_port for s in GRAPH.stages} == launcher.METRICS_PORTS
+    assert set(launcher.SCALABLE) == {s.name for s in GRAPH.stages if s.scalable}
+    opts = launcher.PipelineOptions(workers={"recognition": 3, "pose_consumer": 2})
+    assert launcher.expected_instances(opts)["recognition"] == 3
+    assert launcher.expected_instances(opts)["pose_consumer"] == 1  # not scalable: the description's
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_systemd_unit_runs_the_stage_s_module_on_its_port(name):
+    spec = GRAPH.stage(name)
+    stem = "pomona-" + name.replace("_", "-")
+    unit = DEPLOY / "systemd" / (f"{stem}@.service" if spec.scalable else f"{stem}.service")
+    text = unit.read_text().replace("\\\n", " ")
+    exec_start = re.search(r"^ExecStart=(.+)$", text, re.M)[1]
+    assert shlex.split(exec_start)[1:3] == ["-m", spec.module]
+    port = re.search(r"^Environment=METRICS_PORT=(\S+)$", text, re.M)[1]
+    for k in range(3 if spec.scalable else 1):
+        assert int(port.replace("%i", str(k))) == spec.metrics_port + 10 * k
+
+
+def test_compose_and_prometheus_targets_match():
+    yaml = pytest.importorskip("yaml", reason="PyYAML is not installed (pip install pyyaml)")
+    services = yaml.safe_load((DEPLOY / "container" / "compose.yaml").read_text())["services"]
+    for spec in GRAPH.stages:
+        cmd = services[spec.name]["command"]
+        assert cmd[0] == spec.module and f"--set=common.metrics.port={spec.metrics_port}" in cmd
+    targets = yaml.safe_load((DEPLOY / "prometheus" / "targets" / "pomona.yml").read_text())
+    assert {g["labels"]["service"]: g["targets"] for g in targets} == {
+        s.name: [f"127.0.0.1:{s.metrics_port}"] for s in GRAPH.stages
+    }
+    dns = yaml.safe_load((DEPLOY / "container" / "prometheus.yml").read_text())
+    found = {c["names"][0]: c["port"] for job in dns["scrape_configs"] for c in job["dns_sd_configs"]}
+    assert found == {s.name: s.metrics_port for s in GRAPH.stages}
+
+
+def test_dockerfile_ships_the_description():
+    assert (
+        "COPY deploy/pipeline.toml deploy/pipeline.toml" in (DEPLOY / "container" / "Dockerfile").read_text()
+    )
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda t: t.replace('sends_to = "recognition"', 'sends_to = "nowhere"'), "is not a stage"),
+        (lambda t: t.replace('output = "clouds"', 'output = "grasps"'), "does not take its output"),
+        (lambda t: t.replace('inputs = ["frame"]', 'inputs = ["frames"]'), "no topic 'frames'"),
+        (lambda t: t.replace("metrics_port = 9103", "metrics_port = 9102"), "metrics ports repeat"),
+        (lambda t: t.replace("scalable = true", 'scalable = "yes"', 1), "field 'scalable' must be a bool"),
+        (
+            lambda t: t.replace("instances = 1\nmetrics_port = 9105", "instances = 2\nmetrics_port = 9105"),
+            "instances must be 1",
+        ),
+        (lambda t: t + "\n[extra]\n", "expected only [[stage]] tables"),
+    ],
+)
+def test_a_wrong_description_is_named(tmp_path: Path, edit, message):
+    bad = tmp_path / "pipeline.toml"
+    bad.write_text(edit((DEPLOY / "pipeline.toml").read_text()))
+    with pytest.raises(PipelineFileError, match=re.escape(message)) as err:
+        parse_pipeline(bad)
+    assert str(bad) in str(err.value)
