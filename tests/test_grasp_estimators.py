@@ -105,7 +105,7 @@ def test_factory_errors():
     assert GRASP_METHODS == ("pointnet", "ransac", "hough")
     with pytest.raises(ValueError, match="unknown grasp method"):
         make_estimator("icp")
-    with pytest.raises(ValueError, match="unknown option"):
+    with pytest.raises(ValueError, match="unknown field"):
         make_estimator("ransac", radius=3)
     with pytest.raises(ValueError, match="points must be"):
         make_estimator("ransac").estimate(np.zeros((200, 3), np.float32))

@@ -234,6 +234,7 @@ def test_grasp_estimation_ransac_publishes_base_frame_poses():
             m.FruitCloud(detection_index=1, points=pts[:50], centre_m=pts.mean(0)),
         ],
         n_detections=2,
+        T_base_camera=default_T_base_camera(),
     )
     hub.deliver(keys.CLOUDS.worker_key(ROBOT, CAMERA, "g1"), codec.encode(clouds))
     svc.step()
@@ -243,6 +244,12 @@ def test_grasp_estimation_ransac_publishes_base_frame_poses():
     assert abs(g.radius_m - 0.04) < 0.003 and np.linalg.norm(g.centre_m - [0.05, 0.0, 0.9]) < 0.005
     assert np.allclose(g.T_base_grasp, default_T_base_camera() @ g.T_camera_grasp)
     assert counter(svc, "pomona_fruits_rejected_total", reason="bad_point_count") == 1
+    # Without a mounting on the clouds there is no base-frame pose (the pose consumer rejects it).
+    clouds.T_base_camera = None
+    clouds.header.frame_id = 4
+    hub.deliver(keys.CLOUDS.worker_key(ROBOT, CAMERA, "g1"), codec.encode(clouds))
+    svc.step()
+    assert codec.decode(out[1][1], m.GraspPoses).grasps[0].T_base_grasp is None
 
 
 def grasp_poses(frame_id: int, positions, radius=0.04, theta=0.0, stamp_ns=None) -> m.GraspPoses:
@@ -295,13 +302,16 @@ def test_pose_consumer_checks_dedups_orders_and_accounts():
             )
         ),
     )
-    hub.deliver(gkey, codec.encode(grasp_poses(8, [])))  # frame 7 never arrives: lost
+    unmounted = grasp_poses(8, [[0.2, 0.1, 0.8]])  # frame 7 never arrives: lost
+    unmounted.grasps[0].T_base_grasp = None  # no camera mounting known: no base-frame pose
+    hub.deliver(gkey, codec.encode(unmounted))
     pc.step()
     rej = {
         r: reg.get_sample_value("pomona_poses_rejected_total", {"reason": r})
         for r in ("outside_workspace", "radius_out_of_range", "angle_out_of_range", "stale")
     }
     assert rej == {"outside_workspace": 1, "radius_out_of_range": 1, "angle_out_of_range": 1, "stale": 1}
+    assert reg.get_sample_value("pomona_poses_rejected_total", {"reason": "no_mounting"}) == 1
     assert len(commands) == 1
     first = codec.decode(commands[0][1], m.ArmCommand)
     assert np.allclose(first.T_base_grasp[:3, 3], (default_T_base_camera() @ np.r_[0.0, 0.0, 0.61, 1.0])[:3])

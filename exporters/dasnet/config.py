@@ -7,7 +7,7 @@ No torch here (the evaluation and bench commands read configs too).
 from __future__ import annotations
 
 import tomllib
-from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -112,19 +112,9 @@ class DasnetConfig:
 
 
 def _fill(cls: type, data: dict[str, Any], where: str) -> Any:
-    known = {f.name: f for f in fields(cls)}
-    kwargs: dict[str, Any] = {}
-    for key, value in data.items():
-        if key not in known:
-            raise ValueError(f"{where}: unknown field '{key}' (known: {', '.join(sorted(known))})")
-        default = getattr(cls(), key)
-        if is_dataclass(default):
-            kwargs[key] = _fill(type(default), value, f"{where}.{key}")
-        elif isinstance(default, tuple):
-            kwargs[key] = tuple(value)
-        else:
-            kwargs[key] = type(default)(value) if default is not None else value
-    return cls(**kwargs)
+    from services.runtime.config import from_dict
+
+    return from_dict(cls, data, where)
 
 
 def from_dict(data: dict[str, Any], where: str = "config") -> DasnetConfig:

@@ -65,12 +65,6 @@ class PointNetGrasp(nn.Module):
 
 
 def model_config_from_dict(d: dict) -> PointNetModelConfig:
-    d = dict(d)
-    for key in ("conv_widths", "fc_widths"):
-        if key in d:
-            d[key] = tuple(int(v) for v in d[key])
-    known = set(PointNetModelConfig.__dataclass_fields__)
-    unknown = sorted(set(d) - known)
-    if unknown:
-        raise ValueError(f"[model] unknown key(s) {unknown}; known: {sorted(known)}")
-    return PointNetModelConfig(**d)
+    from services.runtime.config import from_dict
+
+    return from_dict(PointNetModelConfig, d, "[model]")

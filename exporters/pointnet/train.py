@@ -15,7 +15,7 @@ import math
 import sys
 import time
 import tomllib
-from dataclasses import asdict, fields
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -32,12 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _dataclass_from(cls, section: dict, name: str):
-    known = {f.name: f for f in fields(cls)}
-    unknown = sorted(set(section) - set(known))
-    if unknown:
-        raise ValueError(f"[{name}] unknown key(s) {unknown}; known: {sorted(known)}")
-    kw = {k: tuple(v) if isinstance(v, list) else v for k, v in section.items()}
-    return cls(**kw)
+    from services.runtime.config import from_dict
+
+    return from_dict(cls, section, f"[{name}]")
 
 
 def load_config(path: Path) -> dict:

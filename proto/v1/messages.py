@@ -328,6 +328,7 @@ class ArmStatus:
 
 
 ARM_STATES = ("accepted", "executing", "succeeded", "failed", "rejected")
+ARM_TERMINAL_STATES = ("succeeded", "failed", "rejected")  # the command is over
 
 
 @dataclass(kw_only=True)

@@ -73,7 +73,8 @@ class CameraIngestConfig:
     source: str = "synthetic"  # synthetic | folder | realsense | mcap
     rate_hz: float = 5.0
     max_frames: int = 0  # 0: run until stopped
-    T_base_camera: list[list[float]] = field(default_factory=list)  # empty: not sent
+    # The camera's mounting, sent with every frame (the one place it is configured); empty: the default.
+    T_base_camera: list[list[float]] = field(default_factory=list)  # empty: geometry.default_T_base_camera()
     synthetic: SyntheticSourceConfig = field(default_factory=SyntheticSourceConfig)
     folder: FolderSourceConfig = field(default_factory=FolderSourceConfig)
     realsense: RealSenseSourceConfig = field(default_factory=RealSenseSourceConfig)

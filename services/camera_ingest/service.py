@@ -12,6 +12,7 @@ from proto.v1 import messages as m
 from services.camera_ingest.config import CameraIngestConfig
 from services.camera_ingest.sources import RawFrame, Source, make_source
 from services.runtime.bus import Bus
+from services.runtime.geometry import default_T_base_camera
 from services.runtime.graph import load_pipeline
 from services.runtime.service import Dispatcher, Service
 
@@ -42,7 +43,9 @@ class CameraIngest(Service):
         self.cfg = cfg
         self.source = source
         self.frame_id = 0
-        self.T_base_camera = np.array(cfg.T_base_camera, float) if cfg.T_base_camera else None
+        self.T_base_camera = (
+            np.array(cfg.T_base_camera, float) if cfg.T_base_camera else default_T_base_camera()
+        )
         self._next_s = 0.0
         self.exhausted = False
 

@@ -10,6 +10,7 @@ from services.cloud_processing.config import CloudProcessingConfig
 from services.cloud_processing.core import fruit_clouds
 from services.cloud_processing.preprocess import PreprocessConfig
 from services.runtime.bus import Bus
+from services.runtime.onnx_meta import pointnet_n_points
 from services.runtime.service import Stage
 
 log = logging.getLogger(__name__)
@@ -27,7 +28,7 @@ class CloudProcessing(Stage):
             outlier_factor=cfg.outlier_factor,
             outlier_passes=cfg.outlier_passes,
             voxel_size_m=cfg.voxel_size_m,
-            n_points=cfg.n_points,
+            n_points=cfg.n_points or pointnet_n_points(),
             min_points=cfg.min_points,
         )
 

@@ -11,8 +11,6 @@ class GraspEstimationConfig:
     method: str = "pointnet"  # pointnet | ransac | hough
     model_path: str = ""  # empty: models/pointnet.onnx
     intra_op_threads: int = 1
-    n_points: int = 200  # points per cloud the estimator takes (cloud processing's n_points)
     method_options: dict = field(
         default_factory=dict
     )  # fields of PointNetConfig / RansacConfig / HoughConfig
-    T_base_camera: list[list[float]] = field(default_factory=list)  # empty: geometry.default_T_base_camera()

@@ -14,7 +14,7 @@ model metadata, ×π/4, the radius filter for the paper's failure mode), used by
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -510,11 +510,9 @@ def _fit_each(points: np.ndarray, fit, method: str, cfg) -> GraspEstimate:
 
 
 def _build_cfg(cls, method: str, method_cfg: dict):
-    known = {f.name for f in fields(cls)}
-    unknown = sorted(set(method_cfg) - known)
-    if unknown:
-        raise ValueError(f"make_estimator({method!r}): unknown option(s) {unknown}; known: {sorted(known)}")
-    return cls(**method_cfg)
+    from services.runtime.config import from_dict
+
+    return from_dict(cls, method_cfg, f"{method} options")
 
 
 def make_estimator(method: str, model_path: Path | None = None, intra_op_threads: int = 1, **method_cfg):

@@ -9,13 +9,14 @@ from proto.v1 import keys
 from proto.v1 import messages as m
 from services.grasp_estimation.config import GraspEstimationConfig
 from services.runtime.bus import Bus
-from services.runtime.geometry import default_T_base_camera
+from services.runtime.onnx_meta import pointnet_n_points
 from services.runtime.service import Stage
 
 log = logging.getLogger(__name__)
 
 
 def grasps_from_estimate(clouds: list[m.FruitCloud], est, T_base_camera: np.ndarray | None) -> list[m.Grasp]:
+    """One Grasp per cloud; ``T_base_grasp`` = T_base_camera @ T_camera_grasp when the mounting is known."""
     out = []
     for i, cloud in enumerate(clouds):
         T_cam = np.asarray(est.T_camera_grasp[i], np.float64)
@@ -47,9 +48,6 @@ class GraspEstimation(Stage):
         super().__init__(cfg.common, bus)
         self.cfg = cfg
         self.estimator = estimator
-        self.T_base_camera = (
-            np.array(cfg.T_base_camera, float) if cfg.T_base_camera else default_T_base_camera()
-        )
 
     def load(self) -> None:
         if self.estimator is None:
@@ -62,17 +60,17 @@ class GraspEstimation(Stage):
                 **self.cfg.method_options,
             )
             log.info("grasp method %s", self.cfg.method)
+        # Points per fruit: what the PointNet model takes (its metadata), for every method alike.
+        self.n_points = getattr(self.estimator, "n_points", None) or pointnet_n_points()
 
     def process(self, msg: m.FruitClouds, recv_ns: int) -> None:
-        clouds = [c for c in msg.clouds if c.points.shape[0] == self.cfg.n_points]
+        clouds = [c for c in msg.clouds if c.points.shape[0] == self.n_points]
         for _ in range(len(msg.clouds) - len(clouds)):
             self.metrics.reject_fruit("bad_point_count")
         grasps: list[m.Grasp] = []
         if clouds:
             est = self.estimator.estimate(np.stack([c.points for c in clouds]).astype(np.float32))
-            # The camera's pose per frame when the Frame carried it (odometry), else the fixed mounting.
-            T_base_camera = msg.T_base_camera if msg.T_base_camera is not None else self.T_base_camera
-            grasps = grasps_from_estimate(clouds, est, T_base_camera)
+            grasps = grasps_from_estimate(clouds, est, msg.T_base_camera)
             for g in grasps:
                 for flag in g.flags:
                     self.metrics.reject_fruit(flag)

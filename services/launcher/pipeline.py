@@ -264,7 +264,7 @@ class Observer:
             msg = codec.decode(payload, m.ArmStatus)
         except DecodeError:
             return
-        if msg.state in ("succeeded", "failed", "rejected"):
+        if msg.state in m.ARM_TERMINAL_STATES:
             with self._lock:
                 self.arm[msg.state] += 1
 

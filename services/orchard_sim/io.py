@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from services.runtime.config import from_dict
+
 from .config import CameraConfig
 from .render import AppleTruth, SynthFrame
 
@@ -190,9 +192,9 @@ def load_frame(root: str | Path, index: int) -> SynthFrame:
         raise ValueError(f"load_frame: {paths['instances']} is not a 16-bit instance PNG")
     ann = json.loads(ann_path.read_text())
     try:
-        cam = CameraConfig(**ann["camera"])
-    except (KeyError, TypeError) as exc:
-        raise ValueError(f"load_frame: {ann_path} has no valid 'camera' ({exc})") from exc
+        cam = from_dict(CameraConfig, ann["camera"], f"{ann_path}: camera")
+    except KeyError:
+        raise ValueError(f"load_frame: {ann_path} has no 'camera'") from None
     apples = [apple_from_json(a, str(ann_path)) for a in ann.get("apples", [])]
     true_path = root / "depth_true" / f"{name}.npz"
     depth_true = np.load(true_path)["depth_true_m"] if true_path.exists() else None

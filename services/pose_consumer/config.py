@@ -43,7 +43,6 @@ class PoseConsumerConfig:
     workspace: WorkspaceConfig = field(default_factory=WorkspaceConfig)
     checks: PoseChecks = field(default_factory=PoseChecks)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
-    T_base_camera: list[list[float]] = field(default_factory=list)  # empty: geometry.default_T_base_camera()
     max_queue: int = 32
     command_timeout_s: float = 15.0
     lost_after_s: float = 3.0

@@ -4,8 +4,6 @@ import logging
 import threading
 import time
 
-import numpy as np
-
 from proto import codec
 from proto.v1 import keys
 from proto.v1 import messages as m
@@ -14,13 +12,10 @@ from services.pose_consumer.core import TargetBook, check_grasp
 from services.pose_consumer.tracking import FruitTracker
 from services.runtime.accounting import CameraLedgers, trail_latency
 from services.runtime.bus import Bus
-from services.runtime.geometry import default_T_base_camera
 from services.runtime.metrics import BUDGET_S, pipeline_metrics
 from services.runtime.service import Service
 
 log = logging.getLogger(__name__)
-
-TERMINAL = ("succeeded", "failed", "rejected")
 
 
 class PoseConsumer(Service):
@@ -29,9 +24,6 @@ class PoseConsumer(Service):
     def __init__(self, cfg: PoseConsumerConfig, bus: Bus | None = None) -> None:
         super().__init__(cfg.common, bus)
         self.cfg = cfg
-        self.T_base_camera = (
-            np.array(cfg.T_base_camera, float) if cfg.T_base_camera else default_T_base_camera()
-        )
         self.pipeline = pipeline_metrics(self.metrics.registry)
         self.ledgers = CameraLedgers(lost_after_s=cfg.lost_after_s)
         self.book = TargetBook(cfg.checks, cfg.max_queue, cfg.checks.max_attempts)
@@ -93,13 +85,16 @@ class PoseConsumer(Service):
         self._take_poses(msg, lat.e2e_s)
         self.metrics.observe_processing(time.perf_counter() - t0)
 
-    def _track(self, msg: m.GraspPoses) -> tuple[list[int], list[np.ndarray], m.FruitTracks]:
-        """Base-frame poses of the message's grasps and their fruit ids (0: not a trackable fruit)."""
+    def _track(self, msg: m.GraspPoses) -> tuple[list[int], list[np.ndarray | None], m.FruitTracks]:
+        """Base-frame poses of the message's grasps (None: no mounting known) and their fruit ids (0: not
+        a trackable fruit)."""
         tc = self.cfg.tracking
         poses, centres, rows = [], [], []
         for g in msg.grasps:
-            T = g.T_base_grasp if g.T_base_grasp is not None else self.T_base_camera @ g.T_camera_grasp
+            T = g.T_base_grasp  # the camera's mounting came with the frame
             poses.append(T)
+            if T is None:
+                continue
             # The sphere centre in the base frame: the grasp's camera pose gives the camera's.
             c = np.full(3, np.nan)
             if np.isfinite(T).all() and np.isfinite(g.T_camera_grasp).all():
@@ -140,7 +135,10 @@ class PoseConsumer(Service):
         with self._lock:
             fruit_ids, poses, tracks = self._track(msg)
             for g, T, fruit_id in zip(msg.grasps, poses, fruit_ids):
-                reason = check_grasp(g, T, age_s, self.cfg.checks, self.cfg.workspace)
+                if T is None:  # no camera mounting came with the frame: no base-frame pose
+                    reason = "no_mounting"
+                else:
+                    reason = check_grasp(g, T, age_s, self.cfg.checks, self.cfg.workspace)
                 if reason is None and fruit_id == 0:
                     reason = "not_tracked"
                 if reason is None:
@@ -155,7 +153,7 @@ class PoseConsumer(Service):
 
     # -- the arm ---------------------------------------------------------------------------------
     def _on_status(self, msg: m.ArmStatus, key: str, recv_ns: int) -> None:
-        if msg.state not in TERMINAL:
+        if msg.state not in m.ARM_TERMINAL_STATES:
             return
         with self._lock:
             if self._in_flight and self._in_flight[0] == msg.command_id:

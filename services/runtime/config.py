@@ -62,16 +62,28 @@ class CommonConfig:
 T = typing.TypeVar("T")
 
 
-def _build(cls: type[T], data: dict[str, typing.Any], where: str) -> T:
+def from_dict(cls: type[T], data: dict[str, typing.Any], where: str) -> T:
+    """The one dict -> dataclass loader (service configs, estimator options, training configs).
+
+    Missing fields keep their defaults; nested dataclasses, lists and tuples follow the annotations; an
+    unknown field or a wrong type raises :class:`ConfigError` naming ``where`` and the field.
+    """
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a table, got {data!r}")
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
     if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {unknown}; known: {sorted(names)}")
+        raise ConfigError(
+            f"{where}: unknown field {', '.join(map(repr, unknown))} (known: {', '.join(sorted(names))})"
+        )
     kwargs = {}
     for name, value in data.items():
         kwargs[name] = _coerce(value, hints[name], f"{where}.{name}")
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as exc:  # a __post_init__ check
+        raise ConfigError(f"{where}: {exc}") from None
 
 
 def _coerce(value: typing.Any, hint: typing.Any, where: str) -> typing.Any:
@@ -82,7 +94,7 @@ def _coerce(value: typing.Any, hint: typing.Any, where: str) -> typing.Any:
     if dataclasses.is_dataclass(hint):
         if not isinstance(value, dict):
             raise ConfigError(f"{where}: expected a table, got {value!r}")
-        return _build(hint, value, where)
+        return from_dict(hint, value, where)
     if origin is list:
         (item,) = typing.get_args(hint)
         if not isinstance(value, list):
@@ -118,7 +130,7 @@ def load_config(cls: type[T], path: str | Path | None = None, overrides: dict | 
             raise ConfigError(f"{p}: not valid TOML: {exc}") from None
     if overrides:
         data = _merge(data, overrides)
-    return _build(cls, data, where)
+    return from_dict(cls, data, where)
 
 
 def _merge(base: dict, extra: dict) -> dict:

@@ -37,3 +37,16 @@ def require(meta: dict[str, object], path: Path, **expected: object) -> None:
             raise ModelMetadataError(
                 f"{path}: metadata field '{field}' is {meta[field]!r}, expected {want!r}"
             )
+
+
+def pointnet_n_points(path: Path | None = None) -> int:
+    """Points per fruit the PointNet model takes: its metadata ``n_points`` (default model
+    ``models_dir() / "pointnet.onnx"``). Cloud processing samples this many; grasp estimation expects it."""
+    from services.runtime.paths import models_dir
+
+    path = Path(path) if path is not None else models_dir() / "pointnet.onnx"
+    meta = read_metadata(path)
+    n = meta.get("n_points")
+    if not isinstance(n, int) or n < 1:
+        raise ModelMetadataError(f"{path}: metadata field 'n_points' is {n!r}, expected a positive int")
+    return n
