@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 import types
 
 import numpy as np
@@ -71,10 +72,11 @@ class FakeRealSense:
     stream = types.SimpleNamespace(color="color", depth="depth")
     format = types.SimpleNamespace(rgb8="rgb8", z16="z16")
 
-    def __init__(self):
+    def __init__(self, script=()):
         self.enabled = []
         self.started = self.stopped = False
         self.aligned_to = None
+        self.script = list(script)  # per wait_for_frames: "ok", "no_depth" or "timeout"; then "ok"
 
     def config(self):
         fake = self
@@ -102,11 +104,14 @@ class FakeRealSense:
                 return True
 
         class Frames:
+            def __init__(self, with_depth=True):
+                self.with_depth = with_depth
+
             def get_color_frame(self):
                 return Frame(np.full((4, 6, 3), 7, np.uint8))
 
             def get_depth_frame(self):
-                return Frame(np.full((4, 6), 1234, np.uint16))
+                return Frame(np.full((4, 6), 1234, np.uint16)) if self.with_depth else None
 
         class Profile:
             def get_device(self):
@@ -128,7 +133,10 @@ class FakeRealSense:
                 return Profile()
 
             def wait_for_frames(self):
-                return Frames()
+                step = fake.script.pop(0) if fake.script else "ok"
+                if step == "timeout":
+                    raise RuntimeError("Frame didn't arrive within 5000")
+                return Frames(with_depth=step != "no_depth")
 
             def stop(self):
                 fake.stopped = True
@@ -150,6 +158,30 @@ def test_realsense_source_with_a_fake_device():
     assert f.color.shape == (4, 6, 3) and int(f.depth[0, 0]) == 1234
     src.close()
     assert rs.stopped
+
+
+def test_a_missed_realsense_frame_is_counted_and_the_camera_goes_on():
+    """A frameset without depth, or a timeout, is one missed frame, not the end of the stream."""
+    rs = FakeRealSense(script=["ok", "no_depth", "timeout", "ok"])
+    src = RealSenseSource(RealSenseSourceConfig(width=6, height=4, fps=30), rs=rs)
+    hub = FakeHub()
+    got = []
+    hub.subscribers.append((keys.FRAME.any_key(), lambda k, p: got.append(codec.decode(p, m.Frame))))
+    FakeBus(hub).declare_token(keys.liveliness_key("harvester1", "recognition", "r0"))
+    cfg = CameraIngestConfig(common=CommonConfig(identity=IdentityConfig(instance="cam-1")), rate_hz=1000.0)
+    cam = CameraIngest(cfg, FakeBus(hub), source=src)
+    cam.start()
+    for _ in range(4):
+        cam.step()
+        time.sleep(0.002)
+    assert not cam.exhausted
+    assert [f.header.frame_id for f in got] == [0, 1]  # ids stay consecutive: nothing was lost on the bus
+    missed = cam.metrics.registry.get_sample_value(
+        "pomona_frames_dropped_total",
+        {"service": "camera_ingest", "instance": "cam-1", "reason": "camera_missed"},
+    )
+    assert missed == 2
+    cam.close()
 
 
 def test_camera_publishes_frames_to_live_recognition_workers_only():

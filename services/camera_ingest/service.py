@@ -10,7 +10,7 @@ from proto.errors import DecodeError
 from proto.v1 import keys
 from proto.v1 import messages as m
 from services.camera_ingest.config import CameraIngestConfig
-from services.camera_ingest.sources import RawFrame, Source, make_source
+from services.camera_ingest.sources import MissedFrameError, RawFrame, Source, make_source
 from services.runtime.bus import Bus
 from services.runtime.geometry import default_T_base_camera
 from services.runtime.graph import load_pipeline
@@ -48,6 +48,7 @@ class CameraIngest(Service):
         )
         self._next_s = 0.0
         self.exhausted = False
+        self._last_miss_log_s = 0.0
 
     def setup(self) -> None:
         if self.source is None:
@@ -100,7 +101,17 @@ class CameraIngest(Service):
             return None
 
     def publish_one(self) -> bool:
-        raw = self.source.read()
+        """Read and publish one frame; False when the source is exhausted."""
+        try:
+            raw = self.source.read()
+        except MissedFrameError as exc:
+            # No frame, so no frame id: counted here; the next read may well succeed.
+            self.metrics.drop("camera_missed")
+            now = time.monotonic()
+            if now - self._last_miss_log_s > 5.0:
+                self._last_miss_log_s = now
+                log.warning("camera missed a frame (counted as camera_missed): %s", exc)
+            return True
         if raw is None:
             return False
         t0 = time.perf_counter()

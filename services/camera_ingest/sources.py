@@ -1,4 +1,6 @@
-"""Frame sources. Each ``read()`` returns a :class:`RawFrame` or None when the source is exhausted."""
+"""Frame sources. Each ``read()`` returns a :class:`RawFrame`, None when the source is exhausted, or
+raises :class:`MissedFrameError` when this one frame did not come (a live camera's timeout or incomplete
+frameset: the source goes on)."""
 
 from __future__ import annotations
 
@@ -36,6 +38,10 @@ class Source(Protocol):
 
 class SourceError(ValueError):
     pass
+
+
+class MissedFrameError(Exception):
+    """No frame this time, but the source is not exhausted (the camera loop counts it and reads on)."""
 
 
 def synthetic_scene(cfg: SyntheticSourceConfig):
@@ -307,11 +313,15 @@ class RealSenseSource:
             distortion=np.asarray(list(intr.coeffs), float),
         )
 
-    def read(self) -> RawFrame | None:
-        frames = self.align.process(self.pipeline.wait_for_frames())
+    def read(self) -> RawFrame:
+        """The next aligned frameset; a live camera is never exhausted, so never None."""
+        try:
+            frames = self.align.process(self.pipeline.wait_for_frames())
+        except RuntimeError as exc:  # pyrealsense2: "Frame didn't arrive within 5000"
+            raise MissedFrameError(f"realsense: {exc}") from None
         color, depth = frames.get_color_frame(), frames.get_depth_frame()
         if not color or not depth:
-            return None
+            raise MissedFrameError("realsense: a frameset without its colour or depth frame")
         # The device clock is in ms; we stamp with the host's clock at arrival (same clock as the trail).
         stamp_ns = time.time_ns()
         return RawFrame(
