@@ -1,7 +1,7 @@
 """Key expressions and QoS of every v1 topic: the only place they are spelled.
 
 Grammar: ``pomona/<robot>/<camera>/<topic>/v1``. A topic consumed by a scalable stage is also published
-to one worker at a time under ``.../<topic>/v1/to/<instance>`` (see ``services.runtime.dispatch``);
+to one worker at a time under ``.../<topic>/v1/to/<instance>`` (see ``services.runtime.service.Dispatcher``);
 a plain subscriber uses :func:`Topic.any_key` to see both.
 Liveliness tokens: ``pomona/<robot>/alive/<service>/<instance>``.
 """

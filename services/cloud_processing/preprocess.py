@@ -1,4 +1,4 @@
-"""The one pre-processing of a fruit's point cloud (DESIGN.md, "Point cloud pre-processing").
+"""The one pre-processing of a fruit's point cloud, as the paper describes it.
 
 mask + aligned depth + intrinsics -> points (``points_from_mask``), then ``preprocess_fruit``:
 drop non-finite and out-of-range points, Euclidean outlier rejection (distance to the cloud centre

@@ -154,7 +154,8 @@ class Pipeline:
         self.procs.append(sp)
         return sp
 
-    def start_all(self, camera_sets: list[str] | None = None) -> None:
+    def start_all(self) -> None:
+        """The router and every service but the camera (started by :meth:`start_camera`)."""
         self.start_router()
         for service in SERVICES:
             if service == SOURCE:

@@ -47,37 +47,9 @@ SWEEP_MM = (1.0, 2.0, 5.0, 10.0, 20.0)
 
 
 def iou3d(centre_a: np.ndarray, radius_a, centre_b: np.ndarray, radius_b) -> np.ndarray:
-    """IoU of the spheres' axis-aligned 3D boxes; centres (..., 3) metres, radii (...). Non-finite -> 0.
-
-    Delegates to ``geometry.sphere_aabb_iou`` when that passes a self-check (identical spheres -> 1);
-    otherwise computes the same quantity here (at the time of writing geometry's box volume was the
-    product over a length-1 axis, 2r instead of (2r)^3; reported to its owner).
-    """
-    if _geometry_iou_ok():
-        iou = geometry.sphere_aabb_iou(centre_a, radius_a, centre_b, radius_b)
-    else:
-        ca, cb = np.asarray(centre_a, np.float64), np.asarray(centre_b, np.float64)
-        ra = np.asarray(radius_a, np.float64)
-        rb = np.asarray(radius_b, np.float64)
-        lo = np.maximum(ca - ra[..., None], cb - rb[..., None])
-        hi = np.minimum(ca + ra[..., None], cb + rb[..., None])
-        inter = np.prod(np.clip(hi - lo, 0.0, None), axis=-1)
-        union = (2 * ra) ** 3 + (2 * rb) ** 3 - inter
-        iou = inter / np.maximum(union, 1e-18)
+    """IoU of the spheres' axis-aligned 3D boxes (``geometry.sphere_aabb_iou``); non-finite -> 0."""
+    iou = geometry.sphere_aabb_iou(centre_a, radius_a, centre_b, radius_b)
     return np.nan_to_num(np.asarray(iou, np.float64), nan=0.0, posinf=0.0, neginf=0.0)
-
-
-_GEOMETRY_IOU_OK: bool | None = None
-
-
-def _geometry_iou_ok() -> bool:
-    global _GEOMETRY_IOU_OK
-    if _GEOMETRY_IOU_OK is None:
-        c = np.zeros((1, 3))
-        same = geometry.sphere_aabb_iou(c, np.array([0.04]), c, np.array([0.04]))
-        half = geometry.sphere_aabb_iou(c, np.array([0.04]), c + np.array([0.04, 0.0, 0.0]), np.array([0.04]))
-        _GEOMETRY_IOU_OK = bool(np.allclose(same, 1.0) and np.allclose(half, 1.0 / 3.0))
-    return _GEOMETRY_IOU_OK
 
 
 def score_estimate(g, centre: np.ndarray, radius: np.ndarray, theta: np.ndarray, phi: np.ndarray) -> dict:

@@ -1,4 +1,4 @@
-"""The one definition of Pomona's grasp geometry (DESIGN.md, "The paper's method").
+"""The one definition of Pomona's grasp geometry: the paper's grasp pose T_GP, in the frames below.
 
 Frames
 - O: camera optical frame (x right, y down, z forward). Every point and centre on the wire is in O.

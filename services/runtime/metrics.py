@@ -1,4 +1,4 @@
-"""Every Prometheus metric of Pomona, named once (DESIGN.md "Metrics").
+"""Every Prometheus metric of Pomona, named once.
 
 Names are ``pomona_<what>_<unit>``; labels are low-cardinality only (service, instance, stage, reason,
 outcome). Each service instance owns an isolated ``CollectorRegistry`` so tests can read exact values.
