@@ -23,7 +23,7 @@ from proto.v1 import keys
 from proto.v1 import messages as m
 from services.runtime.bus import ZenohBus
 from services.runtime.config import BusConfig
-from services.runtime.geometry import T_camera_grasp
+from services.runtime.geometry import T_camera_grasp, default_T_base_camera
 from tests.deploy.conftest import DEPLOY, REPO, child_env, free_port
 
 pytestmark = pytest.mark.integration
@@ -230,6 +230,7 @@ def fresh_grasps(frame_id: int) -> m.GraspPoses:
         theta_rad=0.0,
         phi_rad=0.0,
         T_camera_grasp=T_camera_grasp(pos, 0.0, 0.0),
+        T_base_grasp=default_T_base_camera() @ T_camera_grasp(pos, 0.0, 0.0),  # the camera's mounting
         method="pointnet",
         score=0.9,
     )
