@@ -6,7 +6,6 @@ import time
 import numpy as np
 
 from proto import codec
-from proto.errors import DecodeError
 from proto.v1 import keys
 from proto.v1 import messages as m
 from services.camera_ingest.config import CameraIngestConfig
@@ -61,23 +60,17 @@ class CameraIngest(Service):
         self.removed_apples: list[int] = []
         if hasattr(self.source, "remove_picked"):
             # The closed loop, over the bus: what the arm reports as picked leaves the simulated tree.
-            self._handles.append(
-                self.bus.subscribe(keys.ARM_COMMAND.any_key(self.robot, "*"), self._on_command)
-            )
-            self._handles.append(
-                self.bus.subscribe(keys.ARM_STATUS.any_key(self.robot, "*"), self._on_status)
-            )
+            arm = (keys.ARM_COMMAND, self._on_command), (keys.ARM_STATUS, self._on_status)
+            for topic, handler in arm:
+                self.subscribe(topic, topic.any_key(self.robot, "*"), handler, count_in=False)
 
-    def _on_command(self, key: str, payload: bytes) -> None:
-        cmd = self.decode_or_count(payload, m.ArmCommand, key)
-        if cmd is not None:
-            self._pick_positions[cmd.command_id] = np.asarray(cmd.T_base_grasp, float)[:3, 3]
-            while len(self._pick_positions) > 256:
-                self._pick_positions.pop(next(iter(self._pick_positions)))
+    def _on_command(self, cmd: m.ArmCommand, key: str, recv_ns: int) -> None:
+        self._pick_positions[cmd.command_id] = np.asarray(cmd.T_base_grasp, float)[:3, 3]
+        while len(self._pick_positions) > 256:
+            self._pick_positions.pop(next(iter(self._pick_positions)))
 
-    def _on_status(self, key: str, payload: bytes) -> None:
-        status = self.decode_or_count(payload, m.ArmStatus, key)
-        if status is None or status.state != "succeeded":
+    def _on_status(self, status: m.ArmStatus, key: str, recv_ns: int) -> None:
+        if status.state != "succeeded":
             return
         p = self._pick_positions.pop(status.command_id, None)
         if p is None:
@@ -91,14 +84,6 @@ class CameraIngest(Service):
             )
         else:
             self.removed_apples.append(apple_id)
-
-    def decode_or_count(self, payload: bytes, cls: type, key: str):
-        try:
-            return codec.decode(payload, cls)
-        except DecodeError as exc:
-            self.metrics.bad(exc.reason)
-            log.warning("bad %s on %s: %s", cls.__name__, key, exc)
-            return None
 
     def publish_one(self) -> bool:
         """Read and publish one frame; False when the source is exhausted."""

@@ -2,5 +2,6 @@
 frame in one batch, giving each fruit's sphere and grasp pose.
 
 Input: ``clouds`` (its worker key). Output: ``grasps`` (GraspPoses, reliable) in the camera frame and,
-with ``T_base_camera`` configured, in the robot base frame too.
+with the camera's mounting that came with the frame (``FruitClouds.T_base_camera``), in the robot base
+frame too.
 """

@@ -4,6 +4,8 @@ import logging
 import threading
 import time
 
+import numpy as np
+
 from proto import codec
 from proto.v1 import keys
 from proto.v1 import messages as m
