@@ -124,7 +124,19 @@ def test_box_commands_run_without_torch(tmp_path):
 def test_pipeline_runs_without_torch(tmp_path):
     _require_models()
     env = _torch_blocked_env(tmp_path)
-    r = _pomona(["up", "--frames", "5"], env, timeout_s=240)
+    from tests.integration.conftest import free_metrics_offset, free_port
+
+    # Free ports: the machine may run another pipeline (or an engineer's) on the defaults.
+    args = [
+        "up",
+        "--frames",
+        "5",
+        "--port",
+        str(free_port()),
+        "--metrics-offset",
+        str(free_metrics_offset(30000)),
+    ]
+    r = _pomona([*args, "--no-monitor", "--log-dir", str(tmp_path / "logs")], env, timeout_s=240)
     assert r.returncode == 0, (
         f"pomona up --frames 5 failed without torch:\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}"
     )
