@@ -420,3 +420,21 @@ def test_ur_arm_sequence_with_fake_rtde():
     failing = FakeRTDE(fail_at=1)
     r = URArm(URArmConfig(), control=failing, receive=failing, io=failing).pick(T, 0.04)
     assert not r.success and r.reason == "unreachable"
+
+
+def test_detections_carry_the_depth_under_box_and_mask():
+    frame = frame_msg(1)
+    frame.depth = np.arange(48 * 64, dtype=np.uint16).reshape(48, 64)
+    mask = np.zeros((1, 48, 64), bool)
+    mask[0, 10:20, 28:40] = True  # reaches two pixels left of the box
+    result = RecognitionResult(
+        boxes_xyxy=np.array([[30.0, 10.0, 40.0, 20.0]], np.float32),
+        scores=np.array([1.2], np.float32),  # clamped to 1 on the wire
+        class_ids=np.zeros(1, np.int32),
+        masks=mask,
+    )
+    det = detections_message(frame, result, frame.header, "m.onnx")
+    crop = det.instances[0].depth
+    assert (crop.x0, crop.y0, crop.depth.shape) == (28, 10, (10, 12))
+    assert np.array_equal(crop.depth, frame.depth[10:20, 28:40])
+    assert det.instances[0].score == 1.0 and det.model == "m.onnx"

@@ -18,19 +18,31 @@ log = logging.getLogger(__name__)
 
 def detections_message(frame: m.Frame, result, header: m.Header, model_name: str) -> m.Detections:
     """RecognitionResult on ``frame`` -> the wire Detections: per instance the box, the score clamped to
-    [0, 1], the mask packed to its extent and the frame's depth under the box; the frame's camera facts
+    [0, 1], the mask packed to its extent and the frame's depth under box and mask; the frame's camera facts
     (depth scale, intrinsics, mounting) copied along. ``header`` is the outgoing header."""
     h, w = frame.color.shape[:2]
     instances = []
     for i in range(len(result.scores)):
         box = result.boxes_xyxy[i].astype(np.float32)
+        mask = m.PackedMask.from_full(result.masks[i])
+        # The crop covers the box and the mask both, so every mask pixel has its depth.
+        region = box.astype(np.float64)
+        if mask.width and mask.height:
+            region = np.array(
+                [
+                    min(region[0], mask.x0),
+                    min(region[1], mask.y0),
+                    max(region[2], mask.x0 + mask.width),
+                    max(region[3], mask.y0 + mask.height),
+                ]
+            )
         instances.append(
             m.Instance(
                 box_xyxy=box,
                 score=float(min(max(result.scores[i], 0.0), 1.0)),
                 class_id=int(result.class_ids[i]),
-                mask=m.PackedMask.from_full(result.masks[i]),
-                depth=m.DepthCrop.under_box(frame.depth, box),
+                mask=mask,
+                depth=m.DepthCrop.under_box(frame.depth, region),
             )
         )
     return m.Detections(
