@@ -25,15 +25,6 @@ from services.runtime.bus import Bus, open_bus
 from services.runtime.config import BusConfig, ConfigError, load_config
 from services.runtime.paths import git_revision
 
-# The configs the pipeline services run with (``pomona up`` with a --config-dir): stored in the file.
-SERVICE_CONFIGS = {
-    "camera_ingest": "services.camera_ingest.config:CameraIngestConfig",
-    "recognition": "services.recognition.config:RecognitionConfig",
-    "cloud_processing": "services.cloud_processing.config:CloudProcessingConfig",
-    "grasp_estimation": "services.grasp_estimation.config:GraspEstimationConfig",
-    "pose_consumer": "services.pose_consumer.config:PoseConsumerConfig",
-    "arm_controller": "services.arm_controller.config:ArmControllerConfig",
-}
 MAX_QUEUED_BYTES = 512 * 1024 * 1024  # the writer fell this far behind: drop (counted) rather than swell
 
 
@@ -71,14 +62,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def effective_configs(config_dir: Path | None) -> dict[str, str]:
-    import importlib
+    from services.runtime.graph import load_pipeline
 
     out = {}
-    for service, path in SERVICE_CONFIGS.items():
-        module, name = path.split(":")
-        cls = getattr(importlib.import_module(module), name)
-        toml = config_dir / f"{service}.toml" if config_dir else None
-        out[service] = load_config(cls, toml if toml and toml.is_file() else None)
+    for spec in load_pipeline().stages:  # the configs the pipeline's services run with
+        toml = config_dir / f"{spec.name}.toml" if config_dir else None
+        out[spec.name] = load_config(spec.config_class(), toml if toml and toml.is_file() else None)
     return configs_metadata(out)
 
 

@@ -39,6 +39,26 @@ class StageSpec:
     def output_topic(self) -> keys.Topic:
         return topic_named(self.output)
 
+    def config_class(self) -> type:
+        """The stage's config dataclass: the one in ``<module>.config`` with a ``common`` field."""
+        import dataclasses
+        import importlib
+
+        mod = importlib.import_module(f"{self.module}.config")
+        found = [
+            v
+            for v in vars(mod).values()
+            if isinstance(v, type)
+            and dataclasses.is_dataclass(v)
+            and v.__module__ == mod.__name__
+            and "common" in {f.name for f in dataclasses.fields(v)}
+        ]
+        if len(found) != 1:
+            raise LookupError(
+                f"{mod.__name__}: expected one config dataclass with a 'common' field, got {found}"
+            )
+        return found[0]
+
 
 @dataclass(frozen=True)
 class PipelineSpec:

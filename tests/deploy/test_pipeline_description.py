@@ -7,6 +7,7 @@ import ast
 import importlib
 import re
 import shlex
+import typing
 from pathlib import Path
 
 import pytest
@@ -42,6 +43,7 @@ def test_each_stage_s_code_matches_its_entry(name):
     assert importlib.util.find_spec(f"{spec.module}.__main__") is not None
     cls = service_class(spec.module)
     assert cls.name == name
+    assert typing.get_type_hints(cls.__init__)["cfg"] is spec.config_class()
     if issubclass(cls, Stage):
         assert cls.input_topic in spec.input_topics(), f"{name}: reads {cls.input_topic.name}"
         assert cls.output_topic is spec.output_topic(), f"{name}: writes {cls.output_topic}"
