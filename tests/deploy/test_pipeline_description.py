@@ -135,3 +135,21 @@ def test_a_wrong_description_is_named(tmp_path: Path, edit, message):
     with pytest.raises(PipelineFileError, match=re.escape(message)) as err:
         parse_pipeline(bad)
     assert str(bad) in str(err.value)
+
+
+@pytest.mark.parametrize("router", ["router", "router-remote"])
+def test_hardened_acl_lets_each_stage_publish_its_output(router):
+    """The hardened router's access control follows the description: a stage's certificate may put its
+    output topic and announce its own workers."""
+    import json
+
+    zenoh = pytest.importorskip("zenoh")
+    conf = zenoh.Config.from_json5((DEPLOY / "zenoh" / "hardened" / f"{router}.json5").read_text())
+    acl = json.loads(conf.get_json("access_control"))
+    rules = {r["id"]: r for r in acl["rules"]}
+    for spec in GRAPH.stages:
+        granted = {r for p in acl["policies"] if spec.name in p["subjects"] for r in p["rules"]}
+        put = f"put_{spec.output.replace('/', '_')}"
+        assert put in granted and f"pomona/*/*/{spec.output}/**" in rules[put]["key_exprs"], spec.name
+        assert f"alive_{spec.name}" in granted, spec.name
+        assert (DEPLOY / "zenoh" / "hardened" / f"{spec.name}.json5").is_file()

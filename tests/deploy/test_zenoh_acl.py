@@ -24,6 +24,7 @@ from proto.v1 import messages as m
 from services.runtime.bus import ZenohBus
 from services.runtime.config import BusConfig
 from services.runtime.geometry import T_camera_grasp, default_T_base_camera
+from services.runtime.graph import load_pipeline
 from tests.deploy.conftest import DEPLOY, REPO, child_env, free_port
 
 pytestmark = pytest.mark.integration
@@ -31,14 +32,7 @@ pytestmark = pytest.mark.integration
 ZENOH = DEPLOY / "zenoh"
 HARDENED = ZENOH / "hardened"
 ROBOT, CAMERA = "harvester1", "cam0"
-SERVICES = (
-    "camera_ingest",
-    "recognition",
-    "cloud_processing",
-    "grasp_estimation",
-    "pose_consumer",
-    "arm_controller",
-)
+SERVICES = load_pipeline().names()
 
 
 def localize(name: str, tls_dir: Path, port: int, out_dir: Path) -> Path:
