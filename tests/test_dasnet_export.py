@@ -158,3 +158,55 @@ def test_shipped_model_is_small_and_complete():
     assert not set(meta["split"]["train_photos"]) & set(meta["split"]["val_photos"])
     res = model.detect(np.zeros((480, 640, 3), np.uint8))
     assert res.masks.shape[1:] == (480, 640)
+
+
+def test_dynamic_export_runs_whole_frames_at_the_model_scale(tmp_path: Path):
+    from exporters.dasnet import export
+    from exporters.dasnet.model import Dasnet, DasnetExport
+    from exporters.onnx_common import write_metadata
+
+    torch.manual_seed(0)
+    cfg = _tiny_cfg()
+    cfg.net.image_scale = 0.8
+    wrap = DasnetExport(Dasnet(cfg.net).eval()).eval()
+    path = tmp_path / "tiny_dynamic.onnx"
+    export.to_onnx(wrap, cfg.net.input_size, path, dynamic=True)
+    diff = export.parity(wrap, path, 128, n=2)  # the second image is 64 x 224
+    assert diff["scores"] < 1e-4 and diff["boxes"] < 1e-2, diff
+    write_metadata(path, export.metadata(cfg, None, 0.0, None))
+    model = DasnetModel.load(path, intra_op_threads=1, score_threshold=0.0)
+    assert model.mode == "native" and model.frame_scale == pytest.approx(0.8)
+    res = model.detect(np.zeros((720, 1280, 3), np.uint8), with_masks=True)
+    assert res.masks.shape[1:] == (720, 1280)
+    assert (res.boxes_xyxy[:, [0, 2]] <= 1280).all() and (res.boxes_xyxy[:, [1, 3]] <= 720).all()
+
+
+def test_weights_recovered_from_the_onnx_file_reproduce_it(tmp_path: Path):
+    """BN is folded into the convolutions of the ONNX file; recovery must give back the same function
+    (eval mode), with BN statistics re-measured so that train mode starts close to it."""
+    from exporters.dasnet import export, recover
+    from exporters.dasnet.model import Dasnet, DasnetExport
+    from exporters.onnx_common import write_metadata
+
+    torch.manual_seed(1)
+    cfg = _tiny_cfg()
+    net = Dasnet(cfg.net)
+    for mod in net.modules():  # non-trivial BN statistics, as after training
+        if isinstance(mod, torch.nn.BatchNorm2d):
+            mod.running_mean.uniform_(-0.5, 0.5)
+            mod.running_var.uniform_(0.5, 2.0)
+            mod.weight.data.uniform_(0.5, 1.5)
+            mod.bias.data.uniform_(-0.2, 0.2)
+    wrap = DasnetExport(net.eval()).eval()
+    path = tmp_path / "tiny.onnx"
+    export.to_onnx(wrap, 128, path)
+    write_metadata(path, export.metadata(cfg, None, 0.0, None))
+    _, got, _ = recover.load_folded(path)
+    rng = np.random.default_rng(0)
+    imgs = [rng.integers(0, 256, (128, 128, 3), dtype=np.uint8) for _ in range(3)]
+    assert recover.max_abs_diff(got, path, imgs)["scores"] < 1e-4
+    recover.calibrate_bn(got, imgs)
+    diff = recover.max_abs_diff(got, path, imgs)
+    assert diff["scores"] < 1e-4 and diff["boxes"] < 1e-2, diff
+    bn = got.net.backbone.stem[0][1]
+    assert float(bn.running_var.mean()) != 1.0  # statistics were measured, not left at identity

@@ -36,6 +36,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--no-val", action="store_true", help="skip the validation-split evaluation")
     parser.add_argument(
+        "--dynamic",
+        action="store_true",
+        help="free input height/width (always on for models with net.image_scale > 0)",
+    )
+    parser.add_argument(
         "--data-dir", type=Path, default=None, help="default: services.runtime.paths.data_dir()"
     )
 
@@ -66,13 +71,19 @@ def build(
     return DasnetExport(net.eval()).eval(), cfg, ck
 
 
-def to_onnx(wrap, input_size: int, path: Path) -> None:
+def to_onnx(wrap, input_size: int, path: Path, dynamic: bool = False) -> None:
+    """``dynamic``: height and width of ``image_u8`` are free (multiples of 32), so the runtime can run a
+    whole frame at the model's frame scale; else the input is fixed (1, S, S, 3)."""
     import torch
 
     from exporters.onnx_common import ONNX_OPSET
 
     path.parent.mkdir(parents=True, exist_ok=True)
     dummy = torch.zeros(1, input_size, input_size, 3, dtype=torch.uint8)
+    axes = None
+    if dynamic:
+        axes = {"image_u8": {1: "height", 2: "width"}}
+        axes.update({k: {0: "candidates"} for k in ("boxes", "scores", "class_ids", "mask_logits")})
     with torch.no_grad():
         torch.onnx.export(
             wrap,
@@ -82,19 +93,23 @@ def to_onnx(wrap, input_size: int, path: Path) -> None:
             dynamo=False,
             input_names=["image_u8"],
             output_names=["boxes", "scores", "class_ids", "mask_logits"],
+            dynamic_axes=axes,
         )
 
 
 def parity(wrap, onnx_path: Path, input_size: int, n: int = 3, seed: int = 0) -> dict[str, float]:
-    """Max abs difference torch vs onnxruntime over ``n`` random uint8 images, per output."""
+    """Max abs difference torch vs onnxruntime over ``n`` random uint8 images, per output (dynamic-shape
+    models also at a non-square size)."""
     import onnxruntime as ort
     import torch
 
     sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    dynamic = not all(isinstance(d, int) for d in sess.get_inputs()[0].shape[1:3])
     rng = np.random.default_rng(seed)
     worst = {"boxes": 0.0, "scores": 0.0, "class_ids": 0.0, "mask_logits": 0.0}
-    for _ in range(n):
-        x = rng.integers(0, 256, (1, input_size, input_size, 3), dtype=np.uint8)
+    for i in range(n):
+        h, w = (input_size, input_size) if not (dynamic and i % 2) else (input_size - 64, input_size + 96)
+        x = rng.integers(0, 256, (1, h, w, 3), dtype=np.uint8)
         with torch.no_grad():
             ref = [t.numpy() for t in wrap(torch.from_numpy(x))]
         got = sess.run(None, {"image_u8": x})
@@ -113,7 +128,10 @@ def metadata(cfg, ck, score_threshold: float, metrics: dict | None, extra: dict 
         "format_version": FORMAT_VERSION,
         "variant": cfg.name,
         "input_size": cfg.net.input_size,
-        "input": "image_u8 (1, S, S, 3) uint8 RGB, letterboxed: scale S/max(H, W), top-left, fill 114",
+        "input": "image_u8 (1, h, w, 3) uint8 RGB: the frame resized by image_scale, padded (fill 114) to a "
+        "multiple of 32 px (dynamic models) or cut into S x S tiles",
+        "image_scale": round(cfg.net.frame_scale(), 6),
+        "image_scale_note": "network px per camera-frame px the model was trained at",
         "classes": CLASSES,
         "strides": list(STRIDES),
         "anchors_px": [round(a, 3) for a in cfg.net.scaled_anchors_px()],
@@ -171,13 +189,21 @@ def val_tally(onnx_path: Path, val_photos: list[str], data_root: Path, threads: 
 
 
 def quantize_int8(
-    fp32_path: Path, int8_path: Path, input_size: int, train_photos: list[str], data_root: Path, n_images: int
+    fp32_path: Path,
+    int8_path: Path,
+    input_size: int,
+    train_photos: list[str],
+    data_root: Path,
+    n_images: int,
+    image_scale: float = 0.0,
 ) -> None:
+    """Static int8; calibration images are real training photos prepared as the runtime prepares a frame
+    (resized by ``image_scale`` for dynamic models, else letterboxed to ``input_size``)."""
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
     from services.offline.datasets import list_yolo_pairs, photo_id, read_rgb
-    from services.recognition.model import letterbox
+    from services.recognition.model import letterbox, resize_to_scale
 
     root = data_root / "applebbch81"
     pairs = [
@@ -196,7 +222,10 @@ def quantize_int8(
             i = next(self.it, None)
             if i is None:
                 return None
-            return {"image_u8": letterbox(read_rgb(pairs[i][0]), input_size)[0][None]}
+            img = read_rgb(pairs[i][0])
+            if image_scale > 0:
+                return {"image_u8": resize_to_scale(img, image_scale)[0][None]}
+            return {"image_u8": letterbox(img, input_size)[0][None]}
 
     pre = int8_path.with_suffix(".pre.onnx")
     quant_pre_process(str(fp32_path), str(pre), skip_symbolic_shape=True)
@@ -224,7 +253,10 @@ def run(args: argparse.Namespace) -> int:
         args.checkpoint, args.random_config, args.weights, getattr(args, "input_size", None)
     )
     S = cfg.net.input_size
-    to_onnx(wrap, S, args.out)
+    dynamic = cfg.net.image_scale > 0 or args.dynamic
+    if args.dynamic and cfg.net.image_scale <= 0:
+        cfg.net.image_scale = cfg.net.frame_scale()  # a letterbox model run at its training scale
+    to_onnx(wrap, S, args.out, dynamic=dynamic)
     diff = parity(wrap, args.out, S)
     print(f"parity torch vs onnxruntime (max abs diff): {diff}")
     if diff["scores"] > 1e-3 or diff["boxes"] > 0.05:
@@ -266,7 +298,15 @@ def run(args: argparse.Namespace) -> int:
             del tempfile
         else:
             photos = ck["split"]["train_photos"]
-        quantize_int8(args.out, args.int8, S, photos, data_root, args.calib_images)
+        quantize_int8(
+            args.out,
+            args.int8,
+            S,
+            photos,
+            data_root,
+            args.calib_images,
+            cfg.net.image_scale if dynamic else 0.0,
+        )
         extra8 = dict(
             extra,
             quantisation="static QDQ, per-channel int8 weights, uint8 activations, Conv only, "

@@ -47,6 +47,10 @@ def load_folded(onnx_path: Path):
     cfg = from_dict(meta["config"], where=f"{onnx_path}:config")
     wrap = DasnetExport(Dasnet(cfg.net)).eval()
     inits = {i.name: numpy_helper.to_array(i) for i in m.graph.initializer}
+    # the exporter shares identical tensors: the second user reads the first through an Identity node
+    for node in m.graph.node:
+        if node.op_type == "Identity" and node.input[0] in inits:
+            inits[node.output[0]] = inits[node.input[0]]
     modules = dict(wrap.named_modules())
     n_loaded = 0
     for node in m.graph.node:
