@@ -1,5 +1,10 @@
-"""Dasnet latency on onnxruntime CPU (2 threads by default): p50/p99 of ``DasnetModel.detect`` on a 640x480
-frame (letterbox + graph + threshold/NMS/mask paste) and of the graph alone, fp32 and int8.
+"""Dasnet latency on onnxruntime CPU (2 threads by default): p50/p99 of ``DasnetModel.detect`` (resize to
+the model's frame scale + graph, whole or in tiles + threshold/NMS/mask paste) on 640x480, 1280x720 and
+1920x1080 frames, and of the graph alone where the frame is one window, fp32 and int8.
+
+Frames: real orchard photos (a 640x480 cut of one; larger frames composed of whole 640x640 crops, as
+``pomona eval recognition --canvas`` does) when ``services.runtime.paths.data_dir()`` has them, else
+synthetic orchard frames rendered at each size (said in the output).
 
 Models: the shipped ``models/dasnet.onnx`` (+ ``dasnet_int8.onnx`` when present), and, when they are in
 ``--paper-dir``, the paper's ResNet-50 configuration with random weights (timing only). This command runs
@@ -40,32 +45,73 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="folder with dasnet_r50_paper_<size>[_int8].onnx (see the module doc); rows for absent files are skipped",
     )
     parser.add_argument(
+        "--frames",
+        default=",".join(f"{w}x{h}" for w, h in FRAME_SIZES),
+        help="frame sizes WIDTHxHEIGHT, comma separated",
+    )
+    parser.add_argument(
+        "--inference", choices=("auto", "native", "tiles"), default="auto", help="how frames are run"
+    )
+    parser.add_argument(
         "--paper-sizes",
         default="416,320",
         help="network input sizes of the ResNet-50 configuration to time (comma separated)",
     )
 
 
-def test_frame() -> np.ndarray:
-    """A 640x480 RGB frame: a real orchard photo cropped when the data is there, else a seeded pattern."""
+FRAME_SIZES = ((640, 480), (1280, 720), (1920, 1080))
+# int8 detect p50 targets per frame size (issue #10)
+TARGETS_P50_MS = {"640x480": 40.0, "1280x720": 90.0, "1920x1080": 180.0}
+
+
+def test_frames(sizes=FRAME_SIZES) -> tuple[dict[str, np.ndarray], str]:
+    """{'WxH': (H, W, 3) uint8 RGB frame}, and where they come from."""
     from services.runtime.paths import data_dir
 
-    imgs = sorted((data_dir() / "applebbch81" / "images").glob("*.jpg"))
+    root = data_dir() / "applebbch81" / "images"
+    imgs = sorted(root.glob("*.jpg")) if root.is_dir() else []
+    frames: dict[str, np.ndarray] = {}
     if imgs:
         import cv2
 
-        bgr = cv2.imread(str(imgs[len(imgs) // 2]))
-        return np.ascontiguousarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)[80:560, :640])
-    rng = np.random.default_rng(0)
-    return rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)
+        from services.offline.eval_recognition import compose_canvases
+
+        def rgb(k):
+            return np.ascontiguousarray(cv2.cvtColor(cv2.imread(str(imgs[k])), cv2.COLOR_BGR2RGB))
+
+        mid = len(imgs) // 2
+        crops = [(rgb(mid + k), np.zeros((0, 4), np.float32)) for k in range(3)]
+        for W, H in sizes:
+            if crops[0][0].shape[0] > H:  # 640x480: a cut of one photo
+                frames[f"{W}x{H}"] = np.ascontiguousarray(crops[0][0][80 : 80 + H, :W])
+            else:
+                frames[f"{W}x{H}"] = compose_canvases(crops, W, H)[0][0]
+        return frames, f"real photos from {root} (larger frames composed of 640x640 crops)"
+    from services.orchard_sim import CameraConfig, SceneConfig, render_frame
+
+    for W, H in sizes:
+        f_px = 615.0 * W / 640
+        cam = CameraConfig(width=W, height=H, fx=f_px, fy=f_px, cx=(W - 1) / 2, cy=(H - 1) / 2)
+        frames[f"{W}x{H}"] = render_frame(SceneConfig(camera=cam), 100010).color
+    return frames, f"synthetic orchard_sim frames (no real photos under {root})"
 
 
-def time_model(path: Path, frame: np.ndarray, threads: int, runs: int, warmup: int) -> dict[str, object]:
-    from services.recognition.model import DasnetModel, letterbox
+def time_model(
+    path: Path, frame: np.ndarray, threads: int, runs: int, warmup: int, inference: str = "auto"
+) -> dict[str, object]:
+    from services.recognition.model import DasnetModel, resize_to_scale
 
-    model = DasnetModel.load(path, intra_op_threads=threads)
-    img, _ = letterbox(frame, model.input_size)
-    feed = {model._input_name: img[None]}
+    model = DasnetModel.load(path, intra_op_threads=threads, inference=inference)
+    windows = model.plan(frame.shape[:2])
+    feed = None
+    if len(windows) == 1:
+        img, _ = resize_to_scale(frame, model.frame_scale)
+        if model.mode == "tiles":
+            S = model.input_size
+            pad = np.full((S, S, 3), 114, np.uint8)
+            pad[: min(S, img.shape[0]), : min(S, img.shape[1])] = img[:S, :S]
+            img = pad
+        feed = {model._input_name: img[None]}
     for _ in range(warmup):
         model.detect(frame)
     det, graph = [], []
@@ -74,25 +120,36 @@ def time_model(path: Path, frame: np.ndarray, threads: int, runs: int, warmup: i
         t = time.perf_counter()
         res = model.detect(frame)
         det.append((time.perf_counter() - t) * 1e3)
-        t = time.perf_counter()
-        model.session.run(None, feed)
-        graph.append((time.perf_counter() - t) * 1e3)
+        if feed is not None:
+            t = time.perf_counter()
+            model.session.run(None, feed)
+            graph.append((time.perf_counter() - t) * 1e3)
         n = len(res)
+    H, W = frame.shape[:2]
     return {
         "model": str(path),
         "variant": model.metadata.get("variant"),
         "input_size": model.input_size,
+        "frame_scale": model.frame_scale,
+        "mode": model.mode,
+        "windows": len(windows),
         "int8": "quantisation" in model.metadata,
         "size_mb": round(path.stat().st_size / 1e6, 2),
         "detect_p50_ms": float(np.percentile(det, 50)),
         "detect_p99_ms": float(np.percentile(det, 99)),
-        "graph_p50_ms": float(np.percentile(graph, 50)),
-        "graph_p99_ms": float(np.percentile(graph, 99)),
+        "graph_p50_ms": float(np.percentile(graph, 50)) if graph else None,
+        "graph_p99_ms": float(np.percentile(graph, 99)) if graph else None,
         "detections": n,
         "runs": runs,
         "threads": threads,
-        "frame": "640x480",
+        "frame": f"{W}x{H}",
     }
+
+
+def parse_frames(text: str) -> list[tuple[int, int]]:
+    from services.offline.eval_recognition import parse_sizes
+
+    return parse_sizes(text, "--frames")
 
 
 def paper_models(paper_dir: Path, sizes: list[int]) -> list[Path]:
@@ -115,24 +172,40 @@ def run(args: argparse.Namespace) -> int:
     paths = list(args.model or [])
     if not paths:
         paths = [p for p in (models_dir() / "dasnet.onnx", models_dir() / "dasnet_int8.onnx") if p.exists()]
-    sizes = [int(v) for v in str(args.paper_sizes).split(",") if v.strip()]
-    paths += paper_models(args.paper_dir, sizes)
-    frame = test_frame()
-    rows = [time_model(p, frame, args.threads, args.runs, args.warmup) for p in tqdm(paths, desc="bench")]
-    targets = {"shipped_fp32_p50_ms": 60.0, "r50_int8_p50_ms": 120.0}
-    print(f"\nDasnet onnxruntime CPU, {args.threads} threads, 640x480 frame, {args.runs} runs")
-    print(f"{'model':<34}{'input':>6}{'MB':>7}{'detect p50':>12}{'p99':>8}{'graph p50':>11}{'p99':>8}")
+    paper_sizes = [int(v) for v in str(args.paper_sizes).split(",") if v.strip()]
+    paper = paper_models(args.paper_dir, paper_sizes)  # timed at 640x480 only
+    paths += paper
+    load_before = Path("/proc/loadavg").read_text().split()[:3] if Path("/proc/loadavg").exists() else []
+    sizes = parse_frames(args.frames)
+    frames, source = test_frames(sizes)
+    jobs = [(p, key) for p in paths for key in frames if not (p in paper and key != "640x480")]
+    rows = [
+        time_model(p, frames[key], args.threads, args.runs, args.warmup, args.inference)
+        for p, key in tqdm(jobs, desc="bench", unit="row")
+    ]
+    load = Path("/proc/loadavg").read_text().split()[:3] if Path("/proc/loadavg").exists() else []
+    print(f"\nDasnet onnxruntime CPU, {args.threads} threads, {args.runs} runs; frames: {source}")
+    print(f"load average before: {' '.join(load_before)}, after: {' '.join(load)}")
+    print(
+        f"{'model':<30}{'frame':>11}{'mode':>8}{'win':>5}{'MB':>6}{'detect p50':>12}{'p99':>8}"
+        f"{'graph p50':>11}{'target':>11}"
+    )
     for r in rows:
         name = Path(r["model"]).name
+        target = TARGETS_P50_MS.get(r["frame"]) if r["int8"] else None
+        g = f"{r['graph_p50_ms']:.1f}" if r["graph_p50_ms"] is not None else "-"
+        t = "-" if target is None else (f"{target:.0f} " + ("ok" if r["detect_p50_ms"] <= target else "MISS"))
         print(
-            f"{name:<34}{r['input_size']:>6}{r['size_mb']:>7.1f}{r['detect_p50_ms']:>12.1f}"
-            f"{r['detect_p99_ms']:>8.1f}{r['graph_p50_ms']:>11.1f}{r['graph_p99_ms']:>8.1f}"
+            f"{name:<30}{r['frame']:>11}{r['mode']:>8}{r['windows']:>5}{r['size_mb']:>6.1f}"
+            f"{r['detect_p50_ms']:>12.1f}{r['detect_p99_ms']:>8.1f}{g:>11}{t:>11}"
         )
-    print(
-        f"targets: shipped <= {targets['shipped_fp32_p50_ms']:.0f} ms p50, ResNet-50 int8 <= "
-        f"{targets['r50_int8_p50_ms']:.0f} ms p50 (detect)"
-    )
+    targets = {"int8_detect_p50_ms": TARGETS_P50_MS}
+    print("targets: int8 detect p50 <= " + ", ".join(f"{v:.0f} ms at {k}" for k, v in TARGETS_P50_MS.items()))
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"rows": rows, "targets": targets}, indent=2))
+    args.out.write_text(
+        json.dumps(
+            {"rows": rows, "targets": targets, "frames": source, "loadavg": [load_before, load]}, indent=2
+        )
+    )
     print(f"wrote {args.out}")
     return 0

@@ -158,6 +158,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--limit", type=int, default=0, help="evaluate at most this many images (0 = all)")
     parser.add_argument("--sweep", action="store_true", help="also print F1 over score thresholds")
     parser.add_argument("--out", type=Path, default=None, help="write the metrics JSON here")
+    parser.add_argument(
+        "--canvas",
+        default="",
+        help="also compose the images into larger frames of these sizes (e.g. 1280x720,1920x1080) and "
+        "compare recall by apple size with the images as they are",
+    )
+    parser.add_argument(
+        "--negatives",
+        type=Path,
+        default=None,
+        help="folder of frames with no apples (e.g. ../shared/data/rgbd/redwood/color): false positives per frame",
+    )
+    parser.add_argument("--plot", type=Path, default=None, help="write the F1-vs-threshold curve (PNG) here")
 
 
 def _iter_yolo(args, meta):
@@ -177,6 +190,156 @@ def _iter_yolo(args, meta):
         img = read_rgb(img_p)
         boxes, _ = read_yolo_labels(lab_p, img.shape[1], img.shape[0])
         yield img, boxes, None
+
+
+def parse_sizes(text: str, option: str = "--canvas") -> list[tuple[int, int]]:
+    """'1280x720,1920x1080' -> [(1280, 720), (1920, 1080)] (width, height)."""
+    out = []
+    for part in (p.strip() for p in text.split(",") if p.strip()):
+        try:
+            w, h = (int(v) for v in part.lower().split("x"))
+        except ValueError:
+            raise SystemExit(f"{option}: '{part}' is not WIDTHxHEIGHT") from None
+        out.append((w, h))
+    return out
+
+
+def compose_canvases(
+    images: list[tuple[np.ndarray, np.ndarray]], width: int, height: int, seed: int = 0
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Pack the images (all the same size) side by side into frames of width x height: as many whole images
+    as fit per frame, the block placed at a seeded random offset, grey (114) elsewhere. Boxes are shifted
+    with their image. -> [(frame (height, width, 3) uint8, boxes (K, 4) float32)]; every image is used once
+    (the last frame may hold fewer)."""
+    if not images:
+        return []
+    h, w = images[0][0].shape[:2]
+    cols, rows = max(1, width // w), max(1, height // h)
+    if w > width or h > height:
+        raise SystemExit(f"--canvas {width}x{height}: smaller than the {w}x{h} images")
+    rng = np.random.default_rng(seed)
+    out = []
+    per = cols * rows
+    for start in range(0, len(images), per):
+        group = images[start : start + per]
+        frame = np.full((height, width, 3), 114, np.uint8)
+        ox = int(rng.integers(0, width - cols * w + 1))
+        oy = int(rng.integers(0, height - rows * h + 1))
+        boxes = []
+        for k, (img, b) in enumerate(group):
+            x0, y0 = ox + (k % cols) * w, oy + (k // cols) * h
+            frame[y0 : y0 + h, x0 : x0 + w] = img
+            boxes.append(np.asarray(b, np.float32).reshape(-1, 4) + np.array([x0, y0, x0, y0], np.float32))
+        out.append((frame, np.concatenate(boxes)))
+    return out
+
+
+def _size_recalls(tally: Tally) -> dict[str, dict]:
+    return tally.breakdown()["recall_by_size_px"]
+
+
+def large_frame_report(model, images, sizes, thr: float, base: Tally) -> dict[str, object]:
+    """Recall by apple size on frames composed of ``images`` vs on the images themselves (``base``)."""
+    from tqdm import tqdm
+
+    ref = _size_recalls(base)
+    report: dict[str, object] = {"reference": {"frames": base.images, "recall_by_size_px": ref}}
+    for W, H in sizes:
+        t = Tally()
+        frames = compose_canvases(images, W, H)
+        for frame, gt in tqdm(frames, desc=f"canvas {W}x{H}", unit="frame"):
+            res = model.detect(frame, with_masks=False)
+            k = res.scores >= thr
+            t.add(res.boxes_xyxy[k], res.scores[k], gt)
+        m = t.at(thr)
+        got = _size_recalls(t)
+        deltas = {
+            k: round(got[k]["recall"] - ref[k]["recall"], 4)
+            for k in ref
+            if got[k]["recall"] is not None and ref[k]["recall"] is not None
+        }
+        report[f"{W}x{H}"] = {
+            "frames": len(frames),
+            "windows_per_frame": len(model.plan((H, W))),
+            "mode": model.mode,
+            "precision": m["precision"],
+            "recall": m["recall"],
+            "f1": m["f1"],
+            "recall_by_size_px": got,
+            "recall_delta_by_size": deltas,
+            "max_abs_delta": max((abs(v) for v in deltas.values()), default=None),
+            "within_0.03": all(abs(v) <= 0.03 for v in deltas.values()),
+        }
+    return report
+
+
+def negatives_report(model, folder: Path, thr: float) -> dict[str, object]:
+    """Detections at the operating threshold on frames without apples: false positives per frame."""
+    from services.offline.datasets import read_rgb
+
+    files = sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
+    if not files:
+        raise SystemExit(f"--negatives {folder}: no .jpg/.png frames there")
+    counts = []
+    for f in files:
+        res = model.detect(read_rgb(f), with_masks=False)
+        counts.append(int((res.scores >= thr).sum()))
+    return {
+        "folder": str(folder),
+        "frames": len(files),
+        "false_positives": int(sum(counts)),
+        "false_positives_per_frame": sum(counts) / len(files),
+        "per_frame": counts,
+        "target_per_frame": 0.1,
+    }
+
+
+def plot_sweep(tally: Tally, thr: float, path: Path, title: str) -> None:
+    """F1, precision and recall over the score threshold as a PNG (drawn with OpenCV: no plotting stack on
+    the box)."""
+    import cv2
+
+    ts = np.round(np.arange(0.05, 0.951, 0.025), 3)
+    vals = [tally.at(float(t)) for t in ts]
+    W, H, L, R, T, B = 720, 420, 60, 20, 40, 50
+    img = np.full((H, W, 3), 255, np.uint8)
+
+    def xy(t, v):
+        return int(L + (t - 0.05) / 0.9 * (W - L - R)), int(H - B - v * (H - T - B))
+
+    for g in np.arange(0, 1.01, 0.1):
+        cv2.line(img, xy(0.05, g), xy(0.95, g), (225, 225, 225), 1)
+        cv2.putText(img, f"{g:.1f}", (8, xy(0.05, g)[1] + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (80, 80, 80), 1)
+    for t in np.arange(0.1, 0.951, 0.1):
+        cv2.line(img, xy(t, 0), xy(t, 1), (235, 235, 235), 1)
+        cv2.putText(
+            img, f"{t:.1f}", (xy(t, 0)[0] - 10, H - B + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (80, 80, 80), 1
+        )
+    cv2.rectangle(img, xy(0.05, 1), xy(0.95, 0), (0, 0, 0), 1)
+    cv2.line(img, xy(thr, 0), xy(thr, 1), (150, 150, 150), 1)
+    best = tally.at(thr)
+    curves = (("f1", (200, 60, 20)), ("precision", (30, 140, 30)), ("recall", (20, 20, 200)))
+    for k, (key, colour) in enumerate(curves):
+        pts = np.array([xy(t, v[key]) for t, v in zip(ts, vals)], np.int32)
+        cv2.polylines(img, [pts], False, colour, 2, cv2.LINE_AA)
+        cv2.putText(
+            img, key, (L + 12, T + 18 + 16 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA
+        )
+    cv2.putText(
+        img,
+        f"threshold {thr:.3f}: F1 {best['f1']:.3f} P {best['precision']:.3f} R {best['recall']:.3f}",
+        (xy(thr, 0)[0] + 6, H - B - 10),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        0.4,
+        (90, 90, 90),
+        1,
+        cv2.LINE_AA,
+    )
+    cv2.putText(img, "score threshold", (W // 2 - 50, H - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+    cv2.putText(img, title[:95], (L, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), img[..., ::-1]):
+        raise SystemExit(f"--plot {path}: could not write the PNG")
 
 
 def _iter_synth(args):
@@ -211,8 +374,12 @@ def run(args: argparse.Namespace) -> int:
         args.score_threshold if args.score_threshold is not None else model.metadata["score_threshold"]
     )
     model.score_threshold = min(0.05, thr)
+    sizes = parse_sizes(args.canvas) if args.canvas else []
+    kept_images: list[tuple[np.ndarray, np.ndarray]] = []
     tally, tally_thr = Tally(), Tally()
     for img, gt, gt_masks in tqdm(it, total=total, desc="eval recognition", unit="img"):
+        if sizes:
+            kept_images.append((img, gt))
         res = model.detect(img, with_masks=gt_masks is not None)
         tally.add(res.boxes_xyxy, res.scores, gt)
         k = res.scores >= thr
@@ -241,8 +408,24 @@ def run(args: argparse.Namespace) -> int:
         "paper_table3": PAPER_TABLE3,
         "breakdown_at_threshold": tally_thr.breakdown(),
     }
+    out["inference"] = {
+        "mode": model.mode,
+        "frame_scale": model.frame_scale,
+        "tile_px": model.input_size,
+        "tile_overlap_px": model.tile_overlap_px,
+    }
     if args.sweep:
         out["sweep"] = {f"{t:.3f}": tally.at(float(t)) for t in np.round(np.arange(0.1, 0.91, 0.05), 2)}
+    if sizes:
+        model.score_threshold = thr
+        out["large_frames"] = large_frame_report(model, kept_images, sizes, thr, tally_thr)
+    if args.negatives:
+        model.score_threshold = thr
+        out["no_apples"] = negatives_report(model, args.negatives, thr)
+    if args.plot:
+        plot_sweep(
+            tally, thr, args.plot, f"{path.name} on {source}: {tally.images} images, {tally.n_gt} apples"
+        )
     print(f"\nDasnet recognition on {source}: {tally.images} images, {tally.n_gt} apples, IoU >= {IOU_MATCH}")
     print(f"{'metric':<22}{'ours':>8}{'paper T3':>10}")
     rows = [
@@ -275,6 +458,33 @@ def run(args: argparse.Namespace) -> int:
         f"false positives {fpb['n']}: near misses IoU 0.3-0.5 {fpb['iou_0.3_0.5_near_miss']}, "
         f"IoU 0.1-0.3 {fpb['iou_0.1_0.3']}, background (IoU < 0.1) {fpb['iou_below_0.1_background']}"
     )
+    if "large_frames" in out:
+        lf = out["large_frames"]
+        bins = list(lf["reference"]["recall_by_size_px"])
+        print("recall by apple size, images as they are vs composed into larger frames:")
+        print(f"{'frame':<12}" + "".join(f"{b:>11}" for b in bins) + f"{'max |d|':>9}")
+
+        def fmt(v):
+            return f"{v['recall']:.3f}" if v["recall"] is not None else "-"
+
+        print(f"{'as is':<12}" + "".join(f"{fmt(lf['reference']['recall_by_size_px'][b]):>11}" for b in bins))
+        for key, r in lf.items():
+            if key == "reference":
+                continue
+            print(
+                f"{key:<12}"
+                + "".join(f"{fmt(r['recall_by_size_px'][b]):>11}" for b in bins)
+                + f"{r['max_abs_delta']:>9.3f}"
+                + ("  (within 0.03)" if r["within_0.03"] else "  (NOT within 0.03)")
+            )
+    if "no_apples" in out:
+        na = out["no_apples"]
+        print(
+            f"no-apple frames ({na['folder']}): {na['false_positives']} false positives in {na['frames']} "
+            f"frames = {na['false_positives_per_frame']:.2f} per frame (target <= 0.1)"
+        )
+    if args.plot:
+        print(f"wrote {args.plot}")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(out, indent=2))
