@@ -69,6 +69,7 @@ def infer_frame(
     from services.cloud_processing.preprocess import PreprocessConfig
     from services.grasp_estimation.service import grasps_from_estimate
     from services.recognition.service import detections_message
+    from services.runtime.onnx_meta import pointnet_n_points
 
     frame = m.Frame(
         header=m.make_header(m.Frame.SCHEMA, "infer", "infer", 0, time.time_ns()),
@@ -82,7 +83,9 @@ def infer_frame(
     detections = detections_message(frame, det, frame.header, dasnet.path.name)
     t1 = time.perf_counter()
     instances = detections.instances
-    clouds, rejected = fruit_clouds(detections, PreprocessConfig(), np.random.default_rng(seed))
+    # Points per fruit: what the PointNet model takes (its metadata), as cloud processing samples it.
+    pre = PreprocessConfig(n_points=getattr(estimator, "n_points", None) or pointnet_n_points())
+    clouds, rejected = fruit_clouds(detections, pre, np.random.default_rng(seed))
     t2 = time.perf_counter()
     grasps = []
     if clouds:

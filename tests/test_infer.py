@@ -63,3 +63,35 @@ def test_infer_names_the_bad_file(tmp_path, capsys):
     )
     assert code == 2
     assert "c.png: not a readable image" in capsys.readouterr().err
+
+
+def test_infer_uses_the_services_conversion_and_clamps_scores():
+    """A raw score above 1 reaches the user clamped, exactly as recognition puts it on the wire."""
+    from proto.v1 import messages as m
+    from services.grasp_estimation.estimators import make_estimator
+    from services.infer import infer_frame
+    from services.orchard_sim import SceneConfig, render_frame
+    from services.recognition.model import RecognitionResult
+
+    frame = render_frame(SceneConfig(n_apples=(6, 6)), seed=3)
+    k = int(np.argmax([(frame.instance_ids == i + 1).sum() for i in range(len(frame.apples))]))
+    apple, mask = frame.apples[k], frame.instance_ids == k + 1  # the largest visible apple
+
+    class OneApple:
+        path = type("P", (), {"name": "fake.onnx"})()
+
+        def detect(self, color):
+            return RecognitionResult(
+                boxes_xyxy=np.array([apple.box_xyxy], np.float32),
+                scores=np.array([1.25], np.float32),
+                class_ids=np.zeros(1, np.int32),
+                masks=mask[None],
+            )
+
+    cam = frame.camera
+    intr = m.CameraIntrinsics(fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, width=cam.width, height=cam.height)
+    result = infer_frame(frame.color, frame.depth_mm, intr, 0.001, OneApple(), make_estimator("ransac"))
+    (fruit,) = result["fruits"]
+    assert fruit["score"] == 1.0
+    assert "centre_m" in fruit, fruit
+    assert np.linalg.norm(np.array(fruit["centre_m"]) - apple.centre_m) < 0.02
