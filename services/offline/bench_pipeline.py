@@ -83,7 +83,7 @@ def measure(opts: PipelineOptions, frames: int, rate_hz: float, warmup: int) -> 
                 "cpu_cores": (cpu_s - cpu0.get(p.instance, 0.0)) / elapsed_s,
                 "peak_rss_mb": rss_mb,
             }
-        bus_bytes = bus_received_bytes(pipe)
+        bus_bytes, bus_bytes_by_instance = bus_received_bytes(pipe)
         codes = pipe.stop()
     e2e, stages = [], {}
     for msg, e2e_s in zip(obs.poses, obs.e2e_s):
@@ -120,13 +120,15 @@ def measure(opts: PipelineOptions, frames: int, rate_hz: float, warmup: int) -> 
         "cpu_count": os.cpu_count(),
         "elapsed_s": elapsed_s,
         "bus_received_bytes_per_frame": {t: b / frames for t, b in bus_bytes.items()},
+        "bus_received_bytes_per_frame_by_instance": {i: b / frames for i, b in bus_bytes_by_instance.items()},
     }
 
 
 # -- bus bytes per frame: what every process received, from its pomona_bus_received_bytes_total ------
-def bus_received_bytes(pipe) -> dict[str, float]:
-    """Payload bytes received from the bus by all services together, by topic (and ``total``), read from
-    each live service's /metrics. A frame delivered to two subscribers counts twice: that is the cost."""
+def bus_received_bytes(pipe) -> tuple[dict[str, float], dict[str, float]]:
+    """Payload bytes received from the bus by all services together, by topic (and ``total``), and by
+    instance, read from each live service's /metrics. A frame delivered to two subscribers counts twice:
+    that is the cost."""
     from urllib.request import urlopen
 
     from prometheus_client.parser import text_string_to_metric_families
@@ -134,6 +136,7 @@ def bus_received_bytes(pipe) -> dict[str, float]:
     from services.runtime.metrics import BUS_RECEIVED_BYTES
 
     by_topic: dict[str, float] = {}
+    by_instance: dict[str, float] = {}
     for p in pipe.procs:
         if p.proc.poll() is not None:
             continue
@@ -144,8 +147,9 @@ def bus_received_bytes(pipe) -> dict[str, float]:
                 if sample.name == BUS_RECEIVED_BYTES:
                     topic = sample.labels["topic"]
                     by_topic[topic] = by_topic.get(topic, 0.0) + sample.value
+                    by_instance[p.instance] = by_instance.get(p.instance, 0.0) + sample.value
     by_topic["total"] = sum(by_topic.values())
-    return by_topic
+    return by_topic, by_instance
 
 
 def print_bus_bytes(r: dict) -> None:
