@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import pytest
 
 from proto import codec
 from proto.v1 import keys
@@ -81,6 +82,15 @@ def test_snapshot_counts_frames_latency_and_instances():
     assert state.bad["grasps:not_msgpack"] == 1
     token.close()
     assert state.snapshot()["live"] == {}
+
+
+def test_a_replayed_session_shows_its_recorded_latency_not_its_age():
+    bus = FakeBus()
+    state = MonitorState(bus, R, C)
+    old = grasps(0)
+    old.header = header(m.GraspPoses.SCHEMA, 0, age_s=3600.0)  # recorded an hour ago, replayed now
+    bus.put(keys.GRASPS, keys.GRASPS.key(R, C), codec.encode(old))
+    assert state.snapshot()["e2e_s"]["p50"] == pytest.approx(0.1, abs=1e-6)  # capture to the last publish
 
 
 def test_overlay_is_drawn_once_for_the_newest_frame():

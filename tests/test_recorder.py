@@ -126,6 +126,12 @@ def test_split_by_bytes_gives_complete_files(tmp_path):
     assert got == sent
 
 
+def test_split_by_seconds_gives_complete_files(tmp_path):
+    rec, sent = record(tmp_path / "s.mcap", range(3), max_seconds=1e-3)
+    assert len(rec.files) >= 2
+    assert [(g.key, g.payload) for p in rec.files for g in read_messages(p)] == sent
+
+
 def chunk_ends(path: Path) -> list[int]:
     from mcap.reader import make_reader
 

@@ -18,6 +18,7 @@ from services.runtime.metrics import BUDGET_S
 
 WINDOW_S = 60.0  # the latency chart's span
 FPS_WINDOW_S = 5.0
+REPLAY_AFTER_NS = 10 * 10**9  # a pose published this long before it arrived comes from a recording
 KEEP_FRAMES = 6  # raw frame payloads kept (bytes only: nothing is decoded until a browser asks)
 
 
@@ -100,7 +101,12 @@ class MonitorState:
             return
         if self.ledgers.resolve(msg.header, "processed") is None:
             return
-        lat = trail_latency(msg.header, now_ns)
+        trail, end_ns = msg.header.trail, now_ns
+        if trail and now_ns - trail[-1].pub_ns > REPLAY_AFTER_NS:
+            # A replayed recording (pomona replay): its capture stamps are old, so the latency is the
+            # recorded one, up to the last stage's publish time, not "now minus capture".
+            end_ns = trail[-1].pub_ns
+        lat = trail_latency(msg.header, end_ns)
         stages = dict(lat.stages_s, bus=lat.transit_s)
         with self._lock:
             self.n_messages["grasps"] += 1
