@@ -26,6 +26,7 @@ from services.recorder.mcap_io import (
 )
 from services.recorder.record import Recorder, effective_configs
 from services.runtime.bus import FakeBus
+from services.runtime.config import ConfigError
 
 ROBOT, CAMERA = "harvester1", "cam0"
 
@@ -110,6 +111,9 @@ def test_schemas_are_json_schemas_and_the_file_names_its_revision_and_configs(tm
     meta = read_metadata(path)
     assert meta["pomona"]["git_revision"] == "abc123"
     assert json.loads(meta["configs"]["camera_ingest"])["rate_hz"] == 5.0
+    assert json.loads(effective_configs(None, ["camera_ingest.rate_hz=8"])["camera_ingest"])["rate_hz"] == 8.0
+    with pytest.raises(ConfigError, match=r"SERVICE\.KEY=VALUE"):
+        effective_configs(None, ["rate_hz=8"])
 
 
 def test_missed_frames_are_counted_per_camera(tmp_path):

@@ -22,7 +22,7 @@ import msgpack
 from proto.v1 import keys
 from services.recorder.mcap_io import PomonaWriter, configs_metadata
 from services.runtime.bus import Bus, open_bus
-from services.runtime.config import BusConfig, ConfigError, load_config
+from services.runtime.config import BusConfig, ConfigError, load_config, parse_set_options
 from services.runtime.paths import git_revision
 
 MAX_QUEUED_BYTES = 512 * 1024 * 1024  # the writer fell this far behind: drop (counted) rather than swell
@@ -54,6 +54,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="folder of <service>.toml configs the pipeline runs with (stored in the file; default: embedded)",
     )
     p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SERVICE.KEY=VALUE",
+        help="a config override the pipeline runs with (stored in the file), as for pomona up",
+    )
+    p.add_argument(
         "--foxglove", action="store_true", help="also write Foxglove image, annotation and 3D scene channels"
     )
     p.add_argument(
@@ -61,13 +68,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def effective_configs(config_dir: Path | None) -> dict[str, str]:
+def effective_configs(config_dir: Path | None, sets: list[str] | None = None) -> dict[str, str]:
+    """JSON of every service's config: embedded defaults, then ``<config_dir>/<service>.toml``, then
+    ``SERVICE.KEY=VALUE`` overrides (what the pipeline was started with)."""
     from services.runtime.graph import load_pipeline
 
+    stages = {spec.name: spec for spec in load_pipeline().stages}  # the services the pipeline runs
+    by_service: dict[str, list[str]] = {}
+    for item in sets or []:
+        service, _, rest = item.partition(".")
+        if service not in stages or "=" not in rest:
+            raise ConfigError(
+                f"--set {item!r}: expected SERVICE.KEY=VALUE with SERVICE one of {list(stages)}"
+            )
+        by_service.setdefault(service, []).append(rest)
     out = {}
-    for spec in load_pipeline().stages:  # the configs the pipeline's services run with
-        toml = config_dir / f"{spec.name}.toml" if config_dir else None
-        out[spec.name] = load_config(spec.config_class(), toml if toml and toml.is_file() else None)
+    for name, spec in stages.items():
+        toml = config_dir / f"{name}.toml" if config_dir else None
+        overrides = parse_set_options(by_service.get(name, []))
+        out[name] = load_config(spec.config_class(), toml if toml and toml.is_file() else None, overrides)
     return configs_metadata(out)
 
 
@@ -245,7 +264,7 @@ class Recorder:
 
 def run(args: argparse.Namespace) -> int:
     try:
-        configs = effective_configs(args.config_dir)
+        configs = effective_configs(args.config_dir, args.set)
     except ConfigError as exc:
         print(f"pomona record: {exc}", file=sys.stderr)
         return 2
