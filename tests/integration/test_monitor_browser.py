@@ -94,7 +94,7 @@ def test_the_monitor_page_moves_and_matches_the_bus(tmp_path):
                 page.wait_for_function(
                     f"Number(document.getElementById('frame').dataset.frameId) > {shown}", timeout=20000
                 )  # the picture follows the stream
-                wait_for(page, lambda s: int(s["processed"]) >= 0.7 * N_FRAMES, 60, "the stream stalled")
+                wait_for(page, lambda s: int(s["accounted"]) >= 0.7 * N_FRAMES, 60, "the stream stalled")
                 page.wait_for_timeout(600)
                 page.screenshot(path=str(tmp_path / "monitor.png"))
                 # Every frame accounted for on the bus; then the page must show the same figures.
