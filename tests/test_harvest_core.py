@@ -194,3 +194,11 @@ def test_platform_schedule():
     assert p.at(15.0) == (2.0, 1)
     assert p.at(100.0) == (4.0, 2)
     assert Platform().at(50.0) == (0.0, 0)
+
+
+def test_book_does_not_retry_a_pick_that_found_no_fruit():
+    book = TargetBook(PoseChecks(), max_queue=8, max_attempts=3)
+    book.offer(3, _T([1.0, 0.0, 1.0]), 0.04, 0.0, 0)
+    book.send(book.next_target(0.0))
+    book.finish(3, 1.0, picked=False, retry=False)
+    assert book.offer(3, _T([1.0, 0.0, 1.0]), 0.04, 1.1, 0) == "duplicate"

@@ -194,6 +194,44 @@ def panels() -> list[dict]:
             "none",
             (0, 25, 24, 6),
         ),
+        # The harvest: what the robot is for (the closed loop; see pomona eval harvest).
+        timeseries(
+            "Picks per minute",
+            [
+                target(
+                    f'60 * sum(rate(pomona_arm_picks_total{{result="succeeded"}}[{RATE}]))',
+                    "picked",
+                    "A",
+                ),
+                target(f"60 * sum(rate(pomona_arm_picks_total[{RATE}]))", "attempted", "B"),
+            ],
+            "none",
+            (0, 31, 10, 8),
+            description="Fruit the arm reported picked, and every pick it finished (picked, failed, "
+            "timed out), per minute.",
+        ),
+        timeseries(
+            "Pick results by reason (per minute)",
+            [
+                target(
+                    f"60 * sum by (result) (rate(pomona_arm_picks_total[{RATE}]))",
+                    "{{result}}",
+                    "A",
+                )
+            ],
+            "none",
+            (10, 31, 8, 8),
+            custom={"drawStyle": "bars", "stacking": {"mode": "normal"}, "fillOpacity": 60},
+            description="succeeded, failed_<reason> (position_off / approach_off: the grasp pose was off "
+            "the fruit; detach_failed: the arm; no_fruit: nothing there) and timeout.",
+        ),
+        stat(
+            "Fruits counted (yield estimate)",
+            [target("sum(pomona_fruits_counted_total)", "fruits", "A")],
+            "none",
+            (18, 31, 6, 8),
+            [{"color": "blue", "value": None}],
+        ),
     ]
 
 

@@ -103,12 +103,6 @@ class CameraIngest(Service):
         T_base_camera = raw.T_base_camera if raw.T_base_camera is not None else self.T_base_camera
         frame = build_frame(raw, self.robot, self.camera, self.frame_id, self.instance, T_base_camera)
         self.frame_id += 1
-        if raw.truth is not None:
-            truth = raw.truth
-            truth.header = m.make_header(
-                m.SimTruth.SCHEMA, self.robot, self.camera, frame.header.frame_id, raw.stamp_ns
-            )
-            self.bus.put(keys.SIM_TRUTH, self.key(keys.SIM_TRUTH), codec.encode(truth))
         payload = codec.encode(frame)
         worker = self.dispatcher.choose(frame.header.frame_id)
         if worker is None:
@@ -117,6 +111,13 @@ class CameraIngest(Service):
         else:
             self.bus.put(keys.FRAME, keys.FRAME.worker_key(self.robot, self.camera, worker), payload)
             self.metrics.count_out()
+        if raw.truth is not None:
+            # After the frame: a listener that has the truth of frame k knows frame k was sent.
+            truth = raw.truth
+            truth.header = m.make_header(
+                m.SimTruth.SCHEMA, self.robot, self.camera, frame.header.frame_id, raw.stamp_ns
+            )
+            self.bus.put(keys.SIM_TRUTH, self.key(keys.SIM_TRUTH), codec.encode(truth))
         self.metrics.observe_processing(time.perf_counter() - t0)
         return True
 

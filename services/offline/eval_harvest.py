@@ -16,7 +16,9 @@ Definitions (base frame; see ``score_tree``):
   angles are within the ±45° the method can represent (not clipped);
 - picked: an arm pick reported succeeded that the world matched to the apple (it left the tree);
 - double attempt: a pick command for an apple already picked or with a pick still in flight;
-- yield count error: |fruits counted by the tracker - visible apples| / visible apples, all trees;
+- yield count error: |fruits counted by the tracker - countable apples| / countable apples, all trees,
+  where countable = visible fraction reached ``COUNTABLE_FRACTION`` in some frame (a camera cannot
+  count what it never sees); also reported against every apple on the trees;
 - id switches: per true apple, changes of the fruit id the tracker gave it, frame to frame;
   per 100 tracks (distinct fruit ids matched to a true apple).
 
@@ -44,7 +46,8 @@ from pathlib import Path
 
 import numpy as np
 
-VISIBLE_FRACTION = 0.5
+VISIBLE_FRACTION = 0.5  # "visible" for picking: half the apple in view in some frame
+COUNTABLE_FRACTION = 0.15  # the yield truth: apples at least this much in view in some frame
 MATCH_SURFACE_M = 0.03  # a command / track belongs to the apple whose surface is this near
 GOALS = {"share_picked": 0.90, "double_attempts": 0, "yield_count_error": 0.05, "id_switches_per_100": 1.0}
 
@@ -79,10 +82,13 @@ def score_tree(log: TreeLog, workspace_min_m, workspace_max_m, elapsed_s: float)
     lo, hi = np.asarray(workspace_min_m, float), np.asarray(workspace_max_m, float)
     apples: dict[int, tuple[np.ndarray, float]] = {}  # every apple seen: id -> (centre, radius); static
     visible: set[int] = set()
+    countable: set[int] = set()
     reachable: set[int] = set()
     for fid in sorted(log.truths):
         for a in log.truths[fid].apples:
             apples[a.apple_id] = (np.asarray(a.centre_m, float), float(a.radius_m))
+            if a.visible_fraction >= COUNTABLE_FRACTION:
+                countable.add(a.apple_id)
             if a.visible_fraction >= VISIBLE_FRACTION:
                 visible.add(a.apple_id)
                 p = np.asarray(a.grasp_position_m, float)
@@ -92,10 +98,12 @@ def score_tree(log: TreeLog, workspace_min_m, workspace_max_m, elapsed_s: float)
 
     # Tracks: which fruit ids each true apple got, frame by frame.
     ids_of: dict[int, list[int]] = {}
+    all_ids: set[int] = set()
     for fid in sorted(log.tracks):
         truth = log.truths.get(fid)
         present = {a.apple_id: apples[a.apple_id] for a in truth.apples} if truth is not None else apples
         for f in log.tracks[fid].fruits:
+            all_ids.add(int(f.fruit_id))
             apple_id = _nearest_apple(np.asarray(f.position_m, float), present, MATCH_SURFACE_M)
             if apple_id is not None:
                 ids_of.setdefault(apple_id, []).append(int(f.fruit_id))
@@ -155,6 +163,7 @@ def score_tree(log: TreeLog, workspace_min_m, workspace_max_m, elapsed_s: float)
     return {
         "apples": len(apples),
         "visible": len(visible),
+        "countable": len(countable),
         "reachable": len(reachable),
         "picked": len(picked & reachable),
         "picked_any": len(picked),
@@ -165,6 +174,7 @@ def score_tree(log: TreeLog, workspace_min_m, workspace_max_m, elapsed_s: float)
         "double_attempts": double,
         "counted": int(log.n_counted),
         "tracks": n_tracks,
+        "unmatched_tracks": len(all_ids - {i for seq in ids_of.values() for i in seq}),
         "id_switches": switches,
         "missed_by_stage": dict(missed),
         "elapsed_s": elapsed_s,
@@ -174,7 +184,8 @@ def score_tree(log: TreeLog, workspace_min_m, workspace_max_m, elapsed_s: float)
 def summarise(per_tree: list[dict]) -> dict:
     reach = sum(t["reachable"] for t in per_tree)
     picked = sum(t["picked"] for t in per_tree)
-    visible = sum(t["visible"] for t in per_tree)
+    countable = sum(t["countable"] for t in per_tree)
+    n_apples = sum(t["apples"] for t in per_tree)
     counted = sum(t["counted"] for t in per_tree)
     tracks = sum(t["tracks"] for t in per_tree)
     minutes = sum(t["elapsed_s"] for t in per_tree) / 60.0
@@ -190,7 +201,10 @@ def summarise(per_tree: list[dict]) -> dict:
         "double_attempts": sum(t["double_attempts"] for t in per_tree),
         "picks_per_minute": sum(t["picked_any"] for t in per_tree) / minutes if minutes > 0 else 0.0,
         "share_picked": picked / reach if reach else 0.0,
-        "yield_count_error": abs(counted - visible) / visible if visible else 0.0,
+        "yield_count_error": abs(counted - countable) / countable if countable else 0.0,
+        "yield_count_error_all_apples": abs(counted - n_apples) / n_apples if n_apples else 0.0,
+        "counted": counted,
+        "countable": countable,
         "id_switches_per_100": 100.0 * sum(t["id_switches"] for t in per_tree) / tracks if tracks else 0.0,
         "missed_by_stage": dict(missed),
         "min_share_picked_per_tree": min(
@@ -350,11 +364,13 @@ def run_tree(k: int, args, workspace) -> tuple[dict, dict, TreeLog]:
         if last >= 0:
             obs.ledger.mark_expected(last)
         deadline = time.monotonic() + 20
+        lost_ids: list[int] = []
         while obs.ledger.pending() and time.monotonic() < deadline:
-            obs.ledgers.expire()
+            lost_ids += [o.frame_id for o in obs.ledgers.expire()]
             time.sleep(0.2)
-        obs.ledgers.expire(final=True)
+        lost_ids += [o.frame_id for o in obs.ledgers.expire(final=True)]
         frames = dict(obs.ledger.totals())
+        frames["lost_frame_ids"] = sorted(lost_ids)
         frames["published"] = last + 1
         frames["drops_by_reason"] = obs.ledger.drops_by_reason()
         listener.close()
@@ -365,11 +381,11 @@ def run_tree(k: int, args, workspace) -> tuple[dict, dict, TreeLog]:
 
 
 def table(per_tree: list[dict], total: dict) -> str:
-    head = f"{'tree':>4} {'seed':>5} {'apples':>6} {'visible':>7} {'reach':>5} {'picked':>6} {'failed':>6} {'double':>6} {'counted':>7} {'idsw':>4} {'time s':>6}"
+    head = f"{'tree':>4} {'seed':>5} {'apples':>6} {'countable':>9} {'visible':>7} {'reach':>5} {'picked':>6} {'failed':>6} {'double':>6} {'counted':>7} {'idsw':>4} {'time s':>6}"
     lines = [head, "-" * len(head)]
     for t in per_tree:
         lines.append(
-            f"{t['tree']:>4} {t['seed']:>5} {t['apples']:>6} {t['visible']:>7} {t['reachable']:>5} {t['picked']:>6} "
+            f"{t['tree']:>4} {t['seed']:>5} {t['apples']:>6} {t['countable']:>9} {t['visible']:>7} {t['reachable']:>5} {t['picked']:>6} "
             f"{sum(t['failed_by_reason'].values()):>6} {t['double_attempts']:>6} {t['counted']:>7} {t['id_switches']:>4} "
             f"{t['elapsed_s']:>6.0f}"
         )
@@ -378,7 +394,9 @@ def table(per_tree: list[dict], total: dict) -> str:
     lines += [
         f"share of reachable visible apples picked: {total['share_picked']:.1%} (lowest tree {total['min_share_picked_per_tree']:.1%}; goal >= 90 %) {'ok' if g['share_picked_per_station>=0.90'] else 'MISSED'}",
         f"double attempts: {total['double_attempts']} (goal 0) {'ok' if g['double_attempts==0'] else 'MISSED'}",
-        f"yield count error: {total['yield_count_error']:.1%} (goal <= 5 %) {'ok' if g['yield_count_error<=0.05'] else 'MISSED'}",
+        f"yield count error: {total['yield_count_error']:.1%} ({total['counted']} counted, {total['countable']} countable; "
+        f"goal <= 5 %) {'ok' if g['yield_count_error<=0.05'] else 'MISSED'}; against every apple on the trees "
+        f"{total['yield_count_error_all_apples']:.1%}",
         f"id switches per 100 tracks: {total['id_switches_per_100']:.2f} (goal <= 1) {'ok' if g['id_switches_per_100<=1'] else 'MISSED'}",
         f"picks per minute: {total['picks_per_minute']:.2f}",
         f"failed picks by reason: {total['failed_by_reason'] or 'none'}",
@@ -473,6 +491,7 @@ def run(args: argparse.Namespace) -> int:
         "time_scale": args.time_scale,
         "max_age_s": args.max_age_s,
         "visible_fraction": VISIBLE_FRACTION,
+        "countable_fraction": COUNTABLE_FRACTION,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(total, indent=2))

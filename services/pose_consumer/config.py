@@ -22,6 +22,8 @@ class PoseChecks:
     same_fruit_m: float = 0.03  # a new pose this close to a known target is the same fruit
     remember_s: float = 30.0  # how long a picked/sent fruit is remembered for de-duplication
     max_attempts: int = 3  # picks of one fruit in all (a failed pick leaves it on the tree)
+    # Failures not worth a retry: the arm found nothing at the pose (the estimate is off the fruit).
+    no_retry_reasons: list[str] = field(default_factory=lambda: ["no_fruit"])
 
 
 @dataclass

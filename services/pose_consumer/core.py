@@ -99,13 +99,13 @@ class TargetBook:
         target.state = "sent"
         target.attempts += 1
 
-    def finish(self, target_id: int, now_s: float, picked: bool = True) -> None:
-        """The arm is done with a fruit's pick: picked, or failed (queued again while attempts remain;
-        it waits for a pose newer than the failure)."""
+    def finish(self, target_id: int, now_s: float, picked: bool = True, retry: bool = True) -> None:
+        """The arm is done with a fruit's pick: picked, or failed (queued again while attempts remain
+        and ``retry``; it waits for a pose newer than the failure)."""
         for t in self.targets:
             if t.target_id == target_id and t.state == "sent":
                 t.picked = picked
-                if picked or t.attempts >= self.max_attempts:
+                if picked or not retry or t.attempts >= self.max_attempts:
                     t.state, t.seen_s = "done", now_s
                 else:
                     t.state, t.seen_s = "queued", now_s - self.checks.max_age_s - 1.0

@@ -159,7 +159,12 @@ class PoseConsumer(Service):
             return
         with self._lock:
             if self._in_flight and self._in_flight[0] == msg.command_id:
-                self.book.finish(self._in_flight[1], time.monotonic(), picked=msg.state == "succeeded")
+                self.book.finish(
+                    self._in_flight[1],
+                    time.monotonic(),
+                    picked=msg.state == "succeeded",
+                    retry=msg.reason not in self.cfg.checks.no_retry_reasons,
+                )
                 self._in_flight = None
         self.pipeline.arm_picks.labels(
             msg.state if msg.state != "failed" else f"failed_{msg.reason or 'unknown'}"

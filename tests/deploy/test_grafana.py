@@ -49,6 +49,9 @@ def test_dashboard_has_the_panels_an_operator_needs():
         "frames per second",
         "drops by reason",
         "live instances",
+        "picks per minute",
+        "pick results by reason",
+        "fruits counted",
     ):
         assert words in titles, f"no panel about {words!r}"
     latency = next(p for p in d["panels"] if "p99" in p["title"])

@@ -1,0 +1,87 @@
+"""pomona eval harvest's scoring on a hand-made log (no bus): definitions of every figure."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from proto.v1 import messages as m
+from services.offline.eval_harvest import TreeLog, score_tree, summarise
+
+LO, HI = [0.2, -0.9, 0.1], [1.8, 0.9, 2.0]
+CENTRES = {
+    1: [1.0, 0.0, 1.0],
+    2: [1.0, 0.3, 1.0],
+    3: [1.0, -0.3, 1.0],
+    4: [3.0, 0.0, 1.0],
+    5: [1.0, 0.0, 1.5],
+}
+
+
+def _hdr(schema, fid):
+    return m.make_header(schema, "r", "c", fid, 0)
+
+
+def _truth(fid, ids, vis=0.9):
+    apples = [
+        m.TrueApple(
+            apple_id=i,
+            centre_m=np.array(CENTRES[i], float),
+            radius_m=0.04,
+            grasp_position_m=np.array(CENTRES[i], float) - [0.03, 0, 0],
+            approach=np.array([1.0, 0, 0]),
+            visible_fraction=0.2 if i == 5 else vis,  # apple 5 is mostly hidden
+        )
+        for i in ids
+    ]
+    return m.SimTruth(
+        header=_hdr(m.SimTruth.SCHEMA, fid), scene_seed=0, T_base_camera=np.eye(4), apples=apples
+    )
+
+
+def _tracks(fid, pairs, n):
+    fruits = [
+        m.TrackedFruit(detection_index=k, fruit_id=f, position_m=np.array(CENTRES[a], float))
+        for k, (a, f) in enumerate(pairs)
+    ]
+    return m.FruitTracks(header=_hdr(m.FruitTracks.SCHEMA, fid), fruits=fruits, n_counted=n)
+
+
+def _cmd(cid, apple):
+    T = np.eye(4)
+    T[:3, 3] = np.array(CENTRES[apple]) - [0.03, 0, 0]
+    return m.ArmCommand(header=_hdr(m.ArmCommand.SCHEMA, cid), command_id=cid, target_id=cid, T_base_grasp=T)
+
+
+def _status(cid, state, reason=""):
+    return m.ArmStatus(header=_hdr(m.ArmStatus.SCHEMA, cid), command_id=cid, state=state, reason=reason)
+
+
+def test_score_tree():
+    log = TreeLog()
+    for fid in range(4):
+        log.truths[fid] = _truth(fid, [1, 2, 3, 4, 5] if fid < 2 else [2, 3, 4, 5])  # 1 picked after frame 1
+    log.tracks[0] = _tracks(0, [(1, 10), (2, 11)], 0)
+    log.tracks[1] = _tracks(1, [(1, 10), (2, 11)], 2)
+    log.tracks[2] = _tracks(2, [(2, 12)], 3)  # apple 2 changes id: one switch
+    log.tracks[3] = _tracks(3, [(2, 12)], 3)
+    log.n_counted = 3
+    log.commands = [(1.0, _cmd(1, 1)), (3.0, _cmd(2, 2)), (4.0, _cmd(3, 1)), (6.0, _cmd(4, 2))]
+    log.statuses = [
+        (2.0, _status(1, "succeeded")),
+        (4.5, _status(3, "failed", "no_fruit")),  # apple 1 again after its pick: a double attempt
+        (5.0, _status(2, "failed", "position_off")),
+    ]  # command 4 (apple 2, retry) still in flight
+    row = score_tree(log, LO, HI, elapsed_s=60.0)
+    assert row["apples"] == 5 and row["visible"] == 4 and row["countable"] == 5  # 5 is mostly hidden
+    assert row["reachable"] == 3  # 4 is outside the workspace
+    assert row["picked"] == 1 and row["double_attempts"] == 1
+    assert row["failed_by_reason"] == {"no_fruit": 1, "position_off": 1}
+    assert row["id_switches"] == 1 and row["tracks"] == 3
+    assert row["missed_by_stage"] == {"timing": 1, "not_detected": 1}  # 2 in flight, 3 never tracked
+    assert row["unresolved_commands"] == 1
+    total = summarise([row])
+    assert total["share_picked"] == 1 / 3
+    assert total["yield_count_error"] == abs(3 - 5) / 5
+    assert total["id_switches_per_100"] == 100 / 3
+    assert total["picks_per_minute"] == 1.0
+    assert total["goals"]["double_attempts==0"] is False
