@@ -8,7 +8,7 @@ persistent tree seen from a shaking camera, apples taken off the tree when the a
 succeeded, the truth of every frame on ``sim/truth`` (the simulated arm judges each pick against it).
 It listens on the bus like an operator (sim/truth, fruit/tracks, arm/command, arm/status, and the
 frame ledger) and stops a tree after S seconds, or earlier once no reachable, visible apple is left
-and the arm is idle.
+and the arm is idle, or when no pick was sent for ``--idle-s`` seconds (the robot would move on).
 
 Definitions (base frame; see ``score_tree``):
 - visible: the apple's visible fraction reached ``VISIBLE_FRACTION`` in some frame at the station;
@@ -307,6 +307,16 @@ def _done(log: TreeLog, lo, hi, quiet_frames: int = 8) -> bool:
     return True
 
 
+def _idle_s(log: TreeLog, t0: float) -> float:
+    """Seconds since the last pick command (or the start), 0 while a pick is in flight."""
+    with log.lock:
+        resolved = {s.command_id for _, s in log.statuses}
+        if any(c.command_id not in resolved for _, c in log.commands):
+            return 0.0
+        last = max([t0] + [t for t, _ in log.commands] + [t for t, _ in log.statuses])
+    return time.monotonic() - last
+
+
 def run_tree(k: int, args, workspace) -> tuple[dict, dict, TreeLog]:
     from tqdm import tqdm
 
@@ -327,6 +337,9 @@ def run_tree(k: int, args, workspace) -> tuple[dict, dict, TreeLog]:
             "pose_consumer": [f"checks.max_age_s={args.max_age_s}"],
         },
     )
+    for item in getattr(args, "set", None) or []:
+        service, _, assignment = item.partition(".")
+        opts.sets.setdefault(service, []).append(assignment)
     lo, hi = np.asarray(workspace.min_xyz_m), np.asarray(workspace.max_xyz_m)
     log = TreeLog()
     with pipeline_running(opts) as (pipe, obs):
@@ -353,6 +366,8 @@ def run_tree(k: int, args, workspace) -> tuple[dict, dict, TreeLog]:
                 )
             if time.monotonic() - t0 > 10 and _done(log, lo, hi):
                 break
+            if _idle_s(log, t0) > args.idle_s:
+                break  # nothing sent for a while and nothing in flight: the robot is done with this tree
         bar.close()
         elapsed_s = time.monotonic() - t0
         # Stop the camera, then let the frames in flight resolve: every frame must be accounted for.
@@ -451,6 +466,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--max-age-s", type=float, default=1.0, help="pose consumer: oldest pose it executes (default 1.0)"
     )
     p.add_argument(
+        "--idle-s",
+        type=float,
+        default=30.0,
+        help="a tree also ends when no pick was sent for this long and none is in flight (default 30)",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SERVICE.KEY=VALUE",
+        help="passed to that service, e.g. recognition.score_threshold=0.35 (repeatable)",
+    )
+    p.add_argument(
         "--log-dir",
         type=Path,
         default=Path("runs/eval_harvest"),
@@ -465,6 +493,16 @@ def run(args: argparse.Namespace) -> int:
     if args.trees < 1 or args.seconds <= 0:
         print("eval harvest: --trees must be >= 1 and --seconds > 0", file=sys.stderr)
         return 2
+    from services.launcher.pipeline import SERVICES
+
+    for item in args.set:
+        service, dot, assignment = item.partition(".")
+        if service not in SERVICES or not dot or "=" not in assignment:
+            print(
+                f"eval harvest: --set {item!r} is not SERVICE.KEY=VALUE with SERVICE in {SERVICES}",
+                file=sys.stderr,
+            )
+            return 2
     missing = [n for n in ("dasnet.onnx", "pointnet.onnx") if not (models_dir() / n).is_file()]
     if missing:
         print(f"eval harvest: the shipped models are not in {models_dir()}: {missing}", file=sys.stderr)
@@ -490,6 +528,8 @@ def run(args: argparse.Namespace) -> int:
         "rate_hz": args.rate_hz,
         "time_scale": args.time_scale,
         "max_age_s": args.max_age_s,
+        "idle_s": args.idle_s,
+        "sets": args.set,
         "visible_fraction": VISIBLE_FRACTION,
         "countable_fraction": COUNTABLE_FRACTION,
     }

@@ -20,7 +20,13 @@ pytestmark = pytest.mark.integration
 def test_short_closed_loop(tmp_path):
     require_models()
     args = argparse.Namespace(
-        seed=100, rate_hz=3.0, time_scale=0.1, max_age_s=1.0, seconds=20.0, log_dir=tmp_path / "logs"
+        seed=100,
+        rate_hz=3.0,
+        time_scale=0.1,
+        max_age_s=1.0,
+        seconds=20.0,
+        idle_s=60.0,
+        log_dir=tmp_path / "logs",
     )
     row, frames, log = run_tree(0, args, WorkspaceConfig())
     published = frames["published"]
