@@ -71,9 +71,14 @@ class FakeRealSense:
 
     stream = types.SimpleNamespace(color="color", depth="depth")
     format = types.SimpleNamespace(rgb8="rgb8", z16="z16")
+    timestamp_domain = types.SimpleNamespace(
+        hardware_clock="hardware_clock", system_time="system_time", global_time="global_time"
+    )
 
     def __init__(self, script=()):
         self.enabled = []
+        self.domain = "global_time"
+        self.sensor_age_s = 0.02  # exposure happened this long before the frame reaches us
         self.started = self.stopped = False
         self.aligned_to = None
         self.script = list(script)  # per wait_for_frames: "ok", "no_depth" or "timeout"; then "ok"
@@ -99,6 +104,14 @@ class FakeRealSense:
 
             def get_data(self):
                 return self.data
+
+            def get_timestamp(self):  # ms, in the frame's timestamp domain
+                if fake.domain == "hardware_clock":
+                    return 12345.678  # ms since the device started
+                return (time.time() - fake.sensor_age_s) * 1e3
+
+            def get_frame_timestamp_domain(self):
+                return fake.domain
 
             def __bool__(self):
                 return True
@@ -182,6 +195,56 @@ def test_a_missed_realsense_frame_is_counted_and_the_camera_goes_on():
     )
     assert missed == 2
     cam.close()
+
+
+@pytest.mark.parametrize(
+    ("domain", "age_s", "sensor"),
+    [
+        ("global_time", 0.02, True),
+        ("system_time", 0.05, True),
+        ("hardware_clock", 0.0, False),
+        ("global_time", -5.0, False),
+        ("global_time", 30.0, False),
+    ],
+    ids=["global_time", "system_time", "hardware_clock", "future", "too_old"],
+)
+def test_realsense_capture_time_is_the_sensor_timestamp(domain, age_s, sensor):
+    rs = FakeRealSense()
+    rs.domain, rs.sensor_age_s = domain, age_s
+    src = RealSenseSource(RealSenseSourceConfig(width=6, height=4), rs=rs)
+    before = time.time_ns()
+    f = src.read()
+    after = time.time_ns()
+    if sensor:  # the exposure time, before the frame arrived
+        assert before - int(age_s * 1e9) - 5_000_000 <= f.stamp_ns <= after - int(age_s * 1e9) + 5_000_000
+        assert src.arrival_stamps == 0
+    else:  # no usable sensor clock: the arrival time, counted
+        assert before <= f.stamp_ns <= after and src.arrival_stamps == 1
+
+
+def test_synthetic_capture_time_is_the_end_of_rendering():
+    from services.camera_ingest.config import SyntheticSourceConfig
+
+    src = SyntheticSource(SyntheticSourceConfig(width=160, height=120))
+    before = time.time_ns()
+    f = src.read()
+    assert f.source_s > 0
+    assert f.stamp_ns >= before + int(f.source_s * 1e9) - 1_000_000  # stamped after the render, not before
+
+
+def test_folder_preload_hands_out_decoded_frames(tmp_path):
+    import cv2
+
+    (tmp_path / "color").mkdir()
+    (tmp_path / "depth").mkdir()
+    for i in range(3):
+        cv2.imwrite(str(tmp_path / "color" / f"{i}.png"), np.full((4, 6, 3), i, np.uint8))
+        cv2.imwrite(str(tmp_path / "depth" / f"{i}.png"), np.full((4, 6), 1000 + i, np.uint16))
+    cfg = FolderSourceConfig(path=str(tmp_path), fx=5.0, cx=3.0, cy=2.0, preload=True)
+    src = FolderSource(cfg)
+    (tmp_path / "color" / "0.png").unlink()  # preloaded: the files are not read again
+    frames = [src.read() for _ in range(4)]
+    assert [int(f.depth[0, 0]) for f in frames] == [1000, 1001, 1002, 1000]  # loops
 
 
 def test_camera_publishes_frames_to_live_recognition_workers_only():

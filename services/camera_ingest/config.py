@@ -44,6 +44,7 @@ class FolderSourceConfig:
     cy: float = 0.0
     depth_scale_m: float = 0.001
     loop: bool = True
+    preload: bool = False  # decode every pair at start; read() then costs what a camera driver costs
 
 
 @dataclass
@@ -52,6 +53,7 @@ class RealSenseSourceConfig:
     height: int = 480
     fps: int = 15
     serial: str = ""
+    max_sensor_age_s: float = 1.0  # a sensor timestamp older than this at arrival is not trusted
 
 
 @dataclass

@@ -4,6 +4,7 @@ import logging
 import time
 
 import numpy as np
+from prometheus_client import Histogram
 
 from proto import codec
 from proto.v1 import keys
@@ -13,6 +14,7 @@ from services.camera_ingest.sources import MissedFrameError, RawFrame, Source, m
 from services.runtime.bus import Bus
 from services.runtime.geometry import default_T_base_camera
 from services.runtime.graph import load_pipeline
+from services.runtime.metrics import CAMERA_SOURCE_SECONDS, STAGE_BUCKETS_S
 from services.runtime.service import Dispatcher, Service
 
 log = logging.getLogger(__name__)
@@ -50,6 +52,14 @@ class CameraIngest(Service):
         self._last_miss_log_s = 0.0
 
     def setup(self) -> None:
+        # Before the capture stamp, so outside end-to-end: the synthetic camera's rendering time.
+        self.source_seconds = Histogram(
+            CAMERA_SOURCE_SECONDS,
+            "Time the camera source spent making one image (rendering, decoding) before its capture stamp",
+            ("service", "instance"),
+            buckets=STAGE_BUCKETS_S,
+            registry=self.metrics.registry,
+        ).labels(self.name, self.instance)
         if self.source is None:
             self.source = make_source(self.cfg.source, self.cfg)
         target = load_pipeline().dispatch_target(self.name)
@@ -99,6 +109,7 @@ class CameraIngest(Service):
             return True
         if raw is None:
             return False
+        self.source_seconds.observe(raw.source_s)
         t0 = time.perf_counter()
         T_base_camera = raw.T_base_camera if raw.T_base_camera is not None else self.T_base_camera
         frame = build_frame(raw, self.robot, self.camera, self.frame_id, self.instance, T_base_camera)

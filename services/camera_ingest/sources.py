@@ -26,9 +26,10 @@ class RawFrame:
     depth: np.ndarray  # (H, W) uint16, aligned to colour; 0 = no reading
     depth_scale_m: float
     intrinsics: m.CameraIntrinsics
-    stamp_ns: int  # capture time
+    stamp_ns: int  # capture time: when the image exists (sensor timestamp, end of rendering)
     T_base_camera: np.ndarray | None = None  # (4, 4) the camera's pose at capture when the source knows it
     truth: m.SimTruth | None = None  # simulation only (header filled in by the service)
+    source_s: float = 0.0  # time the source spent making the image (rendering, decoding), before stamp_ns
 
 
 class Source(Protocol):
@@ -75,8 +76,9 @@ class SyntheticSource:
     def read(self) -> RawFrame:
         from services.orchard_sim import render_frame
 
-        stamp_ns = time.time_ns()
+        t0 = time.perf_counter()
         f = render_frame(self.scene, self.seed + self.index)
+        stamp_ns = time.time_ns()  # the image exists when rendering ends (a sensor's exposure)
         self.index += 1
         c = self.camera
         return RawFrame(
@@ -85,6 +87,7 @@ class SyntheticSource:
             0.001,
             m.CameraIntrinsics(fx=c.fx, fy=c.fy, cx=c.cx, cy=c.cy, width=c.width, height=c.height),
             stamp_ns,
+            source_s=time.perf_counter() - t0,
         )
 
     def close(self) -> None:
@@ -140,7 +143,7 @@ class TreeSource:
     def read(self) -> RawFrame:
         from services.orchard_sim.tree import jitter_pose, render_tree
 
-        stamp_ns = time.time_ns()
+        t0 = time.perf_counter()
         y_m, station = self.platform.at(self.clock())
         nearest = min(max(round(y_m / self.platform.spacing_m), 0), max(self.platform.n_stations - 1, 0))
         T = self.mount.copy()
@@ -150,6 +153,8 @@ class TreeSource:
             tree = self.tree(nearest)
             ids = tree.apple_ids.copy()
             f = render_tree(tree, T, self.scene, self.rng)
+        stamp_ns = time.time_ns()  # the image exists when rendering ends
+        source_s = time.perf_counter() - t0
         self.index += 1
         R, t = T[:3, :3], T[:3, 3]
         apples = []
@@ -185,6 +190,7 @@ class TreeSource:
             stamp_ns,
             T_base_camera=T,
             truth=truth,
+            source_s=source_s,
         )
 
     def remove_picked(self, p_base_m: np.ndarray) -> int | None:
@@ -221,7 +227,11 @@ def load_intrinsics_json(path: Path) -> m.CameraIntrinsics:
 
 
 class FolderSource:
-    """Replays colour/depth pairs from a folder, looping or once."""
+    """Replays colour/depth pairs from a folder, looping or once.
+
+    With ``preload`` every pair is decoded up front and ``read`` hands out the decoded arrays, as a
+    camera driver hands out a buffer: the replay then costs what a real driver costs, not PNG decoding.
+    """
 
     def __init__(self, cfg: FolderSourceConfig) -> None:
         import cv2
@@ -251,28 +261,36 @@ class FolderSource:
             raise SourceError(f"folder source: no {intr_path} and no fx/fy/cx/cy in the config")
         self.cfg = cfg
         self.index = 0
+        self.preloaded = [self._load(c, d) for c, d in self.pairs] if cfg.preload else None
 
     def read(self) -> RawFrame | None:
         if self.index >= len(self.pairs):
             if not self.cfg.loop:
                 return None
             self.index = 0
-        cpath, dpath = self.pairs[self.index]
+        t0 = time.perf_counter()
+        if self.preloaded is not None:
+            color, depth = self.preloaded[self.index]
+        else:
+            color, depth = self._load(*self.pairs[self.index])
         self.index += 1
-        stamp_ns = time.time_ns()
+        return RawFrame(
+            color,
+            depth,
+            self.cfg.depth_scale_m,
+            self.intrinsics,
+            time.time_ns(),  # the image is in memory now: its capture time as far as we can tell
+            source_s=time.perf_counter() - t0,
+        )
+
+    def _load(self, cpath: Path, dpath: Path) -> tuple[np.ndarray, np.ndarray]:
         bgr = self._cv2.imread(str(cpath), self._cv2.IMREAD_COLOR)
         depth = self._cv2.imread(str(dpath), self._cv2.IMREAD_UNCHANGED)
         if bgr is None or depth is None or depth.dtype != np.uint16 or depth.shape != bgr.shape[:2]:
             raise SourceError(
                 f"folder source: {cpath.name}/{dpath.name} unreadable or not a uint16 depth of the same size"
             )
-        return RawFrame(
-            self._cv2.cvtColor(bgr, self._cv2.COLOR_BGR2RGB),
-            depth,
-            self.cfg.depth_scale_m,
-            self.intrinsics,
-            stamp_ns,
-        )
+        return self._cv2.cvtColor(bgr, self._cv2.COLOR_BGR2RGB), depth
 
     def close(self) -> None:
         pass
@@ -312,6 +330,8 @@ class RealSenseSource:
             height=int(intr.height),
             distortion=np.asarray(list(intr.coeffs), float),
         )
+        self.max_sensor_age_ns = int(cfg.max_sensor_age_s * 1e9)
+        self.arrival_stamps = 0
 
     def read(self) -> RawFrame:
         """The next aligned frameset; a live camera is never exhausted, so never None."""
@@ -322,15 +342,33 @@ class RealSenseSource:
         color, depth = frames.get_color_frame(), frames.get_depth_frame()
         if not color or not depth:
             raise MissedFrameError("realsense: a frameset without its colour or depth frame")
-        # The device clock is in ms; we stamp with the host's clock at arrival (same clock as the trail).
-        stamp_ns = time.time_ns()
+        arrival_ns = time.time_ns()
         return RawFrame(
             np.asanyarray(color.get_data()).copy(),
             np.asanyarray(depth.get_data()).copy(),
             self.depth_scale_m,
             self.intrinsics,
-            stamp_ns,
+            self.sensor_stamp_ns(color, arrival_ns),
         )
+
+    def sensor_stamp_ns(self, color, arrival_ns: int) -> int:
+        """The colour frame's capture time on the host clock (ns since the epoch).
+
+        librealsense gives ms in the frame's timestamp domain: ``global_time`` (device clock mapped to the
+        host's) and ``system_time`` (host clock) are used; a ``hardware_clock`` stamp (ms since the device
+        started) or one that is implausible (after arrival, or over ``max_sensor_age_s`` before it) is
+        replaced by the arrival time, counted in ``arrival_stamps``.
+        """
+        domain = color.get_frame_timestamp_domain()
+        td = self.rs.timestamp_domain
+        if domain in (td.global_time, td.system_time):
+            stamp_ns = int(color.get_timestamp() * 1e6)
+            if arrival_ns - self.max_sensor_age_ns <= stamp_ns <= arrival_ns:
+                return stamp_ns
+        if self.arrival_stamps == 0:
+            log.warning("realsense: no usable sensor timestamp (domain %s): stamping at arrival", domain)
+        self.arrival_stamps += 1
+        return arrival_ns
 
     def close(self) -> None:
         self.pipeline.stop()

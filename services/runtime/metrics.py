@@ -56,6 +56,7 @@ LIVE_INSTANCES = "pomona_live_instances"
 FRUITS_COUNTED = "pomona_fruits_counted_total"
 BUDGET_GAUGE = "pomona_latency_budget_seconds"
 BUS_RECEIVED_BYTES = "pomona_bus_received_bytes_total"
+CAMERA_SOURCE_SECONDS = "pomona_camera_source_seconds"
 
 
 @dataclass
