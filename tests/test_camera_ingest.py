@@ -255,7 +255,9 @@ def test_camera_publishes_frames_to_live_recognition_workers_only():
     hub.subscribers.append(
         (keys.DROPPED.any_key(), lambda k, p: drops.append(codec.decode(p, m.FrameDropped)))
     )
-    cfg = CameraIngestConfig(common=CommonConfig(identity=IdentityConfig(instance="cam-1")), max_frames=3)
+    cfg = CameraIngestConfig(
+        common=CommonConfig(identity=IdentityConfig(instance="cam-1")), max_frames=3, first_worker_wait_s=0.0
+    )
     from services.camera_ingest.config import SyntheticSourceConfig
 
     cam = CameraIngest(
@@ -269,4 +271,27 @@ def test_camera_publishes_frames_to_live_recognition_workers_only():
     cam.publish_one()
     assert [d.reason for d in drops] == ["no_worker"]
     assert got[1].endswith("/to/r1") and got[2].endswith("/to/r0")  # frame 1 -> r1, frame 2 -> r0
+    cam.close()
+
+
+def test_camera_waits_for_a_first_worker_so_frame_0_is_not_dropped():
+    import threading
+
+    from services.camera_ingest.config import SyntheticSourceConfig
+
+    hub = FakeHub()
+    got = []
+    hub.subscribers.append((keys.FRAME.any_key(), lambda k, p: got.append(k)))
+    cfg = CameraIngestConfig(common=CommonConfig(identity=IdentityConfig(instance="cam-1")))
+    cam = CameraIngest(
+        cfg, FakeBus(hub), source=SyntheticSource(SyntheticSourceConfig(width=160, height=120))
+    )
+    token = threading.Timer(
+        0.2, lambda: FakeBus(hub).declare_token(keys.liveliness_key("harvester1", "recognition", "r0"))
+    )
+    token.start()
+    cam.start()  # setup waits (up to first_worker_wait_s) for the token
+    token.join()
+    cam.publish_one()
+    assert got and got[0].endswith("/to/r0")
     cam.close()

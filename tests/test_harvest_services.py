@@ -55,7 +55,7 @@ def test_tree_camera_sends_pose_and_truth_and_takes_off_picked_apples():
     truths = collect(hub, keys.SIM_TRUTH.any_key())
     frames = collect(hub, keys.FRAME.any_key())
     syn = SyntheticSourceConfig(mode="tree", width=160, height=120, seed=3, n_apples=[5, 7])
-    cfg = CameraIngestConfig(common=common("c1"), synthetic=syn)
+    cfg = CameraIngestConfig(common=common("c1"), synthetic=syn, first_worker_wait_s=0.0)
     cam = started(CameraIngest(cfg, FakeBus(hub), source=TreeSource(syn, clock=lambda: 0.0)))
     assert cam.publish_one() and cam.publish_one()
     t0, t1 = (codec.decode(p, m.SimTruth) for _, p in truths)

@@ -75,6 +75,9 @@ class CameraIngestConfig:
     source: str = "synthetic"  # synthetic | folder | realsense | mcap
     rate_hz: float = 5.0
     max_frames: int = 0  # 0: run until stopped
+    # At start, wait this long for a live recognition worker before the first frame (their liveliness
+    # tokens arrive just after the camera's session opens): frame 0 is not dropped as no_worker.
+    first_worker_wait_s: float = 2.0
     # The camera's mounting, sent with every frame (the one place it is configured); empty: the default.
     T_base_camera: list[list[float]] = field(default_factory=list)  # empty: geometry.default_T_base_camera()
     synthetic: SyntheticSourceConfig = field(default_factory=SyntheticSourceConfig)

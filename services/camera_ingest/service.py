@@ -66,6 +66,9 @@ class CameraIngest(Service):
         assert target is not None, "deploy/pipeline.toml: camera_ingest must send to a scalable stage"
         self.dispatcher = Dispatcher(self.bus, self.robot, target)
         self._handles.append(self.dispatcher)
+        deadline = time.monotonic() + self.cfg.first_worker_wait_s
+        while not self.dispatcher.live() and time.monotonic() < deadline and not self.stop_event.is_set():
+            time.sleep(0.02)
         self._pick_positions: dict[int, np.ndarray] = {}  # command id -> grasp position, base frame
         self.removed_apples: list[int] = []
         if hasattr(self.source, "remove_picked"):
