@@ -23,6 +23,14 @@ def test_session_has_the_requested_threads_and_metadata_is_read():
     assert read_metadata(path)["model"] == "pointnet_grasp"
 
 
+@pytest.mark.parametrize("spin", [False, True])
+def test_spinning_is_off_unless_asked_for(spin):
+    kwargs = {"allow_spinning": True} if spin else {}
+    opts = create_session(models_dir() / "pointnet.onnx", intra_op_threads=2, **kwargs).get_session_options()
+    for pool in ("intra_op", "inter_op"):
+        assert opts.get_session_config_entry(f"session.{pool}.allow_spinning") == ("1" if spin else "0")
+
+
 def test_missing_and_broken_files_are_named(tmp_path):
     with pytest.raises(ModelMetadataError, match="not found"):
         create_session(tmp_path / "none.onnx")

@@ -167,6 +167,7 @@ def in_process(opts: PipelineOptions, frames: list, n: int, rate_hz: float, warm
         score_threshold=None if rc.score_threshold < 0 else rc.score_threshold,
         inference=rc.inference,
         tile_overlap_px=rc.tile_overlap_px,
+        allow_spinning=rc.allow_spinning,
     )
     estimator = make_estimator(
         gc.method,

@@ -10,6 +10,7 @@ class RecognitionConfig:
     common: CommonConfig = field(default_factory=CommonConfig)
     model_path: str = ""  # empty: models/dasnet.onnx
     intra_op_threads: int = 2
+    allow_spinning: bool = False  # onnxruntime threads busy-waiting between operators (CPU for no gain)
     score_threshold: float = -1.0  # < 0: the threshold stored in the model's metadata
     max_age_s: float = 1.0  # a frame older than this on arrival is dropped as stale
     # Any frame size: the frame is resized by the scale the model was trained at (model metadata), then

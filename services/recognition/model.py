@@ -282,6 +282,7 @@ class DasnetModel:
         score_threshold: float | None = None,
         inference: str = "auto",
         tile_overlap_px: int = 96,
+        allow_spinning: bool = False,
     ) -> DasnetModel:
         """Open an exported Dasnet (default ``models_dir() / "dasnet.onnx"``).
 
@@ -293,7 +294,7 @@ class DasnetModel:
         for f in REQUIRED_FIELDS:
             if f not in meta:
                 raise ModelMetadataError(f"{path}: metadata field '{f}' is missing")
-        sess = create_session(path, intra_op_threads=intra_op_threads)
+        sess = create_session(path, intra_op_threads=intra_op_threads, allow_spinning=allow_spinning)
         shape = sess.get_inputs()[0].shape
         S = int(meta["input_size"])
         fixed = [d for d in shape[1:3] if isinstance(d, int)]

@@ -78,6 +78,7 @@ class Recognition(Stage):
                 score_threshold=None if self.cfg.score_threshold < 0 else self.cfg.score_threshold,
                 inference=self.cfg.inference,
                 tile_overlap_px=self.cfg.tile_overlap_px,
+                allow_spinning=self.cfg.allow_spinning,
             )
             log.info(
                 "loaded %s (input %s px, frame scale %.3f, %s)",
