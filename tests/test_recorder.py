@@ -194,3 +194,29 @@ def test_the_mcap_camera_source_gives_the_recorded_frames(tmp_path):
     assert src.read() is None
     with pytest.raises(SourceError, match="no frames of camera other"):
         McapSource(McapSourceConfig(path=str(tmp_path / "s.mcap"), camera="other"))
+
+
+def test_replay_filters_skips_and_keeps_pace(tmp_path):
+    from services.recorder.replay import Replayer
+
+    bus = FakeBus()
+    rec = Recorder(bus, tmp_path / "s.mcap")
+    rec.start()
+    for fid in range(3):
+        bus.put(keys.DROPPED, keys.DROPPED.key(ROBOT, CAMERA), codec.encode(make_dropped(fid)))
+        time.sleep(0.1)
+    bus.put(keys.DROPPED, "pomona/elsewhere/thing", b"not ours")
+    rec.stop()
+
+    out = FakeBus()
+    got = []
+    out.subscribe("pomona/**", lambda k, p: got.append(k))
+    r = Replayer(out, tmp_path / "s.mcap", speed=0)
+    r.run_once()
+    assert (r.sent, r.skipped, r.filtered) == (3, 1, 0) and len(got) == 3
+
+    t0 = time.monotonic()
+    paced = Replayer(out, tmp_path / "s.mcap", speed=1.0, topics=["pomona/*/*/dropped/**"])
+    paced.run_once()
+    assert time.monotonic() - t0 >= 0.2  # the recorded 0.1 s gaps are kept
+    assert (paced.sent, paced.skipped, paced.filtered) == (3, 0, 1)
