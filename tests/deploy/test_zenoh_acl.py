@@ -274,8 +274,9 @@ def test_real_services_work_under_the_hardened_router(net, tmp_path):
             keys.liveliness_pattern(ROBOT, "*"),
             lambda key, alive: live.add(key.split("/")[-2]) if alive else live.discard(key.split("/")[-2]),
         )
-        statuses = Inbox()
+        statuses, tracks = Inbox(), Inbox()
         operator.subscribe(keys.ARM_STATUS.any_key(ROBOT, "*"), statuses)
+        operator.subscribe(keys.FRUIT_TRACKS.any_key(ROBOT, "*"), tracks)
         # The test's recognition worker: announces itself, takes the frames dispatched to it.
         worker = net.bus("recognition")
         frames = Inbox()
@@ -301,6 +302,11 @@ def test_real_services_work_under_the_hardened_router(net, tmp_path):
             time.sleep(0.3)
         status = codec.decode(statuses.items[0][1], m.ArmStatus)
         assert status.state in ("accepted", "executing", "succeeded", "failed")
+        # The pose consumer's fruit tracks pass the access control too.
+        while not tracks.items:
+            assert time.monotonic() < deadline, "the pose consumer's fruit tracks never got through"
+            time.sleep(0.1)
+        assert codec.decode(tracks.items[0][1], m.FruitTracks).header.robot == ROBOT
         token.close()
     finally:
         for p in procs:
