@@ -122,6 +122,8 @@ def pipeline_and_prometheus(tmp_path):
             str(offset),
             "--log-dir",
             str(logs),
+            "--monitor-port",  # the monitor page `pomona up` starts: off 8080, which may be taken
+            str(free_port()),
             "--rate-hz",
             "8",
             # Some frames without apples (the synthetic frames are seeded, so the same ones every run):

@@ -123,3 +123,35 @@ def test_the_monitor_page_moves_and_matches_the_bus(tmp_path):
     assert (tmp_path / "monitor.png").stat().st_size > 20_000
     if os.environ.get("POMONA_UPDATE_SCREENSHOT") == "1":
         shutil.copy(tmp_path / "monitor.png", REPO / "docs" / "images" / "monitor.png")
+
+
+def test_pomona_up_starts_the_monitor_prints_its_url_and_stops_it(tmp_path):
+    import subprocess
+    import sys
+
+    from services.monitor.launch import port_free
+
+    pytest.importorskip("aiohttp", reason="aiohttp is missing: pip install -e .")
+    require_models()
+    web_port = free_port()
+    args = [
+        "up",
+        "--frames",
+        "3",
+        "--port",
+        str(free_port()),
+        "--metrics-offset",
+        str(free_metrics_offset(24000)),
+    ]
+    args += ["--monitor-port", str(web_port), "--log-dir", str(tmp_path / "logs")]
+    r = subprocess.run(
+        [sys.executable, "-m", "services.cli", "--log-level", "WARNING", *args],
+        cwd=REPO,
+        env=child_env(),
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    assert f"monitor on http://127.0.0.1:{web_port}" in r.stdout
+    assert port_free("127.0.0.1", web_port)  # stopped with the pipeline
