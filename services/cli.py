@@ -105,7 +105,13 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser(argv)
+    from services.runtime.graph import PipelineFileError
+
+    try:
+        parser = build_parser(argv)
+    except PipelineFileError as exc:  # the launcher and benches read deploy/pipeline.toml on import
+        print(f"pomona: {exc}", file=sys.stderr)
+        return 2
     args = parser.parse_args(argv)
     from services.runtime.logs import setup_logging
 

@@ -95,7 +95,9 @@ def parse_pipeline(path: Path) -> PipelineSpec:
     try:
         raw = tomllib.loads(path.read_text())
     except OSError as exc:
-        raise PipelineFileError(f"{path}: cannot read the pipeline description: {exc.strerror}") from None
+        raise PipelineFileError(
+            f"{path}: cannot read the pipeline description ({exc.strerror}); set POMONA_PIPELINE_FILE"
+        ) from None
     except tomllib.TOMLDecodeError as exc:
         raise PipelineFileError(f"{path}: {exc}") from None
     if set(raw) != {"stage"} or not isinstance(raw["stage"], list) or not raw["stage"]:

@@ -153,3 +153,25 @@ def test_hardened_acl_lets_each_stage_publish_its_output(router):
         assert put in granted and f"pomona/*/*/{spec.output}/**" in rules[put]["key_exprs"], spec.name
         assert f"alive_{spec.name}" in granted, spec.name
         assert (DEPLOY / "zenoh" / "hardened" / f"{spec.name}.json5").is_file()
+
+
+def test_cli_names_a_missing_description_in_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    from tests.deploy.conftest import child_env
+
+    env = child_env() | {"POMONA_PIPELINE_FILE": str(tmp_path / "none.toml")}
+    r = subprocess.run(
+        [sys.executable, "-m", "services.cli", "up", "--frames", "1"],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == [
+        f"pomona: {tmp_path / 'none.toml'}: cannot read the pipeline description (No such file or directory); "
+        "set POMONA_PIPELINE_FILE"
+    ]
