@@ -51,6 +51,7 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
         "services.offline.bench_grasp",
         "pre-processing, PointNet, RANSAC, Hough timings",
     ),
+    (("bench", "record"), "services.offline.bench_record", "pomona record write/read speed, MB per frame"),
     (("bench", "pipeline"), "services.offline.bench_pipeline", "end-to-end latency of the running pipeline"),
     (("train", "dasnet"), "exporters.dasnet.train", "train Dasnet (needs the 'train' extra: torch)"),
     (("train", "pointnet"), "exporters.pointnet.train", "train PointNet (needs the 'train' extra: torch)"),

@@ -220,3 +220,14 @@ def test_replay_filters_skips_and_keeps_pace(tmp_path):
     paced.run_once()
     assert time.monotonic() - t0 >= 0.2  # the recorded 0.1 s gaps are kept
     assert (paced.sent, paced.skipped, paced.filtered) == (3, 0, 1)
+
+
+def test_bench_record_prints_and_writes_its_figures(tmp_path, capsys):
+    from services.cli import main
+
+    assert (
+        main(["bench", "record", "--frames", "3", "--repeats", "1", "--json", str(tmp_path / "b.json")]) == 0
+    )
+    res = json.loads((tmp_path / "b.json").read_text())
+    assert res["frames"] == 3 and 0 < res["file_mb_per_frame"] < res["frame_mb"]
+    assert res["write_frames_per_s"] > 0 and "write (frames/s" in capsys.readouterr().out
