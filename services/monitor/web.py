@@ -29,6 +29,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--connect", action="append", default=None, help="zenoh endpoint (default tcp/127.0.0.1:7447)"
     )
     p.add_argument("--mode", default="client", help="zenoh mode: client or peer (default client)")
+    p.add_argument(
+        "--zenoh-config",
+        default="",
+        metavar="FILE",
+        help="a full zenoh JSON5 config (e.g. deploy/zenoh/hardened/operator.json5); wins over --connect/--mode",
+    )
     p.add_argument("--robot", default="harvester1", help="robot to watch (default harvester1)")
     p.add_argument("--camera", default="cam0", help="camera to watch (default cam0)")
 
@@ -77,8 +83,15 @@ async def serve(state, host: str, port: int, stop: asyncio.Event, ready=None) ->
 def run(args: argparse.Namespace) -> int:
     from services.monitor.state import MonitorState
 
+    if args.zenoh_config and not Path(args.zenoh_config).is_file():
+        print(f"pomona monitor: --zenoh-config {args.zenoh_config}: no such file", file=sys.stderr)
+        return 2
     try:
-        bus = open_bus(BusConfig(mode=args.mode, connect=args.connect or BusConfig().connect))
+        bus = open_bus(
+            BusConfig(
+                mode=args.mode, connect=args.connect or BusConfig().connect, config_file=args.zenoh_config
+            )
+        )
     except ConnectionError as exc:
         print(f"pomona monitor: {exc}", file=sys.stderr)
         return 2

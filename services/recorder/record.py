@@ -36,13 +36,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--mode", default="client", help="zenoh mode: client or peer (default client)")
     p.add_argument(
-        "--max-bytes", type=int, default=0, help="start a new file after this many bytes (0: one file)"
+        "--zenoh-config",
+        default="",
+        metavar="FILE",
+        help="a full zenoh JSON5 config (e.g. deploy/zenoh/hardened/operator.json5); wins over --connect/--mode",
+    )
+    p.add_argument(
+        "--max-bytes",
+        type=int,
+        default=0,
+        help="start a new file after this many bytes (0: one file); parts are OUT_000.mcap, OUT_001.mcap, ...",
     )
     p.add_argument(
         "--max-seconds",
         type=float,
         default=0.0,
-        help="start a new file after this many seconds (0: one file)",
+        help="start a new file after this many seconds (0: one file); parts as for --max-bytes",
     )
     p.add_argument(
         "--duration-s", type=float, default=0.0, help="stop after this many seconds (0: until Ctrl-C)"
@@ -276,8 +285,15 @@ def run(args: argparse.Namespace) -> int:
         },
         "configs": configs,
     }
+    if args.zenoh_config and not Path(args.zenoh_config).is_file():
+        print(f"pomona record: --zenoh-config {args.zenoh_config}: no such file", file=sys.stderr)
+        return 2
     try:
-        bus = open_bus(BusConfig(mode=args.mode, connect=args.connect or BusConfig().connect))
+        bus = open_bus(
+            BusConfig(
+                mode=args.mode, connect=args.connect or BusConfig().connect, config_file=args.zenoh_config
+            )
+        )
     except ConnectionError as exc:
         print(f"pomona record: {exc}", file=sys.stderr)
         return 2

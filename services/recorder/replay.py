@@ -37,6 +37,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--connect", action="append", default=None, help="zenoh endpoint (default tcp/127.0.0.1:7447)"
     )
     p.add_argument("--mode", default="client", help="zenoh mode: client or peer (default client)")
+    p.add_argument(
+        "--zenoh-config",
+        default="",
+        metavar="FILE",
+        help="a full zenoh JSON5 config (e.g. deploy/zenoh/hardened/operator.json5); wins over --connect/--mode",
+    )
     p.add_argument("--summary-json", type=Path, default=None, help='write {"sent": n, "skipped": n}')
 
 
@@ -90,9 +96,16 @@ def run(args: argparse.Namespace) -> int:
     if args.speed < 0:
         print("pomona replay: --speed must be >= 0", file=sys.stderr)
         return 2
+    if args.zenoh_config and not Path(args.zenoh_config).is_file():
+        print(f"pomona replay: --zenoh-config {args.zenoh_config}: no such file", file=sys.stderr)
+        return 2
     try:
         check_file(args.file)
-        bus = open_bus(BusConfig(mode=args.mode, connect=args.connect or BusConfig().connect))
+        bus = open_bus(
+            BusConfig(
+                mode=args.mode, connect=args.connect or BusConfig().connect, config_file=args.zenoh_config
+            )
+        )
     except (RecordingError, ConnectionError) as exc:
         print(f"pomona replay: {exc}", file=sys.stderr)
         return 2
