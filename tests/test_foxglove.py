@@ -116,6 +116,24 @@ def test_derived_messages_validate_against_their_declared_schemas(tmp_path, how)
     assert np.allclose(x_axis, g.T_camera_grasp[:3, 0], atol=1e-6)
 
 
+def test_the_camera_pose_becomes_a_frame_transform(tmp_path):
+    T = geometry.T_camera_grasp(np.array([0.3, -0.1, 1.2]), 0.4, -0.2)  # any rigid pose will do
+    f = frame(0)
+    f.T_base_camera = T
+    bus = FakeBus()
+    rec = Recorder(bus, tmp_path / "tf.mcap", foxglove=True)
+    rec.start()
+    bus.put(keys.FRAME, keys.FRAME.key(R, C), codec.encode(f))
+    rec.stop()
+    (tf,) = [
+        obj for topic, schema, obj in derived(tmp_path / "tf.mcap") if schema == "foxglove.FrameTransform"
+    ]
+    assert (tf["parent_frame_id"], tf["child_frame_id"]) == ("base", f"{C}_optical")
+    assert np.allclose([tf["translation"][a] for a in "xyz"], T[:3, 3])
+    q = [tf["rotation"][k] for k in "xyzw"]
+    assert np.allclose(rotate(q, [0.0, 0.0, 1.0]), T[:3, 2], atol=1e-9)
+
+
 def rotate(q, v):
     x, y, z, w = q
     u = np.array([x, y, z])

@@ -8,7 +8,9 @@ Per camera, beside the raw channels (JSON encoding, Foxglove's own schemas):
 - ``/foxglove/<robot>/<camera>/grasps``: ``foxglove.ImageAnnotations``: grasp points (circles) and the
   approach direction (a line), projected with the camera's intrinsics;
 - ``/foxglove/<robot>/<camera>/scene``: ``foxglove.SceneUpdate`` in the camera optical frame
-  ``<camera>_optical``: fitted spheres and grasp arrows (the arrow's x axis is the gripper's approach).
+  ``<camera>_optical``: fitted spheres and grasp arrows (the arrow's x axis is the gripper's approach);
+- ``/foxglove/<robot>/<camera>/tf``: ``foxglove.FrameTransform`` ``base`` -> ``<camera>_optical`` from the
+  frame's ``T_base_camera`` (when the camera sends it), so the 3D panel can show the scene in the base frame.
 
 Every derived message carries the capture time of its frame, so the panels line up.
 ``pomona export-foxglove IN.mcap --out OUT.mcap`` writes a copy with them; ``pomona record --foxglove``
@@ -77,6 +79,17 @@ def image_message(frame: m.Frame, quality: int = 85) -> dict:
         "frame_id": f"{frame.header.camera}_optical",
         "data": base64.b64encode(buf.tobytes()).decode(),
         "format": "jpeg",
+    }
+
+
+def transform_message(frame: m.Frame) -> dict:
+    T = np.asarray(frame.T_base_camera, float)
+    return {
+        "timestamp": _time(frame.header.stamp_ns),
+        "parent_frame_id": "base",
+        "child_frame_id": f"{frame.header.camera}_optical",
+        "translation": _vec(T[:3, 3]),
+        "rotation": quaternion_xyzw(T[:3, :3]),
     }
 
 
@@ -240,6 +253,9 @@ class FoxgloveDeriver:
                 h.stamp_ns,
                 h.frame_id,
             )
+            if msg.T_base_camera is not None:
+                tf = transform_message(msg)
+                self._put(f"{base}/tf", "foxglove.FrameTransform", tf, log_ns, h.stamp_ns, h.frame_id)
         elif topic is keys.DETECTIONS:
             self._put(
                 f"{base}/detections",

@@ -1,7 +1,7 @@
 """JSON schemas of the Foxglove message types the derived channels use (written out here, offline).
 
 Field names, types and required lists follow Foxglove's published schemas (foxglove.CompressedImage,
-foxglove.ImageAnnotations, foxglove.SceneUpdate); bytes are base64 strings in JSON encoding.
+foxglove.ImageAnnotations, foxglove.SceneUpdate, foxglove.FrameTransform); bytes are base64 strings in JSON encoding.
 """
 
 from __future__ import annotations
@@ -142,4 +142,18 @@ SCENE_UPDATE = _obj(
     },
 )
 
-SCHEMAS = {s["title"]: json.dumps(s).encode() for s in (COMPRESSED_IMAGE, IMAGE_ANNOTATIONS, SCENE_UPDATE)}
+FRAME_TRANSFORM = _obj(
+    "foxglove.FrameTransform",
+    {
+        "timestamp": TIME,
+        "parent_frame_id": STRING,
+        "child_frame_id": STRING,
+        "translation": VECTOR3,
+        "rotation": QUATERNION,
+    },
+)
+
+SCHEMAS = {
+    s["title"]: json.dumps(s).encode()
+    for s in (COMPRESSED_IMAGE, IMAGE_ANNOTATIONS, SCENE_UPDATE, FRAME_TRANSFORM)
+}
