@@ -116,6 +116,24 @@ def test_schemas_are_json_schemas_and_the_file_names_its_revision_and_configs(tm
         effective_configs(None, ["rate_hz=8"])
 
 
+def test_a_recorder_killed_outright_leaves_all_but_its_last_second_readable(tmp_path):
+    bus = FakeBus()
+    rec = Recorder(bus, tmp_path / "live.mcap")
+    rec.start()
+    sent = []
+    for fid in range(3):
+        payload = codec.encode(make_dropped(fid))  # small messages: no chunk fills up by itself
+        bus.put(keys.DROPPED, keys.DROPPED.key(ROBOT, CAMERA), payload)
+        sent.append(payload)
+    time.sleep(2.0)  # the writer flushes when idle (and at least every second)
+    got = []
+    with pytest.raises(RecordingDamagedError, match="without a footer"):  # as if the process died now
+        for g in read_messages(tmp_path / "live.mcap"):
+            got.append(g.payload)
+    rec.stop()
+    assert got == sent
+
+
 def test_missed_frames_are_counted_per_camera(tmp_path):
     rec, _ = record(tmp_path / "s.mcap", [0, 1, 4, 5, 9])
     assert rec.summary()["missed"] == 5  # 2, 3, 6, 7, 8
@@ -154,10 +172,28 @@ def test_a_truncated_file_yields_every_message_before_the_cut_then_one_error_lin
     with pytest.raises(RecordingDamagedError) as err:
         for g in read_messages(tmp_path / "cut.mcap"):
             got.append((g.key, g.payload))
-    # Each frame fills its own chunk; the small FrameDropped messages share the chunk of the next frame.
-    assert len(got) >= 5 and got == sent[: len(got)]
+    # A frame fills a chunk: chunk k holds FrameDropped k-1 and frame k. The cut chunk still gives the
+    # FrameDropped at its start (its bytes are all there): frames 0-4 and FrameDropped 0-4.
+    assert got == sent[:10]
     assert err.value.n_read == len(got)
     assert str(tmp_path / "cut.mcap") in str(err.value) and "\n" not in str(err.value)
+
+
+def test_any_cut_gives_a_prefix_and_never_less_for_a_longer_file(tmp_path):
+    _, sent = record(tmp_path / "s.mcap", range(4))
+    data = (tmp_path / "s.mcap").read_bytes()
+    previous = 0
+    for cut in np.linspace(8, len(data) - 1, 25).astype(int):
+        (tmp_path / "cut.mcap").write_bytes(data[:cut])
+        got = []
+        try:
+            for g in read_messages(tmp_path / "cut.mcap"):
+                got.append((g.key, g.payload))
+        except RecordingError:
+            pass
+        assert got == sent[: len(got)] and len(got) >= previous
+        previous = len(got)
+    assert previous == len(sent)  # cut in the summary only: every message is still there
 
 
 def test_a_corrupt_chunk_yields_every_message_before_it(tmp_path):

@@ -6,7 +6,9 @@ damage; then :class:`RecordingDamagedError` says where, in one line.
 
 from __future__ import annotations
 
+import io
 import json
+import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -128,7 +130,7 @@ def read_messages(path: Path, topics: list[str] | None = None) -> Iterator[Recor
     the last readable message of a damaged one.
     """
     from mcap.reader import SeekingReader
-    from mcap.stream_reader import StreamReader
+    from mcap.records import Channel, Message, Schema
 
     from services.runtime.bus import key_matches
 
@@ -158,34 +160,138 @@ def read_messages(path: Path, topics: list[str] | None = None) -> Iterator[Recor
                 raise RecordingDamagedError(path, n, f"{type(exc).__name__}: {exc}"[:300]) from None
             return
         # No usable summary (truncated, killed): the data section in file order, which for our recorder is
-        # log-time order, up to the first damaged record.
-        from mcap.records import Channel, Footer, Message, Schema
-
+        # log-time order, record by record up to the damage; a chunk cut short still gives the messages
+        # whose bytes are all there.
+        channels: dict[int, tuple[str, str]] = {}
         schemas: dict[int, str] = {}
-        channels: dict[int, str] = {}
-        try:
-            for record in StreamReader(fh, validate_crcs=True).records:
-                if isinstance(record, Schema):
-                    schemas[record.id] = record.name
-                elif isinstance(record, Channel):
-                    channels[record.id] = (record.topic, schemas.get(record.schema_id, ""))
-                elif isinstance(record, Message):
-                    key, schema = channels[record.channel_id]
-                    if wanted(key):
-                        n += 1
-                        yield RecordedMessage(
-                            key, record.data, record.log_time, record.publish_time, record.sequence, schema
-                        )
-                elif isinstance(record, Footer):
-                    return
-        except Exception as exc:
-            detail = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
-            raise RecordingDamagedError(
-                path, n, f"{detail} (the file is truncated or corrupt)"[:300]
-            ) from None
-        raise RecordingDamagedError(path, n, "the file ends without a footer (truncated)")
+        records = _data_records(fh)
+        while True:
+            try:
+                record = next(records, None)
+            except _DamageError as exc:
+                raise RecordingDamagedError(path, n, str(exc)) from None
+            if record is None:
+                return
+            if isinstance(record, Schema):
+                schemas[record.id] = record.name
+            elif isinstance(record, Channel):
+                channels[record.id] = (record.topic, schemas.get(record.schema_id, ""))
+            elif isinstance(record, Message):
+                if record.channel_id not in channels:
+                    raise RecordingDamagedError(path, n, f"a message on unknown channel {record.channel_id}")
+                key, schema = channels[record.channel_id]
+                if wanted(key):
+                    n += 1
+                    yield RecordedMessage(
+                        key, record.data, record.log_time, record.publish_time, record.sequence, schema
+                    )
     finally:
         fh.close()
+
+
+def _read_record(cls, body: bytes):
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Message
+
+    stream = ReadDataStream(io.BytesIO(body))
+    return cls.read(stream, len(body)) if cls is Message else cls.read(stream)
+
+
+def _records_in(buf: bytes, complete: bool) -> Iterator:
+    """Schema, Channel and Message records of a chunk's record bytes; a partial ``buf`` (complete=False)
+    yields the records that are whole and stops at the first cut one."""
+    from mcap.opcode import Opcode
+    from mcap.records import Channel, Message, Schema
+
+    readers = {Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opcode.MESSAGE: Message}
+    pos = 0
+    while pos + 9 <= len(buf):
+        opcode, length = struct.unpack_from("<BQ", buf, pos)
+        if pos + 9 + length > len(buf):
+            if complete:
+                raise ValueError(f"a record of {length} bytes overruns its chunk")
+            return
+        cls = readers.get(opcode)
+        if cls is not None:
+            yield _read_record(cls, buf[pos + 9 : pos + 9 + length])
+        pos += 9 + length
+
+
+def _partial_chunk(body: bytes) -> Iterator:
+    """The whole records of a chunk record cut short (its tail missing)."""
+    head = 8 + 8 + 8 + 4
+    if len(body) < head + 4:
+        return
+    (clen,) = struct.unpack_from("<I", body, head)
+    compression = body[head + 4 : head + 4 + clen].decode(errors="replace")
+    data = body[head + 4 + clen + 8 :]
+    if compression == "zstd":
+        import zstandard
+
+        try:
+            data = zstandard.ZstdDecompressor().decompressobj().decompress(data)
+        except zstandard.ZstdError:
+            return
+    elif compression:
+        return  # lz4 frames are not decoded partially here
+    yield from _records_in(data, complete=False)
+
+
+class _DamageError(Exception):
+    pass
+
+
+def _data_records(fh) -> Iterator:
+    """Every Schema, Channel and Message of the data section, in file order, then :class:`_DamageError`
+    at the first damaged or missing record (nothing after it is trusted)."""
+    import zlib
+
+    from mcap.data_stream import ReadDataStream
+    from mcap.opcode import Opcode
+    from mcap.records import Channel, Chunk, Message, Schema
+
+    readers = {Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opcode.MESSAGE: Message}
+    fh.seek(8)  # past the magic
+    while True:
+        offset = fh.tell()
+        header = fh.read(9)
+        if len(header) < 9:
+            raise _DamageError(f"the file ends at byte {offset} without a footer (truncated)")
+        opcode, length = struct.unpack("<BQ", header)
+        body = fh.read(min(length, 1 << 34))
+        if len(body) < length:
+            if opcode == Opcode.CHUNK:
+                yield from _partial_chunk(body)
+            raise _DamageError(
+                f"a record at byte {offset} is cut short (truncated: {len(body)} of {length} bytes)"
+            )
+        if opcode in (Opcode.DATA_END, Opcode.FOOTER):
+            return  # every message is in; only the summary is missing or damaged
+        if opcode in readers:
+            yield _read_record(readers[opcode], body)
+        elif opcode == Opcode.CHUNK:
+            try:
+                chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
+                if chunk.compression == "zstd":
+                    import zstandard
+
+                    data = zstandard.ZstdDecompressor().decompress(
+                        chunk.data, max_output_size=chunk.uncompressed_size
+                    )
+                elif chunk.compression == "lz4":
+                    import lz4.frame
+
+                    data = lz4.frame.decompress(chunk.data)
+                else:
+                    data = chunk.data
+                if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
+                    raise ValueError("CRC mismatch")
+                records = list(_records_in(data, complete=True))
+            except Exception as exc:
+                raise _DamageError(
+                    f"the chunk at byte {offset} is corrupt ({type(exc).__name__}: {exc})"[:300]
+                ) from None
+            yield from records
 
 
 def read_metadata(path: Path) -> dict[str, dict[str, str]]:

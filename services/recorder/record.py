@@ -25,6 +25,7 @@ from services.runtime.bus import Bus, open_bus
 from services.runtime.config import BusConfig, ConfigError, load_config, parse_set_options
 from services.runtime.paths import git_revision
 
+FLUSH_EVERY_S = 1.0
 MAX_QUEUED_BYTES = 512 * 1024 * 1024  # the writer fell this far behind: drop (counted) rather than swell
 
 
@@ -199,14 +200,24 @@ class Recorder:
         self._file_started = time.monotonic()
 
     def _write_loop(self) -> None:
+        last_flush, unflushed = time.monotonic(), 0
         while True:
-            item = self._queue.get()
+            try:
+                item = self._queue.get(timeout=FLUSH_EVERY_S / 2)
+            except queue.Empty:
+                item = ...
             if item is None:
                 return
-            key, payload, log_ns = item
-            with self._lock:
-                self._queued_bytes -= len(payload)
-            self._write(key, payload, log_ns)
+            if item is not ...:
+                key, payload, log_ns = item
+                with self._lock:
+                    self._queued_bytes -= len(payload)
+                self._write(key, payload, log_ns)
+                unflushed += 1
+            if unflushed and (item is ... or time.monotonic() - last_flush >= FLUSH_EVERY_S):
+                # On disk within about a second: a recorder killed outright (power, SIGKILL) loses at most that.
+                self._writer.writer.flush()
+                last_flush, unflushed = time.monotonic(), 0
 
     def _write(self, key: str, payload: bytes, log_ns: int) -> None:
         if (
