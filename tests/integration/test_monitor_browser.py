@@ -20,6 +20,8 @@ from tests.integration.conftest import REPO, child_env, free_metrics_offset, fre
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
 CHROMIUM = Path("/usr/bin/chromium")
+# --disable-dev-shm-usage: containers often give /dev/shm 64 MB, too little for Chromium's renderer.
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu"]
 N_FRAMES = 30
 RATE_HZ = 4.0
 
@@ -72,9 +74,7 @@ def test_the_monitor_page_moves_and_matches_the_bus(tmp_path):
         assert monitor is not None, note
         try:
             with playwright.sync_playwright() as p:
-                browser = p.chromium.launch(
-                    executable_path=str(CHROMIUM), args=["--headless", "--no-sandbox"]
-                )
+                browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
                 page = browser.new_page(viewport={"width": 1400, "height": 760})
                 page.goto(f"http://127.0.0.1:{web_port}/")
                 pipe.start_camera([f"max_frames={N_FRAMES}"])
