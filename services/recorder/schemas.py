@@ -14,9 +14,6 @@ from functools import cache
 
 import numpy as np
 
-from proto.codec import _hints
-from proto.v1 import messages as m
-
 SCHEMA_ENCODING = "jsonschema"
 MESSAGE_ENCODING = "msgpack"
 
@@ -58,7 +55,7 @@ def _value_schema(hint, spec) -> dict:
 
 
 def _object_schema(cls: type) -> dict:
-    hints = _hints(cls)
+    hints = typing.get_type_hints(cls)
     props, required = {}, []
     for f in dataclasses.fields(cls):
         props[f.name] = _value_schema(hints[f.name], f.metadata.get("array"))
@@ -80,6 +77,3 @@ def json_schema(cls: type) -> bytes:
 
 def schema_name(cls: type) -> str:
     return getattr(cls, "SCHEMA", f"pomona.{cls.__name__}")
-
-
-MESSAGE_TYPES = m.MESSAGE_TYPES
