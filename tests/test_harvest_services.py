@@ -142,3 +142,32 @@ def test_pose_consumer_tracks_fruit_ids_and_counts_them():
     pc.step()
     cmd = codec.decode(commands[0][1], m.ArmCommand)
     assert cmd.target_id == id_a  # the nearer fruit, sent with its fruit id
+
+
+def test_tree_source_on_a_moving_platform_visits_each_station_tree():
+    now = {"t": 0.0}
+    syn = SyntheticSourceConfig(
+        mode="tree",
+        width=160,
+        height=120,
+        seed=3,
+        platform_speed_m_s=0.5,
+        station_spacing_m=2.0,
+        station_dwell_s=10.0,
+        n_stations=2,
+    )
+    src = TreeSource(syn, clock=lambda: now["t"])
+    at0 = src.read()
+    now["t"] = 12.0  # 1 m along the row, moving
+    moving = src.read()
+    now["t"] = 20.0  # parked at station 1
+    at1 = src.read()
+    assert (at0.truth.station, moving.truth.station, at1.truth.station) == (0, -1, 1)
+    y = [f.T_base_camera[1, 3] for f in (at0, moving, at1)]
+    assert abs(y[0]) < 0.02 and abs(y[1] - 1.0) < 0.02 and abs(y[2] - 2.0) < 0.02
+    assert all(a.apple_id < 1000 for a in at0.truth.apples)
+    assert all(1000 <= a.apple_id < 2000 for a in at1.truth.apples) and at1.truth.scene_seed == 4
+    # Tree 1 stands 2 m along the row: its apples are seen from station 1 as tree 0's from station 0.
+    c0 = np.mean([a.centre_m for a in at0.truth.apples], axis=0)
+    c1 = np.mean([a.centre_m for a in at1.truth.apples], axis=0)
+    assert c1[1] - c0[1] > 1.0

@@ -432,6 +432,7 @@ def plot(per_tree: list[dict], path: Path) -> None:
             "reachable": [float(t["reachable"]) for t in per_tree],
             "picked": [float(t["picked"]) for t in per_tree],
             "failed picks": [float(sum(t["failed_by_reason"].values())) for t in per_tree],
+            "countable (yield truth)": [float(t["countable"]) for t in per_tree],
             "counted (yield)": [float(t["counted"]) for t in per_tree],
         },
         "apples",
