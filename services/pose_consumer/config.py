@@ -20,7 +20,9 @@ class PoseChecks:
     max_radius_m: float = 0.07
     max_angle_rad: float = 0.7853981633974483  # pi/4
     same_fruit_m: float = 0.03  # a new pose this close to a known target is the same fruit
-    remember_s: float = 30.0  # how long a picked/sent fruit is remembered for de-duplication
+    # How long a picked (or given-up) fruit is remembered: never sent again while the robot works a
+    # station (minutes); the base frame is fixed, so positions stay valid.
+    remember_s: float = 600.0
     max_attempts: int = 3  # picks of one fruit in all (a failed pick leaves it on the tree)
     # Failures not worth a retry: the arm found nothing at the pose (the estimate is off the fruit).
     no_retry_reasons: list[str] = field(default_factory=lambda: ["no_fruit"])
