@@ -205,62 +205,97 @@ def _decode_array(raw: typing.Any, spec: ArraySpec | None, where: str) -> np.nda
     return arr
 
 
-def _decode_value(raw: typing.Any, hint: typing.Any, spec: ArraySpec | None, where: str) -> typing.Any:
+def _wrong(where: str, expected: str, raw: typing.Any) -> DecodeError:
+    return DecodeError("wrong_type", f"{where}: expected {expected}, got {type(raw).__name__}")
+
+
+def _dec_bool(raw: typing.Any, where: str) -> bool:
+    if raw is True or raw is False:
+        return raw
+    raise _wrong(where, "bool", raw)
+
+
+def _dec_int(raw: typing.Any, where: str) -> int:
+    if type(raw) is int or (isinstance(raw, int) and not isinstance(raw, bool)):  # the first test is fast
+        return raw
+    raise _wrong(where, "int", raw)
+
+
+def _dec_float(raw: typing.Any, where: str) -> float:
+    t = type(raw)
+    if t is not float and t is not int and (not isinstance(raw, int | float) or isinstance(raw, bool)):
+        raise _wrong(where, "float", raw)
+    if not math.isfinite(raw):
+        raise DecodeError("non_finite", f"{where}: {raw} is not finite")
+    return float(raw)
+
+
+def _dec_str(raw: typing.Any, where: str) -> str:
+    if isinstance(raw, str):
+        return raw
+    raise _wrong(where, "str", raw)
+
+
+_SCALAR_DECODERS = {bool: _dec_bool, int: _dec_int, float: _dec_float, str: _dec_str}
+
+
+def _decoder(hint: typing.Any, spec: ArraySpec | None) -> typing.Callable[[typing.Any, str], typing.Any]:
+    """A function ``(raw, where) -> value`` for one annotation, built once per field (see ``_plan``)."""
     origin = typing.get_origin(hint)
     if origin in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(hint) if a is not type(None)]
-        if raw is None:
-            return None
-        return _decode_value(raw, args[0], spec, where)
+        (inner_hint,) = [a for a in typing.get_args(hint) if a is not type(None)]
+        inner = _decoder(inner_hint, spec)
+        return lambda raw, where: None if raw is None else inner(raw, where)
     if hint is np.ndarray:
-        return _decode_array(raw, spec, where)
+        return lambda raw, where: _decode_array(raw, spec, where)
     if dataclasses.is_dataclass(hint):
-        return _decode_message(raw, hint, where)
+        return lambda raw, where: _decode_message(raw, hint, where)
     if origin is list:
         (item_hint,) = typing.get_args(hint)
-        if not isinstance(raw, list):
-            raise DecodeError("wrong_type", f"{where}: expected a list, got {type(raw).__name__}")
-        return [_decode_value(v, item_hint, None, f"{where}[{i}]") for i, v in enumerate(raw)]
-    if hint is bool:
-        if not isinstance(raw, bool):
-            raise DecodeError("wrong_type", f"{where}: expected bool, got {type(raw).__name__}")
-        return raw
-    if hint is int:
-        if not isinstance(raw, int) or isinstance(raw, bool):
-            raise DecodeError("wrong_type", f"{where}: expected int, got {type(raw).__name__}")
-        return raw
-    if hint is float:
-        if not isinstance(raw, int | float) or isinstance(raw, bool):
-            raise DecodeError("wrong_type", f"{where}: expected float, got {type(raw).__name__}")
-        if not math.isfinite(raw):
-            raise DecodeError("non_finite", f"{where}: {raw} is not finite")
-        return float(raw)
-    if hint is str:
-        if not isinstance(raw, str):
-            raise DecodeError("wrong_type", f"{where}: expected str, got {type(raw).__name__}")
-        return raw
-    raise TypeError(f"unsupported annotation {hint!r} at {where}")  # a schema bug, not bad input
+        item = _decoder(item_hint, None)
+
+        def dec_list(raw: typing.Any, where: str) -> list:
+            if type(raw) is not list:
+                raise DecodeError("wrong_type", f"{where}: expected a list, got {type(raw).__name__}")
+            return [item(v, f"{where}[{i}]") for i, v in enumerate(raw)]
+
+        return dec_list
+    if hint in _SCALAR_DECODERS:
+        return _SCALAR_DECODERS[hint]
+    raise TypeError(f"unsupported annotation {hint!r}")  # a schema bug, not bad input
+
+
+@cache
+def _plan(cls: type) -> tuple[tuple[str, typing.Callable, bool], ...]:
+    """Per field of ``cls``: name, its decoder, whether it is required (no default)."""
+    hints = _hints(cls)
+    return tuple(
+        (
+            f.name,
+            _decoder(hints[f.name], f.metadata.get("array")),
+            f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING,
+        )
+        for f in dataclasses.fields(cls)
+    )
 
 
 def _decode_message(raw: typing.Any, cls: type, where: str) -> typing.Any:
-    if not isinstance(raw, dict):
+    if type(raw) is not dict:
         raise DecodeError("wrong_type", f"{where or cls.__name__}: expected a map, got {type(raw).__name__}")
-    hints = _hints(cls)
+    prefix = where or cls.__name__
     kwargs: dict[str, typing.Any] = {}
-    for f in dataclasses.fields(cls):
-        path = f"{where}.{f.name}" if where else f"{cls.__name__}.{f.name}"
-        if f.name not in raw:
-            if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-                raise DecodeError("missing_field", f"{path} is missing")
-            continue
-        kwargs[f.name] = _decode_value(raw[f.name], hints[f.name], f.metadata.get("array"), path)
+    for name, dec, required in _plan(cls):
+        if name in raw:
+            kwargs[name] = dec(raw[name], f"{prefix}.{name}")
+        elif required:
+            raise DecodeError("missing_field", f"{prefix}.{name} is missing")
     message = cls(**kwargs)
     check = getattr(message, "check", None)
     if check is not None:
         try:
             check()
         except ValueError as exc:
-            raise DecodeError("bad_value", f"{where or cls.__name__}: {exc}") from None
+            raise DecodeError("bad_value", f"{prefix}: {exc}") from None
     return message
 
 
