@@ -30,7 +30,7 @@ from proto.v1 import messages as m
 from services.launcher.pipeline import PipelineOptions, pipeline_running
 from services.launcher.up import add_common_arguments, options_from_args
 from services.runtime.accounting import trail_latency
-from services.runtime.metrics import BUDGET_S, CAMERA_SOURCE_SECONDS
+from services.runtime.metrics import BUDGET_S, CAMERA_SOURCE_SECONDS, PROCESSING_SECONDS
 from services.runtime.plots import bar_chart
 
 GOALS = {"e2e_p50_s": 0.16, "e2e_p99_s": 0.32, "rss_mb": 400.0}
@@ -228,24 +228,32 @@ def measure(opts: PipelineOptions, frames: int, rate_hz: float, warmup: int) -> 
         elapsed_s = time.monotonic() - t0
         load1 = os.getloadavg()
         services = {}
-        cpu_per_frame: dict[str, float] = {}
+        stage_cpu: dict[str, float] = {}
+        stage_n: dict[str, int] = {}
         for p in pipe.procs:
             cpu_s, rss_mb = proc_stats(p.proc.pid)
+            # CPU per message the instance processed (its processing histogram's count): a frame dropped
+            # as stale before inference costs next to nothing, so per frame sent would flatter a stage.
+            handled = scrape_histogram(p.metrics_port, PROCESSING_SECONDS)[1]
             if p is camera:
-                base, n = (camera_cpu_first or 0.0), max(frames - 1, 1)
+                base, n = (camera_cpu_first or 0.0), max((handled or frames) - 1, 1)
             else:
-                base, n = cpu0.get(p.instance, 0.0), frames
+                base, n = cpu0.get(p.instance, 0.0), max(handled or frames, 1)
             services[p.instance] = {
                 "cpu_cores": (cpu_s - base) / elapsed_s,
+                "messages_processed": handled,
                 "cpu_s_per_frame": (cpu_s - base) / n,
                 "peak_rss_mb": rss_mb,
             }
-            cpu_per_frame[p.service] = cpu_per_frame.get(p.service, 0.0) + (cpu_s - base) / n
+            stage_cpu[p.service] = stage_cpu.get(p.service, 0.0) + (cpu_s - base)
+            stage_n[p.service] = stage_n.get(p.service, 0) + n
+        cpu_per_frame = {s_: stage_cpu[s_] / stage_n[s_] for s_ in stage_cpu}  # workers together
         source_sum_s, source_n = scrape_histogram(camera.metrics_port, CAMERA_SOURCE_SECONDS)
         bus_bytes, bus_bytes_by_instance = bus_received_bytes(pipe)
         codes = pipe.stop()
     e2e, stages = [], {}
     e2e_by_frame = {}
+    hops: dict[str, list[float]] = {}
     for msg, e2e_s in zip(obs.poses, obs.e2e_s):
         if msg.header.frame_id < warmup:
             continue
@@ -255,6 +263,14 @@ def measure(opts: PipelineOptions, frames: int, rate_hz: float, warmup: int) -> 
         for s, v in lat.stages_s.items():
             stages.setdefault(s, []).append(v)
         stages.setdefault("bus", []).append(lat.transit_s)
+        # The bus per hop: a stage's receive minus the previous stage's publish (encode, Zenoh, wake-up).
+        prev, prev_pub = "capture", msg.header.stamp_ns
+        for st_ in msg.header.trail:
+            hops.setdefault(f"{prev}->{st_.stage}", []).append(max(0, st_.recv_ns - prev_pub) / 1e9)
+            prev, prev_pub = st_.stage, st_.pub_ns
+        hops.setdefault(f"{prev}->observer", []).append(
+            max(0, msg.header.stamp_ns + int(e2e_s * 1e9) - prev_pub) / 1e9
+        )
     totals = obs.ledger.totals()
     span = (obs.processed_at[-1] - obs.processed_at[0]) if len(obs.processed_at) > 1 else 0.0
     e = pct(e2e)
@@ -275,6 +291,7 @@ def measure(opts: PipelineOptions, frames: int, rate_hz: float, warmup: int) -> 
         "budget_s": BUDGET_S,
         "fruits_per_frame_mean": float(np.mean([len(msg.grasps) for msg in obs.poses])) if obs.poses else 0.0,
         "stages": {s: pct(v) for s, v in stages.items()},
+        "bus_hops": {h: pct(v) for h, v in hops.items()},
         "bus_share_p50": (pct(stages["bus"])["p50"] / e["p50"]) if stages.get("bus") and e else None,
         "camera_source_mean_s": source_sum_s / source_n if source_n else None,
         "services": services,
@@ -345,6 +362,9 @@ def print_report(r: dict) -> None:
     print(f"throughput {r['fps']:.2f} frames/s; {r['frames_over_budget']} frame(s) over budget")
     if r.get("bus_share_p50") is not None:
         print(f"bus (transit) p50 / e2e p50: {r['bus_share_p50'] * 100:.1f} %")
+        print(
+            "bus per hop p50 ms: " + ", ".join(f"{h} {v['p50'] * 1e3:.1f}" for h, v in r["bus_hops"].items())
+        )
     if r.get("camera_source_mean_s") is not None:
         print(
             f"camera source (rendering or replay read, before the capture stamp) mean "

@@ -97,5 +97,8 @@ class Recognition(Stage):
         if len(result.scores) == 0:
             self.report_drop(frame.header, "no_fruit")
             return
-        header = self.stamp(frame.header, recv_ns, m.Detections.SCHEMA)
-        self.publish(detections_message(frame, result, header, str(self.model.path.name)))
+        msg = detections_message(frame, result, frame.header, str(self.model.path.name))
+        # Stamped once the message is built: packing masks and cutting depth crops is recognition's time,
+        # not the bus's.
+        msg.header = self.stamp(frame.header, recv_ns, m.Detections.SCHEMA)
+        self.publish(msg)
