@@ -38,6 +38,8 @@ GOALS = {"e2e_p50_s": 0.16, "e2e_p99_s": 0.32, "rss_mb": 400.0}
 REPLAY_GOALS = {"e2e_p50_s": 0.08, "e2e_p99_s": 0.16, "bus_share": 0.05, "inprocess_ratio": 1.25}
 SYNTHETIC_GOALS = {"e2e_p50_s": 0.10}
 CORES = (2, 4, 8)
+# Stages every frame goes through (the arm controller only sees pick commands).
+FRAME_PATH = ("camera_ingest", "recognition", "cloud_processing", "grasp_estimation", "pose_consumer")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -235,6 +237,8 @@ def measure(opts: PipelineOptions, frames: int, rate_hz: float, warmup: int) -> 
             # CPU per message the instance processed (its processing histogram's count): a frame dropped
             # as stale before inference costs next to nothing, so per frame sent would flatter a stage.
             handled = scrape_histogram(p.metrics_port, PROCESSING_SECONDS)[1]
+            if p.service not in FRAME_PATH:  # the arm handles a few commands, not frames: per frame sent
+                handled = frames
             if p is camera:
                 base, n = (camera_cpu_first or 0.0), max((handled or frames) - 1, 1)
             else:
