@@ -15,7 +15,17 @@ def test_every_frame_gets_one_outcome():
     lost = led.expire(final=True)
     assert [o.frame_id for o in lost] == [2]
     assert led.totals() == {"processed": 2, "dropped": 1, "lost": 1}
-    assert led.drops_by_reason() == {"recognition:no_fruit": 1, "timeout": 1}
+    assert led.drops_by_reason() == {"recognition:no_fruit": 1}  # lost is not a drop reason
+
+
+def test_frames_the_camera_sent_expire_as_lost_even_with_no_later_outcome():
+    led = FrameLedger(lost_after_s=0.0)
+    led.expect_from(0)
+    led.resolve(0, "processed")
+    assert led.expire() == []  # frames 1, 2 are unknown to the ledger so far
+    led.mark_expected(2)  # the camera's own count: 3 frames sent
+    assert [o.frame_id for o in led.expire()] == [1, 2]
+    assert led.totals() == {"processed": 1, "lost": 2} and led.pending() == 0
 
 
 def test_late_join_counts_reordered_frames_but_never_invents_losses():

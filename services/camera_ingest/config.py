@@ -81,6 +81,9 @@ class CameraIngestConfig:
     # The camera's mounting, sent with every frame (the one place it is configured); empty: the default.
     T_base_camera: list[list[float]] = field(default_factory=list)  # empty: geometry.default_T_base_camera()
     synthetic: SyntheticSourceConfig = field(default_factory=SyntheticSourceConfig)
+    # The id of the first frame: a camera restarted by the launcher continues after its last life's ids,
+    # so the frame ledger does not mistake the new frames for old ones.
+    first_frame_id: int = 0
     folder: FolderSourceConfig = field(default_factory=FolderSourceConfig)
     realsense: RealSenseSourceConfig = field(default_factory=RealSenseSourceConfig)
     mcap: McapSourceConfig = field(default_factory=McapSourceConfig)

@@ -43,7 +43,8 @@ class CameraIngest(Service):
         super().__init__(cfg.common, bus)
         self.cfg = cfg
         self.source = source
-        self.frame_id = 0
+        self.frame_id = cfg.first_frame_id
+        self.sent = 0  # frames published (to a worker, or reported no_worker): the camera's own count
         self.T_base_camera = (
             np.array(cfg.T_base_camera, float) if cfg.T_base_camera else default_T_base_camera()
         )
@@ -117,6 +118,7 @@ class CameraIngest(Service):
         T_base_camera = raw.T_base_camera if raw.T_base_camera is not None else self.T_base_camera
         frame = build_frame(raw, self.robot, self.camera, self.frame_id, self.instance, T_base_camera)
         self.frame_id += 1
+        self.sent += 1
         payload = codec.encode(frame)
         worker = self.dispatcher.choose(frame.header.frame_id)
         if worker is None:
@@ -136,7 +138,7 @@ class CameraIngest(Service):
         return True
 
     def step(self) -> None:
-        if self.exhausted or (self.cfg.max_frames and self.frame_id >= self.cfg.max_frames):
+        if self.exhausted or (self.cfg.max_frames and self.sent >= self.cfg.max_frames):
             self.stop_event.wait(0.1)
             return
         now = time.monotonic()
@@ -150,5 +152,9 @@ class CameraIngest(Service):
             self.exhausted = True
 
     def teardown(self) -> None:
+        # The launcher reads this line (services.launcher.pipeline.CAMERA_SENT_RE): "sent" in its summary.
+        log.info(
+            "camera_ingest sent %d frames (ids %d..%d)", self.sent, self.cfg.first_frame_id, self.frame_id - 1
+        )
         if self.source is not None:
             self.source.close()

@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import signal
 import socket
 import subprocess
 import sys
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -31,6 +32,7 @@ from services.runtime.accounting import CameraLedgers, trail_latency
 from services.runtime.bus import open_bus
 from services.runtime.config import BusConfig
 from services.runtime.graph import load_pipeline
+from services.runtime.metrics import BUDGET_S
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +47,10 @@ SCALABLE = tuple(s.name for s in GRAPH.stages if s.scalable)
 METRICS_PORTS = {s.name: s.metrics_port for s in GRAPH.stages}
 SOURCE = GRAPH.stages[0].name  # the stage without inputs (the camera): started last, by start_camera
 ROUTER_PORT = 7447
+# The camera's own count, logged when it stops (services/camera_ingest/service.py teardown).
+CAMERA_SENT_RE = re.compile(r"camera_ingest sent (\d+) frames \(ids (-?\d+)\.\.(-?\d+)\)")
+# The Observer keeps this many recent frames' latencies and poses (pomona up's memory stays bounded).
+OBSERVER_WINDOW = 10_000
 
 
 def metrics_port(service: str, worker: int, base_offset: int = 0) -> int:
@@ -64,6 +70,7 @@ class ServiceProcess:
     metrics_port: int
     proc: subprocess.Popen
     log_path: Path
+    args: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -89,13 +96,16 @@ class Pipeline:
 
     def _spawn(self, args: list[str], log_path: Path) -> subprocess.Popen:
         log_path.parent.mkdir(parents=True, exist_ok=True)
-        fh = open(log_path, "w")  # noqa: SIM115 - the child owns it for its lifetime
-        return subprocess.Popen(
-            args, cwd=REPO, env=self.env, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True
-        )
+        # Appended: a restarted instance keeps its previous life's log (the reason it died) above.
+        with open(log_path, "a") as fh:
+            fh.write(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} starting: {' '.join(args[2:4])}\n")
+            fh.flush()
+            return subprocess.Popen(
+                args, cwd=REPO, env=self.env, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True
+            )
 
-    def start_router(self) -> None:
-        if not port_free(self.opts.router_port):
+    def start_router(self, wait: bool = True) -> subprocess.Popen:
+        if wait and not port_free(self.opts.router_port):
             raise RuntimeError(
                 f"127.0.0.1:{self.opts.router_port} is in use: another pipeline or router is running "
                 "(stop it, or pass --port)"
@@ -114,10 +124,11 @@ class Pipeline:
             self.opts.log_dir / "router.log",
         )
         deadline = time.monotonic() + 15
-        while port_free(self.opts.router_port):
+        while wait and port_free(self.opts.router_port):
             if self.router.poll() is not None or time.monotonic() > deadline:
                 raise RuntimeError(f"the zenoh router did not start; see {self.opts.log_dir / 'router.log'}")
             time.sleep(0.05)
+        return self.router
 
     def start_service(
         self, service: str, worker: int = 0, extra_sets: list[str] | None = None
@@ -150,9 +161,29 @@ class Pipeline:
             port,
             self._spawn(args, self.opts.log_dir / f"{instance}.log"),
             self.opts.log_dir / f"{instance}.log",
+            args,
         )
         self.procs.append(sp)
         return sp
+
+    def respawn(self, sp: ServiceProcess, extra_sets: list[str] | None = None) -> subprocess.Popen:
+        """Start ``sp`` again with the same command line (plus ``extra_sets``, which win)."""
+        args = list(sp.args)
+        for s in extra_sets or []:
+            args += ["--set", s]
+        sp.proc = self._spawn(args, sp.log_path)
+        return sp.proc
+
+    def camera_sent(self) -> tuple[int, int] | None:
+        """(frames the camera published over all its lives, the last frame id), from its own log lines;
+        None when not known (it was killed before it could say)."""
+        cams = [p for p in self.procs if p.service == SOURCE]
+        if not cams:
+            return None
+        lives = CAMERA_SENT_RE.findall(tail(cams[0].log_path, n=10**9))
+        if not lives:
+            return None
+        return sum(int(n) for n, _, _ in lives), int(lives[-1][2])
 
     def start_all(self) -> None:
         """The router and every service but the camera (started by :meth:`start_camera`)."""
@@ -169,8 +200,19 @@ class Pipeline:
     def dead(self) -> list[ServiceProcess]:
         return [p for p in self.procs if p.proc.poll() is not None]
 
+    def stop_camera(self, timeout_s: float = 5.0) -> None:
+        """Stop the camera first, so the frames still in flight can reach their outcome before the rest."""
+        for p in self.procs:
+            if p.service == SOURCE and p.proc.poll() is None:
+                p.proc.send_signal(signal.SIGTERM)
+                try:
+                    p.proc.wait(timeout_s)
+                except subprocess.TimeoutExpired:
+                    pass
+
     def stop(self, timeout_s: float = 5.0) -> dict[str, int | None]:
-        """SIGTERM every service, then the router; SIGKILL what is still up after ``timeout_s``."""
+        """SIGTERM every service, then the router; SIGKILL what is still up after ``timeout_s``.
+        Returns each instance's exit code; None means it had to be SIGKILLed."""
         for p in self.procs:
             if p.proc.poll() is None:
                 p.proc.send_signal(signal.SIGTERM)
@@ -181,6 +223,7 @@ class Pipeline:
                 codes[p.instance] = p.proc.wait(max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 p.proc.kill()
+                p.proc.wait()
                 codes[p.instance] = None
         if self.router is not None and self.router.poll() is None:
             self.router.send_signal(signal.SIGTERM)
@@ -199,19 +242,29 @@ def tail(path: Path, n: int = 15) -> str:
 
 
 class Observer:
-    """Watches the bus: live instances, and each frame's outcome and latency (like the pose consumer)."""
+    """Watches the bus: live instances, and each frame's outcome and latency (like the pose consumer).
 
-    def __init__(self, endpoint: str, robot: str, camera: str, lost_after_s: float = 3.0) -> None:
+    Latencies, poses and processing times are kept for the last ``window`` frames only (ring buffers), so
+    a long run does not grow; counts (``n_processed``, ``over_budget``, the ledger) cover the whole run.
+    A background thread declares frames lost (``lost_after_s`` without an outcome)."""
+
+    def __init__(
+        self, endpoint: str, robot: str, camera: str, lost_after_s: float = 3.0, window: int = OBSERVER_WINDOW
+    ) -> None:
         self.bus = open_bus(BusConfig(mode="client", connect=[endpoint]))
         self.ledgers = CameraLedgers(lost_after_s=lost_after_s)
         self.camera = camera
         self.ledger = self.ledgers.for_camera(camera)  # the camera the launcher started; figures are for it
         self.live: Counter = Counter()
         self._live_keys: set[str] = set()
-        self.e2e_s: list[float] = []
-        self.stage_s: dict[str, list[float]] = {}
-        self.processed_at: list[float] = []
-        self.poses: list[m.GraspPoses] = []
+        self.window = window
+        self.e2e_s: deque[float] = deque(maxlen=window)
+        self.stage_s: dict[str, deque[float]] = {}
+        self.processed_at: deque[float] = deque(maxlen=window)
+        self.poses: deque[m.GraspPoses] = deque(maxlen=window)
+        self.lost_ids: deque[int] = deque(maxlen=window)  # frames declared lost, latest last
+        self.n_processed = 0
+        self.over_budget = 0
         self.n_grasps = 0
         self.duplicates = 0  # outcomes for a frame already resolved: a frame processed twice would show here
         self.arm: Counter = Counter()
@@ -222,6 +275,29 @@ class Observer:
             self.bus.subscribe(keys.DROPPED.any_key(robot, "*"), self._on_dropped),
             self.bus.subscribe(keys.ARM_STATUS.any_key(robot, "*"), self._on_arm),
         ]
+        self._stop = threading.Event()
+        self._expirer = threading.Thread(target=self._expire_loop, name="observer-expiry", daemon=True)
+        self._expirer.start()
+
+    def _expire_loop(self) -> None:
+        while not self._stop.wait(0.2):
+            self.expire()
+
+    def expire(self, final: bool = False) -> None:
+        for o in self.ledger.expire(final=final):
+            self.lost_ids.append(o.frame_id)
+
+    def camera_sent(self, last_frame_id: int) -> None:
+        """The camera's own word: frames up to ``last_frame_id`` exist (unseen ones can expire as lost)."""
+        if last_frame_id >= 0:
+            self.ledger.mark_expected(last_frame_id)
+
+    def drain(self, timeout_s: float) -> None:
+        """Wait (bounded) until every known frame has an outcome, then declare the rest lost."""
+        deadline = time.monotonic() + timeout_s
+        while self.ledger.pending() > 0 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        self.expire(final=True)
 
     def _on_live(self, key: str, alive: bool) -> None:
         with self._lock:
@@ -246,9 +322,11 @@ class Observer:
         lat = trail_latency(msg.header, now_ns)
         with self._lock:
             self.e2e_s.append(lat.e2e_s)
+            self.n_processed += 1
+            self.over_budget += lat.e2e_s > BUDGET_S
             for stage, s in lat.stages_s.items():
-                self.stage_s.setdefault(stage, []).append(s)
-            self.stage_s.setdefault("bus", []).append(lat.transit_s)
+                self.stage_s.setdefault(stage, deque(maxlen=self.window)).append(s)
+            self.stage_s.setdefault("bus", deque(maxlen=self.window)).append(lat.transit_s)
             self.processed_at.append(time.monotonic())
             self.poses.append(msg)
             self.n_grasps += sum(g.valid for g in msg.grasps)
@@ -279,12 +357,13 @@ class Observer:
 
     def e2e_percentiles(self, last: int = 0) -> dict[str, float]:
         with self._lock:
-            data = np.array(self.e2e_s[-last:] if last else self.e2e_s)
+            data = np.array(list(self.e2e_s)[-last:] if last else self.e2e_s)
         if data.size == 0:
             return {}
         return {f"p{q}": float(np.percentile(data, q)) for q in (50, 95, 99)}
 
     def status_line(self) -> str:
+        """One line: fps, latency, frames, drops by reason, lost, live instances."""
         totals = self.ledger.totals()
         drops = self.ledger.drops_by_reason()
         pct = self.e2e_percentiles(last=100)
@@ -294,10 +373,12 @@ class Observer:
         return (
             f"{self.fps():4.1f} fps | {lat} | frames {sum(totals.values())} processed "
             f"{totals.get('processed', 0)} grasps {self.n_grasps} picks {self.arm.get('succeeded', 0)} | "
-            f"drops: {drop_txt} | up {up}"
+            f"drops: {drop_txt} | lost {totals.get('lost', 0)} | up {up}"
         )
 
     def close(self) -> None:
+        self._stop.set()
+        self._expirer.join(1.0)
         for h in self._handles:
             h.close()
         self.bus.close()

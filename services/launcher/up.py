@@ -18,6 +18,7 @@ from pathlib import Path
 from services.launcher.pipeline import (
     REPO,
     SERVICES,
+    SOURCE,
     Observer,
     Pipeline,
     PipelineOptions,
@@ -25,8 +26,9 @@ from services.launcher.pipeline import (
     tail,
     wait_live,
 )
+from services.launcher.supervisor import RestartPolicy, Supervisor
 from services.monitor.launch import start_monitor, stop_monitor
-from services.runtime.metrics import BUDGET_S
+from services.runtime.metrics import BUDGET_S, restarts_counter
 
 
 def add_common_arguments(p: argparse.ArgumentParser) -> None:
@@ -73,6 +75,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--monitor-port", type=int, default=8080, help="port of the monitor page on 127.0.0.1 (default 8080)"
     )
+    p.add_argument(
+        "--restart",
+        choices=("on-failure", "never"),
+        default="on-failure",
+        help="restart a service that fails, with backoff (default), or stop the pipeline (never); "
+        "the router is always restarted",
+    )
+    p.add_argument(
+        "--max-restarts",
+        type=int,
+        default=5,
+        metavar="N",
+        help="give up on a service restarted more than N times in a minute (default 5)",
+    )
+    p.add_argument(
+        "--metrics-port",
+        type=int,
+        default=9100,
+        help="the launcher's own /metrics (pomona_restarts_total), plus --metrics-offset; 0: off",
+    )
 
 
 def options_from_args(args: argparse.Namespace) -> PipelineOptions:
@@ -106,12 +128,10 @@ def options_from_args(args: argparse.Namespace) -> PipelineOptions:
     )
 
 
-def summary(obs: Observer, frames_sent: int, elapsed_s: float) -> dict:
+def summary(obs: Observer, frames_sent: int | None, elapsed_s: float, restarts: dict[str, int]) -> dict:
     totals = obs.ledger.totals()
-    pct = obs.e2e_percentiles()
-    over = sum(1 for s in obs.e2e_s if s > BUDGET_S)
     return {
-        "frames_sent": frames_sent,
+        "frames_sent": frames_sent,  # the camera's own count (None: it could not say, e.g. killed)
         "frames_accounted": sum(totals.values()),
         "processed": totals.get("processed", 0),
         "dropped": totals.get("dropped", 0),
@@ -119,18 +139,21 @@ def summary(obs: Observer, frames_sent: int, elapsed_s: float) -> dict:
         "drops_by_reason": obs.ledger.drops_by_reason(),
         "grasps_valid": obs.n_grasps,
         "arm": dict(obs.arm),
-        "e2e_s": pct,
-        "over_budget": over,
+        "e2e_s": obs.e2e_percentiles(),
+        "e2e_window_frames": len(obs.e2e_s),
+        "over_budget": obs.over_budget,
         "budget_s": BUDGET_S,
+        "restarts": restarts,
         "elapsed_s": elapsed_s,
     }
 
 
 def print_summary(s: dict) -> None:
     print("\n--- pomona summary ---")
+    sent = "unknown (the camera could not report)" if s["frames_sent"] is None else s["frames_sent"]
     print(
-        f"frames sent {s['frames_sent']}, accounted {s['frames_accounted']}: processed {s['processed']}, "
-        f"dropped {s['dropped']}, lost {s['lost']}"
+        f"frames sent {sent}, accounted {s['frames_accounted']}: processed {s['processed']}, "
+        f"dropped {s['dropped']}, lost {s['lost']} (no outcome within the deadline)"
     )
     for reason, n in sorted(s["drops_by_reason"].items()):
         print(f"  dropped {reason}: {n}")
@@ -138,9 +161,46 @@ def print_summary(s: dict) -> None:
     if s["e2e_s"]:
         e = s["e2e_s"]
         print(
-            f"capture-to-pose latency p50 {e['p50']:.3f} s, p95 {e['p95']:.3f} s, p99 {e['p99']:.3f} s; "
-            f"{s['over_budget']} frame(s) over the {s['budget_s']} s budget"
+            f"capture-to-pose latency p50 {e['p50']:.3f} s, p95 {e['p95']:.3f} s, p99 {e['p99']:.3f} s "
+            f"(last {s['e2e_window_frames']} frames); {s['over_budget']} frame(s) over the "
+            f"{s['budget_s']} s budget"
         )
+    if s["restarts"]:
+        print("restarts: " + ", ".join(f"{k} {v}" for k, v in sorted(s["restarts"].items())))
+
+
+def _say(line: str, tty: bool) -> None:
+    print(("\r\033[K" if tty else "") + line, file=sys.stderr, flush=True)
+
+
+def supervise(pipe: Pipeline, obs: Observer, policy: RestartPolicy, tty: bool, counter) -> Supervisor:
+    """Every service instance and the router under one Supervisor."""
+    sup = Supervisor(
+        policy,
+        say=lambda line: _say(line, tty),
+        count_restart=lambda name: (
+            counter.labels(name.rsplit("-", 1)[0], name).inc() if counter is not None else None
+        ),
+    )
+    sup.add("router", pipe.router, lambda: pipe.start_router(wait=False), always=True)
+    for sp in pipe.procs:
+        if sp.service == SOURCE:
+            continue
+        sup.add(sp.instance, sp.proc, lambda sp=sp: pipe.respawn(sp))
+    return sup
+
+
+def add_camera(sup: Supervisor, pipe: Pipeline, obs: Observer, cam, rate_hz: float) -> None:
+    def restart_camera():
+        # Continue after the last known id, leaving room for frames the dead camera sent that have no
+        # outcome yet, so old and new frames never share an id.
+        said = pipe.camera_sent()
+        known = max(obs.ledger.highest_known(), said[1] if said else -1)
+        first = known + 1 + (0 if said and said[1] == known else int(2 * rate_hz) + 1)
+        obs.ledger.skip(known + 1, first - 1)
+        return pipe.respawn(cam, [f"first_frame_id={first}"])
+
+    sup.add(cam.instance, cam.proc, restart_camera)
 
 
 def source_sets(source: str) -> list[str]:
@@ -156,6 +216,11 @@ def run(args: argparse.Namespace) -> int:
     opts = options_from_args(args)
     if args.source:
         opts.sets.setdefault("camera_ingest", []).extend(source_sets(args.source))
+    try:
+        policy = RestartPolicy(mode=args.restart, max_restarts=args.max_restarts)
+    except ValueError as exc:
+        print(f"pomona up: {exc}", file=sys.stderr)
+        return 2
     pipe = Pipeline(opts)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -164,7 +229,22 @@ def run(args: argparse.Namespace) -> int:
     t_start = time.monotonic()
     obs = None
     monitor = None
+    sup = None
     code = 0
+    counter = None
+    if args.metrics_port:
+        from prometheus_client import CollectorRegistry, start_http_server
+
+        registry = CollectorRegistry()
+        counter = restarts_counter(registry)
+        try:
+            start_http_server(args.metrics_port + args.metrics_offset, addr="127.0.0.1", registry=registry)
+        except OSError as exc:
+            print(
+                f"pomona up: --metrics-port {args.metrics_port + args.metrics_offset}: {exc}", file=sys.stderr
+            )
+            return 2
+    rate_hz = args.rate_hz or 5.0
     try:
         print(f"starting the pipeline (logs in {opts.log_dir}) ...", flush=True)
         pipe.start_all()
@@ -177,9 +257,10 @@ def run(args: argparse.Namespace) -> int:
         wait_live(pipe, obs, expected_instances(opts), timeout_s=90)
         camera_sets = [f"max_frames={args.frames}"] if args.frames else []
         obs.ledger.expect_from(0)
-        pipe.start_camera(camera_sets)
+        sup = supervise(pipe, obs, policy, tty, counter)
+        cam = pipe.start_camera(camera_sets)
+        add_camera(sup, pipe, obs, cam, rate_hz)
         t_camera = time.monotonic()
-        rate_hz = args.rate_hz or 5.0
         print(
             "all services up; the camera is streaming. Ctrl-C stops."
             if not args.frames
@@ -189,16 +270,16 @@ def run(args: argparse.Namespace) -> int:
         last_print = 0.0
         while not stop.is_set():
             time.sleep(0.2)
-            obs.ledger.expire()
-            dead = pipe.dead()
-            if dead:
-                p = dead[0]
-                print(
-                    f"\n{p.instance} exited with code {p.proc.returncode}:\n{tail(p.log_path)}",
-                    file=sys.stderr,
-                )
-                code = 1
-                break
+            sup.poll()
+            if sup.given_up():
+                c = sup.given_up()[0]
+                if c.last_exit != 0 or policy.mode == "never":
+                    print(f"\nthe pipeline cannot go on without {c.name}:\n", file=sys.stderr)
+                    sp = next((p for p in pipe.procs if p.instance == c.name), None)
+                    if sp is not None:
+                        print(tail(sp.log_path), file=sys.stderr)
+                    code = 1
+                    break
             if args.frames:
                 if sum(obs.ledger.totals().values()) >= args.frames:
                     break
@@ -211,22 +292,37 @@ def run(args: argparse.Namespace) -> int:
             if time.monotonic() - last_print >= (0.5 if tty else 2.0):
                 last_print = time.monotonic()
                 line = obs.status_line()
-                print(("\r" + line[:200].ljust(200)) if tty else line, end="" if tty else "\n", flush=True)
+                if sup.restarts():
+                    line += " | restarts " + " ".join(f"{k}:{v}" for k, v in sorted(sup.restarts().items()))
+                if sup.down():
+                    line += " | down " + " ".join(sup.down())
+                print(("\r" + line[:240].ljust(240)) if tty else line, end="" if tty else "\n", flush=True)
     except RuntimeError as exc:
         print(f"pomona up: {exc}", file=sys.stderr)
         code = 1
     finally:
         stop_monitor(monitor)
+        # The camera first; then the frames in flight get their outcome (or are declared lost), then the rest.
+        pipe.stop_camera()
+        said = pipe.camera_sent()
+        sent = said[0] if said else None
+        if obs is not None:
+            if said is not None:
+                obs.camera_sent(said[1])
+            obs.drain(timeout_s=obs.ledgers.lost_after_s + 1.0)
         codes = pipe.stop()
         if obs is not None:
-            obs.ledger.expire(final=True) if args.frames else None
-            s = summary(obs, args.frames or sum(obs.ledger.totals().values()), time.monotonic() - t_start)
+            s = summary(obs, sent, time.monotonic() - t_start, sup.restarts() if sup else {})
             s["exit_codes"] = codes
             obs.close()
             print_summary(s)
-            unclean = {k: v for k, v in codes.items() if v not in (0, -signal.SIGTERM)}
-            if unclean:
-                print(f"services that did not stop cleanly: {unclean}", file=sys.stderr)
             if args.summary:
                 args.summary.write_text(json.dumps(s, indent=2))
+        killed = sorted(k for k, v in codes.items() if v is None)
+        unclean = {k: v for k, v in codes.items() if v not in (0, -signal.SIGTERM, None)}
+        if killed:
+            print(f"services that had to be SIGKILLed (did not stop within 5 s): {killed}", file=sys.stderr)
+            code = code or 1
+        if unclean:
+            print(f"services that did not stop cleanly: {unclean}", file=sys.stderr)
     return code

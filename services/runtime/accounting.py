@@ -63,6 +63,7 @@ class FrameLedger:
     # below the first one seen are still counted when they come, but never declared lost.
     reorder_window: int = 32
     _early: set[int] = field(default_factory=set)
+    _skipped: list = field(default_factory=list)  # [(lo, hi)]: ids no camera sent, never declared lost
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     def resolve(self, frame_id: int, outcome: str, stage: str = "", reason: str = "") -> Outcome | None:
@@ -120,7 +121,7 @@ class FrameLedger:
                     limit = high
                 limit = max(limit, self._max_id - self.max_pending)
             while self._next_unresolved <= limit:
-                if self._next_unresolved not in self._done:
+                if self._next_unresolved not in self._done and not self._is_skipped(self._next_unresolved):
                     lost.append(Outcome(self._next_unresolved, "lost", "", "timeout"))
                     self.outcomes[("lost", "", "timeout")] += 1
                 self._done.discard(self._next_unresolved)
@@ -128,7 +129,18 @@ class FrameLedger:
             self._advance()
             while self._known and self._known[0][0] < self._next_unresolved:
                 self._known.popleft()
+            self._skipped = [(lo, hi) for lo, hi in self._skipped if hi >= self._next_unresolved]
         return lost
+
+    def _is_skipped(self, frame_id: int) -> bool:
+        return any(lo <= frame_id <= hi for lo, hi in self._skipped)
+
+    def skip(self, lo: int, hi: int) -> None:
+        """Ids ``lo..hi`` were never sent (a restarted camera continues after a gap): an outcome for one is
+        still counted, but a missing one is not lost."""
+        if hi >= lo:
+            with self._lock:
+                self._skipped.append((lo, hi))
 
     def expect_from(self, first_frame_id: int) -> None:
         """The camera's first frame will be ``first_frame_id`` (the launcher starts it): count from there."""
@@ -153,12 +165,19 @@ class FrameLedger:
             return dict(out)
 
     def drops_by_reason(self) -> dict[str, int]:
+        """Dropped frames by ``stage:reason``. Lost frames are not drops (no stage gave a reason): see
+        ``totals()["lost"]``."""
         with self._lock:
             out: dict[str, int] = Counter()
             for (outcome, stage, reason), n in self.outcomes.items():
-                if outcome != "processed":
+                if outcome == "dropped":
                     out[f"{stage + ':' if stage else ''}{reason}"] += n
             return dict(out)
+
+    def highest_known(self) -> int:
+        """The highest frame id known to exist (-1: none)."""
+        with self._lock:
+            return self._max_id
 
     def pending(self) -> int:
         with self._lock:

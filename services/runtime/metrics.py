@@ -57,6 +57,7 @@ FRUITS_COUNTED = "pomona_fruits_counted_total"
 BUDGET_GAUGE = "pomona_latency_budget_seconds"
 BUS_RECEIVED_BYTES = "pomona_bus_received_bytes_total"
 CAMERA_SOURCE_SECONDS = "pomona_camera_source_seconds"
+RESTARTS = "pomona_restarts_total"
 
 
 @dataclass
@@ -204,4 +205,14 @@ def pipeline_metrics(registry: CollectorRegistry) -> PipelineMetrics:
             "Distinct fruits the tracker has counted (the yield estimate)",
             registry=registry,
         ),
+    )
+
+
+def restarts_counter(registry: CollectorRegistry) -> Counter:
+    """Restarts of each child by ``pomona up``'s supervisor (services/launcher/supervisor.py)."""
+    return Counter(
+        RESTARTS.removesuffix("_total"),
+        "Times the launcher restarted a service instance or the router after it exited",
+        ("service", "instance"),
+        registry=registry,
     )

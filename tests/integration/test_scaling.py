@@ -38,12 +38,11 @@ def test_workers_share_frames_and_fail_over(tmp_path):
         kill_ns = time.time_ns()
         victim.proc.send_signal(signal.SIGKILL)
         t_sent = time.monotonic() + (N_FRAMES - KILL_AFTER) / RATE_HZ + 2
-        lost_ids: list[int] = []
         while sum(obs.ledger.totals().values()) < N_FRAMES and time.monotonic() < deadline + 60:
             if time.monotonic() > t_sent:
                 obs.ledger.mark_expected(N_FRAMES - 1)
-            lost_ids += [o.frame_id for o in obs.ledger.expire()]
             time.sleep(0.1)
+        lost_ids = list(obs.lost_ids)  # the Observer declares them lost in the background
         totals = obs.ledger.totals()
         assert sum(totals.values()) == N_FRAMES, (totals, obs.ledger.drops_by_reason())
         assert obs.duplicates == 0, "a frame was processed twice"

@@ -1,0 +1,182 @@
+"""Chaos under ``pomona up``: kill -9 and SIGSTOP of real processes; the supervisor and the bus recover.
+
+One ``pomona up`` (two recognition workers, one of everything else) watched from outside like an operator
+would: its stderr lines, and an Observer on the bus. Everything is polled with generous, bounded
+deadlines (a loaded 2-core box), no fixed sleeps for outcomes. About a minute on 2 cores.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from services.launcher.pipeline import Observer, port_free
+from tests.integration.conftest import REPO, child_env, free_metrics_offset, free_port, require_models
+
+pytestmark = pytest.mark.integration
+
+
+def wait_for(cond, timeout_s: float, what: str, step_s: float = 0.05):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        v = cond()
+        if v:
+            return v
+        time.sleep(step_s)
+    raise AssertionError(f"not within {timeout_s} s: {what}")
+
+
+def pid_of(port: int, instance: str) -> int:
+    """The pid of the process serving ``instance`` (or the router) of the pipeline on ``port``."""
+    want = f"127.0.0.1:{port}"
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            args = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        text = b" ".join(args).decode(errors="replace")
+        if want not in text:
+            continue
+        if instance == "router" and " router " in text:
+            return int(pid)
+        if f'common.identity.instance="{instance}"' in text:
+            return int(pid)
+    raise LookupError(instance)
+
+
+class Up:
+    """``pomona up`` as a subprocess; its stderr lines are collected."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.port = free_port()
+        self.offset = free_metrics_offset(23000)
+        self.lines: list[str] = []
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", "up", "--port", str(self.port),
+             "--metrics-offset", str(self.offset), "--log-dir", str(tmp), "--rate-hz", "5",
+             "--workers", "recognition=2", "--set", "recognition.intra_op_threads=1", "--no-monitor"],
+            cwd=REPO, env=child_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.proc.stderr:
+            self.lines.append(line.strip())
+
+    def said(self, text: str, since: int = 0) -> bool:
+        return any(text in line for line in self.lines[since:])
+
+    def pid(self, instance: str) -> int:
+        return wait_for(lambda: _try_pid(self.port, instance), 30, f"{instance} running")
+
+    def stop(self) -> int:
+        self.proc.send_signal(signal.SIGINT)
+        try:
+            return self.proc.wait(60)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            return -9
+
+
+def _try_pid(port: int, instance: str) -> int | None:
+    try:
+        return pid_of(port, instance)
+    except LookupError:
+        return None
+
+
+@pytest.fixture(scope="module")
+def up(tmp_path_factory):
+    require_models()
+    u = Up(tmp_path_factory.mktemp("chaos"))
+    try:
+        wait_for(lambda: not port_free(u.port), 30, "the router listening")
+        obs = Observer(f"tcp/127.0.0.1:{u.port}", "harvester1", "cam0")
+        wait_for(lambda: obs.n_processed >= 5, 120, "the pipeline processing frames")
+        yield u, obs
+    finally:
+        code = u.stop()
+        obs.close()
+        assert code == 0, (code, u.lines[-20:])
+
+
+def by_worker(obs: Observer, since_ns: int) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for msg in list(obs.poses):
+        if msg.header.stamp_ns >= since_ns:
+            for s in msg.header.trail:
+                if s.stage == "recognition":
+                    out[s.instance] = out.get(s.instance, 0) + 1
+    return out
+
+
+def test_kill_a_worker_with_a_spare(up):
+    u, obs = up
+    n0, since = obs.n_processed, len(u.lines)
+    os.kill(u.pid("recognition-1"), signal.SIGKILL)
+    kill_ns = time.time_ns()
+    wait_for(lambda: u.said("recognition-1 killed by SIGKILL", since), 5, "the death said")
+    # The pipeline goes on: recognition-0 processes frames captured after the kill.
+    wait_for(
+        lambda: by_worker(obs, kill_ns + 1_500_000_000).get("recognition-0", 0) >= 3,
+        20,
+        "recognition-0 going on",
+    )
+    wait_for(lambda: u.said("recognition-1 restarted", since), 15, "the worker restarted")
+    assert obs.n_processed > n0
+    assert obs.duplicates == 0, "a frame was processed twice"
+    # Frames lost are only those in flight at the dead worker around the kill (at most ~lease * rate).
+    assert obs.ledger.totals().get("lost", 0) <= 10, obs.ledger.totals()
+
+
+def test_kill_the_only_grasp_worker(up):
+    u, obs = up
+    since = len(u.lines)
+    os.kill(u.pid("grasp_estimation-0"), signal.SIGKILL)
+    t_kill = time.monotonic()
+    wait_for(lambda: u.said("grasp_estimation-0 killed by SIGKILL", since), 5, "the death said")
+    n_at = obs.n_processed
+    wait_for(lambda: obs.n_processed >= n_at + 3, 30, "processing resumed")
+    assert time.monotonic() - t_kill <= 10 + 5, "processing resumed too late"
+    assert u.said("grasp_estimation-0 restarted", since)
+
+
+def test_kill_the_router(up):
+    u, obs = up
+    since = len(u.lines)
+    os.kill(u.pid("router"), signal.SIGKILL)
+    t_kill = time.monotonic()
+    wait_for(lambda: u.said("router killed by SIGKILL", since), 2, "the router's death said at once")
+    wait_for(lambda: u.said("router restarted", since), 5, "the router restarted")
+    t_restart = time.monotonic()
+    n_at = obs.n_processed
+    wait_for(lambda: obs.n_processed >= n_at + 2, 30, "the services rejoined the new router")
+    print(f"router: restarted {t_restart - t_kill:.1f} s after the kill, processing again after "
+          f"{time.monotonic() - t_kill:.1f} s")  # fmt: skip
+
+
+def test_sigstop_moves_a_workers_share_and_it_returns(up):
+    u, obs = up
+    wait_for(lambda: obs.live.get("recognition", 0) == 2, 30, "both workers live")
+    pid = u.pid("recognition-0")
+    os.kill(pid, signal.SIGSTOP)
+    stop_ns = time.time_ns()
+    try:
+        # After the lease (1 s) the dispatcher sends everything to recognition-1.
+        wait_for(
+            lambda: by_worker(obs, stop_ns + 1_500_000_000).get("recognition-1", 0) >= 3, 15, "share moved"
+        )
+        time.sleep(max(0.0, 3.0 - (time.time_ns() - stop_ns) / 1e9))  # the stop lasts 3 s
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    cont_ns = time.time_ns()
+    wait_for(lambda: by_worker(obs, cont_ns).get("recognition-0", 0) >= 2, 30, "its share returned")

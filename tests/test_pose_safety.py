@@ -1,0 +1,68 @@
+"""Pose safety as properties: whatever grasps arrive, every pose the pose consumer would send to the arm
+is within the workspace, radius and angle limits, fresh, and not a fruit already sent."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from proto.v1 import messages as m
+from services.pose_consumer.config import PoseChecks, WorkspaceConfig
+from services.pose_consumer.core import TargetBook, check_grasp
+
+CHECKS = PoseChecks()
+WORKSPACE = WorkspaceConfig()
+
+finite = st.floats(-3.0, 3.0, allow_nan=False)
+anything = st.one_of(finite, st.just(float("nan")), st.just(float("inf")), st.floats(-1e6, 1e6))
+
+
+@st.composite
+def grasps(draw):
+    xyz = [draw(st.one_of(finite, anything)) for _ in range(3)]
+    T = np.eye(4)
+    T[:3, 3] = xyz
+    g = m.Grasp(
+        detection_index=0,
+        centre_m=np.zeros(3, np.float32),
+        position_m=np.zeros(3, np.float32),
+        radius_m=draw(st.one_of(st.floats(0.0, 0.2), anything)),
+        theta_rad=draw(st.one_of(st.floats(-1.6, 1.6), anything)),
+        phi_rad=draw(st.one_of(st.floats(-1.6, 1.6), anything)),
+        T_camera_grasp=T.copy(),
+        valid=draw(st.booleans()),
+    )
+    age_s = draw(st.floats(0.0, 3.0))
+    return g, T, age_s
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(grasps(), min_size=1, max_size=40), st.lists(st.floats(0.0, 0.5), min_size=40, max_size=40))
+def test_every_sent_command_is_safe_fresh_and_not_a_duplicate(stream, gaps_s):
+    book = TargetBook(CHECKS, max_queue=8)
+    now = 0.0
+    sent: list[np.ndarray] = []
+    for (g, T, age_s), gap in zip(stream, gaps_s, strict=False):
+        now += gap
+        if check_grasp(g, T, age_s, CHECKS, WORKSPACE) is None:
+            # Accepted by the checks: within every limit.
+            p = T[:3, 3]
+            assert np.all(np.isfinite(T)) and math.isfinite(g.radius_m)
+            assert np.all(p >= WORKSPACE.min_xyz_m) and np.all(p <= WORKSPACE.max_xyz_m)
+            assert CHECKS.min_radius_m <= g.radius_m <= CHECKS.max_radius_m
+            assert abs(g.theta_rad) <= CHECKS.max_angle_rad + 1e-9
+            assert abs(g.phi_rad) <= CHECKS.max_angle_rad + 1e-9
+            assert age_s <= CHECKS.max_age_s and g.valid
+            book.offer(T, g.radius_m, now, 0)
+        target = book.next_target(now)
+        if target is not None:
+            # What would go to the arm: fresh, and not a fruit already sent (within same_fruit_m).
+            assert now - target.seen_s <= CHECKS.max_age_s
+            p = target.T_base_grasp[:3, 3]
+            assert all(np.linalg.norm(p - q) > CHECKS.same_fruit_m for q in sent), "sent twice"
+            target.state = "sent"
+            sent.append(p.copy())
+            book.finish(target.target_id, now)
