@@ -30,6 +30,13 @@ class BusConfig:
     # Session lease: how fast a dead peer's liveliness token disappears (dispatch fails over in ~lease).
     lease_ms: int = 1000
     open_timeout_s: float = 15.0  # keep retrying to reach the router this long at start-up
+    # How long a latest-value put (a frame) may wait for room in the send queue before zenoh drops it
+    # silently: first fragment, then all fragments of a large message. Zenoh's defaults (1 ms, 50 ms)
+    # dropped a fresh session's first 1.3 MB frame in ~6 % of trials on a loaded 2-core box (frame 0 of
+    # the camera, never seen by any stage); with these, none in 50 (docs/deploy.md, "Frame accounting").
+    # Not applied to the router, so a stuck subscriber never holds up its forwarding.
+    drop_wait_ms: float = 20.0
+    drop_wait_fragments_ms: float = 500.0
     config_file: str = ""  # a full zenoh JSON5 config; when set, it wins over the fields above
     # Payloads this big or bigger (frames) go out in a Zenoh shared-memory buffer: a subscriber on the
     # same host maps it instead of receiving a copy over TCP. 0 turns it off; Zenoh falls back to a copy

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from services.launcher.pipeline import Observer, port_free
-from tests.integration.conftest import REPO, child_env, free_metrics_offset, free_port, require_models
+from tests.integration.conftest import REPO, child_env, free_port, require_models
 
 pytestmark = pytest.mark.integration
 
@@ -58,7 +58,10 @@ class Up:
 
     def __init__(self, tmp: Path) -> None:
         self.port = free_port()
-        self.offset = free_metrics_offset(23000)
+        # Every /metrics port of this pipeline (the launcher's 9100 and the services' 9101-9139) free.
+        self.offset = next(
+            o for o in range(27300, 60000, 700) if all(port_free(p + o) for p in range(9100, 9140))
+        )
         self.lines: list[str] = []
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "services.cli", "up", "--port", str(self.port),
