@@ -40,13 +40,18 @@ def grasps(draw):
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.lists(grasps(), min_size=1, max_size=40), st.lists(st.floats(0.0, 0.5), min_size=40, max_size=40))
-def test_every_sent_command_is_safe_fresh_and_not_a_duplicate(stream, gaps_s):
-    book = TargetBook(CHECKS, max_queue=8)
+@given(
+    st.lists(
+        st.tuples(grasps(), st.integers(1, 6), st.floats(0.0, 0.5), st.booleans()), min_size=1, max_size=40
+    )
+)
+def test_every_sent_command_is_safe_fresh_and_not_a_duplicate(stream):
+    book = TargetBook(CHECKS, max_queue=8, max_attempts=3)
     now = 0.0
-    sent: list[np.ndarray] = []
-    for (g, T, age_s), gap in zip(stream, gaps_s, strict=False):
-        now += gap
+    picked: list[np.ndarray] = []
+    attempts: dict[int, int] = {}
+    for (g, T, age_s), fruit_id, gap_s, pick_ok in stream:
+        now += gap_s
         if check_grasp(g, T, age_s, CHECKS, WORKSPACE) is None:
             # Accepted by the checks: within every limit.
             p = T[:3, 3]
@@ -56,13 +61,20 @@ def test_every_sent_command_is_safe_fresh_and_not_a_duplicate(stream, gaps_s):
             assert abs(g.theta_rad) <= CHECKS.max_angle_rad + 1e-9
             assert abs(g.phi_rad) <= CHECKS.max_angle_rad + 1e-9
             assert age_s <= CHECKS.max_age_s and g.valid
-            book.offer(T, g.radius_m, now, 0)
+            book.offer(fruit_id, T, g.radius_m, now, 0)
         target = book.next_target(now)
         if target is not None:
-            # What would go to the arm: fresh, and not a fruit already sent (within same_fruit_m).
+            # What would go to the arm: fresh; never a fruit already picked (same id or within
+            # same_fruit_m); at most max_attempts picks of one fruit.
             assert now - target.seen_s <= CHECKS.max_age_s
             p = target.T_base_grasp[:3, 3]
-            assert all(np.linalg.norm(p - q) > CHECKS.same_fruit_m for q in sent), "sent twice"
-            target.state = "sent"
-            sent.append(p.copy())
-            book.finish(target.target_id, now)
+            assert all(np.linalg.norm(p - q) > CHECKS.same_fruit_m for q in picked), (
+                "a picked fruit sent again"
+            )
+            book.send(target)
+            attempts[target.target_id] = attempts.get(target.target_id, 0) + 1
+            assert attempts[target.target_id] <= book.max_attempts
+            assert book.next_target(now) is not target  # in flight: not offered twice
+            book.finish(target.target_id, now, picked=pick_ok)
+            if pick_ok:
+                picked.append(p.copy())
