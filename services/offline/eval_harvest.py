@@ -512,7 +512,11 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     per_tree, frames = [], []
     for k in range(args.trees):
-        row, fr, _ = run_tree(k, args, workspace)
+        try:
+            row, fr, _ = run_tree(k, args, workspace)
+        except RuntimeError as exc:  # a service did not start or died: its log names why
+            print(f"eval harvest: tree {k}: {exc}", file=sys.stderr)
+            return 1
         per_tree.append(row)
         frames.append(fr)
         print(
