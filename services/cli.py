@@ -52,6 +52,11 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
         "pre-processing, PointNet, RANSAC, Hough timings",
     ),
     (("bench", "record"), "services.offline.bench_record", "pomona record write/read speed, MB per frame"),
+    (
+        ("soak",),
+        "services.offline.soak",
+        "run the pipeline for minutes; RSS/fds/threads, latency, accounting",
+    ),
     (("bench", "pipeline"), "services.offline.bench_pipeline", "end-to-end latency of the running pipeline"),
     (("train", "dasnet"), "exporters.dasnet.train", "train Dasnet (needs the 'train' extra: torch)"),
     (("train", "pointnet"), "exporters.pointnet.train", "train PointNet (needs the 'train' extra: torch)"),

@@ -163,4 +163,7 @@ def samples() -> dict[str, object]:
             fruits=[m.TrackedFruit(detection_index=0, fruit_id=12, position_m=np.array([0.8, 0.1, 1.05]))],
             n_counted=5,
         ),
+        "ArmHeartbeat": m.ArmHeartbeat(
+            header=header(m.ArmHeartbeat.SCHEMA), sender="pose_consumer-0", seq=41, rearm=False
+        ),
     }

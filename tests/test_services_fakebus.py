@@ -390,9 +390,15 @@ class FakeRTDE:
         self.outputs: list[tuple[int, bool]] = []
         self.fail_at = fail_at
 
-    def moveL(self, pose, speed, accel):
+    def moveL(self, pose, speed, accel, asynchronous=False):
         self.moves.append(pose)
         return self.fail_at is None or len(self.moves) != self.fail_at
+
+    def getAsyncOperationProgress(self):
+        return -1  # every move has finished at once
+
+    def stopL(self, decel):
+        pass
 
     def setStandardDigitalOut(self, n, value):
         self.outputs.append((n, value))

@@ -51,7 +51,21 @@ FRUIT_TRACKS = Topic("fruit/tracks", m.FruitTracks, Delivery.RELIABLE, "DATA")
 # Simulation only: the synthetic camera's truth per frame (the simulated arm judges picks against it).
 SIM_TRUTH = Topic("sim/truth", m.SimTruth, Delivery.RELIABLE, "DATA")
 
-TOPICS = (FRAME, DETECTIONS, CLOUDS, GRASPS, DROPPED, ARM_COMMAND, ARM_STATUS, FRUIT_TRACKS, SIM_TRUTH)
+# The arm's deadman: the pose consumer's heartbeats, and an operator's explicit re-arm.
+ARM_HEARTBEAT = Topic("arm/heartbeat", m.ArmHeartbeat, Delivery.RELIABLE, "REAL_TIME")
+
+TOPICS = (
+    FRAME,
+    DETECTIONS,
+    CLOUDS,
+    GRASPS,
+    DROPPED,
+    ARM_COMMAND,
+    ARM_STATUS,
+    FRUIT_TRACKS,
+    SIM_TRUTH,
+    ARM_HEARTBEAT,
+)
 
 
 def liveliness_key(robot: str, service: str, instance: str) -> str:

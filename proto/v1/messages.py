@@ -328,6 +328,24 @@ class ArmStatus:
 
 
 ARM_STATES = ("accepted", "executing", "succeeded", "failed", "rejected")
+
+
+@dataclass(kw_only=True)
+class ArmHeartbeat:
+    """The arm's deadman input: the pose consumer sends one every ``period`` while it runs; the arm
+    controller stops a moving arm when neither a command nor a heartbeat came within its deadline.
+
+    After such a stop the arm stays disarmed (commands rejected, reason ``disarmed``) until a heartbeat
+    with ``rearm`` true: an explicit decision (``pomona arm rearm``), never sent automatically.
+    ``sender`` is the instance that sent it; ``seq`` counts up per sender.
+    """
+
+    SCHEMA = "pomona.ArmHeartbeat"
+
+    header: Header
+    sender: str
+    seq: int = 0
+    rearm: bool = False
 ARM_TERMINAL_STATES = ("succeeded", "failed", "rejected")  # the command is over
 
 
@@ -405,6 +423,7 @@ MESSAGE_TYPES = (
     ArmStatus,
     SimTruth,
     FruitTracks,
+    ArmHeartbeat,
 )
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -18,9 +19,21 @@ class PickResult:
     duration_s: float
 
 
+# Asked at every safe point of a pick: None to go on, else the reason to stop now ("stopped": the service
+# is stopping; "deadman": the pose consumer went silent).
+ShouldStop = Callable[[], str | None]
+# How often a moving arm checks ShouldStop: a stop takes effect within this (plus the arm's own braking).
+SAFE_POINT_S = 0.05
+
+
+def _never() -> str | None:
+    return None
+
+
 class ArmController(Protocol):
-    def pick(self, T_base_grasp: np.ndarray, radius_m: float) -> PickResult:
-        """Approach along the grasp's x axis to ``T_base_grasp`` (4x4, base frame), detach, drop. Blocks."""
+    def pick(self, T_base_grasp: np.ndarray, radius_m: float, should_stop: ShouldStop = _never) -> PickResult:
+        """Approach along the grasp's x axis to ``T_base_grasp`` (4x4, base frame), detach, drop. Blocks;
+        returns early (``PickResult(False, <reason>)``) when ``should_stop`` says so."""
         ...
 
     def close(self) -> None: ...
@@ -55,11 +68,22 @@ class SimulatedArm:
         )
         return reason
 
-    def pick(self, T_base_grasp: np.ndarray, radius_m: float) -> PickResult:
+    def pick(self, T_base_grasp: np.ndarray, radius_m: float, should_stop: ShouldStop = _never) -> PickResult:
         target = np.asarray(T_base_grasp, float)[:3, 3]
         travel_s = 2 * float(np.linalg.norm(target - np.asarray(self.cfg.home_xyz_m))) / self.cfg.speed_m_s
         duration_s = travel_s + self.cfg.grasp_detach_s + self.cfg.retreat_drop_s
-        self._sleep(duration_s * self.cfg.time_scale)
+        # The motion in slices of SAFE_POINT_S: between two slices the arm may stop (and holds there).
+        left_s, done_s = duration_s * self.cfg.time_scale, 0.0
+        while True:
+            reason = should_stop()
+            if reason is not None:
+                return PickResult(False, reason, done_s / max(self.cfg.time_scale, 1e-9))
+            if left_s <= 0:
+                break
+            dt = min(SAFE_POINT_S, left_s)
+            self._sleep(dt)
+            left_s -= dt
+            done_s += dt
         self.picks.append(target)
         mechanical_ok = bool(self._rng.random() < self.cfg.success_rate)  # drawn always: seeded sequence
         reason = self._judge(T_base_grasp)
@@ -95,22 +119,57 @@ class URArm:
             io = rtde_io.RTDEIOInterface(cfg.host)
         self.control, self.receive, self.io = control, receive, io
 
-    def pick(self, T_base_grasp: np.ndarray, radius_m: float) -> PickResult:
+    def _move(self, pose: list[float], speed: float, should_stop: ShouldStop) -> str | None:
+        """One whole moveL, sent asynchronously and watched: None when it arrived, else why it did not.
+        A stop brakes the arm (stopL) and ends the script; a deadman stop is a protective stop. A command
+        is always sent whole (one RTDE call) or not at all: stops happen between or during moves, never
+        inside a send."""
+        reason = should_stop()
+        if reason is not None:
+            return reason
+        if not self.control.moveL(pose, speed, self.cfg.accel_m_s2, True):
+            return "rejected_by_controller"
+        while self.control.getAsyncOperationProgress() >= 0:  # < 0: the move has finished
+            reason = should_stop()
+            if reason is not None:
+                self.halt(reason)
+                return reason
+            if self.receive.isProtectiveStopped():
+                return "protective_stop"
+            time.sleep(SAFE_POINT_S / 5)
+        return None
+
+    def halt(self, reason: str) -> None:
+        if reason == "deadman" and hasattr(self.control, "triggerProtectiveStop"):
+            self.control.triggerProtectiveStop()
+        else:
+            self.control.stopL(self.cfg.stop_decel_m_s2)
+        self.control.stopScript()
+
+    def pick(self, T_base_grasp: np.ndarray, radius_m: float, should_stop: ShouldStop = _never) -> PickResult:
         t0 = time.monotonic()
         T = np.asarray(T_base_grasp, float)
         approach = T[:3, 0]  # the gripper moves in along its x axis
         pre = T.copy()
         pre[:3, 3] = T[:3, 3] - approach * (radius_m + 0.10)  # stand off 10 cm beyond the fruit's surface
-        s, a = self.cfg.speed_m_s, self.cfg.accel_m_s2
-        if not self.control.moveL(pose_vector(pre), s, a):
-            return PickResult(False, "unreachable", time.monotonic() - t0)
-        if not self.control.moveL(pose_vector(T), s / 2, a):
-            return PickResult(False, "approach_failed", time.monotonic() - t0)
+        s = self.cfg.speed_m_s
+        why = self._move(pose_vector(pre), s, should_stop)
+        if why is not None:
+            return PickResult(
+                False, "unreachable" if why == "rejected_by_controller" else why, time.monotonic() - t0
+            )
+        why = self._move(pose_vector(T), s / 2, should_stop)
+        if why is not None:
+            return PickResult(
+                False, "approach_failed" if why == "rejected_by_controller" else why, time.monotonic() - t0
+            )
         self.io.setStandardDigitalOut(self.cfg.gripper_output, True)
-        self.control.moveL(pose_vector(pre), s, a)  # pull back: detaches the fruit
-        if self.receive.isProtectiveStopped():
-            return PickResult(False, "protective_stop", time.monotonic() - t0)
-        self.control.moveL(list(self.cfg.drop_pose), s, a)
+        why = self._move(pose_vector(pre), s, should_stop)  # pull back: detaches the fruit
+        if why is not None:
+            return PickResult(False, why, time.monotonic() - t0)
+        why = self._move(list(self.cfg.drop_pose), s, should_stop)
+        if why is not None:
+            return PickResult(False, why, time.monotonic() - t0)
         self.io.setStandardDigitalOut(self.cfg.gripper_output, False)
         return PickResult(True, "", time.monotonic() - t0)
 

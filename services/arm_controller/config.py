@@ -29,6 +29,7 @@ class URArmConfig:
     accel_m_s2: float = 0.5
     gripper_output: int = 0  # standard digital output driving the end effector
     drop_pose: list[float] = field(default_factory=lambda: [0.3, -0.3, 0.6, 0.0, 3.14159, 0.0])
+    stop_decel_m_s2: float = 2.0  # braking of a stop request (stopL); a deadman is a protective stop
 
 
 @dataclass
@@ -37,3 +38,7 @@ class ArmControllerConfig:
     arm: str = "sim"  # sim | ur
     sim: SimArmConfig = field(default_factory=SimArmConfig)
     ur: URArmConfig = field(default_factory=URArmConfig)
+    # Deadman: while a pick is moving, a valid ArmCommand or ArmHeartbeat from the pose consumer must come
+    # at least this often; else the arm stops and rejects commands ("disarmed") until an ArmHeartbeat with
+    # rearm=true (``pomona arm rearm``). 0: off.
+    deadman_s: float = 2.0

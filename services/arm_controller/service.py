@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import threading
 import time
 
 from proto import codec
@@ -27,11 +28,19 @@ class ArmControllerService(Service):
         self.cfg = cfg
         self.arm = arm
         self._commands: queue.Queue[m.ArmCommand] = queue.Queue(maxsize=1)
+        self._last_heard = time.monotonic()  # a valid command or heartbeat from the pose consumer
+        self.disarmed = threading.Event()  # set by a deadman stop; cleared by an explicit re-arm
 
     def setup(self) -> None:
         if self.arm is None:
             self.arm = make_arm(self.cfg.arm, self.cfg.sim, self.cfg.ur)
         self.subscribe(keys.ARM_COMMAND, keys.ARM_COMMAND.any_key(self.robot, "*"), self._on_command)
+        self.subscribe(
+            keys.ARM_HEARTBEAT,
+            keys.ARM_HEARTBEAT.any_key(self.robot, "*"),
+            self._on_heartbeat,
+            count_in=False,
+        )
         if hasattr(self.arm, "observe_truth"):  # the simulated arm judges picks against the synthetic world
             self.subscribe(
                 keys.SIM_TRUTH, keys.SIM_TRUTH.any_key(self.robot, "*"), self._on_truth, count_in=False
@@ -55,7 +64,34 @@ class ArmControllerService(Service):
         )
         self.metrics.count_out()
 
+    def _on_heartbeat(self, hb: m.ArmHeartbeat, key: str, recv_ns: int) -> None:
+        self._last_heard = time.monotonic()
+        if hb.rearm and self.disarmed.is_set():
+            self.disarmed.clear()
+            log.warning("re-armed by %s", hb.sender)
+
+    def should_stop(self) -> str | None:
+        """Asked by the arm at every safe point of a pick (services.arm_controller.arm.ShouldStop)."""
+        if self.stop_event.is_set():
+            return "stopped"
+        if self.cfg.deadman_s and time.monotonic() - self._last_heard > self.cfg.deadman_s:
+            if not self.disarmed.is_set():
+                self.disarmed.set()
+                self.metrics.drop("deadman")
+                log.error(
+                    "deadman: nothing from the pose consumer for %.1f s while moving: arm stopped and "
+                    "disarmed until `pomona arm rearm`",
+                    time.monotonic() - self._last_heard,
+                )
+            return "deadman"
+        return None
+
     def _on_command(self, cmd: m.ArmCommand, key: str, recv_ns: int) -> None:
+        self._last_heard = time.monotonic()
+        if self.disarmed.is_set():
+            self.metrics.drop("disarmed")
+            self._status(cmd, "rejected", "disarmed")
+            return
         try:
             self._commands.put_nowait(cmd)
         except queue.Full:
@@ -73,7 +109,7 @@ class ArmControllerService(Service):
         t0 = time.perf_counter()
         try:
             self._status(cmd, "executing")
-            result = self.arm.pick(cmd.T_base_grasp, cmd.radius_m)
+            result = self.arm.pick(cmd.T_base_grasp, cmd.radius_m, self.should_stop)
             self._status(cmd, "succeeded" if result.success else "failed", result.reason, result.duration_s)
         except Exception as exc:  # the driver failed: report it, keep serving
             log.exception("pick %d failed", cmd.command_id)

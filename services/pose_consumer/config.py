@@ -51,3 +51,4 @@ class PoseConsumerConfig:
     command_timeout_s: float = 15.0
     lost_after_s: float = 3.0
     budget_warn_every_s: float = 5.0  # at most one budget warning per this interval in the log
+    heartbeat_s: float = 0.5  # ArmHeartbeat period: the arm's deadman (arm_controller deadman_s) needs it

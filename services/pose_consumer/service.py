@@ -200,8 +200,24 @@ class PoseConsumer(Service):
         self.bus.put(keys.ARM_COMMAND, keys.ARM_COMMAND.key(self.robot, self.camera), codec.encode(cmd))
         self.metrics.count_out()
 
+    def _heartbeat(self) -> None:
+        now = time.monotonic()
+        if not self.cfg.heartbeat_s or now - getattr(self, "_last_heartbeat", 0.0) < self.cfg.heartbeat_s:
+            return
+        self._last_heartbeat = now
+        self._heartbeat_seq = getattr(self, "_heartbeat_seq", 0) + 1
+        hb = m.ArmHeartbeat(
+            header=m.make_header(
+                m.ArmHeartbeat.SCHEMA, self.robot, self.camera, self._heartbeat_seq, time.time_ns()
+            ),
+            sender=self.instance,
+            seq=self._heartbeat_seq,
+        )
+        self.bus.put(keys.ARM_HEARTBEAT, keys.ARM_HEARTBEAT.key(self.robot, self.camera), codec.encode(hb))
+
     def step(self) -> None:
         for lost in self.ledgers.expire():
             self.pipeline.accounted.labels("lost", lost.stage, lost.reason).inc()
         self._maybe_send()
+        self._heartbeat()
         self.stop_event.wait(0.02)

@@ -62,3 +62,57 @@ def bar_chart(
         lx += 30 + 9 * len(name)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(path), img)
+
+
+def line_panels(
+    path: Path,
+    title: str,
+    x: list[float],
+    panels: list[tuple[str, str, dict[str, list[float]]]],
+    x_unit: str = "min",
+    width: int = 1000,
+    panel_h: int = 240,
+) -> None:
+    """Stacked line charts sharing one x axis: ``panels`` = [(panel title, unit, {series: values})]."""
+    import cv2
+
+    left, right, top, gap = 80, 220, 50, 50
+    height = top + len(panels) * (panel_h + gap)
+    img = np.full((height, width, 3), 255, np.uint8)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    cv2.putText(img, title, (left, 30), font, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
+    xs = np.asarray(x, float)
+    x0, x1 = (float(xs.min()), float(xs.max())) if xs.size else (0.0, 1.0)
+    x1 = x1 if x1 > x0 else x0 + 1.0
+    plot_w = width - left - right
+    for k, (ptitle, unit, series) in enumerate(panels):
+        y_top = top + k * (panel_h + gap)
+        vals = [v for s in series.values() for v in s if np.isfinite(v)]
+        vmin, vmax = (min(vals), max(vals)) if vals else (0.0, 1.0)
+        vmin = min(0.0, vmin)
+        vmax = vmax * 1.1 if vmax > vmin else vmin + 1.0
+        cv2.rectangle(img, (left, y_top), (left + plot_w, y_top + panel_h), (180, 180, 180), 1)
+        cv2.putText(img, f"{ptitle} ({unit})", (left, y_top - 8), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+        for frac in (0.0, 0.5, 1.0):
+            v = vmin + frac * (vmax - vmin)
+            y = int(y_top + panel_h - frac * panel_h)
+            cv2.putText(img, f"{v:.3g}", (5, y + 4), font, 0.4, (80, 80, 80), 1, cv2.LINE_AA)
+        for i, (name, ys) in enumerate(series.items()):
+            colour = COLOURS_BGR[i % len(COLOURS_BGR)]
+            pts = [
+                (
+                    int(left + (xv - x0) / (x1 - x0) * plot_w),
+                    int(y_top + panel_h - (yv - vmin) / (vmax - vmin) * panel_h),
+                )
+                for xv, yv in zip(xs, ys)
+                if np.isfinite(yv)
+            ]
+            if len(pts) > 1:
+                cv2.polylines(img, [np.array(pts, np.int32)], False, colour, 2, cv2.LINE_AA)
+            for p in pts:
+                cv2.circle(img, p, 3, colour, -1)
+            cv2.putText(
+                img, name[:28], (left + plot_w + 10, y_top + 15 + 16 * i), font, 0.42, colour, 1, cv2.LINE_AA
+            )
+    cv2.putText(img, f"time ({x_unit}) {x0:.1f} .. {x1:.1f}", (left, height - 15), font, 0.45, (0, 0, 0), 1)
+    cv2.imwrite(str(path), img)
