@@ -52,6 +52,7 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
         "pre-processing, PointNet, RANSAC, Hough timings",
     ),
     (("bench", "record"), "services.offline.bench_record", "pomona record write/read speed, MB per frame"),
+    (("arm", "rearm"), "services.arm_controller.rearm", "re-arm an arm stopped by its deadman (explicit)"),
     (
         ("soak",),
         "services.offline.soak",
@@ -127,7 +128,24 @@ def main(argv: list[str] | None = None) -> int:
         print(f"pomona: this command is not available: {missing}", file=sys.stderr)
         return 2
     mod = importlib.import_module(args._module)
-    return int(mod.run(args) or 0)
+    import tomllib
+
+    from services.runtime.config import ConfigError
+
+    name = "pomona " + " ".join(next(w for w, mod_name, _ in COMMANDS if mod_name == args._module))
+    try:
+        return int(mod.run(args) or 0)
+    except SystemExit as exc:
+        if isinstance(exc.code, str):  # raise SystemExit("what is wrong"): one line, exit 2
+            print(f"{name}: {exc.code}", file=sys.stderr)
+            return 2
+        raise
+    except (OSError, ConfigError, PipelineFileError, tomllib.TOMLDecodeError, ValueError) as exc:
+        # What a user can fix (a missing file or folder, a bad config, a value out of range): one line
+        # naming it, exit 2. Anything else is a bug and keeps its traceback.
+        what = f"{exc.filename}: {exc.strerror}" if isinstance(exc, OSError) and exc.filename else str(exc)
+        print(f"{name}: {what.splitlines()[0] if what else type(exc).__name__}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -384,6 +384,10 @@ class Observer:
         self.bus.close()
 
 
+class StartupError(RuntimeError):
+    """A service refused to start because of its configuration (exit 2): one line says why."""
+
+
 def wait_live(pipe: Pipeline, obs: Observer, expected: dict[str, int], timeout_s: float) -> None:
     deadline = time.monotonic() + timeout_s
     while True:
@@ -393,6 +397,13 @@ def wait_live(pipe: Pipeline, obs: Observer, expected: dict[str, int], timeout_s
         dead = pipe.dead()
         if dead:
             p = dead[0]
+            if p.proc.returncode == 2:  # the service said what is wrong in one line: pass it on
+                said = [
+                    ln for ln in tail(p.log_path, 50).splitlines() if "cannot start:" in ln or "error:" in ln
+                ]
+                if said:
+                    reason = said[-1].split("cannot start:", 1)[-1].strip()
+                    raise StartupError(f"{p.instance} cannot start: {reason} (log: {p.log_path})")
             raise RuntimeError(f"{p.instance} exited with code {p.proc.returncode}:\n{tail(p.log_path)}")
         if time.monotonic() > deadline:
             raise RuntimeError(

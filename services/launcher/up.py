@@ -13,6 +13,7 @@ import signal
 import sys
 import threading
 import time
+import tomllib
 from pathlib import Path
 
 from services.launcher.pipeline import (
@@ -22,6 +23,7 @@ from services.launcher.pipeline import (
     Observer,
     Pipeline,
     PipelineOptions,
+    StartupError,
     expected_instances,
     tail,
     wait_live,
@@ -245,6 +247,13 @@ def run(args: argparse.Namespace) -> int:
             )
             return 2
     rate_hz = args.rate_hz or 5.0
+    for service, path in opts.configs.items():  # an unreadable config is said before anything starts
+        try:
+            tomllib.loads(Path(path).read_text())
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            print(f"pomona up: {path} ({service}): {getattr(exc, 'strerror', None) or exc}", file=sys.stderr)
+            return 2
+    cam = None
     try:
         print(f"starting the pipeline (logs in {opts.log_dir}) ...", flush=True)
         pipe.start_all()
@@ -273,6 +282,15 @@ def run(args: argparse.Namespace) -> int:
             sup.poll()
             if sup.given_up():
                 c = sup.given_up()[0]
+                if c.last_exit == 2:
+                    sp = next((p for p in pipe.procs if p.instance == c.name), None)
+                    said = [ln for ln in tail(sp.log_path, 50).splitlines() if "error" in ln] if sp else []
+                    print(
+                        f"\npomona up: {c.name} cannot start: {said[-1] if said else 'exit 2'}",
+                        file=sys.stderr,
+                    )
+                    code = 2
+                    break
                 if c.last_exit != 0 or policy.mode == "never":
                     print(f"\nthe pipeline cannot go on without {c.name}:\n", file=sys.stderr)
                     sp = next((p for p in pipe.procs if p.instance == c.name), None)
@@ -297,6 +315,9 @@ def run(args: argparse.Namespace) -> int:
                 if sup.down():
                     line += " | down " + " ".join(sup.down())
                 print(("\r" + line[:240].ljust(240)) if tty else line, end="" if tty else "\n", flush=True)
+    except StartupError as exc:
+        print(f"pomona up: {exc}", file=sys.stderr)
+        code = 2
     except RuntimeError as exc:
         print(f"pomona up: {exc}", file=sys.stderr)
         code = 1
@@ -306,23 +327,24 @@ def run(args: argparse.Namespace) -> int:
         pipe.stop_camera()
         said = pipe.camera_sent()
         sent = said[0] if said else None
-        if obs is not None:
+        if obs is not None and cam is not None:
             if said is not None:
                 obs.camera_sent(said[1])
             obs.drain(timeout_s=obs.ledgers.lost_after_s + 1.0)
         codes = pipe.stop()
-        if obs is not None:
+        if obs is not None and cam is not None:
             s = summary(obs, sent, time.monotonic() - t_start, sup.restarts() if sup else {})
             s["exit_codes"] = codes
-            obs.close()
             print_summary(s)
             if args.summary:
                 args.summary.write_text(json.dumps(s, indent=2))
+        if obs is not None:
+            obs.close()
         killed = sorted(k for k, v in codes.items() if v is None)
         unclean = {k: v for k, v in codes.items() if v not in (0, -signal.SIGTERM, None)}
         if killed:
             print(f"services that had to be SIGKILLed (did not stop within 5 s): {killed}", file=sys.stderr)
             code = code or 1
-        if unclean:
+        if unclean and code != 2:  # exit 2: the one line above already said what is wrong
             print(f"services that did not stop cleanly: {unclean}", file=sys.stderr)
     return code

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -67,11 +68,11 @@ def window_latency(obs, t_from: float, t_to: float) -> dict[str, float]:
 
 def run(args: argparse.Namespace) -> int:
     if args.minutes <= 0 or args.sample_s <= 0:
-        print("pomona soak: --minutes and --sample-s must be positive", flush=True)
+        print("pomona soak: --minutes and --sample-s must be positive", file=sys.stderr)
         return 2
     opts = options_from_args(args)
     if args.out.parent and not args.out.parent.is_dir():
-        print(f"pomona soak: --out {args.out}: no such folder {args.out.parent}")
+        print(f"pomona soak: --out {args.out}: no such folder {args.out.parent}", file=sys.stderr)
         return 2
     samples = []
     duration_s = args.minutes * 60
