@@ -346,6 +346,8 @@ class ArmHeartbeat:
     sender: str
     seq: int = 0
     rearm: bool = False
+
+
 ARM_TERMINAL_STATES = ("succeeded", "failed", "rejected")  # the command is over
 
 
