@@ -178,12 +178,13 @@ def main(argv: list[str] | None = None) -> int:
     ck = {
         "model": state,
         "ema": state,
-        "epoch": -1,
+        # the recovered model's own schedule, so that a re-export writes true metadata
+        "epoch": int(tm.get("epochs", 0)) - 1,
         "iters": 0,
         "config": cfg.to_dict(),
         "split": meta["split"],
         "synth_frames_pool": tm.get("synthetic_pool_frames", 0),
-        "train_seconds": 0.0,
+        "train_seconds": float(tm.get("train_seconds", 0.0)),
         "recovered_from": {"onnx": str(args.onnx), "git_revision": meta.get("git_revision"), "parity": diff},
         "history": [
             {"from": "scratch", "epochs": tm.get("epochs"), "train_seconds": tm.get("train_seconds")}
