@@ -67,7 +67,18 @@ class Tally:
     gt_found: list[np.ndarray] = field(default_factory=list)
     fp_best_iou: list[np.ndarray] = field(default_factory=list)  # best IoU of each false positive with any GT
 
-    def add(self, pred_boxes, pred_scores, gt_boxes, pred_masks=None, gt_masks=None, image_hw=None) -> None:
+    def add(
+        self,
+        pred_boxes,
+        pred_scores,
+        gt_boxes,
+        pred_masks=None,
+        gt_masks=None,
+        image_hw=None,
+        gt_on_edge=None,
+    ) -> None:
+        """``gt_on_edge`` (K,) bool overrides the border flags ``image_hw`` would give (e.g. the border of
+        the crop an apple came from, inside a composed frame)."""
         tp, s, gi, order = match(pred_boxes, pred_scores, gt_boxes)
         found = np.zeros(len(gt_boxes), bool)
         found[gi[gi >= 0]] = True
@@ -76,7 +87,9 @@ class Tally:
         self.gt_side_px.append(
             np.sqrt(np.clip(g[:, 2] - g[:, 0], 0, None) * np.clip(g[:, 3] - g[:, 1], 0, None))
         )
-        if image_hw is not None:
+        if gt_on_edge is not None:
+            self.gt_on_edge.append(np.asarray(gt_on_edge, bool))
+        elif image_hw is not None:
             H, W = image_hw
             self.gt_on_edge.append((g[:, 0] < 2) | (g[:, 1] < 2) | (g[:, 2] > W - 2) | (g[:, 3] > H - 2))
         best = (
@@ -243,16 +256,34 @@ def large_frame_report(model, images, sizes, thr: float, base: Tally) -> dict[st
     from tqdm import tqdm
 
     ref = _size_recalls(base)
-    report: dict[str, object] = {"reference": {"frames": base.images, "recall_by_size_px": ref}}
+    bd = base.breakdown()
+    report: dict[str, object] = {
+        "reference": {
+            "frames": base.images,
+            "recall_by_size_px": ref,
+            "recall_on_crop_border": bd.get("recall_on_border"),
+            "recall_interior": bd.get("recall_interior"),
+        }
+    }
+    # apples on the border of their crop stay flagged inside a composed frame (the crop edge is then
+    # inside the frame, next to grey or another crop)
+    edge = []
+    for img, b in images:
+        h, w = img.shape[:2]
+        b = np.asarray(b, np.float64).reshape(-1, 4)
+        edge.append((b[:, 0] < 2) | (b[:, 1] < 2) | (b[:, 2] > w - 2) | (b[:, 3] > h - 2))
     for W, H in sizes:
         t = Tally()
         frames = compose_canvases(images, W, H)
-        for frame, gt in tqdm(frames, desc=f"canvas {W}x{H}", unit="frame"):
+        per = max(1, W // images[0][0].shape[1]) * max(1, H // images[0][0].shape[0]) if images else 1
+        for k_frame, (frame, gt) in enumerate(tqdm(frames, desc=f"canvas {W}x{H}", unit="frame")):
             res = model.detect(frame, with_masks=False)
             k = res.scores >= thr
-            t.add(res.boxes_xyxy[k], res.scores[k], gt)
+            on_edge = np.concatenate(edge[k_frame * per : (k_frame + 1) * per])
+            t.add(res.boxes_xyxy[k], res.scores[k], gt, gt_on_edge=on_edge)
         m = t.at(thr)
         got = _size_recalls(t)
+        bdt = t.breakdown()
         deltas = {
             k: round(got[k]["recall"] - ref[k]["recall"], 4)
             for k in ref
@@ -267,6 +298,8 @@ def large_frame_report(model, images, sizes, thr: float, base: Tally) -> dict[st
             "f1": m["f1"],
             "recall_by_size_px": got,
             "recall_delta_by_size": deltas,
+            "recall_on_crop_border": bdt.get("recall_on_border"),
+            "recall_interior": bdt.get("recall_interior"),
             "max_abs_delta": max((abs(v) for v in deltas.values()), default=None),
             "within_0.03": all(abs(v) <= 0.03 for v in deltas.values()),
         }
@@ -477,6 +510,13 @@ def run(args: argparse.Namespace) -> int:
                 + f"{r['max_abs_delta']:>9.3f}"
                 + ("  (within 0.03)" if r["within_0.03"] else "  (NOT within 0.03)")
             )
+        for key, r in lf.items():
+            cb, ci = r.get("recall_on_crop_border"), r.get("recall_interior")
+            if cb and ci and cb["recall"] is not None and ci["recall"] is not None:
+                print(
+                    f"  {key}: apples on their crop's border {cb['recall']:.3f} (n={cb['n']}), "
+                    f"interior {ci['recall']:.3f} (n={ci['n']})"
+                )
     if "no_apples" in out:
         na = out["no_apples"]
         print(
