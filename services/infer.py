@@ -28,7 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--overlay", type=Path, default=None, help="also draw masks, boxes and grasps into this PNG"
     )
     p.add_argument("--method", default="pointnet", help="grasp method: pointnet, ransac or hough")
-    p.add_argument("--dasnet", type=Path, default=None, help="Dasnet ONNX (default models/dasnet.onnx)")
+    p.add_argument("--dasnet", type=Path, default=None, help="Dasnet ONNX (default models/dasnet_int8.onnx)")
     p.add_argument("--pointnet", type=Path, default=None, help="PointNet ONNX (default models/pointnet.onnx)")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime threads (default 2)")
     p.add_argument("--seed", type=int, default=0, help="seed of the 200-point sampling (default 0)")
@@ -159,13 +159,12 @@ def draw_overlay(color: np.ndarray, result: dict, intr: m.CameraIntrinsics, path
 def run(args: argparse.Namespace) -> int:
     from services.camera_ingest.sources import SourceError
     from services.grasp_estimation.estimators import make_estimator
-    from services.recognition.model import DasnetModel
+    from services.recognition.model import DasnetModel, default_model_path
     from services.runtime.onnx_meta import ModelMetadataError
-    from services.runtime.paths import models_dir
 
     try:
         color, depth, intr = read_inputs(args.color, args.depth, args.intrinsics)
-        dasnet = DasnetModel.load(args.dasnet or models_dir() / "dasnet.onnx", intra_op_threads=args.threads)
+        dasnet = DasnetModel.load(args.dasnet or default_model_path(), intra_op_threads=args.threads)
         estimator = make_estimator(args.method, args.pointnet, intra_op_threads=1)
     except (SourceError, ModelMetadataError, ValueError) as exc:
         print(f"pomona infer: {exc}", file=sys.stderr)

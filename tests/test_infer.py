@@ -13,7 +13,7 @@ from services.runtime.paths import models_dir
 
 
 def test_infer_on_a_synthetic_frame(tmp_path):
-    for name in ("dasnet.onnx", "pointnet.onnx"):
+    for name in ("dasnet_int8.onnx", "pointnet.onnx"):
         if not (models_dir() / name).is_file():
             pytest.skip(f"{models_dir() / name} is missing")
     from services.orchard_sim import SceneConfig, render_frame

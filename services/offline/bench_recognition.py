@@ -190,8 +190,11 @@ def run(args: argparse.Namespace) -> int:
         f"{'model':<30}{'frame':>11}{'mode':>8}{'win':>5}{'MB':>6}{'detect p50':>12}{'p99':>8}"
         f"{'graph p50':>11}{'target':>11}"
     )
+    names = [Path(r["model"]).name for r in rows]
     for r in rows:
         name = Path(r["model"]).name
+        if names.count(name) > 1 and len({x["model"] for x in rows if Path(x["model"]).name == name}) > 1:
+            name = f"{Path(r['model']).parent.name}/{name}"[-30:]
         target = TARGETS_P50_MS.get(r["frame"]) if r["int8"] else None
         g = f"{r['graph_p50_ms']:.1f}" if r["graph_p50_ms"] is not None else "-"
         t = "-" if target is None else (f"{target:.0f} " + ("ok" if r["detect_p50_ms"] <= target else "MISS"))

@@ -153,7 +153,9 @@ class Tally:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", type=Path, default=None, help="ONNX model (default models/dasnet.onnx)")
+    parser.add_argument(
+        "--model", type=Path, default=None, help="ONNX model (default models/dasnet_int8.onnx, the service's)"
+    )
     parser.add_argument("--images", type=Path, help="folder of images (YOLO layout)")
     parser.add_argument("--labels", type=Path, help="folder of YOLO label .txt files, one per image")
     parser.add_argument(
@@ -353,7 +355,9 @@ def plot_sweep(tally: Tally, thr: float, path: Path, title: str) -> None:
     best = tally.at(thr)
     curves = (("f1", (200, 60, 20)), ("precision", (30, 140, 30)), ("recall", (20, 20, 200)))
     for k, (key, colour) in enumerate(curves):
-        pts = np.array([xy(t, v[key]) for t, v in zip(ts, vals)], np.int32)
+        # no detections above a threshold: precision is undefined there, not 0
+        pts = np.array([xy(t, v[key]) for t, v in zip(ts, vals) if v["detections"] or key != "precision"])
+        pts = pts.astype(np.int32)
         cv2.polylines(img, [pts], False, colour, 2, cv2.LINE_AA)
         cv2.putText(
             img, key, (L + 12, T + 18 + 16 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA
@@ -390,10 +394,9 @@ def _iter_synth(args):
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from services.recognition.model import DasnetModel
-    from services.runtime.paths import models_dir
+    from services.recognition.model import DasnetModel, default_model_path
 
-    path = args.model or models_dir() / "dasnet.onnx"
+    path = args.model or default_model_path()
     model = DasnetModel.load(path, intra_op_threads=args.threads, score_threshold=args.score_threshold)
     if args.synthetic:
         source, it, total = "synthetic (services.orchard_sim)", _iter_synth(args), args.synthetic

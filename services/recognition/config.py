@@ -8,7 +8,7 @@ from services.runtime.config import CommonConfig
 @dataclass
 class RecognitionConfig:
     common: CommonConfig = field(default_factory=CommonConfig)
-    model_path: str = ""  # empty: models/dasnet.onnx
+    model_path: str = ""  # empty: models/dasnet_int8.onnx (fp32: models/dasnet.onnx)
     intra_op_threads: int = 2
     allow_spinning: bool = False  # onnxruntime threads busy-waiting between operators (CPU for no gain)
     score_threshold: float = -1.0  # < 0: the threshold stored in the model's metadata

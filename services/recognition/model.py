@@ -228,6 +228,13 @@ def merge_tiles(
 
 
 INFERENCE_MODES = ("auto", "native", "tiles")
+# The service's default: the int8 file, within 0.01 F1 of fp32 on the validation photos and faster
+# (models/dasnet.md). models/dasnet.onnx (fp32) stays beside it.
+DEFAULT_MODEL_NAME = "dasnet_int8.onnx"
+
+
+def default_model_path() -> Path:
+    return models_dir() / DEFAULT_MODEL_NAME
 
 
 class DasnetModel:
@@ -284,11 +291,11 @@ class DasnetModel:
         tile_overlap_px: int = 96,
         allow_spinning: bool = False,
     ) -> DasnetModel:
-        """Open an exported Dasnet (default ``models_dir() / "dasnet.onnx"``).
+        """Open an exported Dasnet (default ``default_model_path()``: the shipped int8 file).
 
         Raises ModelMetadataError when the file or its metadata is wrong.
         """
-        path = Path(path) if path is not None else models_dir() / "dasnet.onnx"
+        path = Path(path) if path is not None else default_model_path()
         meta = read_metadata(path)
         require(meta, path, model="dasnet", format_version=FORMAT_VERSION)
         for f in REQUIRED_FIELDS:

@@ -10,7 +10,6 @@ from proto.v1 import keys
 from proto.v1 import messages as m
 from services.recognition.config import RecognitionConfig
 from services.runtime.bus import Bus
-from services.runtime.paths import models_dir
 from services.runtime.service import Stage
 
 log = logging.getLogger(__name__)
@@ -69,9 +68,9 @@ class Recognition(Stage):
 
     def load(self) -> None:
         if self.model is None:
-            from services.recognition.model import DasnetModel
+            from services.recognition.model import DasnetModel, default_model_path
 
-            path = Path(self.cfg.model_path) if self.cfg.model_path else models_dir() / "dasnet.onnx"
+            path = Path(self.cfg.model_path) if self.cfg.model_path else default_model_path()
             self.model = DasnetModel.load(
                 path,
                 intra_op_threads=self.cfg.intra_op_threads,

@@ -57,7 +57,7 @@ def router_endpoint():
 def require_models() -> None:
     from services.runtime.paths import models_dir
 
-    for name in ("dasnet.onnx", "pointnet.onnx"):
+    for name in ("dasnet.onnx", "dasnet_int8.onnx", "pointnet.onnx"):
         if not (models_dir() / name).is_file():
             pytest.skip(f"{models_dir() / name} is missing: the shipped models are needed")
 
