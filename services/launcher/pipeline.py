@@ -49,8 +49,9 @@ SOURCE = GRAPH.stages[0].name  # the stage without inputs (the camera): started 
 ROUTER_PORT = 7447
 # The camera's own count, logged when it stops (services/camera_ingest/service.py teardown).
 CAMERA_SENT_RE = re.compile(r"camera_ingest sent (\d+) frames \(ids (-?\d+)\.\.(-?\d+)\)")
-# The Observer keeps this many recent frames' latencies and poses (pomona up's memory stays bounded).
-OBSERVER_WINDOW = 10_000
+# The Observer keeps this many recent frames' latencies and poses (pomona up's memory stays bounded:
+# a GraspPoses is ~10 KiB in memory, so ~20 MiB at most; a 10-min soak grew 29 MiB with 10 000).
+OBSERVER_WINDOW = 2_000
 
 
 def metrics_port(service: str, worker: int, base_offset: int = 0) -> int:
