@@ -183,3 +183,45 @@ def test_sigstop_moves_a_workers_share_and_it_returns(up):
         os.kill(pid, signal.SIGCONT)
     cont_ns = time.time_ns()
     wait_for(lambda: by_worker(obs, cont_ns).get("recognition-0", 0) >= 2, 30, "its share returned")
+
+
+START_ORDERS = int(os.environ.get("POMONA_START_ORDERS", "20"))  # about 1 min on 2 cores
+
+
+def test_random_start_orders(tmp_path):
+    """The router and the six services started in a random order, 0-0.3 s apart: the pipeline comes up
+    (frames processed) every time. Seeded, so a failing order can be replayed."""
+    import random
+
+    from services.launcher.pipeline import SERVICES, Pipeline, PipelineOptions
+
+    require_models()
+    rng = random.Random(13)
+    names = ["router", *SERVICES]
+    for k in range(START_ORDERS):
+        order = rng.sample(names, len(names))
+        opts = PipelineOptions(
+            router_port=free_port(),
+            metrics_offset=next(
+                o for o in range(28100, 60000, 700) if all(port_free(p + o) for p in range(9100, 9140))
+            ),
+            log_dir=tmp_path / f"order{k}",
+            sets={"camera_ingest": ["rate_hz=5"]},
+        )
+        pipe = Pipeline(opts)
+        obs = None
+        try:
+            for name in order:
+                if name == "router":
+                    pipe.start_router(wait=False)
+                else:
+                    pipe.start_service(name)
+                time.sleep(rng.uniform(0.0, 0.3))
+            wait_for(lambda o=opts: not port_free(o.router_port), 30, "the router listening")
+            obs = Observer(pipe.endpoint, opts.robot, opts.camera)
+            wait_for(lambda ob=obs: ob.n_processed >= 2, 90, f"frames processed with start order {order}")
+            assert not pipe.dead(), (order, [p.instance for p in pipe.dead()])
+        finally:
+            if obs is not None:
+                obs.close()
+            pipe.stop()
