@@ -175,16 +175,23 @@ class Pipeline:
         sp.proc = self._spawn(args, sp.log_path)
         return sp.proc
 
-    def camera_sent(self) -> tuple[int, int] | None:
-        """(frames the camera published over all its lives, the last frame id), from its own log lines;
-        None when not known (it was killed before it could say)."""
+    def camera_lives(self) -> list[tuple[int, int, int]]:
+        """(frames sent, first id, last id) of every camera life that said so in its log when it stopped
+        (a life killed with SIGKILL could not)."""
         cams = [p for p in self.procs if p.service == SOURCE]
         if not cams:
-            return None
-        lives = CAMERA_SENT_RE.findall(tail(cams[0].log_path, n=10**9))
+            return []
+        return [
+            (int(n), int(a), int(b)) for n, a, b in CAMERA_SENT_RE.findall(tail(cams[0].log_path, n=10**9))
+        ]
+
+    def camera_sent(self) -> tuple[int, int] | None:
+        """(frames the camera published over the lives that reported, the last frame id) from its own log
+        lines; None when no life reported."""
+        lives = self.camera_lives()
         if not lives:
             return None
-        return sum(int(n) for n, _, _ in lives), int(lives[-1][2])
+        return sum(n for n, _, _ in lives), lives[-1][2]
 
     def start_all(self) -> None:
         """The router and every service but the camera (started by :meth:`start_camera`)."""

@@ -153,6 +153,8 @@ def summary(obs: Observer, frames_sent: int | None, elapsed_s: float, restarts: 
 def print_summary(s: dict) -> None:
     print("\n--- pomona summary ---")
     sent = "unknown (the camera could not report)" if s["frames_sent"] is None else s["frames_sent"]
+    if s.get("camera_lives_estimated"):
+        sent = f"{sent} ({s['camera_lives_estimated']} killed camera life counted from the ledger)"
     print(
         f"frames sent {sent}, accounted {s['frames_accounted']}: processed {s['processed']}, "
         f"dropped {s['dropped']}, lost {s['lost']} (no outcome within the deadline)"
@@ -192,17 +194,27 @@ def supervise(pipe: Pipeline, obs: Observer, policy: RestartPolicy, tty: bool, c
     return sup
 
 
-def add_camera(sup: Supervisor, pipe: Pipeline, obs: Observer, cam, rate_hz: float) -> None:
+def add_camera(sup: Supervisor, pipe: Pipeline, obs: Observer, cam, rate_hz: float) -> dict:
+    """Supervise the camera. Returns the tally of its lives: ``estimated`` frames sent by lives killed
+    before they could say (from the ledger: their first id to the highest id seen)."""
+    tally = {"lives": 1, "first": 0, "estimated": 0, "unreported_lives": 0}
+
     def restart_camera():
         # Continue after the last known id, leaving room for frames the dead camera sent that have no
         # outcome yet, so old and new frames never share an id.
-        said = pipe.camera_sent()
-        known = max(obs.ledger.highest_known(), said[1] if said else -1)
-        first = known + 1 + (0 if said and said[1] == known else int(2 * rate_hz) + 1)
+        lives = pipe.camera_lives()
+        known = max(obs.ledger.highest_known(), lives[-1][2] if lives else -1)
+        if len(lives) < tally["lives"]:  # the life that died could not say how many it sent
+            tally["estimated"] += max(0, known - tally["first"] + 1)
+            tally["unreported_lives"] += 1
+        first = known + 1 + (0 if lives and lives[-1][2] == known else int(2 * rate_hz) + 1)
         obs.ledger.skip(known + 1, first - 1)
+        tally["lives"] += 1
+        tally["first"] = first
         return pipe.respawn(cam, [f"first_frame_id={first}"])
 
     sup.add(cam.instance, cam.proc, restart_camera)
+    return tally
 
 
 def source_sets(source: str) -> list[str]:
@@ -254,6 +266,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"pomona up: {path} ({service}): {getattr(exc, 'strerror', None) or exc}", file=sys.stderr)
             return 2
     cam = None
+    camera_tally = {"estimated": 0, "unreported_lives": 0}
     try:
         print(f"starting the pipeline (logs in {opts.log_dir}) ...", flush=True)
         pipe.start_all()
@@ -268,7 +281,7 @@ def run(args: argparse.Namespace) -> int:
         obs.ledger.expect_from(0)
         sup = supervise(pipe, obs, policy, tty, counter)
         cam = pipe.start_camera(camera_sets)
-        add_camera(sup, pipe, obs, cam, rate_hz)
+        camera_tally = add_camera(sup, pipe, obs, cam, rate_hz)
         t_camera = time.monotonic()
         print(
             "all services up; the camera is streaming. Ctrl-C stops."
@@ -327,6 +340,10 @@ def run(args: argparse.Namespace) -> int:
         pipe.stop_camera()
         said = pipe.camera_sent()
         sent = said[0] if said else None
+        if camera_tally["unreported_lives"]:
+            # A killed camera life could not say: its frames are estimated from the ledger (at most the
+            # frames in flight at its death are missing from this figure).
+            sent = (sent or 0) + camera_tally["estimated"]
         if obs is not None and cam is not None:
             if said is not None:
                 obs.camera_sent(said[1])
@@ -335,6 +352,7 @@ def run(args: argparse.Namespace) -> int:
         if obs is not None and cam is not None:
             s = summary(obs, sent, time.monotonic() - t_start, sup.restarts() if sup else {})
             s["exit_codes"] = codes
+            s["camera_lives_estimated"] = camera_tally["unreported_lives"]
             print_summary(s)
             if args.summary:
                 args.summary.write_text(json.dumps(s, indent=2))
