@@ -13,8 +13,7 @@ import signal
 import sys
 from pathlib import Path
 
-from services.runtime.bus import open_bus
-from services.runtime.config import BusConfig
+from services.runtime.bus_cli import add_bus_arguments, open_bus_from_args
 
 PAGE = Path(__file__).with_name("index.html")
 DEFAULT_PORT = 8080
@@ -25,16 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)"
     )
-    p.add_argument(
-        "--connect", action="append", default=None, help="zenoh endpoint (default tcp/127.0.0.1:7447)"
-    )
-    p.add_argument("--mode", default="client", help="zenoh mode: client or peer (default client)")
-    p.add_argument(
-        "--zenoh-config",
-        default="",
-        metavar="FILE",
-        help="a full zenoh JSON5 config (e.g. deploy/zenoh/hardened/operator.json5); wins over --connect/--mode",
-    )
+    add_bus_arguments(p)
     p.add_argument("--robot", default="harvester1", help="robot to watch (default harvester1)")
     p.add_argument("--camera", default="cam0", help="camera to watch (default cam0)")
 
@@ -83,17 +73,8 @@ async def serve(state, host: str, port: int, stop: asyncio.Event, ready=None) ->
 def run(args: argparse.Namespace) -> int:
     from services.monitor.state import MonitorState
 
-    if args.zenoh_config and not Path(args.zenoh_config).is_file():
-        print(f"pomona monitor: --zenoh-config {args.zenoh_config}: no such file", file=sys.stderr)
-        return 2
-    try:
-        bus = open_bus(
-            BusConfig(
-                mode=args.mode, connect=args.connect or BusConfig().connect, config_file=args.zenoh_config
-            )
-        )
-    except ConnectionError as exc:
-        print(f"pomona monitor: {exc}", file=sys.stderr)
+    bus = open_bus_from_args(args, "pomona monitor")
+    if bus is None:
         return 2
     state = MonitorState(bus, args.robot, args.camera)
 

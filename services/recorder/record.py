@@ -21,8 +21,9 @@ import msgpack
 
 from proto.v1 import keys
 from services.recorder.mcap_io import PomonaWriter, configs_metadata
-from services.runtime.bus import Bus, open_bus
-from services.runtime.config import BusConfig, ConfigError, load_config, parse_set_options
+from services.runtime.bus import Bus
+from services.runtime.bus_cli import add_bus_arguments, open_bus_from_args
+from services.runtime.config import ConfigError, load_config, parse_set_options
 from services.runtime.paths import git_revision
 
 FLUSH_EVERY_S = 1.0
@@ -32,16 +33,7 @@ MAX_QUEUED_BYTES = 512 * 1024 * 1024  # the writer fell this far behind: drop (c
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("key", nargs="?", default="pomona/**", help="zenoh key expression (default pomona/**)")
     p.add_argument("--out", type=Path, required=True, help="the MCAP file to write")
-    p.add_argument(
-        "--connect", action="append", default=None, help="zenoh endpoint (default tcp/127.0.0.1:7447)"
-    )
-    p.add_argument("--mode", default="client", help="zenoh mode: client or peer (default client)")
-    p.add_argument(
-        "--zenoh-config",
-        default="",
-        metavar="FILE",
-        help="a full zenoh JSON5 config (e.g. deploy/zenoh/hardened/operator.json5); wins over --connect/--mode",
-    )
+    add_bus_arguments(p)
     p.add_argument(
         "--max-bytes",
         type=int,
@@ -296,17 +288,8 @@ def run(args: argparse.Namespace) -> int:
         },
         "configs": configs,
     }
-    if args.zenoh_config and not Path(args.zenoh_config).is_file():
-        print(f"pomona record: --zenoh-config {args.zenoh_config}: no such file", file=sys.stderr)
-        return 2
-    try:
-        bus = open_bus(
-            BusConfig(
-                mode=args.mode, connect=args.connect or BusConfig().connect, config_file=args.zenoh_config
-            )
-        )
-    except ConnectionError as exc:
-        print(f"pomona record: {exc}", file=sys.stderr)
+    bus = open_bus_from_args(args, "pomona record")
+    if bus is None:
         return 2
     try:
         rec = Recorder(bus, args.out, args.key, args.max_bytes, args.max_seconds, metadata, args.foxglove)

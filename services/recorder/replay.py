@@ -16,8 +16,8 @@ from pathlib import Path
 
 from proto.v1 import keys
 from services.recorder.mcap_io import RecordingDamagedError, RecordingError, check_file, read_messages
-from services.runtime.bus import Bus, key_matches, open_bus
-from services.runtime.config import BusConfig
+from services.runtime.bus import Bus, key_matches
+from services.runtime.bus_cli import add_bus_arguments, open_bus_from_args
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -33,16 +33,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="only these keys / key expressions (default: all), e.g. 'pomona/*/*/frame/**'",
     )
     p.add_argument("--loop", action="store_true", help="start again at the end (until Ctrl-C)")
-    p.add_argument(
-        "--connect", action="append", default=None, help="zenoh endpoint (default tcp/127.0.0.1:7447)"
-    )
-    p.add_argument("--mode", default="client", help="zenoh mode: client or peer (default client)")
-    p.add_argument(
-        "--zenoh-config",
-        default="",
-        metavar="FILE",
-        help="a full zenoh JSON5 config (e.g. deploy/zenoh/hardened/operator.json5); wins over --connect/--mode",
-    )
+    add_bus_arguments(p)
     p.add_argument("--summary-json", type=Path, default=None, help='write {"sent": n, "skipped": n}')
 
 
@@ -96,18 +87,13 @@ def run(args: argparse.Namespace) -> int:
     if args.speed < 0:
         print("pomona replay: --speed must be >= 0", file=sys.stderr)
         return 2
-    if args.zenoh_config and not Path(args.zenoh_config).is_file():
-        print(f"pomona replay: --zenoh-config {args.zenoh_config}: no such file", file=sys.stderr)
-        return 2
     try:
         check_file(args.file)
-        bus = open_bus(
-            BusConfig(
-                mode=args.mode, connect=args.connect or BusConfig().connect, config_file=args.zenoh_config
-            )
-        )
-    except (RecordingError, ConnectionError) as exc:
+    except RecordingError as exc:
         print(f"pomona replay: {exc}", file=sys.stderr)
+        return 2
+    bus = open_bus_from_args(args, "pomona replay")
+    if bus is None:
         return 2
     rep = Replayer(bus, args.file, args.speed, args.topics)
     for sig in (signal.SIGTERM, signal.SIGINT):

@@ -12,16 +12,12 @@ import numpy as np
 from proto import codec
 from proto.errors import DecodeError
 from proto.v1 import keys
-from services.runtime.bus import open_bus
-from services.runtime.config import BusConfig
+from services.runtime.bus_cli import add_bus_arguments, open_bus_from_args
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("key", nargs="?", default="pomona/**", help="zenoh key expression (default pomona/**)")
-    p.add_argument(
-        "--connect", action="append", default=None, help="zenoh endpoint (default tcp/127.0.0.1:7447)"
-    )
-    p.add_argument("--mode", default="client", help="zenoh mode: client or peer (default client)")
+    add_bus_arguments(p)
     p.add_argument("--count", type=int, default=0, help="exit after this many messages (0: run until Ctrl-C)")
     p.add_argument("--timeout-s", type=float, default=0.0, help="exit after this many seconds (0: never)")
 
@@ -61,8 +57,9 @@ def format_sample(key: str, payload: bytes) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = BusConfig(mode=args.mode, connect=args.connect or BusConfig().connect)
-    bus = open_bus(cfg)
+    bus = open_bus_from_args(args, "pomona echo")
+    if bus is None:
+        return 2
     seen = 0
     done = threading.Event()
     lock = threading.Lock()
