@@ -33,6 +33,8 @@ ROBOT, CAMERA = "harvester1", "cam0"
 
 def make_frame(frame_id: int, h: int = 480, w: int = 640) -> m.Frame:
     rng = np.random.default_rng(frame_id)
+    T_base_camera = np.eye(4)
+    T_base_camera[:3, 3] = (0.1 * frame_id, 0.0, 1.0)  # a camera on a moving platform
     stamp = 1_700_000_000_000_000_000 + frame_id * 200_000_000
     trail = [m.StageStamp(stage="camera_ingest", instance="c-0", recv_ns=stamp, pub_ns=stamp + 5_000_000)]
     return m.Frame(
@@ -40,6 +42,7 @@ def make_frame(frame_id: int, h: int = 480, w: int = 640) -> m.Frame:
         color=rng.integers(0, 256, (h, w, 3), dtype=np.uint8),  # noise: chunks compress honestly
         depth=rng.integers(300, 2000, (h, w), dtype=np.uint16),
         intrinsics=m.CameraIntrinsics(fx=615.0, fy=615.0, cx=w / 2, cy=h / 2, width=w, height=h),
+        T_base_camera=T_base_camera,
     )
 
 
@@ -226,6 +229,7 @@ def test_the_mcap_camera_source_gives_the_recorded_frames(tmp_path):
         ref = make_frame(fid)
         assert np.array_equal(raw.color, ref.color) and np.array_equal(raw.depth, ref.depth)
         assert raw.intrinsics.fx == ref.intrinsics.fx
+        assert np.array_equal(raw.T_base_camera, ref.T_base_camera)  # the recorded odometry goes on
         assert abs(raw.stamp_ns - time.time_ns()) < 5e9  # re-stamped like a live capture
     assert src.read() is None
     with pytest.raises(SourceError, match="no frames of camera other"):

@@ -428,7 +428,16 @@ class McapSource:
             return None
         if frame is None:
             return None
-        return RawFrame(frame.color, frame.depth, frame.depth_scale_m, frame.intrinsics, time.time_ns())
+        # The recorded pose of the camera (odometry in tree mode) goes on with the frame, so re-processed
+        # grasps land in the base frame they were recorded in; without one the configured mounting applies.
+        return RawFrame(
+            frame.color,
+            frame.depth,
+            frame.depth_scale_m,
+            frame.intrinsics,
+            time.time_ns(),
+            T_base_camera=frame.T_base_camera,
+        )
 
     def close(self) -> None:
         if self._iter is not None:
