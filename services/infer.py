@@ -132,9 +132,10 @@ def draw_overlay(color: np.ndarray, result: dict, intr: m.CameraIntrinsics, path
 
     img = cv2.cvtColor(color, cv2.COLOR_RGB2BGR)
     rng = np.random.default_rng(1)
-    for mask in result["masks"]:
+    for bm in result["masks"]:  # BoxMask: tint the pixels of the box only
         c = rng.integers(60, 255, 3)
-        img[mask] = (0.5 * img[mask] + 0.5 * c).astype(np.uint8)
+        roi = img[bm.y0 : bm.y0 + bm.height, bm.x0 : bm.x0 + bm.width]
+        roi[bm.mask] = (0.5 * roi[bm.mask] + 0.5 * c).astype(np.uint8)
     for f in result["fruits"]:
         x0, y0, x1, y1 = (int(v) for v in f["box_xyxy"])
         ok = "centre_m" in f and f.get("valid")

@@ -135,14 +135,17 @@ def test_nms_and_postprocess_map_back_to_the_image():
     )
     assert len(r) == 2 and r.boxes_xyxy.dtype == np.float32 and r.class_ids.dtype == np.int32
     np.testing.assert_allclose(r.boxes_xyxy[0], [20, 20, 100, 100])
-    assert r.masks.shape == (2, 480, 640) and r.masks.dtype == bool
-    assert r.masks[0, 20:100, 20:100].all() and r.masks[0].sum() == 80 * 80
+    assert len(r.masks) == 2 and all(bm.mask.dtype == bool for bm in r.masks)
+    # box-local: the mask covers the box's pixels only, at full resolution
+    assert (r.masks[0].y0, r.masks[0].x0, r.masks[0].mask.shape) == (20, 20, (80, 80))
+    full = r.masks[0].to_full(480, 640)
+    assert full[20:100, 20:100].all() and full.sum() == 80 * 80
 
 
 def test_paste_mask_follows_the_grid():
     logits = -np.ones((16, 16), np.float32)
     logits[:, :8] = 1.0  # left half on
-    m = paste_mask(logits, np.array([0, 0, 32, 32], np.float32), 40, 40)
+    m = paste_mask(logits, np.array([0, 0, 32, 32], np.float32), 40, 40).to_full(40, 40)
     assert m[:, :15].sum() == 32 * 15 and not m[:, 17:].any() and not m[32:].any()
 
 

@@ -118,7 +118,8 @@ def test_runtime_api_on_a_640x480_frame(tiny_onnx: Path):
     assert 0 < k <= model.max_detections
     assert res.boxes_xyxy.shape == (k, 4) and res.boxes_xyxy.dtype == np.float32
     assert res.scores.dtype == np.float32 and res.class_ids.dtype == np.int32
-    assert res.masks.shape == (k, 480, 640) and res.masks.dtype == bool
+    assert len(res.masks) == k and all(bm.mask.dtype == bool for bm in res.masks)
+    assert all(bm.y0 + bm.height <= 480 and bm.x0 + bm.width <= 640 for bm in res.masks)
     assert (res.boxes_xyxy[:, [0, 2]] <= 640).all() and (res.boxes_xyxy[:, [1, 3]] <= 480).all()
     assert (np.diff(res.scores) <= 0).all()
 
@@ -157,7 +158,8 @@ def test_shipped_model_is_small_and_complete():
         assert field in meta, field
     assert not set(meta["split"]["train_photos"]) & set(meta["split"]["val_photos"])
     res = model.detect(np.zeros((480, 640, 3), np.uint8))
-    assert res.masks.shape[1:] == (480, 640)
+    assert len(res.masks) == len(res)
+    assert all(bm.y0 + bm.height <= 480 and bm.x0 + bm.width <= 640 for bm in res.masks)
 
 
 def test_dynamic_export_runs_whole_frames_at_the_model_scale(tmp_path: Path):
@@ -177,7 +179,8 @@ def test_dynamic_export_runs_whole_frames_at_the_model_scale(tmp_path: Path):
     model = DasnetModel.load(path, intra_op_threads=1, score_threshold=0.0)
     assert model.mode == "native" and model.frame_scale == pytest.approx(0.8)
     res = model.detect(np.zeros((720, 1280, 3), np.uint8), with_masks=True)
-    assert res.masks.shape[1:] == (720, 1280)
+    assert len(res.masks) == len(res)
+    assert all(bm.y0 + bm.height <= 720 and bm.x0 + bm.width <= 1280 for bm in res.masks)
     assert (res.boxes_xyxy[:, [0, 2]] <= 1280).all() and (res.boxes_xyxy[:, [1, 3]] <= 720).all()
 
 

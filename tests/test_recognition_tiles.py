@@ -14,7 +14,15 @@ import cv2
 import numpy as np
 import pytest
 
-from services.recognition.model import DasnetModel, frame_scale_from_metadata, merge_tiles, tile_origins
+from proto.v1.messages import PackedMask
+from services.recognition.model import (
+    BoxMask,
+    DasnetModel,
+    frame_scale_from_metadata,
+    merge_tiles,
+    paste_mask,
+    tile_origins,
+)
 from services.runtime.paths import models_dir
 
 META = {
@@ -91,7 +99,10 @@ def test_an_apple_is_found_the_same_at_every_frame_size(hw, dynamic):
     got = r.boxes_xyxy[order]
     want = np.array([[w // 3 - 24, h // 2 - 24, w // 3 + 25, h // 2 + 25], [w - 74, 26, w - 45, 55]])
     assert np.abs(got - want).max() <= 3.0  # resize by 0.5 and back: a pixel or two
-    assert r.masks.shape == (2, h, w)  # masks pasted back at the full frame resolution
+    # masks pasted back at the full frame resolution, over each box only
+    for bm, box in zip(r.masks, r.boxes_xyxy):
+        assert (bm.x0, bm.y0) == (int(np.floor(box[0])), int(np.floor(box[1])))
+        assert bm.mask.shape == (int(np.ceil(box[3])) - bm.y0, int(np.ceil(box[2])) - bm.x0)
     # the network sees the apple at frame px * 0.5 at any frame size
     net_h = round(h * 0.5)
     if dynamic:
@@ -108,7 +119,7 @@ def test_a_box_across_a_tile_seam_is_reported_once():
     r = model.detect(_frame(h, w, [(seam_x, 300, 30)]))
     assert len(r) == 1
     assert np.abs(r.boxes_xyxy[0] - [seam_x - 30, 270, seam_x + 31, 331]).max() <= 3.0
-    assert r.masks[0].sum() > 0.9 * np.pi * 30**2
+    assert r.masks[0].mask.sum() > 0.9 * np.pi * 30**2
 
 
 def test_an_apple_wider_than_the_overlap_is_merged_not_duplicated():
@@ -118,6 +129,13 @@ def test_an_apple_wider_than_the_overlap_is_merged_not_duplicated():
     r = model.detect(_frame(1080, 1920, [(seam_x, 500, 60)]))
     assert len(r) == 1
     assert np.abs(r.boxes_xyxy[0] - [seam_x - 60, 440, seam_x + 61, 561]).max() <= 3.0
+    # the merged mask (union of the pieces' masks, over the union box) covers the whole apple
+    bm = r.masks[0]
+    assert bm.mask.shape == (
+        int(np.ceil(r.boxes_xyxy[0, 3])) - bm.y0,
+        int(np.ceil(r.boxes_xyxy[0, 2])) - bm.x0,
+    )
+    assert bm.mask.sum() > 0.9 * np.pi * 60**2
 
 
 def test_merge_tiles_groups():
@@ -161,3 +179,68 @@ def test_shipped_model_finds_the_same_apples_in_a_larger_frame():
             )
             matched += bool(len(shifted) and (inter / (area - inter)).max() >= 0.5)
         assert matched >= 0.8 * len(small), (H, W, matched, len(small))
+
+
+def _old_paste_full(logits_mm, box_xyxy, height, width):
+    """The full-frame paste recognition did before masks became box-local (the reference for BoxMask)."""
+    x0, y0 = int(np.floor(max(box_xyxy[0], 0))), int(np.floor(max(box_xyxy[1], 0)))
+    x1, y1 = int(np.ceil(min(box_xyxy[2], width))), int(np.ceil(min(box_xyxy[3], height)))
+    out = np.zeros((height, width), bool)
+    if x1 <= x0 or y1 <= y0:
+        return out
+    bw, bh = box_xyxy[2] - box_xyxy[0], box_xyxy[3] - box_xyxy[1]
+    M = logits_mm.shape[0]
+    u = ((np.arange(x0, x1) + 0.5 - box_xyxy[0]) / max(bw, 1e-6)) * M - 0.5
+    v = ((np.arange(y0, y1) + 0.5 - box_xyxy[1]) / max(bh, 1e-6)) * M - 0.5
+    mx, my = np.meshgrid(u.astype(np.float32), v.astype(np.float32))
+    vals = cv2.remap(logits_mm.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    out[y0:y1, x0:x1] = vals > 0.0
+    return out
+
+
+def test_box_mask_to_full_reproduces_the_full_frame_paste():
+    rng = np.random.default_rng(4)
+    H, W = 120, 160
+    for _ in range(200):
+        x0, y0 = rng.uniform(-40, W + 5), rng.uniform(-40, H + 5)
+        box = np.array([x0, y0, x0 + rng.uniform(0.2, 90), y0 + rng.uniform(0.2, 70)], np.float32)
+        logits = rng.normal(0, 1, (14, 14)).astype(np.float32)
+        bm = paste_mask(logits, box, H, W)
+        assert bm.mask.dtype == bool and 0 <= bm.y0 <= H and 0 <= bm.x0 <= W
+        assert np.array_equal(bm.to_full(H, W), _old_paste_full(logits, box, H, W))
+        # and the wire message is the one the full mask gave
+        a, b = PackedMask.from_crop(bm.mask, bm.x0, bm.y0), PackedMask.from_full(bm.to_full(H, W))
+        assert (a.x0, a.y0, a.width, a.height) == (b.x0, b.y0, b.width, b.height)
+        assert np.array_equal(a.bits, b.bits)
+    full = np.zeros((H, W), bool)
+    full[30:41, 7:9] = True
+    assert np.array_equal(BoxMask.from_full(full).to_full(H, W), full)
+    assert BoxMask.from_full(np.zeros((H, W), bool)).to_full(H, W).sum() == 0
+
+
+@pytest.mark.parametrize("dynamic", [False, True])
+def test_masks_at_1080p_are_box_local_not_full_frame(dynamic):
+    import tracemalloc
+
+    H, W = 1080, 1920
+    disks = [(60 + 150 * i, 70 + 170 * j, 28 + 3 * (i % 4)) for i in range(13) for j in range(6)]
+    disks += [(5, 500, 30), (W - 4, 300, 25), (900, H - 3, 30)]  # cut by the frame border
+    model = _model(dynamic)
+    frame = _frame(H, W, disks)
+    model.detect(frame)  # warm up
+    tracemalloc.start()
+    r = model.detect(frame)
+    peak_b = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert len(r) == len(disks) and len(r.masks) == len(r)
+    region_px = 0
+    for bm, box in zip(r.masks, r.boxes_xyxy):
+        x0, y0 = int(np.floor(box[0])), int(np.floor(box[1]))
+        x1, y1 = int(np.ceil(box[2])), int(np.ceil(box[3]))
+        assert (bm.x0, bm.y0, bm.mask.shape) == (x0, y0, (y1 - y0, x1 - x0))
+        assert bm.mask.mean() > 0.7  # the disk fills its box (the stand-in's mask is the whole box)
+        region_px += (y1 - y0) * (x1 - x0)
+    total_b = sum(bm.mask.nbytes for bm in r.masks)
+    assert total_b == region_px < H * W  # all masks together are smaller than ONE full-frame mask
+    # nothing full-frame per detection during detect either: before, 81 masks were 81 x 2 MB
+    assert peak_b < 4 * H * W, f"detect peaked at {peak_b / 1e6:.1f} MB"

@@ -20,7 +20,7 @@ from services.grasp_estimation.service import GraspEstimation
 from services.pose_consumer.config import PoseConsumerConfig
 from services.pose_consumer.service import PoseConsumer
 from services.recognition.config import RecognitionConfig
-from services.recognition.model import RecognitionResult
+from services.recognition.model import BoxMask, RecognitionResult
 from services.recognition.service import Recognition, detections_message
 from services.runtime.bus import FakeBus, FakeHub, key_matches
 from services.runtime.config import CommonConfig, IdentityConfig
@@ -68,7 +68,7 @@ class FakeDasnet:
             boxes_xyxy=np.tile(np.array([w / 4, h / 4, 3 * w / 4, 3 * h / 4], np.float32), (self.n, 1)),
             scores=np.full(self.n, 0.9, np.float32),
             class_ids=np.zeros(self.n, np.int32),
-            masks=masks,
+            masks=[BoxMask.from_full(mk) for mk in masks],
         )
 
 
@@ -158,7 +158,7 @@ def detections_for(frame: m.Frame, masks: list[np.ndarray]) -> m.Detections:
         boxes_xyxy=np.array(boxes, np.float32).reshape(-1, 4),
         scores=np.full(len(masks), 0.9, np.float32),
         class_ids=np.zeros(len(masks), np.int32),
-        masks=np.array(masks, bool).reshape(len(masks), *frame.depth.shape),
+        masks=[BoxMask.from_full(mk) for mk in masks],
     )
     header = m.make_header(m.Detections.SCHEMA, ROBOT, CAMERA, frame.header.frame_id, frame.header.stamp_ns)
     return detections_message(frame, result, header, "fake.onnx")
@@ -431,13 +431,13 @@ def test_ur_arm_sequence_with_fake_rtde():
 def test_detections_carry_the_depth_under_box_and_mask():
     frame = frame_msg(1)
     frame.depth = np.arange(48 * 64, dtype=np.uint16).reshape(48, 64)
-    mask = np.zeros((1, 48, 64), bool)
-    mask[0, 10:20, 28:40] = True  # reaches two pixels left of the box
+    mask = np.zeros((48, 64), bool)
+    mask[10:20, 28:40] = True  # reaches two pixels left of the box
     result = RecognitionResult(
         boxes_xyxy=np.array([[30.0, 10.0, 40.0, 20.0]], np.float32),
         scores=np.array([1.2], np.float32),  # clamped to 1 on the wire
         class_ids=np.zeros(1, np.int32),
-        masks=mask,
+        masks=[BoxMask.from_full(mask)],
     )
     det = detections_message(frame, result, frame.header, "m.onnx")
     crop = det.instances[0].depth

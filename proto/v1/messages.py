@@ -118,12 +118,20 @@ class PackedMask:
     @classmethod
     def from_full(cls, mask: np.ndarray) -> PackedMask:
         """(H, W) bool full-image mask -> packed crop (empty mask -> 0x0 crop)."""
-        ys, xs = np.nonzero(mask)
-        if ys.size == 0:
+        return cls.from_crop(mask, 0, 0)
+
+    @classmethod
+    def from_crop(cls, mask: np.ndarray, x0: int, y0: int) -> PackedMask:
+        """(h, w) bool mask whose pixel (r, c) is (x0 + c, y0 + r) of the full image -> packed crop to the
+        mask's extent, the same message ``from_full`` gives for the full image (empty mask -> 0x0 crop)."""
+        rows, cols = np.nonzero(mask.any(axis=1))[0], np.nonzero(mask.any(axis=0))[0]
+        if rows.size == 0:
             return cls(x0=0, y0=0, width=0, height=0, bits=np.zeros(0, np.uint8))
-        y0, y1, x0, x1 = int(ys.min()), int(ys.max()) + 1, int(xs.min()), int(xs.max()) + 1
-        crop = np.ascontiguousarray(mask[y0:y1, x0:x1], dtype=bool)
-        return cls(x0=x0, y0=y0, width=x1 - x0, height=y1 - y0, bits=np.packbits(crop.ravel()))
+        r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+        crop = np.ascontiguousarray(mask[r0:r1, c0:c1], dtype=bool)
+        return cls(
+            x0=int(x0) + c0, y0=int(y0) + r0, width=c1 - c0, height=r1 - r0, bits=np.packbits(crop.ravel())
+        )
 
     def to_crop(self) -> np.ndarray:
         """The (height, width) bool crop; pixel (r, c) is (x0 + c, y0 + r) of the full image."""

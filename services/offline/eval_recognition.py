@@ -77,7 +77,8 @@ class Tally:
         image_hw=None,
         gt_on_edge=None,
     ) -> None:
-        """``gt_on_edge`` (K,) bool overrides the border flags ``image_hw`` would give (e.g. the border of
+        """``pred_masks``: one ``BoxMask`` per prediction (model.RecognitionResult.masks); ``gt_masks``
+        (K, H, W) bool, one per GT box. ``gt_on_edge`` (K,) bool overrides the border flags ``image_hw`` would give (e.g. the border of
         the crop an apple came from, inside a composed frame)."""
         tp, s, gi, order = match(pred_boxes, pred_scores, gt_boxes)
         found = np.zeros(len(gt_boxes), bool)
@@ -103,8 +104,12 @@ class Tally:
         if pred_masks is not None and gt_masks is not None:
             for k in np.nonzero(tp)[0]:
                 pm, gm = pred_masks[order[k]], gt_masks[gi[k]]
-                union = np.logical_or(pm, gm).sum()
-                self.mask_ious.append(float(np.logical_and(pm, gm).sum() / union) if union else 0.0)
+                # the prediction is box-local (BoxMask): intersect inside its box, count the rest apart
+                inter = int(
+                    np.logical_and(pm.mask, gm[pm.y0 : pm.y0 + pm.height, pm.x0 : pm.x0 + pm.width]).sum()
+                )
+                union = int(pm.mask.sum()) + int(np.count_nonzero(gm)) - inter
+                self.mask_ious.append(inter / union if union else 0.0)
 
     def at(self, threshold: float) -> dict[str, float]:
         s = np.concatenate(self.scores) if self.scores else np.zeros(0)
@@ -423,7 +428,7 @@ def run(args: argparse.Namespace) -> int:
             res.boxes_xyxy[k],
             res.scores[k],
             gt,
-            res.masks[k] if gt_masks is not None else None,
+            [res.masks[i] for i in np.nonzero(k)[0]] if gt_masks is not None else None,
             gt_masks,
             image_hw=img.shape[:2],
         )

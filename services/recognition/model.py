@@ -26,17 +26,58 @@ REQUIRED_FIELDS = ("input_size", "classes", "mask_size", "score_threshold", "nms
 
 
 @dataclass
+class BoxMask:
+    """One detection's instance mask over its box: ``mask`` (h, w) bool, ``mask[r, c]`` is frame pixel
+    (x0 + c, y0 + r). The box is the detection's box clipped to the frame and rounded outwards to whole
+    pixels; no pixel of the mask lies outside it, so nothing full-frame is allocated per detection."""
+
+    y0: int
+    x0: int
+    mask: np.ndarray
+
+    @property
+    def height(self) -> int:
+        return int(self.mask.shape[0])
+
+    @property
+    def width(self) -> int:
+        return int(self.mask.shape[1])
+
+    @classmethod
+    def empty(cls) -> BoxMask:
+        return cls(0, 0, np.zeros((0, 0), bool))
+
+    @classmethod
+    def from_full(cls, mask: np.ndarray) -> BoxMask:
+        """(H, W) bool full-image mask -> its crop to the mask's extent (empty mask -> 0x0 at (0, 0))."""
+        ys, xs = np.nonzero(mask)
+        if ys.size == 0:
+            return cls.empty()
+        y0, y1, x0, x1 = int(ys.min()), int(ys.max()) + 1, int(xs.min()), int(xs.max()) + 1
+        return cls(y0, x0, np.ascontiguousarray(mask[y0:y1, x0:x1], dtype=bool))
+
+    def to_full(self, height: int, width: int) -> np.ndarray:
+        """The (height, width) bool full-image mask; pixels outside the image are cut off."""
+        full = np.zeros((height, width), bool)
+        y1, x1 = min(self.y0 + self.height, height), min(self.x0 + self.width, width)
+        if y1 > self.y0 and x1 > self.x0:
+            full[self.y0 : y1, self.x0 : x1] = self.mask[: y1 - self.y0, : x1 - self.x0]
+        return full
+
+
+@dataclass
 class RecognitionResult:
     """Detections in the pixel frame of the image given to ``detect``.
 
     boxes_xyxy (K, 4) float32 px (x0, y0, x1, y1); scores (K,) float32 in [0, 1]; class_ids (K,) int32
-    (0 = apple); masks (K, H, W) bool full-image instance masks. Sorted by descending score.
+    (0 = apple); masks: K ``BoxMask`` (each detection's mask over its box, in the same pixels), or an empty
+    list when detected without masks. Sorted by descending score.
     """
 
     boxes_xyxy: np.ndarray
     scores: np.ndarray
     class_ids: np.ndarray
-    masks: np.ndarray
+    masks: list[BoxMask]
 
     def __len__(self) -> int:
         return len(self.scores)
@@ -89,13 +130,20 @@ def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarr
     return np.asarray(keep, np.int64)
 
 
-def paste_mask(logits_mm: np.ndarray, box_xyxy: np.ndarray, height: int, width: int) -> np.ndarray:
-    """M x M mask logits over the box -> (height, width) bool full-image mask (sigmoid > 0.5)."""
-    x0, y0 = int(np.floor(max(box_xyxy[0], 0))), int(np.floor(max(box_xyxy[1], 0)))
+def mask_region(box_xyxy: np.ndarray, height: int, width: int) -> tuple[int, int, int, int]:
+    """The whole pixels (x0, y0, x1, y1) a box touches, clipped to the (height, width) image."""
+    x0 = min(int(np.floor(max(box_xyxy[0], 0))), width)
+    y0 = min(int(np.floor(max(box_xyxy[1], 0))), height)
     x1, y1 = int(np.ceil(min(box_xyxy[2], width))), int(np.ceil(min(box_xyxy[3], height)))
-    out = np.zeros((height, width), bool)
+    return x0, y0, max(x1, x0), max(y1, y0)
+
+
+def paste_mask(logits_mm: np.ndarray, box_xyxy: np.ndarray, height: int, width: int) -> BoxMask:
+    """M x M mask logits over the box -> the mask (sigmoid > 0.5) at full resolution over the pixels of the
+    box inside the (height, width) image."""
+    x0, y0, x1, y1 = mask_region(box_xyxy, height, width)
     if x1 <= x0 or y1 <= y0:
-        return out
+        return BoxMask(y0, x0, np.zeros((y1 - y0, x1 - x0), bool))
     bw, bh = box_xyxy[2] - box_xyxy[0], box_xyxy[3] - box_xyxy[1]
     M = logits_mm.shape[0]
     # sample the grid at the pixel centres of the integer region (the grid spans the float box)
@@ -103,8 +151,7 @@ def paste_mask(logits_mm: np.ndarray, box_xyxy: np.ndarray, height: int, width: 
     v = ((np.arange(y0, y1) + 0.5 - box_xyxy[1]) / max(bh, 1e-6)) * M - 0.5
     mx, my = np.meshgrid(u.astype(np.float32), v.astype(np.float32))
     vals = cv2.remap(logits_mm.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    out[y0:y1, x0:x1] = vals > 0.0
-    return out
+    return BoxMask(y0, x0, vals > 0.0)
 
 
 def postprocess(
@@ -140,11 +187,9 @@ def postprocess(
         # the mask grid spans the unclipped box
         raw = boxes[sel][keep].astype(np.float32) / scale
         logits = mask_logits[sel][keep].reshape(-1, M, M)
-        masks = np.stack([paste_mask(lg, bx, H, W) for lg, bx in zip(logits, raw)]) if len(keep) else None
-        if masks is None:
-            masks = np.zeros((0, H, W), bool)
+        masks = [paste_mask(lg, bx, H, W) for lg, bx in zip(logits, raw)]
     else:
-        masks = np.zeros((len(keep), 0, 0), bool)
+        masks = []
     return RecognitionResult(b.reshape(-1, 4), s, c, masks)
 
 
@@ -391,10 +436,21 @@ class DasnetModel:
         out_c = cls[best].astype(np.int32) if groups else np.zeros(0, np.int32)
         if with_masks:
             M = round(float(np.sqrt(logits.shape[1]))) if len(logits) else 0
-            masks = np.zeros((len(groups), H, W), bool)
+            masks = []
             for k, g in enumerate(groups):
-                for i in g:  # a merged detection's mask is the union of its pieces' masks
-                    masks[k] |= paste_mask(logits[i].reshape(M, M), raw_b[i], H, W)
+                if len(g) == 1:
+                    masks.append(paste_mask(logits[g[0]].reshape(M, M), raw_b[g[0]], H, W))
+                    continue
+                # a merged detection's mask is the union of its pieces' masks, over the union box (each
+                # piece's pixels lie inside it: the union box is the union of the pieces' clipped boxes)
+                x0, y0, x1, y1 = mask_region(out_b[k], H, W)
+                union = np.zeros((y1 - y0, x1 - x0), bool)
+                for i in g:
+                    p = paste_mask(logits[i].reshape(M, M), raw_b[i], H, W)
+                    if p.mask.size == 0:
+                        continue
+                    union[p.y0 - y0 : p.y0 - y0 + p.height, p.x0 - x0 : p.x0 - x0 + p.width] |= p.mask
+                masks.append(BoxMask(y0, x0, union))
         else:
-            masks = np.zeros((len(groups), 0, 0), bool)
+            masks = []
         return RecognitionResult(out_b, out_s.astype(np.float32), out_c, masks)

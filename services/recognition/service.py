@@ -17,13 +17,15 @@ log = logging.getLogger(__name__)
 
 def detections_message(frame: m.Frame, result, header: m.Header, model_name: str) -> m.Detections:
     """RecognitionResult on ``frame`` -> the wire Detections: per instance the box, the score clamped to
-    [0, 1], the mask packed to its extent and the frame's depth under box and mask; the frame's camera facts
-    (depth scale, intrinsics, mounting) copied along. ``header`` is the outgoing header."""
+    [0, 1], the mask (a ``BoxMask``, packed from its crop to its extent) and the frame's depth under box and
+    mask; the frame's camera facts (depth scale, intrinsics, mounting) copied along. ``header`` is the
+    outgoing header."""
     h, w = frame.color.shape[:2]
     instances = []
     for i in range(len(result.scores)):
         box = result.boxes_xyxy[i].astype(np.float32)
-        mask = m.PackedMask.from_full(result.masks[i])
+        bm = result.masks[i]
+        mask = m.PackedMask.from_crop(bm.mask, bm.x0, bm.y0)
         # The crop covers the box and the mask both, so every mask pixel has its depth.
         region = box.astype(np.float64)
         if mask.width and mask.height:
