@@ -78,8 +78,8 @@ class Tally:
         gt_on_edge=None,
     ) -> None:
         """``pred_masks``: one ``BoxMask`` per prediction (model.RecognitionResult.masks); ``gt_masks``
-        (K, H, W) bool, one per GT box. ``gt_on_edge`` (K,) bool overrides the border flags ``image_hw`` would give (e.g. the border of
-        the crop an apple came from, inside a composed frame)."""
+        (K, H, W) bool, one per GT box. ``gt_on_edge`` (K,) bool overrides the border flags ``image_hw``
+        would give (e.g. the border of the crop an apple came from, inside a composed frame)."""
         tp, s, gi, order = match(pred_boxes, pred_scores, gt_boxes)
         found = np.zeros(len(gt_boxes), bool)
         found[gi[gi >= 0]] = True
