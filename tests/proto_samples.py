@@ -166,4 +166,7 @@ def samples() -> dict[str, object]:
         "ArmHeartbeat": m.ArmHeartbeat(
             header=header(m.ArmHeartbeat.SCHEMA), sender="pose_consumer-0", seq=41, rearm=False
         ),
+        "FramesSkipped": m.FramesSkipped(
+            header=header(m.FramesSkipped.SCHEMA, frame_id=1054), first_skipped_id=1043, last_skipped_id=1053
+        ),
     }

@@ -114,6 +114,32 @@ def test_deadman_stops_a_moving_arm_and_it_stays_disarmed_until_rearmed():
         svc.close()
 
 
+def test_the_operator_rearm_key_rearms_but_is_no_heartbeat():
+    """``pomona arm rearm`` puts on keys.rearm_key (what a hardened router lets the operator put): it
+    re-arms a disarmed arm, but never keeps the deadman quiet."""
+    svc, hub, statuses = service(deadman_s=0.4)
+    stop = threading.Event()
+
+    def beat():  # the operator's key only: the deadman must still fire
+        while not stop.wait(0.1):
+            hub.deliver(keys.rearm_key(ROBOT, CAMERA), heartbeat(rearm=False))
+
+    beater = threading.Thread(target=beat)
+    beater.start()
+    try:
+        hub.deliver(keys.ARM_COMMAND.key(ROBOT, CAMERA), command(1))
+        run_step(svc).join(5)
+        assert (statuses[-1].state, statuses[-1].reason) == ("failed", "deadman")
+        stop.set()
+        beater.join()
+        hub.deliver(keys.rearm_key(ROBOT, CAMERA), heartbeat(rearm=True))
+        assert not svc.disarmed.is_set()
+    finally:
+        stop.set()
+        svc.stop_event.set()
+        svc.close()
+
+
 def test_heartbeats_keep_the_deadman_quiet():
     svc, hub, _ = service(deadman_s=0.4)
     stop = threading.Event()

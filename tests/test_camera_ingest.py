@@ -295,3 +295,57 @@ def test_camera_waits_for_a_first_worker_so_frame_0_is_not_dropped():
     cam.publish_one()
     assert got and got[0].endswith("/to/r0")
     cam.close()
+
+
+def test_a_restarted_camera_says_its_skipped_ids_once_and_a_ledger_skips_them():
+    from services.camera_ingest.config import SyntheticSourceConfig
+    from services.runtime.accounting import CameraLedgers
+
+    hub = FakeHub()
+    said = []
+    hub.subscribers.append(
+        (keys.FRAMES_SKIPPED.any_key(), lambda k, p: said.append(codec.decode(p, m.FramesSkipped)))
+    )
+    cfg = CameraIngestConfig(
+        common=CommonConfig(identity=IdentityConfig(instance="cam-1")),
+        first_worker_wait_s=0.0,
+        first_frame_id=20,
+        skipped_from_id=9,
+    )
+    cam = CameraIngest(
+        cfg, FakeBus(hub), source=SyntheticSource(SyntheticSourceConfig(width=160, height=120))
+    )
+    cam.start()
+    cam.publish_one()
+    cam.publish_one()
+    cam.close()
+    assert [(s.first_skipped_id, s.last_skipped_id, s.header.frame_id) for s in said] == [(9, 19, 20)]
+    ledgers = CameraLedgers(lost_after_s=0.0)
+    ledgers.for_camera("cam0").expect_from(8)
+    header = m.make_header(m.GraspPoses.SCHEMA, "harvester1", "cam0", 8, 0)
+    ledgers.resolve(header, "processed")
+    ledgers.skip(said[0])
+    header.frame_id = 10  # a gap id that does get an outcome still counts
+    ledgers.resolve(header, "processed")
+    header.frame_id = 21
+    ledgers.resolve(header, "processed")
+    lost = ledgers.expire()
+    assert [o.frame_id for o in lost] == [20]  # not 9, 11..19: never sent
+    assert ledgers.for_camera("cam0").totals() == {"processed": 3, "lost": 1}
+
+
+def test_a_first_camera_life_says_nothing_skipped():
+    from services.camera_ingest.config import SyntheticSourceConfig
+
+    hub = FakeHub()
+    said = []
+    hub.subscribers.append((keys.FRAMES_SKIPPED.any_key(), lambda k, p: said.append(k)))
+    cfg = CameraIngestConfig(
+        common=CommonConfig(identity=IdentityConfig(instance="cam-1")), first_worker_wait_s=0.0
+    )
+    cam = CameraIngest(
+        cfg, FakeBus(hub), source=SyntheticSource(SyntheticSourceConfig(width=160, height=120))
+    )
+    cam.start()
+    cam.close()
+    assert said == []

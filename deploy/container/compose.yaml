@@ -1,7 +1,7 @@
 # The Pomona pipeline as containers, with Prometheus and Grafana.
 #
 #   cd deploy/container
-#   docker compose up -d --build                      # router, six services, Prometheus, Grafana
+#   docker compose up -d --build                      # router, six services, monitor, Prometheus, Grafana
 #   docker compose up -d --scale recognition=2        # a second recognition worker
 #   open http://127.0.0.1:3000  (Grafana, admin/admin the first time) -> Pomona -> Pomona pipeline
 #
@@ -85,6 +85,19 @@ services:
       - --set=common.bus.connect=["tcp/router:7447"]
       - --set=common.metrics.host="0.0.0.0"
       - --set=common.metrics.port=9106
+
+  monitor:
+    <<: *pomona
+    # The live web page (pomona monitor): listens on the bus only. Published on this host's loopback
+    # only, like Grafana: from elsewhere, an SSH tunnel (docs/deploy.md).
+    command:
+      - services.cli
+      - monitor
+      - --connect=tcp/router:7447
+      - --host=0.0.0.0
+      - --port=8080
+    ports:
+      - "127.0.0.1:8080:8080"
 
   prometheus:
     image: prom/prometheus:v2.53.0

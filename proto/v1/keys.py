@@ -54,6 +54,16 @@ SIM_TRUTH = Topic("sim/truth", m.SimTruth, Delivery.RELIABLE, "DATA")
 # The arm's deadman: the pose consumer's heartbeats, and an operator's explicit re-arm.
 ARM_HEARTBEAT = Topic("arm/heartbeat", m.ArmHeartbeat, Delivery.RELIABLE, "REAL_TIME")
 
+
+def rearm_key(robot: str, camera: str) -> str:
+    """The operator's re-arm (``pomona arm rearm``): its own key under the heartbeat topic, so a hardened
+    router can let the operator re-arm without letting it send the deadman's heartbeats."""
+    return f"{ARM_HEARTBEAT.key(robot, camera)}/rearm"
+
+
+# A restarted camera's gap of frame ids never sent (said once, at start): ledgers do not count them lost.
+FRAMES_SKIPPED = Topic("frames/skipped", m.FramesSkipped, Delivery.RELIABLE, "DATA")
+
 TOPICS = (
     FRAME,
     DETECTIONS,
@@ -65,6 +75,7 @@ TOPICS = (
     FRUIT_TRACKS,
     SIM_TRUTH,
     ARM_HEARTBEAT,
+    FRAMES_SKIPPED,
 )
 
 

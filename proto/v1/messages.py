@@ -360,6 +360,23 @@ ARM_TERMINAL_STATES = ("succeeded", "failed", "rejected")  # the command is over
 
 
 @dataclass(kw_only=True)
+class FramesSkipped:
+    """A camera's frame ids ``first_skipped_id..last_skipped_id`` (inclusive) were never sent.
+
+    A camera restarted by the launcher continues after a gap (so old and new frames never share an id)
+    and says so once, at start: a frame ledger skips these ids (an outcome that does come for one is still
+    counted; a missing one is not ``lost``). ``header.frame_id`` is the new life's first frame id.
+    """
+
+    SCHEMA = "pomona.FramesSkipped"
+
+    header: Header
+    first_skipped_id: int
+    last_skipped_id: int
+    reason: str = "restart"
+
+
+@dataclass(kw_only=True)
 class TrueApple:
     """The generator's truth of one apple of the simulated tree, robot base frame, metres.
 
@@ -434,6 +451,7 @@ MESSAGE_TYPES = (
     SimTruth,
     FruitTracks,
     ArmHeartbeat,
+    FramesSkipped,
 )
 
 

@@ -1,7 +1,9 @@
 """``pomona arm rearm``: the operator's explicit re-arm of an arm stopped by its deadman.
 
-Sends one ArmHeartbeat with ``rearm`` true on the arm's heartbeat key (repeated for ``--repeat-s`` so a
-controller that is just reconnecting still gets it). The arm controller logs "re-armed by ...".
+Sends one ArmHeartbeat with ``rearm`` true on the re-arm key (``keys.rearm_key``, under the heartbeat
+topic; repeated for ``--repeat-s`` so a controller that is just reconnecting still gets it). The arm
+controller logs "re-armed by ...". On a hardened box: ``--zenoh-config
+/etc/pomona/zenoh/hardened/operator.json5`` (the operator certificate may put on that key only).
 """
 
 from __future__ import annotations
@@ -13,24 +15,19 @@ import time
 from proto import codec
 from proto.v1 import keys
 from proto.v1 import messages as m
-from services.runtime.bus import open_bus
-from services.runtime.config import BusConfig
+from services.runtime.bus_cli import add_bus_arguments, open_bus_from_args
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--connect", default="tcp/127.0.0.1:7447", help="router endpoint (default tcp/127.0.0.1:7447)"
-    )
+    add_bus_arguments(p)
     p.add_argument("--robot", default="harvester1", help="robot name (default harvester1)")
     p.add_argument("--camera", default="cam0", help="camera name in the key (default cam0)")
     p.add_argument("--repeat-s", type=float, default=1.0, help="send for this long, 5 per second (default 1)")
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        bus = open_bus(BusConfig(mode="client", connect=[args.connect], open_timeout_s=5.0))
-    except ConnectionError as exc:
-        print(f"pomona arm rearm: {exc}")
+    bus = open_bus_from_args(args, "pomona arm rearm", open_timeout_s=5.0)
+    if bus is None:
         return 2
     sender = f"operator-{socket.gethostname().split('.')[0]}"
     try:
@@ -43,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
                 seq=seq,
                 rearm=True,
             )
-            bus.put(keys.ARM_HEARTBEAT, keys.ARM_HEARTBEAT.key(args.robot, args.camera), codec.encode(hb))
+            bus.put(keys.ARM_HEARTBEAT, keys.rearm_key(args.robot, args.camera), codec.encode(hb))
             if time.monotonic() >= deadline:
                 break
             time.sleep(0.2)

@@ -65,7 +65,8 @@ class ArmControllerService(Service):
         self.metrics.count_out()
 
     def _on_heartbeat(self, hb: m.ArmHeartbeat, key: str, recv_ns: int) -> None:
-        self._last_heard = time.monotonic()
+        if key != keys.rearm_key(hb.header.robot, hb.header.camera):
+            self._last_heard = time.monotonic()  # the operator's re-arm key is no deadman heartbeat
         if hb.rearm and self.disarmed.is_set():
             self.disarmed.clear()
             log.warning("re-armed by %s", hb.sender)

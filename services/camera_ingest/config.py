@@ -84,6 +84,9 @@ class CameraIngestConfig:
     # The id of the first frame: a camera restarted by the launcher continues after its last life's ids,
     # so the frame ledger does not mistake the new frames for old ones.
     first_frame_id: int = 0
+    # Ids skipped_from_id..first_frame_id-1 were never sent (the launcher leaves that gap when it restarts
+    # the camera); the camera says so once on frames/skipped, so every frame ledger skips them. -1: none.
+    skipped_from_id: int = -1
     folder: FolderSourceConfig = field(default_factory=FolderSourceConfig)
     realsense: RealSenseSourceConfig = field(default_factory=RealSenseSourceConfig)
     mcap: McapSourceConfig = field(default_factory=McapSourceConfig)

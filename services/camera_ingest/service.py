@@ -70,6 +70,7 @@ class CameraIngest(Service):
         deadline = time.monotonic() + self.cfg.first_worker_wait_s
         while not self.dispatcher.live() and time.monotonic() < deadline and not self.stop_event.is_set():
             time.sleep(0.02)
+        self._announce_gap()
         self._pick_positions: dict[int, np.ndarray] = {}  # command id -> grasp position, base frame
         self.removed_apples: list[int] = []
         if hasattr(self.source, "remove_picked"):
@@ -77,6 +78,22 @@ class CameraIngest(Service):
             arm = (keys.ARM_COMMAND, self._on_command), (keys.ARM_STATUS, self._on_status)
             for topic, handler in arm:
                 self.subscribe(topic, topic.any_key(self.robot, "*"), handler, count_in=False)
+
+    def _announce_gap(self) -> None:
+        """Say once, reliably, which ids this life skipped (after the wait for a worker: by then the
+        session has the router's subscriptions, so the ledgers listening get it)."""
+        lo, hi = self.cfg.skipped_from_id, self.cfg.first_frame_id - 1
+        if lo < 0 or hi < lo:
+            return
+        msg = m.FramesSkipped(
+            header=m.make_header(
+                m.FramesSkipped.SCHEMA, self.robot, self.camera, self.cfg.first_frame_id, time.time_ns()
+            ),
+            first_skipped_id=lo,
+            last_skipped_id=hi,
+        )
+        self.bus.put(keys.FRAMES_SKIPPED, self.key(keys.FRAMES_SKIPPED), codec.encode(msg))
+        log.info("frame ids %d..%d skipped (a restart's gap): said on %s", lo, hi, keys.FRAMES_SKIPPED.name)
 
     def _on_command(self, cmd: m.ArmCommand, key: str, recv_ns: int) -> None:
         self._pick_positions[cmd.command_id] = np.asarray(cmd.T_base_grasp, float)[:3, 3]

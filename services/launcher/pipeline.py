@@ -282,6 +282,7 @@ class Observer:
             self.bus.subscribe(keys.GRASPS.any_key(robot, "*"), self._on_grasps),
             self.bus.subscribe(keys.DROPPED.any_key(robot, "*"), self._on_dropped),
             self.bus.subscribe(keys.ARM_STATUS.any_key(robot, "*"), self._on_arm),
+            self.bus.subscribe(keys.FRAMES_SKIPPED.any_key(robot, "*"), self._on_skipped),
         ]
         self._stop = threading.Event()
         self._expirer = threading.Thread(target=self._expire_loop, name="observer-expiry", daemon=True)
@@ -314,6 +315,12 @@ class Observer:
             elif not alive:
                 self._live_keys.discard(key)
             self.live = Counter(k.split("/")[-2] for k in self._live_keys)
+
+    def _on_skipped(self, key: str, payload: bytes) -> None:
+        try:
+            self.ledgers.skip(codec.decode(payload, m.FramesSkipped))
+        except DecodeError:
+            return
 
     def _on_grasps(self, key: str, payload: bytes) -> None:
         try:

@@ -211,7 +211,10 @@ def add_camera(sup: Supervisor, pipe: Pipeline, obs: Observer, cam, rate_hz: flo
         obs.ledger.skip(known + 1, first - 1)
         tally["lives"] += 1
         tally["first"] = first
-        return pipe.respawn(cam, [f"first_frame_id={first}"])
+        sets = [f"first_frame_id={first}"]
+        if first > known + 1:  # the camera says the gap on the bus: every ledger, not only ours, skips it
+            sets.append(f"skipped_from_id={known + 1}")
+        return pipe.respawn(cam, sets)
 
     sup.add(cam.instance, cam.proc, restart_camera)
     return tally

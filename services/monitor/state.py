@@ -45,6 +45,7 @@ class MonitorState:
             bus.subscribe(keys.DETECTIONS.any_key(robot, camera), self._on_detections),
             bus.subscribe(keys.GRASPS.any_key(robot, camera), self._on_grasps),
             bus.subscribe(keys.DROPPED.any_key(robot, camera), self._on_dropped),
+            bus.subscribe(keys.FRAMES_SKIPPED.any_key(robot, camera), self._on_skipped),
             bus.watch_liveliness(keys.liveliness_pattern(robot, "*"), self._on_live),
         ]
 
@@ -114,6 +115,13 @@ class MonitorState:
             self._processed_at.append(time.monotonic())
             self.grasps_valid += sum(g.valid for g in msg.grasps)
             self._keep(self._poses, msg.header.frame_id, msg)
+
+    def _on_skipped(self, key: str, payload: bytes) -> None:
+        try:
+            self.ledgers.skip(codec.decode(payload, m.FramesSkipped))
+        except DecodeError as exc:
+            with self._lock:
+                self.bad[f"frames_skipped:{exc.reason}"] += 1
 
     def _on_dropped(self, key: str, payload: bytes) -> None:
         try:

@@ -199,6 +199,10 @@ class CameraLedgers:
                 led = self._ledgers[camera] = FrameLedger(lost_after_s=self.lost_after_s)
             return led
 
+    def skip(self, msg: m.FramesSkipped) -> None:
+        """A restarted camera's announced gap: those ids were never sent, so none of them is lost."""
+        self.for_camera(msg.header.camera).skip(msg.first_skipped_id, msg.last_skipped_id)
+
     def resolve(self, header: m.Header, outcome: str, stage: str = "", reason: str = "") -> Outcome | None:
         return self.for_camera(header.camera).resolve(header.frame_id, outcome, stage, reason)
 

@@ -99,6 +99,18 @@ def test_compose_and_prometheus_targets_match():
     for spec in GRAPH.stages:
         cmd = services[spec.name]["command"]
         assert cmd[0] == spec.module and f"--set=common.metrics.port={spec.metrics_port}" in cmd
+    # The monitor is no stage (it only listens): compose runs it against the stages' router, published
+    # on the host's loopback only (pomona-monitor.service binds 127.0.0.1 the same way).
+    router = next(
+        c for c in services[GRAPH.stages[0].name]["command"] if c.startswith("--set=common.bus.connect=")
+    )
+    monitor = services["monitor"]
+    assert monitor["command"][:2] == ["services.cli", "monitor"]
+    assert "--connect=" + yaml.safe_load(router.split("=", 2)[2])[0] in monitor["command"]
+    assert monitor["ports"] and all(p.startswith("127.0.0.1:") for p in monitor["ports"])
+    unit = (DEPLOY / "systemd" / "pomona-monitor.service").read_text()
+    assert re.search(r"^ExecStart=\S+ -m services\.cli monitor ", unit, re.M)
+    assert re.search(r"^Environment=MONITOR_HOST=127\.0\.0\.1$", unit, re.M)
     targets = yaml.safe_load((DEPLOY / "prometheus" / "targets" / "pomona.yml").read_text())
     assert {g["labels"]["service"]: g["targets"] for g in targets} == {
         s.name: [f"127.0.0.1:{s.metrics_port}"] for s in GRAPH.stages

@@ -61,7 +61,14 @@ def expand(text: str, instance: str, env: dict[str, str]) -> str:
 
 def test_one_unit_per_service_and_a_target():
     names = sorted(p.name for p in UNITS.iterdir())
-    expected = sorted([*(unit_name(s) for s in SERVICES), "pomona-router.service", "pomona.target"])
+    expected = sorted(
+        [
+            *(unit_name(s) for s in SERVICES),
+            "pomona-router.service",
+            "pomona-monitor.service",
+            "pomona.target",
+        ]
+    )
     assert names == expected
 
 
@@ -126,10 +133,87 @@ def test_router_unit():
     assert one(unit, "Unit", "PartOf") == "pomona.target"
 
 
+def monitor_argv(unit: dict, env: dict[str, str]) -> list[str]:
+    """The monitor unit's ExecStart as systemd runs it: ``$VAR`` split into words, ``${VAR}`` one word."""
+    line = one(unit, "Service", "ExecStart")
+    line = re.sub(r"\$(\w+)(?![\w}])", lambda mt: env[mt.group(1)], line)
+    return shlex.split(expand(line, "", env))
+
+
+def unit_env(unit: dict) -> dict[str, str]:
+    return dict(shlex.split(v)[0].split("=", 1) for v in unit["Service"]["Environment"])
+
+
+def test_monitor_unit_binds_loopback_and_is_hardened():
+    from services.cli import build_parser
+
+    unit = parse_unit(UNITS / "pomona-monitor.service")
+    assert one(unit, "Service", "Type") == "exec"  # no sd_notify in `pomona monitor`
+    assert one(unit, "Service", "Restart") == "on-failure"
+    assert one(unit, "Unit", "PartOf") == "pomona.target"
+    assert "pomona-router.service" in one(unit, "Unit", "After")
+    assert one(unit, "Install", "WantedBy") == "pomona.target"
+    for key, value in [("NoNewPrivileges", "yes"), ("ProtectSystem", "strict"), ("ProtectHome", "yes"),
+                       ("PrivateTmp", "yes"), ("User", "pomona")]:  # fmt: skip
+        assert one(unit, "Service", key) == value, key
+    env = unit_env(unit)
+    argv = monitor_argv(unit, env)
+    assert argv[:4] == [VENV_PYTHON, "-m", "services.cli", "monitor"]
+    args = build_parser(argv[3:]).parse_args(argv[3:])
+    assert (args.host, args.port, args.connect) == ("127.0.0.1", 8080, ["tcp/127.0.0.1:7447"])
+    # The hardened box's setting (its comment says it): the operator's shipped config.
+    hardened = "--zenoh-config /etc/pomona/zenoh/hardened/operator.json5"
+    assert hardened in (UNITS / "pomona-monitor.service").read_text()
+    hard_argv = monitor_argv(unit, env | {"MONITOR_BUS_ARGS": hardened})[3:]
+    args = build_parser(hard_argv).parse_args(hard_argv)
+    assert (DEPLOY / "zenoh" / args.zenoh_config.removeprefix("/etc/pomona/zenoh/")).is_file()
+
+
+def test_monitor_unit_exec_start_serves_the_page(tmp_path):
+    """The unit's command line, with this checkout's python, against a real router: the page answers on
+    127.0.0.1, and SIGTERM stops it within TimeoutStopSec."""
+    import json
+    import signal
+    from urllib.request import urlopen
+
+    from services.runtime.router import open_router
+    from tests.deploy.conftest import free_port
+
+    router_port, http_port = free_port(), free_port()
+    router = open_router([f"tcp/127.0.0.1:{router_port}"])
+    unit = parse_unit(UNITS / "pomona-monitor.service")
+    env = unit_env(unit) | {
+        "MONITOR_PORT": str(http_port),
+        "MONITOR_BUS_ARGS": f"--connect tcp/127.0.0.1:{router_port}",
+    }
+    argv = monitor_argv(unit, env)
+    argv[0] = sys.executable
+    proc = subprocess.Popen(argv, cwd=REPO, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            assert proc.poll() is None, proc.stdout.read().decode()[-2000:]
+            try:
+                state = json.loads(urlopen(f"http://127.0.0.1:{http_port}/api/state", timeout=2).read())
+                break
+            except OSError:
+                assert time.monotonic() < deadline, "the monitor never answered"
+                time.sleep(0.2)
+        assert isinstance(state, dict)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(float(one(unit, "Service", "TimeoutStopSec").rstrip("s"))) is not None
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+        router.close()
+
+
 def test_target_wants_every_unit():
     target = parse_unit(UNITS / "pomona.target")
     wants = " ".join(target["Unit"]["Wants"]).split()
-    expected = ["pomona-router.service"] + [unit_name(s).replace("@.", "@0.") for s in SERVICES]
+    expected = ["pomona-router.service", "pomona-monitor.service"]
+    expected += [unit_name(s).replace("@.", "@0.") for s in SERVICES]
     assert sorted(wants) == sorted(expected)
 
 

@@ -161,6 +161,51 @@ def test_operator_certificate_is_subscribe_only(net):
     assert not [p for p in inbox.payloads() if p.startswith(b"rogue-")]
 
 
+def test_the_operator_rearms_and_a_rogue_cannot(net, tmp_path):
+    """`pomona arm rearm --zenoh-config operator.json5` reaches the arm controller's subscription; the
+    same re-arm from another identity (recognition), or the operator on the pose consumer's heartbeat
+    key, is refused."""
+    arm = net.bus("arm_controller")
+    inbox = Inbox()
+    arm.subscribe(keys.ARM_HEARTBEAT.any_key(ROBOT, "*"), inbox)
+    rogue = net.bus("recognition")
+    operator = net.bus("operator")
+    time.sleep(0.3)
+
+    def rogue_puts(tag: int) -> None:
+        hb = m.ArmHeartbeat(
+            header=m.make_header(m.ArmHeartbeat.SCHEMA, ROBOT, CAMERA, tag, time.time_ns()),
+            sender="rogue",
+            seq=tag,
+            rearm=True,
+        )
+        rogue.put(keys.ARM_HEARTBEAT, keys.rearm_key(ROBOT, CAMERA), codec.encode(hb))
+        rogue.put(keys.ARM_HEARTBEAT, keys.ARM_HEARTBEAT.key(ROBOT, CAMERA), codec.encode(hb))
+        hb.sender = "operator-on-the-heartbeat-key"
+        operator.put(keys.ARM_HEARTBEAT, keys.ARM_HEARTBEAT.key(ROBOT, CAMERA), codec.encode(hb))
+
+    for i in range(3):
+        rogue_puts(i)
+    config = localize("operator", net.tls_dir, net.port, tmp_path)
+    run = subprocess.run(
+        [sys.executable, "-m", "services.cli", "arm", "rearm", "--zenoh-config", str(config),
+         "--robot", ROBOT, "--camera", CAMERA, "--repeat-s", "2"],
+        cwd=REPO, env=child_env(), capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr[-2000:]
+    for i in range(3, 6):
+        rogue_puts(i)
+    deadline = time.monotonic() + 5
+    while not inbox.items and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    got = [(key, codec.decode(p, m.ArmHeartbeat)) for key, p in inbox.items]
+    assert got, "the operator's re-arm never reached the arm controller"
+    assert all(key == keys.rearm_key(ROBOT, CAMERA) for key, _ in got), [k for k, _ in got]
+    assert all(hb.rearm and hb.sender.startswith("operator-") for _, hb in got), [hb.sender for _, hb in got]
+    assert not [hb for _, hb in got if "rogue" in hb.sender or "heartbeat-key" in hb.sender]
+
+
 def test_a_rogue_cannot_announce_itself_as_a_worker(net):
     """A fake recognition token would be handed a share of the frames; only the real service may."""
     watcher = net.bus("camera_ingest")
@@ -262,6 +307,13 @@ def test_real_services_work_under_the_hardened_router(net, tmp_path):
                     "synthetic.width=320",
                     "--set",
                     "synthetic.height=240",
+                    # A restarted camera's life: it says its gap once (frames/skipped), after its worker.
+                    "--set",
+                    "first_frame_id=20",
+                    "--set",
+                    "skipped_from_id=9",
+                    "--set",
+                    "first_worker_wait_s=60",
                 ]
             if service == "arm_controller":
                 args += ["--set", "sim.time_scale=0.05"]
@@ -274,9 +326,10 @@ def test_real_services_work_under_the_hardened_router(net, tmp_path):
             keys.liveliness_pattern(ROBOT, "*"),
             lambda key, alive: live.add(key.split("/")[-2]) if alive else live.discard(key.split("/")[-2]),
         )
-        statuses, tracks = Inbox(), Inbox()
+        statuses, tracks, skipped = Inbox(), Inbox(), Inbox()
         operator.subscribe(keys.ARM_STATUS.any_key(ROBOT, "*"), statuses)
         operator.subscribe(keys.FRUIT_TRACKS.any_key(ROBOT, "*"), tracks)
+        operator.subscribe(keys.FRAMES_SKIPPED.any_key(ROBOT, "*"), skipped)
         # The test's recognition worker: announces itself, takes the frames dispatched to it.
         worker = net.bus("recognition")
         frames = Inbox()
@@ -292,7 +345,12 @@ def test_real_services_work_under_the_hardened_router(net, tmp_path):
             assert time.monotonic() < deadline, "no frame reached the dispatched recognition worker"
             time.sleep(0.1)
         frame = codec.decode(frames.items[0][1], m.Frame)
-        assert frame.header.robot == ROBOT
+        assert frame.header.robot == ROBOT and frame.header.frame_id >= 20
+        while not skipped.items:  # the camera may announce its skipped ids
+            assert time.monotonic() < deadline, "the camera's frames/skipped never got through"
+            time.sleep(0.1)
+        gap = codec.decode(skipped.items[0][1], m.FramesSkipped)
+        assert (gap.first_skipped_id, gap.last_skipped_id, gap.header.frame_id) == (9, 19, 20)
         grasp = net.bus("grasp_estimation")
         frame_id = 0
         while not statuses.items:
@@ -360,6 +418,13 @@ def test_hardened_routers_share_one_access_control():
     assert command_putters == {"pose_consumer"}
     assert subjects["grasp_estimation"] == ["grasp_estimation"]
     assert rules["put_grasps"]["key_exprs"] == ["pomona/*/*/grasps/**"]
+    # Only the camera says its skipped ids; the operator may put the re-arm key and nothing else.
+    assert {s for s, r in granted.items() if "put_frames_skipped" in r and s != "routers"} == {
+        "camera_ingest"
+    }
+    assert {s for s, r in granted.items() if "put_arm_rearm" in r and s != "routers"} == {"operator"}
+    assert granted["operator"] == {"put_arm_rearm"} and subjects["operator"] == ["operator"]
+    assert rules["put_arm_rearm"]["key_exprs"] == [keys.rearm_key("*", "*")]
     # Every service has a client config whose certificate is its own.
     for s in SERVICES:
         text = (HARDENED / f"{s}.json5").read_text()

@@ -185,6 +185,51 @@ def test_sigstop_moves_a_workers_share_and_it_returns(up):
     wait_for(lambda: by_worker(obs, cont_ns).get("recognition-0", 0) >= 2, 30, "its share returned")
 
 
+def lost_at_pose_consumer(u: Up) -> float:
+    """``pomona_frames_accounted_total{outcome="lost"}`` of the pipeline's pose consumer (its /metrics)."""
+    from urllib.request import urlopen
+
+    from services.launcher.pipeline import metrics_port
+    from services.runtime.metrics import FRAMES_ACCOUNTED
+
+    port = metrics_port("pose_consumer", 0, u.offset)
+    text = urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
+    return sum(
+        float(line.rsplit(" ", 1)[1])
+        for line in text.splitlines()
+        if line.startswith(FRAMES_ACCOUNTED + "{") and 'outcome="lost"' in line
+    )
+
+
+def test_a_restarted_camera_s_gap_is_not_lost(up):
+    """kill -9 of the camera: its next life starts after a gap of ids (~2 s of frames) and says so on
+    frames/skipped, so neither the pose consumer nor an outside observer (this test's, which the launcher
+    cannot tell) counts the gap as lost."""
+    u, obs = up
+
+    def settled() -> tuple[float, int]:  # no frame of an earlier test's faults still expiring
+        before = (lost_at_pose_consumer(u), obs.ledger.totals().get("lost", 0))
+        time.sleep(4.0)
+        after = (lost_at_pose_consumer(u), obs.ledger.totals().get("lost", 0))
+        return after if after == before else None
+
+    consumer_lost0, observer_lost0 = wait_for(settled, 40, "lost counts settled", step_s=0)
+    since = len(u.lines)
+    os.kill(u.pid("camera_ingest-0"), signal.SIGKILL)
+    wait_for(lambda: u.said("camera_ingest-0 killed by SIGKILL", since), 5, "the death said")
+    wait_for(lambda: u.said("camera_ingest-0 restarted", since), 15, "the camera restarted")
+    n_at = obs.n_processed
+    # 25 frames of the new life (5 s at 5 Hz): the gap's ids have been known longer than lost_after_s.
+    wait_for(lambda: obs.n_processed >= n_at + 25, 60, "the new camera life processed")
+    gap = 2 * 5 + 1  # services.launcher.up.add_camera at --rate-hz 5: int(2 * rate_hz) + 1
+    consumer_lost = lost_at_pose_consumer(u) - consumer_lost0
+    observer_lost = obs.ledger.totals().get("lost", 0) - observer_lost0
+    print(f"camera kill: lost at the pose consumer +{consumer_lost:.0f}, at the observer +{observer_lost}")
+    # A frame the camera was putting when it died may be lost; the gap's 11 ids must not be.
+    assert consumer_lost <= 2, (consumer_lost, gap)
+    assert observer_lost <= 2, (observer_lost, gap)
+
+
 START_ORDERS = int(os.environ.get("POMONA_START_ORDERS", "20"))  # about 1 min on 2 cores
 
 
