@@ -41,7 +41,7 @@ def test_dockerfile_copies_existing_paths():
 
 def test_compose_has_every_service_and_the_monitoring():
     services = compose()["services"]
-    assert set(services) == {*SERVICES, "router", "prometheus", "grafana"}
+    assert set(services) == {*SERVICES, "router", "monitor", "prometheus", "grafana"}
 
 
 @pytest.mark.parametrize("service", SERVICES)
