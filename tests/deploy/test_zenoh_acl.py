@@ -150,7 +150,7 @@ def test_only_pose_consumer_publishes_arm_commands(net):
     assert not [p for p in got if p.startswith(b"rogue-")], "a rogue publisher's arm commands got through"
 
 
-def test_operator_certificate_is_subscribe_only(net):
+def test_operator_certificate_cannot_command_the_arm(net):
     arm = net.bus("arm_controller")
     inbox = Inbox()
     arm.subscribe(keys.ARM_COMMAND.any_key(ROBOT, "*"), inbox)

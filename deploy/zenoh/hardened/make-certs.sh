@@ -5,7 +5,7 @@
 #
 # OUT_DIR gets ca.crt, and for the router and each service a <name>.crt / <name>.key pair whose
 # certificate common name is the name the router's access control matches (camera_ingest,
-# recognition, ..., pose_consumer, arm_controller; "operator" for subscribe-only tools). The router
+# recognition, ..., pose_consumer, arm_controller; "operator" for the tools: subscribe, and re-arm). The router
 # certificate (common name pomona-router) is valid for localhost, 127.0.0.1 and every ROUTER_NAME
 # (DNS names or IPv4 addresses under which the other box reaches this router).
 #
