@@ -32,6 +32,13 @@ class RawFrame:
     source_s: float = 0.0  # time the source spent making the image (rendering, decoding), before stamp_ns
 
 
+def rendered_frame(f, camera, stamp_ns: int, **extra) -> RawFrame:
+    """A frame of the synthetic orchard (depth in mm) as a source hands it on; ``extra``: RawFrame fields."""
+    c = camera
+    intrinsics = m.CameraIntrinsics(fx=c.fx, fy=c.fy, cx=c.cx, cy=c.cy, width=c.width, height=c.height)
+    return RawFrame(f.color, f.depth_mm, 0.001, intrinsics, stamp_ns, **extra)
+
+
 class Source(Protocol):
     def read(self) -> RawFrame | None: ...
     def close(self) -> None: ...
@@ -80,15 +87,7 @@ class SyntheticSource:
         f = render_frame(self.scene, self.seed + self.index)
         stamp_ns = time.time_ns()  # the image exists when rendering ends (a sensor's exposure)
         self.index += 1
-        c = self.camera
-        return RawFrame(
-            f.color,
-            f.depth_mm,
-            0.001,
-            m.CameraIntrinsics(fx=c.fx, fy=c.fy, cx=c.cx, cy=c.cy, width=c.width, height=c.height),
-            stamp_ns,
-            source_s=time.perf_counter() - t0,
-        )
+        return rendered_frame(f, self.camera, stamp_ns, source_s=time.perf_counter() - t0)
 
     def close(self) -> None:
         pass
@@ -181,17 +180,7 @@ class TreeSource:
             T_base_camera=T,
             apples=apples,
         )
-        c = self.camera
-        return RawFrame(
-            f.color,
-            f.depth_mm,
-            0.001,
-            m.CameraIntrinsics(fx=c.fx, fy=c.fy, cx=c.cx, cy=c.cy, width=c.width, height=c.height),
-            stamp_ns,
-            T_base_camera=T,
-            truth=truth,
-            source_s=source_s,
-        )
+        return rendered_frame(f, self.camera, stamp_ns, T_base_camera=T, truth=truth, source_s=source_s)
 
     def remove_picked(self, p_base_m: np.ndarray) -> int | None:
         """Take off the apple (of any tree) whose surface is within ``pick_match_m`` of the point."""
