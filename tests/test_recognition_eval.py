@@ -10,7 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.offline.eval_recognition import compose_canvases, parse_sizes
+from services.offline.eval_recognition import (
+    GALLERY_COLUMNS,
+    GALLERY_TILE_PX,
+    FalsePositiveGallery,
+    compose_canvases,
+    parse_sizes,
+)
 from services.runtime.paths import REPO_ROOT, models_dir
 
 
@@ -38,6 +44,36 @@ def test_canvases_hold_every_image_once_with_shifted_boxes():
     assert np.array_equal(frame[y0 : y0 + 640, x0 : x0 + 640], images[0][0])
     with pytest.raises(SystemExit, match="smaller"):
         compose_canvases(images, 600, 480)
+
+
+def test_fp_gallery_sorts_false_positives_by_kind_and_writes_a_png(tmp_path: Path):
+    import cv2
+
+    image = np.zeros((200, 300, 3), np.uint8)
+    image[:, :150] = (200, 30, 30)  # the gallery crops the frame's own pixels
+    gt = np.array([[10, 10, 60, 60], [100, 100, 140, 140]], np.float32)
+    pred = np.array(
+        [
+            [10, 10, 60, 60],  # true positive: not in the gallery
+            [200, 20, 240, 60],  # background: IoU 0 with every label
+            [100, 100, 140, 125],  # IoU 0.625 with the second label: a true positive
+            [100, 100, 140, 118],  # near miss: IoU 0.45
+            [10, 10, 35, 35],  # IoU 0.25 with the first label: neither kind
+        ],
+        np.float32,
+    )
+    scores = np.array([0.9, 0.8, 0.85, 0.7, 0.6], np.float32)
+    gallery = FalsePositiveGallery()
+    gallery.add(image, pred, scores, gt)
+    # the 0.625-IoU box takes the second label, so the 0.45 one is the false positive
+    assert len(gallery.background) == 1 and len(gallery.near_miss) == 1
+    tile, side_px = gallery.background[0]
+    assert tile.shape == (GALLERY_TILE_PX, GALLERY_TILE_PX, 3)
+    assert side_px == pytest.approx(40.0)
+    path = tmp_path / "fp.png"
+    gallery.write(path, "test")
+    written = cv2.imread(str(path))
+    assert written is not None and written.shape[1] == GALLERY_COLUMNS * GALLERY_TILE_PX
 
 
 @pytest.mark.skipif(not (models_dir() / "dasnet.onnx").is_file(), reason="models/dasnet.onnx not shipped")

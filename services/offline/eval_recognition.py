@@ -191,6 +191,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="folder of frames with no apples (e.g. ../shared/data/rgbd/redwood/color): false positives per frame",
     )
     parser.add_argument("--plot", type=Path, default=None, help="write the F1-vs-threshold curve (PNG) here")
+    parser.add_argument(
+        "--fp-gallery",
+        type=Path,
+        default=None,
+        help="write a PNG of the false positives at the operating threshold, background ones "
+        "(IoU < 0.1 with every labelled apple) first, then near misses (IoU 0.3-0.5)",
+    )
 
 
 def _iter_yolo(args, meta):
@@ -384,6 +391,86 @@ def plot_sweep(tally: Tally, thr: float, path: Path, title: str) -> None:
         raise SystemExit(f"--plot {path}: could not write the PNG")
 
 
+GALLERY_TILE_PX = 96
+GALLERY_COLUMNS = 16
+GALLERY_ROWS_PER_KIND = 6
+
+
+@dataclass
+class FalsePositiveGallery:
+    """Crops of false positives (frame RGB around each box, the box drawn), kept by kind.
+
+    ``add`` takes one image's detections at the operating threshold; ``write`` samples evenly over all
+    images, so the picture is not just the first photos of the split."""
+
+    background: list[tuple[np.ndarray, float]] = field(default_factory=list)
+    near_miss: list[tuple[np.ndarray, float]] = field(default_factory=list)
+
+    def add(self, image_rgb: np.ndarray, pred_boxes: np.ndarray, pred_scores: np.ndarray, gt_boxes) -> None:
+        import cv2
+
+        tp, _, _, order = match(pred_boxes, pred_scores, gt_boxes)
+        fp_boxes = pred_boxes[order][~tp]
+        best = box_iou(fp_boxes, gt_boxes).max(1) if len(gt_boxes) else np.zeros(len(fp_boxes))
+        H, W = image_rgb.shape[:2]
+        for box, iou in zip(fp_boxes, best):
+            kind = self.background if iou < 0.1 else self.near_miss if 0.3 <= iou < 0.5 else None
+            if kind is None:
+                continue
+            x0, y0, x1, y1 = box
+            side = max(x1 - x0, y1 - y0) * 1.6 + 8  # some context around the box
+            cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+            cx0, cy0 = int(max(0, cx - side / 2)), int(max(0, cy - side / 2))
+            cx1, cy1 = int(min(W, cx + side / 2)), int(min(H, cy + side / 2))
+            if cx1 - cx0 < 2 or cy1 - cy0 < 2:
+                continue
+            f = GALLERY_TILE_PX / max(cx1 - cx0, cy1 - cy0)
+            crop = cv2.resize(image_rgb[cy0:cy1, cx0:cx1], None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
+            tile = np.full((GALLERY_TILE_PX, GALLERY_TILE_PX, 3), 114, np.uint8)
+            tile[: crop.shape[0], : crop.shape[1]] = crop[:GALLERY_TILE_PX, :GALLERY_TILE_PX]
+            p0 = (int((x0 - cx0) * f), int((y0 - cy0) * f))
+            p1 = (int((x1 - cx0) * f), int((y1 - cy0) * f))
+            cv2.rectangle(tile, p0, p1, (255, 255, 0), 1)
+            kind.append((tile, float(np.sqrt(max(x1 - x0, 0) * max(y1 - y0, 0)))))
+
+    def write(self, path: Path, title: str) -> None:
+        import cv2
+
+        T, C = GALLERY_TILE_PX, GALLERY_COLUMNS
+        blocks = []
+        for name, items in (
+            ("background, IoU < 0.1", self.background),
+            ("near misses, IoU 0.3-0.5", self.near_miss),
+        ):
+            n_show = min(len(items), C * GALLERY_ROWS_PER_KIND)
+            pick = np.linspace(0, len(items) - 1, n_show).round().astype(int) if n_show else []
+            head = np.full((28, C * T, 3), 255, np.uint8)
+            text = f"{name}: {len(items)} false positives, {n_show} shown (evenly sampled); box side px below"
+            cv2.putText(head, text, (6, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+            rows = [head]
+            for r0 in range(0, n_show, C):
+                row = np.full((T + 14, C * T, 3), 255, np.uint8)
+                for c, k in enumerate(pick[r0 : r0 + C]):
+                    tile, side_px = items[k]
+                    row[:T, c * T : (c + 1) * T] = tile
+                    cv2.putText(
+                        row,
+                        f"{side_px:.0f}",
+                        (c * T + 3, T + 11),
+                        cv2.FONT_HERSHEY_SIMPLEX,
+                        0.35,
+                        (60, 60, 60),
+                        1,
+                    )
+                rows.append(row)
+            blocks.append(np.vstack(rows))
+        top = np.full((30, C * T, 3), 255, np.uint8)
+        cv2.putText(top, title[:150], (6, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if not cv2.imwrite(str(path), np.vstack([top, *blocks])[..., ::-1]):
+            raise SystemExit(f"--fp-gallery {path}: could not write the PNG")
+
+
 def _iter_synth(args):
     from services.orchard_sim import CameraConfig, SceneConfig, render_frame
 
@@ -418,6 +505,7 @@ def run(args: argparse.Namespace) -> int:
     sizes = parse_sizes(args.canvas) if args.canvas else []
     kept_images: list[tuple[np.ndarray, np.ndarray]] = []
     tally, tally_thr = Tally(), Tally()
+    gallery = FalsePositiveGallery() if args.fp_gallery else None
     for img, gt, gt_masks in tqdm(it, total=total, desc="eval recognition", unit="img"):
         if sizes:
             kept_images.append((img, gt))
@@ -432,6 +520,8 @@ def run(args: argparse.Namespace) -> int:
             gt_masks,
             image_hw=img.shape[:2],
         )
+        if gallery is not None:
+            gallery.add(img, res.boxes_xyxy[k], res.scores[k], gt)
     m = tally_thr.at(thr)
     out = {
         "model": str(path),
@@ -467,6 +557,9 @@ def run(args: argparse.Namespace) -> int:
         plot_sweep(
             tally, thr, args.plot, f"{path.name} on {source}: {tally.images} images, {tally.n_gt} apples"
         )
+    if gallery is not None:
+        gallery.write(args.fp_gallery, f"false positives of {path.name} at threshold {thr:.3f} on {source}")
+        out["fp_gallery"] = str(args.fp_gallery)
     print(f"\nDasnet recognition on {source}: {tally.images} images, {tally.n_gt} apples, IoU >= {IOU_MATCH}")
     print(f"{'metric':<22}{'ours':>8}{'paper T3':>10}")
     rows = [
