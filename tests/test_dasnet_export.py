@@ -79,6 +79,39 @@ def test_loss_falls_when_overfitting_one_batch():
     assert losses[-1] < 0.5 * losses[0], losses
 
 
+def test_a_mask_only_leg_changes_nothing_but_the_mask_branch():
+    from exporters.dasnet.config import LossConfig
+    from exporters.dasnet.loss import dasnet_loss
+    from exporters.dasnet.model import STRIDES, Dasnet
+    from exporters.dasnet.train import freeze_except
+
+    torch.manual_seed(0)
+    torch.set_num_threads(1)
+    net = Dasnet(TINY)
+    prefixes = [f"heads.{k}.mask" for k in range(len(STRIDES))]
+    frozen_norms = freeze_except(net, prefixes)
+    assert frozen_norms, "the backbone's batch norms are frozen"
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    img = torch.randn(2, 3, 128, 128)
+    boxes = [np.array([[40, 30, 70, 60]], np.float32), np.array([[20, 70, 60, 110]], np.float32)]
+    assigns = assign(boxes, TINY, STRIDES, 3.0)
+    gt_b, gt_m, gt_w = torch.from_numpy(np.concatenate(boxes)), torch.ones(2, 64), torch.ones(2)
+    opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=1e-2)
+    for _ in range(3):
+        net.train()
+        for m in frozen_norms:
+            m.eval()
+        loss, _ = dasnet_loss(net(img), TINY.scaled_anchors_px(), assigns, gt_b, gt_m, gt_w, LossConfig())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    changed = {k for k, v in net.state_dict().items() if not torch.equal(v, before[k])}
+    assert changed, "the mask branch learned nothing"
+    assert all(any(k.startswith(p) for p in prefixes) for k in changed), sorted(changed)
+    with pytest.raises(ValueError, match=r"heads\.9"):
+        freeze_except(Dasnet(TINY), ["heads.9.mask"])
+
+
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     """(ONNX path, the torch DasnetExport it came from), random weights, with metadata."""

@@ -97,6 +97,12 @@ class TrainConfig:
     synth_width: int = 640
     synth_height: int = 480
     max_iters_per_epoch: int = 0  # 0 = full epoch; >0 for smoke runs
+    # fraction of the real training crops drawn each epoch (a leg that trains only the mask branch needs
+    # the synthetic frames, the only ones with true masks, more than the photos' ellipse targets)
+    real_fraction: float = 1.0
+    # parameter-name prefixes to train (e.g. "heads.0.mask"); empty = the whole network. Everything else
+    # is frozen and its batch norms stay in eval mode, so the frozen part computes exactly what it did.
+    trainable: list[str] = field(default_factory=list)
 
 
 @dataclass

@@ -77,6 +77,28 @@ def shrink(samples, max_side: int = 0, factor: float = 0.0):
     return samples
 
 
+def freeze_except(model, prefixes: list[str]) -> list:
+    """Train only the parameters whose names start with one of ``prefixes`` (all when empty).
+
+    Returns the batch-norm modules with no trainable parameter: call ``.eval()`` on them after every
+    ``model.train()``, so their running statistics stay those of the weights they belong to."""
+    from torch import nn
+
+    if not prefixes:
+        return []
+    names = [n for n, _ in model.named_parameters()]
+    for pref in prefixes:
+        if not any(n.startswith(pref) for n in names):
+            raise ValueError(f"train.trainable: no parameter name starts with {pref!r}")
+    for name, p in model.named_parameters():
+        p.requires_grad_(any(name.startswith(pref) for pref in prefixes))
+    return [
+        m
+        for m in model.modules()
+        if isinstance(m, nn.modules.batchnorm._BatchNorm) and not any(p.requires_grad for p in m.parameters())
+    ]
+
+
 def validate(model_eval, val_samples, cfg, max_images: int = 0):
     """EMA model through the SAME letterbox + postprocess as the runtime; returns best-threshold metrics."""
     import torch
@@ -168,7 +190,9 @@ def run(args: argparse.Namespace) -> int:
     ema = copy.deepcopy(model).eval()
     for p in ema.parameters():
         p.requires_grad_(False)
-    opt = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    frozen_norms = freeze_except(model, tc.trainable)
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=tc.lr, weight_decay=tc.weight_decay)
     start_epoch, it_global, elapsed_prev = 0, 0, 0.0
     ckpt_path = out / "last.pt"
     history: list[dict] = []
@@ -199,13 +223,24 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"model: ResNet-{nc.depth} width {nc.width}, FPN {nc.fpn_channels}, {count_parameters(model) / 1e6:.2f} M "
         f"params, input {nc.input_size}, anchors {[round(a, 1) for a in nc.scaled_anchors_px()]} px"
+        + (
+            f"; training only {tc.trainable} ({count_parameters(model, trainable_only=True)} params)"
+            if tc.trainable
+            else ""
+        )
     )
     anchors = nc.scaled_anchors_px()
     M = nc.mask_size
     t_start = time.time()
     for epoch in range(start_epoch, tc.epochs):
         model.train()
-        items = [("r", i) for i in range(len(real))]
+        for m in frozen_norms:
+            m.eval()
+        if tc.real_fraction < 1.0:
+            pick_r = rng.choice(len(real), size=round(len(real) * tc.real_fraction), replace=False)
+            items = [("r", int(i)) for i in pick_r]
+        else:
+            items = [("r", i) for i in range(len(real))]
         if synth and tc.synth_frames:
             pick = rng.choice(len(synth), size=min(tc.synth_frames, len(synth)), replace=False)
             items += [("s", int(i)) for i in pick]
@@ -249,7 +284,7 @@ def run(args: argparse.Namespace) -> int:
             loss, parts = dasnet_loss(outs, anchors, assigns, gt_b, gt_m, gt_w, cfg.loss)
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+            torch.nn.utils.clip_grad_norm_(params, 10.0)
             opt.step()
             it_global += 1
             d = tc.ema_decay * (1 - np.exp(-it_global / 200.0))  # EMA warm-up
