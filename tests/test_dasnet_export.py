@@ -246,3 +246,26 @@ def test_weights_recovered_from_the_onnx_file_reproduce_it(tmp_path: Path):
     assert diff["scores"] < 1e-4 and diff["boxes"] < 1e-2, diff
     bn = got.net.backbone.stem[0][1]
     assert float(bn.running_var.mean()) != 1.0  # statistics were measured, not left at identity
+
+
+def test_fp16_weights_keep_the_function_and_the_leg_history(tmp_path: Path):
+    from exporters.dasnet import export
+    from exporters.dasnet.model import Dasnet
+
+    torch.manual_seed(2)
+    cfg = _tiny_cfg()
+    net = Dasnet(cfg.net).eval()
+    ck = {"epoch": 4, "iters": 50, "split": {"val_photos": ["DSC_1"]}, "history": [{"from": "scratch"}]}
+    path = tmp_path / "w.fp16.pt"
+    export.write_fp16_weights(net, ck, cfg, path, {"onnx": "x.onnx"})
+    saved = torch.load(path, map_location="cpu", weights_only=False)
+    assert all(v.dtype == torch.float16 for v in saved["weights_fp16"].values() if v.is_floating_point())
+    assert saved["history"] == [{"from": "scratch"}, {"epochs": 5, "train_seconds": None}]
+    back = Dasnet(cfg.net).eval()
+    back.load_state_dict(
+        {k: v.float() if v.is_floating_point() else v for k, v in saved["weights_fp16"].items()}
+    )
+    x = torch.randn(1, 3, 128, 128)
+    with torch.no_grad():
+        for (a, _, _), (b, _, _) in zip(net(x), back(x)):
+            assert torch.allclose(a, b, atol=5e-2)  # fp16 rounding of the weights only

@@ -36,6 +36,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--no-val", action="store_true", help="skip the validation-split evaluation")
     parser.add_argument(
+        "--fp16",
+        type=Path,
+        default=None,
+        help="also write the exported weights as an fp16 state dict (models/dasnet_weights.fp16.pt: "
+        "the file a later training leg starts from with train dasnet --init)",
+    )
+    parser.add_argument(
         "--dynamic",
         action="store_true",
         help="free input height/width (always on for models with net.image_scale > 0)",
@@ -288,14 +295,11 @@ def run(args: argparse.Namespace) -> int:
     print(f"wrote {args.out} ({size_mb:.1f} MB) in {time.time() - t0:.0f} s")
     if args.int8:
         if ck is None:
-            import tempfile
-
             # random weights: calibrate on real photos anyway (no split), so timing sees a real int8 graph
             from services.offline.datasets import list_yolo_pairs, photo_id
 
             root = data_root / "applebbch81"
             photos = sorted({photo_id(p[0].name) for p in list_yolo_pairs(root / "images", root / "labels")})
-            del tempfile
         else:
             photos = ck["split"]["train_photos"]
         quantize_int8(
@@ -326,4 +330,35 @@ def run(args: argparse.Namespace) -> int:
             print(f"int8 validation at threshold {thr:.3f}: {m8}  (fp32 F1 {metrics['f1']})")
         write_metadata(args.int8, metadata(cfg, ck, thr, m8, extra8))
         print(f"wrote {args.int8} ({args.int8.stat().st_size / 1e6:.1f} MB)")
+    if args.fp16:
+        if ck is None:
+            raise SystemExit("--fp16 needs --checkpoint (random weights are not worth keeping)")
+        write_fp16_weights(wrap.net, ck, cfg, args.fp16, {"onnx": str(args.out), "metrics": metrics})
     return 0
+
+
+def write_fp16_weights(net, ck: dict, cfg, path: Path, exported: dict) -> None:
+    """The exported weights in fp16 with the run's config, split and leg history (what ``train dasnet
+    --init`` reads): small enough to keep in the repository, so a leg can start on a machine that has
+    lost the checkpoint folder."""
+    import torch
+
+    half = {k: (v.half() if v.is_floating_point() else v) for k, v in net.state_dict().items()}
+    legs = [
+        *list(ck.get("history", [])),
+        {"epochs": ck["epoch"] + 1, "train_seconds": ck.get("train_seconds")},
+    ]
+    out = {
+        "weights_fp16": half,
+        "epoch": ck["epoch"],
+        "iters": ck.get("iters", 0),
+        "config": cfg.to_dict(),
+        "split": ck["split"],
+        "synth_frames_pool": ck.get("synth_frames_pool", 0),
+        "train_seconds": ck.get("train_seconds", 0.0),
+        "history": legs,
+        "exported": exported,
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(out, path)
+    print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
