@@ -195,7 +195,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--fp-gallery",
         type=Path,
         default=None,
-        help="write a PNG of the false positives at the operating threshold, background ones "
+        help="write a picture (PNG, or JPEG by the suffix) of the false positives at the operating threshold, background ones "
         "(IoU < 0.1 with every labelled apple) first, then near misses (IoU 0.3-0.5)",
     )
 
@@ -468,7 +468,7 @@ class FalsePositiveGallery:
         cv2.putText(top, title[:150], (6, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
         path.parent.mkdir(parents=True, exist_ok=True)
         if not cv2.imwrite(str(path), np.vstack([top, *blocks])[..., ::-1]):
-            raise SystemExit(f"--fp-gallery {path}: could not write the PNG")
+            raise SystemExit(f"--fp-gallery {path}: could not write the picture (suffix .png or .jpg)")
 
 
 def _iter_synth(args):
