@@ -164,6 +164,22 @@ def test_match_and_tally_count_tp_fp_fn():
     assert box_iou(gt, gt).diagonal().tolist() == [1.0, 1.0, 1.0]
 
 
+def test_mask_iou_and_its_box_ellipse_baseline():
+    from services.offline.eval_recognition import box_ellipse
+    from services.recognition.model import BoxMask
+
+    H = W = 100
+    yy, xx = np.mgrid[:H, :W]
+    disc = (xx + 0.5 - 50) ** 2 + (yy + 0.5 - 50) ** 2 <= 20**2  # the true apple: a disc of radius 20
+    box = np.array([30, 30, 70, 70], np.float32)
+    assert (box_ellipse(box, 30, 30, 40, 40) == disc[30:70, 30:70]).all()
+    t = Tally()
+    full_box = BoxMask(30, 30, np.ones((40, 40), bool))  # a mask branch that only fills its box
+    t.add(box[None], np.array([0.9], np.float32), box[None], [full_box], disc[None])
+    assert t.mask_ious[0] == pytest.approx(disc.sum() / 1600)  # pi/4
+    assert t.ellipse_ious[0] == pytest.approx(1.0)
+
+
 def test_real_data_split_has_no_photo_in_both():
     root = data_dir() / "applebbch81"
     if not (root / "images").is_dir():

@@ -32,6 +32,15 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return inter / np.maximum(area_a[:, None] + area_b[None] - inter, 1e-9)
 
 
+def box_ellipse(box_xyxy: np.ndarray, y0: int, x0: int, height: int, width: int) -> np.ndarray:
+    """The ellipse inscribed in a float box, as a (height, width) bool mask over the pixels from (y0, x0)."""
+    cx, cy = (box_xyxy[0] + box_xyxy[2]) / 2, (box_xyxy[1] + box_xyxy[3]) / 2
+    rx, ry = max((box_xyxy[2] - box_xyxy[0]) / 2, 1e-6), max((box_xyxy[3] - box_xyxy[1]) / 2, 1e-6)
+    xs = (np.arange(x0, x0 + width) + 0.5 - cx) / rx
+    ys = (np.arange(y0, y0 + height) + 0.5 - cy) / ry
+    return xs[None, :] ** 2 + ys[:, None] ** 2 <= 1.0
+
+
 def match(pred_boxes: np.ndarray, pred_scores: np.ndarray, gt_boxes: np.ndarray, iou_thr: float = IOU_MATCH):
     """Greedy by descending score: each prediction takes the unmatched GT of highest IoU >= iou_thr.
 
@@ -62,6 +71,9 @@ class Tally:
     n_gt: int = 0
     images: int = 0
     mask_ious: list[float] = field(default_factory=list)
+    # baseline: the ellipse inscribed in the same predicted box, scored the same way. A mask branch that
+    # is no better than this has learned the box, not the apple's visible shape.
+    ellipse_ious: list[float] = field(default_factory=list)
     gt_side_px: list[np.ndarray] = field(default_factory=list)  # sqrt(box area) of each GT
     gt_on_edge: list[np.ndarray] = field(default_factory=list)  # GT box touches the image border
     gt_found: list[np.ndarray] = field(default_factory=list)
@@ -110,6 +122,12 @@ class Tally:
                 )
                 union = int(pm.mask.sum()) + int(np.count_nonzero(gm)) - inter
                 self.mask_ious.append(inter / union if union else 0.0)
+                ell = box_ellipse(pred_boxes[order[k]], pm.y0, pm.x0, pm.height, pm.width)
+                inter = int(
+                    np.logical_and(ell, gm[pm.y0 : pm.y0 + pm.height, pm.x0 : pm.x0 + pm.width]).sum()
+                )
+                union = int(ell.sum()) + int(np.count_nonzero(gm)) - inter
+                self.ellipse_ious.append(inter / union if union else 0.0)
 
     def at(self, threshold: float) -> dict[str, float]:
         s = np.concatenate(self.scores) if self.scores else np.zeros(0)
@@ -532,6 +550,9 @@ def run(args: argparse.Namespace) -> int:
         "recall": m["recall"],
         "f1": m["f1"],
         "iou_mask": float(np.mean(tally_thr.mask_ious)) if tally_thr.mask_ious else None,
+        "iou_mask_box_ellipse_baseline": float(np.mean(tally_thr.ellipse_ious))
+        if tally_thr.ellipse_ious
+        else None,
         "images": tally.images,
         "instances": tally.n_gt,
         "detections": m["detections"],
@@ -570,6 +591,11 @@ def run(args: argparse.Namespace) -> int:
     ]
     for name, ours, paper in rows:
         print(f"{name:<22}{'n/a' if ours is None else f'{ours:.3f}':>8}{paper:>10.3f}")
+    if out["iou_mask_box_ellipse_baseline"] is not None:
+        print(
+            f"IoU_mask of the ellipse inscribed in each predicted box (baseline): "
+            f"{out['iou_mask_box_ellipse_baseline']:.3f}"
+        )
     if args.sweep:
         for t, v in out["sweep"].items():
             print(f"  threshold {t}: P {v['precision']:.3f} R {v['recall']:.3f} F1 {v['f1']:.3f}")
