@@ -85,3 +85,21 @@ def test_score_tree():
     assert total["id_switches_per_100"] == 100 / 3
     assert total["picks_per_minute"] == 1.0
     assert total["goals"]["double_attempts==0"] is False
+
+
+def test_two_tracks_on_one_apple_are_duplicates_not_id_switches():
+    log = TreeLog()
+    for fid in range(5):
+        log.truths[fid] = _truth(fid, [1, 2])
+        # apple 1 keeps id 10; a double detection (track 20, 1 cm further out) rides along in frames 1-3
+        fruits = [m.TrackedFruit(detection_index=0, fruit_id=10, position_m=np.array(CENTRES[1], float))]
+        if 1 <= fid <= 3:
+            p = np.array(CENTRES[1], float) + np.array([0.05, 0.0, 0.0])
+            fruits.append(m.TrackedFruit(detection_index=1, fruit_id=20, position_m=p))
+        log.tracks[fid] = m.FruitTracks(header=_hdr(m.FruitTracks.SCHEMA, fid), fruits=fruits, n_counted=2)
+    log.n_counted = 2
+    row = score_tree(log, LO, HI, elapsed_s=10.0)
+    assert row["id_switches"] == 0  # was 6 when every matching track was appended in turn
+    assert row["duplicate_track_frames"] == 3
+    assert row["tracks"] == 2 and row["unmatched_tracks"] == 0
+    assert summarise([row])["duplicate_track_frames"] == 3

@@ -19,8 +19,11 @@ Definitions (base frame; see ``score_tree``):
 - yield count error: |fruits counted by the tracker - countable apples| / countable apples, all trees,
   where countable = visible fraction reached ``COUNTABLE_FRACTION`` in some frame (a camera cannot
   count what it never sees); also reported against every apple on the trees;
-- id switches: per true apple, changes of the fruit id the tracker gave it, frame to frame;
-  per 100 tracks (distinct fruit ids matched to a true apple).
+- id switches: per true apple, changes of the fruit id the tracker gave it, frame to frame (in a
+  frame where two tracks match one apple, the nearer one is its id); per 100 tracks (distinct fruit
+  ids matched to a true apple);
+- duplicate-track frames: frames in which one true apple was matched by more than one track (a
+  double detection the tracker kept apart: it shows in the yield count, not as id switches).
 
 Writes FILE.json (keys ``reachable``, ``picked``, ``failed_by_reason``, ``double_attempts``,
 ``picks_per_minute``, ``share_picked``, ``yield_count_error``, ``id_switches_per_100``, plus
@@ -66,7 +69,8 @@ class TreeLog:
 
 def _nearest_apple(
     p: np.ndarray, apples: dict[int, tuple[np.ndarray, float]], max_surface_m: float
-) -> int | None:
+) -> tuple[int, float] | None:
+    """-> (apple id, distance of ``p`` to its surface in m), or None when no apple is that close."""
     if not apples:
         return None
     ids = list(apples)
@@ -74,7 +78,7 @@ def _nearest_apple(
     r = np.array([apples[i][1] for i in ids])
     d = np.linalg.norm(c - p, axis=1) - r
     j = int(np.argmin(d))
-    return ids[j] if d[j] <= max_surface_m else None
+    return (ids[j], float(d[j])) if d[j] <= max_surface_m else None
 
 
 def score_tree(log: TreeLog, workspace_min_m, workspace_max_m, elapsed_s: float) -> dict:
@@ -96,19 +100,26 @@ def score_tree(log: TreeLog, workspace_min_m, workspace_max_m, elapsed_s: float)
                     reachable.add(a.apple_id)
     reachable &= visible
 
-    # Tracks: which fruit ids each true apple got, frame by frame.
+    # Tracks: which fruit id each true apple got, frame by frame (the nearest track when several match).
     ids_of: dict[int, list[int]] = {}
+    matched_ids: set[int] = set()
     all_ids: set[int] = set()
+    duplicate_frames = 0
     for fid in sorted(log.tracks):
         truth = log.truths.get(fid)
         present = {a.apple_id: apples[a.apple_id] for a in truth.apples} if truth is not None else apples
+        in_frame: dict[int, list[tuple[float, int]]] = {}
         for f in log.tracks[fid].fruits:
             all_ids.add(int(f.fruit_id))
-            apple_id = _nearest_apple(np.asarray(f.position_m, float), present, MATCH_SURFACE_M)
-            if apple_id is not None:
-                ids_of.setdefault(apple_id, []).append(int(f.fruit_id))
+            hit = _nearest_apple(np.asarray(f.position_m, float), present, MATCH_SURFACE_M)
+            if hit is not None:
+                in_frame.setdefault(hit[0], []).append((hit[1], int(f.fruit_id)))
+                matched_ids.add(int(f.fruit_id))
+        for apple_id, cands in in_frame.items():
+            duplicate_frames += len(cands) > 1
+            ids_of.setdefault(apple_id, []).append(min(cands)[1])
     switches = sum(sum(1 for a, b in itertools.pairwise(seq) if a != b) for seq in ids_of.values())
-    n_tracks = len({i for seq in ids_of.values() for i in seq})
+    n_tracks = len(matched_ids)
 
     # Picks: each command matched to an apple; its terminal status.
     status_of = {s.command_id: s for _, s in log.statuses}
@@ -125,7 +136,8 @@ def score_tree(log: TreeLog, workspace_min_m, workspace_max_m, elapsed_s: float)
     target_of: dict[int, int | None] = {}
     for _, kind, msg in events:
         if kind == 0:
-            apple_id = _nearest_apple(np.asarray(msg.T_base_grasp, float)[:3, 3], apples, MATCH_SURFACE_M)
+            hit = _nearest_apple(np.asarray(msg.T_base_grasp, float)[:3, 3], apples, MATCH_SURFACE_M)
+            apple_id = hit[0] if hit is not None else None
             target_of[msg.command_id] = apple_id
             if apple_id is None:
                 continue
@@ -174,8 +186,9 @@ def score_tree(log: TreeLog, workspace_min_m, workspace_max_m, elapsed_s: float)
         "double_attempts": double,
         "counted": int(log.n_counted),
         "tracks": n_tracks,
-        "unmatched_tracks": len(all_ids - {i for seq in ids_of.values() for i in seq}),
+        "unmatched_tracks": len(all_ids - matched_ids),
         "id_switches": switches,
+        "duplicate_track_frames": duplicate_frames,
         "missed_by_stage": dict(missed),
         "elapsed_s": elapsed_s,
     }
@@ -206,6 +219,7 @@ def summarise(per_tree: list[dict]) -> dict:
         "counted": counted,
         "countable": countable,
         "id_switches_per_100": 100.0 * sum(t["id_switches"] for t in per_tree) / tracks if tracks else 0.0,
+        "duplicate_track_frames": sum(t.get("duplicate_track_frames", 0) for t in per_tree),
         "missed_by_stage": dict(missed),
         "min_share_picked_per_tree": min(
             (t["picked"] / t["reachable"] for t in per_tree if t["reachable"]), default=0.0
@@ -413,6 +427,7 @@ def table(per_tree: list[dict], total: dict) -> str:
         f"goal <= 5 %) {'ok' if g['yield_count_error<=0.05'] else 'MISSED'}; against every apple on the trees "
         f"{total['yield_count_error_all_apples']:.1%}",
         f"id switches per 100 tracks: {total['id_switches_per_100']:.2f} (goal <= 1) {'ok' if g['id_switches_per_100<=1'] else 'MISSED'}",
+        f"frames in which one apple had two or more tracks (double detections): {total['duplicate_track_frames']}",
         f"picks per minute: {total['picks_per_minute']:.2f}",
         f"failed picks by reason: {total['failed_by_reason'] or 'none'}",
         f"missed reachable apples by stage: {total['missed_by_stage'] or 'none'}",
