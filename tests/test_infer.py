@@ -18,7 +18,7 @@ def test_infer_on_a_synthetic_frame(tmp_path):
             pytest.skip(f"{models_dir() / name} is missing")
     from services.orchard_sim import SceneConfig, render_frame
 
-    # A frame where Dasnet finds apples (its recall is 0.62 on synthetic frames: see models/dasnet.md);
+    # A frame where Dasnet finds apples (its recall is 0.75 on synthetic frames: see models/dasnet.md);
     # what is checked here is the chain from detection to pose, not recall.
     frame = render_frame(SceneConfig(n_apples=(6, 6)), seed=3)
     cv2.imwrite(str(tmp_path / "c.png"), cv2.cvtColor(frame.color, cv2.COLOR_RGB2BGR))
