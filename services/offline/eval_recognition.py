@@ -32,6 +32,15 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return inter / np.maximum(area_a[:, None] + area_b[None] - inter, 1e-9)
 
 
+def _box_local_iou(mask: np.ndarray, y0: int, x0: int, gt_mask: np.ndarray) -> float:
+    """IoU of a box-local (h, w) bool mask placed at (y0, x0) with a full-frame (H, W) bool mask: intersect
+    inside the box, count the rest of the true mask apart."""
+    h, w = mask.shape
+    inter = int(np.logical_and(mask, gt_mask[y0 : y0 + h, x0 : x0 + w]).sum())
+    union = int(mask.sum()) + int(np.count_nonzero(gt_mask)) - inter
+    return inter / union if union else 0.0
+
+
 def box_ellipse(box_xyxy: np.ndarray, y0: int, x0: int, height: int, width: int) -> np.ndarray:
     """The ellipse inscribed in a float box, as a (height, width) bool mask over the pixels from (y0, x0)."""
     cx, cy = (box_xyxy[0] + box_xyxy[2]) / 2, (box_xyxy[1] + box_xyxy[3]) / 2
@@ -116,18 +125,9 @@ class Tally:
         if pred_masks is not None and gt_masks is not None:
             for k in np.nonzero(tp)[0]:
                 pm, gm = pred_masks[order[k]], gt_masks[gi[k]]
-                # the prediction is box-local (BoxMask): intersect inside its box, count the rest apart
-                inter = int(
-                    np.logical_and(pm.mask, gm[pm.y0 : pm.y0 + pm.height, pm.x0 : pm.x0 + pm.width]).sum()
-                )
-                union = int(pm.mask.sum()) + int(np.count_nonzero(gm)) - inter
-                self.mask_ious.append(inter / union if union else 0.0)
                 ell = box_ellipse(pred_boxes[order[k]], pm.y0, pm.x0, pm.height, pm.width)
-                inter = int(
-                    np.logical_and(ell, gm[pm.y0 : pm.y0 + pm.height, pm.x0 : pm.x0 + pm.width]).sum()
-                )
-                union = int(ell.sum()) + int(np.count_nonzero(gm)) - inter
-                self.ellipse_ious.append(inter / union if union else 0.0)
+                self.mask_ious.append(_box_local_iou(pm.mask, pm.y0, pm.x0, gm))
+                self.ellipse_ious.append(_box_local_iou(ell, pm.y0, pm.x0, gm))
 
     def at(self, threshold: float) -> dict[str, float]:
         s = np.concatenate(self.scores) if self.scores else np.zeros(0)
