@@ -13,7 +13,7 @@ from services.camera_ingest.config import CameraIngestConfig
 from services.camera_ingest.sources import MissedFrameError, RawFrame, Source, make_source
 from services.runtime.bus import Bus
 from services.runtime.geometry import default_T_base_camera
-from services.runtime.graph import load_pipeline
+from services.runtime.graph import PipelineFileError, load_pipeline
 from services.runtime.metrics import CAMERA_SOURCE_SECONDS, STAGE_BUCKETS_S
 from services.runtime.service import Dispatcher, Service
 
@@ -63,8 +63,10 @@ class CameraIngest(Service):
         ).labels(self.name, self.instance)
         if self.source is None:
             self.source = make_source(self.cfg.source, self.cfg)
-        target = load_pipeline().dispatch_target(self.name)
-        assert target is not None, "deploy/pipeline.toml: camera_ingest must send to a scalable stage"
+        pipeline = load_pipeline()
+        target = pipeline.dispatch_target(self.name)
+        if target is None:  # an explicit check: an assert would vanish under python -O
+            raise PipelineFileError(f"{pipeline.path}: camera_ingest must send to a scalable stage")
         self.dispatcher = Dispatcher(self.bus, self.robot, target)
         self._handles.append(self.dispatcher)
         deadline = time.monotonic() + self.cfg.first_worker_wait_s
