@@ -134,7 +134,7 @@ def test_pipeline_runs_without_torch(tmp_path):
         "--port",
         str(free_port()),
         "--metrics-offset",
-        str(free_metrics_offset(30000)),
+        str(free_metrics_offset(19500)),
     ]
     r = _pomona([*args, "--no-monitor", "--log-dir", str(tmp_path / "logs")], env, timeout_s=240)
     assert r.returncode == 0, (

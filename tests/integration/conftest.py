@@ -62,8 +62,24 @@ def require_models() -> None:
             pytest.skip(f"{models_dir() / name} is missing: the shipped models are needed")
 
 
+def ephemeral_port_floor() -> int:
+    """The lowest port the kernel hands to client sockets (Linux: ip_local_port_range; 32768 elsewhere)."""
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768
+
+
 def free_metrics_offset(start: int) -> int:
-    """An offset that moves every service's /metrics port (9101-9139) onto free ports."""
+    """An offset that moves every service's /metrics port (9101-9139) onto free ports.
+
+    The ports stay below the ephemeral range: there, a Zenoh client connection of the pipeline's own
+    services could take one of them between this check and the service's bind ("Address already in use",
+    about one run in a few dozen)."""
     from services.launcher.pipeline import port_free
 
-    return next(o for o in range(start, 60000, 500) if all(port_free(p + o) for p in range(9101, 9140)))
+    offsets = range(start, ephemeral_port_floor() - 9140, 500)
+    for o in offsets:
+        if all(port_free(p + o) for p in range(9101, 9140)):
+            return o
+    raise RuntimeError(f"no free /metrics offset from {start} below the ephemeral port range")

@@ -141,7 +141,7 @@ def test_pomona_up_starts_the_monitor_prints_its_url_and_stops_it(tmp_path):
         "--port",
         str(free_port()),
         "--metrics-offset",
-        str(free_metrics_offset(24000)),
+        str(free_metrics_offset(23500)),
     ]
     args += ["--monitor-port", str(web_port), "--log-dir", str(tmp_path / "logs")]
     r = subprocess.run(
