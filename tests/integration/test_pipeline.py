@@ -123,59 +123,79 @@ def test_bad_input_is_counted_and_every_service_stays_up(pipeline):
         for topic, key in targets:
             bus.put(topic, key, garbage)
         # Injected frames carry their own camera name, so the main camera's accounting is not disturbed.
-        h, w = 480, 640
-        intr = m.CameraIntrinsics(fx=615.0, fy=615.0, cx=320.0, cy=240.0, width=w, height=h)
+        # They are small and paced: the frame topics are latest-value with congestion control DROP, so a
+        # burst of full-size frames on a loaded box may be dropped by Zenoh before any service sees it.
+        h, w = 48, 64
+        intr = m.CameraIntrinsics(fx=61.5, fy=61.5, cx=32.0, cy=24.0, width=w, height=h)
         color = np.full((h, w, 3), 90, np.uint8)
-        bad = codec._encode_value(
-            m.Frame(
-                header=m.make_header(m.Frame.SCHEMA, r, "cam-bad", 1, time.time_ns()),
-                color=color,
-                depth=np.zeros((h, w), np.uint16),
-                intrinsics=intr,
+
+        def frame(seq: int) -> dict:
+            header = m.make_header(m.Frame.SCHEMA, r, "cam-bad", seq, time.time_ns())
+            return codec._encode_value(
+                m.Frame(header=header, color=color, depth=np.zeros((h, w), np.uint16), intrinsics=intr)
             )
-        )
+
+        bad = frame(1)
         bad["depth"]["shape"] = [h, w + 1]  # arrays that do not match their shapes
-        bus.put(keys.FRAME, keys.FRAME.worker_key(r, c, "recognition-0"), msgpack.packb(bad))
-        nan_depth = codec._encode_value(
-            m.Frame(
-                header=m.make_header(m.Frame.SCHEMA, r, "cam-bad", 2, time.time_ns()),
-                color=color,
-                depth=np.zeros((h, w), np.uint16),
-                intrinsics=intr,
-            )
-        )
+        nan_depth = frame(2)
         nan_depth["depth"] = {
             "dtype": "<f4",
             "shape": [h, w],
             "data": np.full((h, w), np.nan, np.float32).tobytes(),
         }
-        bus.put(keys.FRAME, keys.FRAME.worker_key(r, c, "recognition-0"), msgpack.packb(nan_depth))
+        for payload in (bad, nan_depth):
+            time.sleep(0.1)
+            bus.put(keys.FRAME, keys.FRAME.worker_key(r, c, "recognition-0"), msgpack.packb(payload))
+        full_h, full_w = (
+            480,
+            640,
+        )  # the camera's size: a detection whose mask is empty (a packed mask is small)
         empty = m.Detections(
             header=m.make_header(m.Detections.SCHEMA, r, c, 10_000, time.time_ns()),
-            image_width=w,
-            image_height=h,
+            image_width=full_w,
+            image_height=full_h,
             instances=[
                 m.Instance(
                     box_xyxy=np.zeros(4, np.float32),
                     score=0.5,
-                    mask=m.PackedMask.from_full(np.zeros((h, w), bool)),
+                    mask=m.PackedMask.from_full(np.zeros((full_h, full_w), bool)),
                 )
             ],
-            intrinsics=intr,
+            intrinsics=m.CameraIntrinsics(
+                fx=615.0, fy=615.0, cx=320.0, cy=240.0, width=full_w, height=full_h
+            ),
         )
+        time.sleep(0.1)
         bus.put(keys.DETECTIONS, keys.DETECTIONS.worker_key(r, c, "cloud_processing-0"), codec.encode(empty))
-        time.sleep(2.0)
+        off = opts.metrics_offset
+
+        def counts() -> tuple[dict, float]:
+            bad_counts = {
+                s: total(scrape(metrics_port(s, 0, off)), "pomona_bad_messages_total")
+                for s in (
+                    "recognition",
+                    "cloud_processing",
+                    "grasp_estimation",
+                    "pose_consumer",
+                    "arm_controller",
+                )
+            }
+            cloud = scrape(metrics_port("cloud_processing", 0, off))
+            return bad_counts, total(cloud, "pomona_fruits_rejected_total", reason="empty_mask")
+
+        # Counted on arrival; poll (not a fixed sleep) so a loaded box only takes longer.
+        deadline = time.monotonic() + 20.0
+        while True:
+            bad_counts, empty_masks = counts()
+            done = all(v >= 1 for v in bad_counts.values()) and bad_counts["recognition"] >= 3
+            if (done and empty_masks >= 1) or time.monotonic() > deadline:
+                break
+            time.sleep(0.2)
     finally:
         bus.close()
-    off = opts.metrics_offset
-    bad_counts = {
-        s: total(scrape(metrics_port(s, 0, off)), "pomona_bad_messages_total")
-        for s in ("recognition", "cloud_processing", "grasp_estimation", "pose_consumer", "arm_controller")
-    }
     assert all(v >= 1 for v in bad_counts.values()), bad_counts
-    assert bad_counts["recognition"] >= 3  # garbage, wrong shape, NaN/float depth
-    cloud = scrape(metrics_port("cloud_processing", 0, off))
-    assert total(cloud, "pomona_fruits_rejected_total", reason="empty_mask") >= 1
+    assert bad_counts["recognition"] >= 3, bad_counts  # garbage, wrong shape, NaN/float depth
+    assert empty_masks >= 1
     assert not pipe.dead(), [p.instance for p in pipe.dead()]
     assert all(obs.live.get(s, 0) >= 1 for s in expected_instances(opts)), dict(obs.live)
 
