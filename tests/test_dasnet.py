@@ -180,6 +180,29 @@ def test_mask_iou_and_its_box_ellipse_baseline():
     assert t.ellipse_ious[0] == pytest.approx(1.0)
 
 
+def test_surface_share_counts_the_mask_pixels_on_the_apple_sphere():
+    from services.offline.eval_recognition import Spheres, surface_share
+
+    H = W = 64
+    f, c = 100.0, 31.5
+    yy, xx = np.mgrid[:H, :W]
+    centre, radius = np.array([0.0, 0.0, 1.0]), 0.1
+    # depth of the sphere's front surface where the ray hits it, else a wall at 1.5 m (a leaf behind it)
+    dx, dy = (xx - c) / f, (yy - c) / f
+    a = dx**2 + dy**2 + 1
+    # ray t * (dx, dy, 1) meets the sphere where a t^2 - 2 t + (1 - r^2) = 0 (its centre is on the axis at 1 m)
+    under = 1 - a * (1 - radius**2)
+    disc = under >= 0
+    t = np.where(disc, (1 - np.sqrt(np.clip(under, 0, None))) / a, 1.5)
+    depth = t.astype(np.float32)
+    spheres = Spheres(depth, f, f, c, c, centre[None], np.array([radius]))
+    assert surface_share(disc, 0, 0, spheres, 0) == pytest.approx(1.0)
+    whole = np.ones((H, W), bool)  # the apple and the wall around it
+    assert surface_share(whole, 0, 0, spheres, 0) == pytest.approx(disc.mean(), abs=1e-6)
+    assert surface_share(~disc, 0, 0, spheres, 0) == pytest.approx(0.0)
+    assert surface_share(np.zeros((4, 4), bool), 0, 0, spheres, 0) is None
+
+
 def test_real_data_split_has_no_photo_in_both():
     root = data_dir() / "applebbch81"
     if not (root / "images").is_dir():

@@ -112,6 +112,36 @@ def test_a_mask_only_leg_changes_nothing_but_the_mask_branch():
         freeze_except(Dasnet(TINY), ["heads.9.mask"])
 
 
+def test_a_conv_mask_head_starts_from_sprnet_weights_and_keeps_their_boxes(tmp_path: Path):
+    """net.mask_head = "conv": --init from a model with the SPRNet head leaves only the new mask layers
+    fresh, boxes and scores are those of the source weights, and the export still matches torch."""
+    import dataclasses
+
+    from exporters.dasnet import export
+    from exporters.dasnet.model import Dasnet, DasnetExport
+    from exporters.dasnet.train import load_init
+
+    torch.manual_seed(0)
+    source = Dasnet(TINY).eval()
+    conv_cfg = dataclasses.replace(TINY, mask_head="conv", mask_convs=2, mask_channels=8)
+    net = Dasnet(conv_cfg).eval()
+    prefixes = ["heads.0.mask", "heads.1.mask", "heads.2.mask"]
+    fresh = load_init(net, source.state_dict(), prefixes)
+    assert fresh and all(any(k.startswith(p) for p in prefixes) for k in fresh), fresh
+    x = torch.randn(1, 3, 128, 128)
+    with torch.no_grad():
+        for (b0, c0, m0), (b1, c1, m1) in zip(source(x), net(x)):
+            assert torch.equal(b0, b1) and torch.equal(c0, c1)
+            assert m1.shape == m0.shape  # the same M x M grid per cell: the runtime is unchanged
+    with pytest.raises(ValueError, match="does not train"):
+        load_init(Dasnet(conv_cfg), source.state_dict(), [])  # nothing may start fresh untrained
+    wrap = DasnetExport(net).eval()
+    path = tmp_path / "conv_mask.onnx"
+    export.to_onnx(wrap, 128, path)
+    diff = export.parity(wrap, path, 128, n=2)
+    assert diff["mask_logits"] < 1e-3 and diff["boxes"] < 1e-2, diff
+
+
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     """(ONNX path, the torch DasnetExport it came from), random weights, with metadata."""

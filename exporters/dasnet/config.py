@@ -22,6 +22,13 @@ class NetConfig:
     head_channels: int = 256
     mask_size: int = 16  # SPRNet mask: mask_size x mask_size logits reconstructed from one pixel's vector
     mask_hidden: int = 128
+    # "sprnet": the mask from the single pixel's vector of the head stem it shares with the boxes (the shipped
+    # models). "conv": its own layers on the level's ASPP output (a 1x1 to mask_channels, then mask_convs 3x3
+    # convolutions with dilations 1, 2, ...), so a cell's mask sees the apple around it and can be trained
+    # alone (train.trainable = heads.*.mask) while the boxes and scores stay bit-identical.
+    mask_head: str = "sprnet"
+    mask_convs: int = 3
+    mask_channels: int = 32
     num_classes: int = 1
     input_size: int = 320  # square network input, pixels (letterboxed)
     # The paper's anchors (32/80/160 px on C3/C4/C5) are for an image of anchor_ref_px; they scale with

@@ -136,16 +136,30 @@ class ASPP(nn.Module):
         return self.fuse(torch.cat([b(x) for b in self.branches], 1)) + x
 
 
+MASK_HEADS = ("sprnet", "conv")
+
+
 class InstanceBranch(nn.Module):
-    def __init__(self, c_in: int, c: int, num_classes: int, mask_size: int, mask_hidden: int):
+    def __init__(self, c_in: int, c: int, num_classes: int, mask_size: int, mask_hidden: int, cfg: NetConfig):
         super().__init__()
+        if cfg.mask_head not in MASK_HEADS:
+            raise ValueError(f"net.mask_head={cfg.mask_head!r}: one of {MASK_HEADS}")
         self.stem = conv_bn(c_in, c, 3)
         self.box = nn.Conv2d(c, 5, 1)
         self.cls = nn.Conv2d(c, num_classes, 1)
         # SPRNet: the mask comes from the single pixel's feature vector (1x1 = a per-pixel fully connected
-        # decoder), not from pooled box features.
+        # decoder), not from pooled box features. "conv" puts its own 3x3 stack before that decoder, on the
+        # level's input rather than the box stem, so the cell sees its neighbourhood (the apple's outline).
+        self.mask_from_stem = cfg.mask_head == "sprnet"
+        layers: list[nn.Module] = []
+        c_mask = c
+        if not self.mask_from_stem:
+            # a 1x1 to mask_channels first: the 3x3s run on every cell of every level, so they stay narrow
+            c_mask = cfg.mask_channels
+            layers.append(conv_bn(c_in, c_mask, 1))
+            layers += [conv_bn(c_mask, c_mask, 3, dilation=i + 1) for i in range(cfg.mask_convs)]
         self.mask = nn.Sequential(
-            conv_bn(c, mask_hidden, 1), nn.Conv2d(mask_hidden, mask_size * mask_size, 1)
+            *layers, conv_bn(c_mask, mask_hidden, 1), nn.Conv2d(mask_hidden, mask_size * mask_size, 1)
         )
         prior = -math.log((1 - 0.01) / 0.01)
         nn.init.constant_(self.box.bias, 0.0)
@@ -155,7 +169,7 @@ class InstanceBranch(nn.Module):
 
     def forward(self, x):
         h = self.stem(x)
-        return self.box(h), self.cls(h), self.mask(h)
+        return self.box(h), self.cls(h), self.mask(h if self.mask_from_stem else x)
 
 
 class Dasnet(nn.Module):
@@ -167,7 +181,7 @@ class Dasnet(nn.Module):
         self.aspp = nn.ModuleList(ASPP(cfg.fpn_channels, cfg.aspp_dilations) for _ in STRIDES)
         self.heads = nn.ModuleList(
             InstanceBranch(
-                cfg.fpn_channels, cfg.head_channels, cfg.num_classes, cfg.mask_size, cfg.mask_hidden
+                cfg.fpn_channels, cfg.head_channels, cfg.num_classes, cfg.mask_size, cfg.mask_hidden, cfg
             )
             for _ in STRIDES
         )

@@ -141,6 +141,24 @@ def freeze_except(model, prefixes: list[str]) -> list:
     ]
 
 
+def load_init(model, state: dict, trainable: list[str]) -> list[str]:
+    """Load ``--init`` weights. Layers that the config adds or reshapes (a new mask head) keep their fresh
+    initialisation, but only where they are trained (``train.trainable``); anything else must match.
+    Returns the names of the tensors left fresh."""
+    own = model.state_dict()
+    fits = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
+    fresh = sorted(set(own) - set(fits))
+    if fresh:
+        untrained = [k for k in fresh if not (trainable and any(k.startswith(p) for p in trainable))]
+        if untrained:
+            raise ValueError(
+                f"--init weights lack or mis-shape {len(untrained)} tensors that this config does not train, "
+                f"e.g. {untrained[:3]}"
+            )
+    model.load_state_dict(fits, strict=False)
+    return fresh
+
+
 def validate(model_eval, val_samples, cfg, max_images: int = 0):
     """EMA model through the SAME letterbox + postprocess as the runtime; returns best-threshold metrics
     (all validation crops together, and per photo set when there are several)."""
@@ -257,8 +275,10 @@ def run(args: argparse.Namespace) -> int:
         ck0 = torch.load(args.init, map_location="cpu", weights_only=False)
         state = ck0.get("weights_fp16") or ck0.get("ema") or ck0["model"]
         state = {k: (v.float() if v.is_floating_point() else v) for k, v in state.items()}
-        model.load_state_dict(state)
-        ema.load_state_dict(state)
+        fresh = load_init(model, state, tc.trainable)
+        load_init(ema, state, tc.trainable)
+        if fresh:
+            print(f"--init: {len(fresh)} tensors of the trained layers start fresh (e.g. {fresh[0]})")
         history = [
             *list(ck0.get("history", [])),
             {

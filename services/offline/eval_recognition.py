@@ -54,6 +54,43 @@ def box_ellipse(box_xyxy: np.ndarray, y0: int, x0: int, height: int, width: int)
     return xs[None, :] ** 2 + ys[:, None] ** 2 <= 1.0
 
 
+SURFACE_TOL_M = (
+    0.005  # a mask pixel is "on the apple" when its 3-D point lies this close to the apple's sphere
+)
+
+
+@dataclass
+class Spheres:
+    """Synthetic truth for the surface share: ``depth_m`` (H, W) float32 exact depth (0 = no hit), the
+    pinhole intrinsics (px) and each GT apple's sphere, ``centres_m`` (K, 3) and ``radii_m`` (K,), camera frame."""
+
+    depth_m: np.ndarray
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    centres_m: np.ndarray
+    radii_m: np.ndarray
+
+
+def surface_share(mask: np.ndarray, y0: int, x0: int, spheres: Spheres, k: int) -> float | None:
+    """Share of a box-local (h, w) bool mask's depth pixels whose 3-D point lies within SURFACE_TOL_M of GT
+    apple ``k``'s sphere: what the cloud stage would keep as the apple, versus leaf, branch and neighbour
+    points. None when the mask has no pixel with depth."""
+    h, w = mask.shape
+    z = spheres.depth_m[y0 : y0 + h, x0 : x0 + w]
+    sel = mask[: z.shape[0], : z.shape[1]] & (z > 0)
+    if not sel.any():
+        return None
+    vs, us = np.nonzero(sel)
+    zz = z[vs, us].astype(np.float64)
+    pts = np.stack(
+        [(us + x0 - spheres.cx) * zz / spheres.fx, (vs + y0 - spheres.cy) * zz / spheres.fy, zz], 1
+    )
+    dist = np.abs(np.linalg.norm(pts - spheres.centres_m[k], axis=1) - spheres.radii_m[k])
+    return float(np.mean(dist <= SURFACE_TOL_M))
+
+
 def match(pred_boxes: np.ndarray, pred_scores: np.ndarray, gt_boxes: np.ndarray, iou_thr: float = IOU_MATCH):
     """Greedy by descending score: each prediction takes the unmatched GT of highest IoU >= iou_thr.
 
@@ -87,6 +124,10 @@ class Tally:
     # baseline: the ellipse inscribed in the same predicted box, scored the same way. A mask branch that
     # is no better than this has learned the box, not the apple's visible shape.
     ellipse_ious: list[float] = field(default_factory=list)
+    # per true positive with synthetic truth: share of the mask's (and the ellipse's) depth pixels on the
+    # apple's sphere (surface_share)
+    mask_on_apple: list[float] = field(default_factory=list)
+    ellipse_on_apple: list[float] = field(default_factory=list)
     gt_side_px: list[np.ndarray] = field(default_factory=list)  # sqrt(box area) of each GT
     gt_on_edge: list[np.ndarray] = field(default_factory=list)  # GT box touches the image border
     gt_found: list[np.ndarray] = field(default_factory=list)
@@ -101,10 +142,12 @@ class Tally:
         gt_masks=None,
         image_hw=None,
         gt_on_edge=None,
+        spheres: Spheres | None = None,
     ) -> None:
         """``pred_masks``: one ``BoxMask`` per prediction (model.RecognitionResult.masks); ``gt_masks``
         (K, H, W) bool, one per GT box. ``gt_on_edge`` (K,) bool overrides the border flags ``image_hw``
-        would give (e.g. the border of the crop an apple came from, inside a composed frame)."""
+        would give (e.g. the border of the crop an apple came from, inside a composed frame). ``spheres``:
+        synthetic truth for the share of mask pixels on the apple (with masks only)."""
         tp, s, gi, order = match(pred_boxes, pred_scores, gt_boxes)
         found = np.zeros(len(gt_boxes), bool)
         found[gi[gi >= 0]] = True
@@ -132,6 +175,12 @@ class Tally:
                 ell = box_ellipse(pred_boxes[order[k]], pm.y0, pm.x0, pm.height, pm.width)
                 self.mask_ious.append(_box_local_iou(pm.mask, pm.y0, pm.x0, gm))
                 self.ellipse_ious.append(_box_local_iou(ell, pm.y0, pm.x0, gm))
+                if spheres is not None:
+                    on_mask = surface_share(pm.mask, pm.y0, pm.x0, spheres, int(gi[k]))
+                    on_ell = surface_share(ell, pm.y0, pm.x0, spheres, int(gi[k]))
+                    if on_mask is not None and on_ell is not None:
+                        self.mask_on_apple.append(on_mask)
+                        self.ellipse_on_apple.append(on_ell)
 
     def at(self, threshold: float) -> dict[str, float]:
         s = np.concatenate(self.scores) if self.scores else np.zeros(0)
@@ -273,7 +322,7 @@ def _iter_yolo(args, meta):
     for img_p, lab_p in pairs:
         img = read_rgb(img_p)
         boxes, _ = read_yolo_labels(lab_p, img.shape[1], img.shape[0])
-        yield img, boxes, None, None
+        yield img, boxes, None, None, None
 
 
 def parse_sizes(text: str, option: str = "--canvas") -> list[tuple[int, int]]:
@@ -615,7 +664,18 @@ def _iter_synth(args):
         f = render_frame(SceneConfig(camera=cam), args.synthetic_seed + k)
         boxes = np.asarray([a.box_xyxy for a in f.apples], np.float32).reshape(-1, 4)
         masks = np.stack([f.instance_ids == i + 1 for i in range(len(f.apples))]) if len(f.apples) else None
-        yield f.color, boxes, masks, (f.depth_mm, cam.fx)
+        spheres = None
+        if f.depth_true_m is not None:
+            spheres = Spheres(
+                f.depth_true_m,
+                cam.fx,
+                cam.fy,
+                cam.cx,
+                cam.cy,
+                np.asarray([a.centre_m for a in f.apples], np.float64).reshape(-1, 3),
+                np.asarray([a.radius_m for a in f.apples], np.float64),
+            )
+        yield f.color, boxes, masks, (f.depth_mm, cam.fx), spheres
 
 
 def run(args: argparse.Namespace) -> int:
@@ -660,7 +720,7 @@ def run(args: argparse.Namespace) -> int:
     kept_images: list[tuple[np.ndarray, np.ndarray]] = []
     tally, tally_thr = Tally(), Tally()
     gallery = FalsePositiveGallery() if args.fp_gallery else None
-    for img, gt, gt_masks, depth_fx in tqdm(it, total=total, desc="eval recognition", unit="img"):
+    for img, gt, gt_masks, depth_fx, spheres in tqdm(it, total=total, desc="eval recognition", unit="img"):
         if sizes or zooms:
             kept_images.append((img, gt))
         res = detect_fn(img, gt, gt_masks is not None, depth_fx)
@@ -673,6 +733,7 @@ def run(args: argparse.Namespace) -> int:
             [res.masks[i] for i in np.nonzero(k)[0]] if gt_masks is not None else None,
             gt_masks,
             image_hw=img.shape[:2],
+            spheres=spheres,
         )
         if gallery is not None:
             gallery.add(img, res.boxes_xyxy[k], res.scores[k], gt)
@@ -689,6 +750,11 @@ def run(args: argparse.Namespace) -> int:
         "iou_mask_box_ellipse_baseline": float(np.mean(tally_thr.ellipse_ious))
         if tally_thr.ellipse_ious
         else None,
+        "mask_points_on_apple": float(np.mean(tally_thr.mask_on_apple)) if tally_thr.mask_on_apple else None,
+        "mask_points_on_apple_box_ellipse_baseline": float(np.mean(tally_thr.ellipse_on_apple))
+        if tally_thr.ellipse_on_apple
+        else None,
+        "mask_points_on_apple_tol_m": SURFACE_TOL_M,
         "images": tally.images,
         "instances": tally.n_gt,
         "detections": m["detections"],
@@ -737,6 +803,12 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"IoU_mask of the ellipse inscribed in each predicted box (baseline): "
             f"{out['iou_mask_box_ellipse_baseline']:.3f}"
+        )
+    if out["mask_points_on_apple"] is not None:
+        print(
+            f"mask depth pixels within {SURFACE_TOL_M * 1000:.0f} mm of the apple's true sphere: "
+            f"{out['mask_points_on_apple']:.3f} (the ellipse in the same box: "
+            f"{out['mask_points_on_apple_box_ellipse_baseline']:.3f})"
         )
     if args.sweep:
         for t, v in out["sweep"].items():
