@@ -211,3 +211,16 @@ def test_real_data_split_has_no_photo_in_both():
     cfg = load_config("small")
     tr, va = split_by_photo(names, cfg.train.val_photos, cfg.train.split_seed)
     assert len(tr) + len(va) == len({photo_id(n) for n in names}) and not set(tr) & set(va)
+
+
+def test_lookalike_tally_counts_what_a_detection_fires_on():
+    from services.offline.eval_recognition import LookalikeTally
+
+    t = LookalikeTally()
+    dets = np.array([[10, 10, 30, 30], [100, 100, 110, 110]], np.float32)
+    t.add([("ball", (11, 11, 31, 31)), ("tag", (200, 200, 240, 220)), ("ball", (100, 100, 140, 140))], dets)
+    t.add([("tag", (0, 0, 20, 10))], np.zeros((0, 4), np.float32))
+    r = t.report()
+    assert r["ball"] == {"pasted": 2, "fired": 1, "rate": 0.5}  # the second ball's IoU is 100/1600
+    assert r["tag"]["fired"] == 0 and r["tag"]["pasted"] == 2
+    assert r["all"]["pasted"] == 4 and r["all"]["fired"] == 1

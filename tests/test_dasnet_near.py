@@ -11,9 +11,9 @@ import pytest
 
 from exporters.dasnet.config import AugConfig, load_config
 from exporters.dasnet.data import Sample, augment
-from exporters.dasnet.negatives import KINDS, paste_hard_negatives
 from exporters.dasnet.train import parse_deadline, real_sets, split_metadata
 from services.offline.datasets import split_photos, split_sets
+from services.offline.lookalikes import KINDS, paste_hard_negatives
 
 
 def _one_apple(side: int = 60) -> Sample:

@@ -209,8 +209,8 @@ def run(args: argparse.Namespace) -> int:
     from exporters.dasnet.data import assign, augment, load_real, load_synth_cache, mosaic
     from exporters.dasnet.loss import dasnet_loss
     from exporters.dasnet.model import STRIDES, Dasnet, count_parameters, normalise
-    from exporters.dasnet.negatives import paste_hard_negatives
     from services.offline.datasets import split_sets
+    from services.offline.lookalikes import paste_hard_negatives
     from services.runtime.paths import data_dir
 
     cfg = load_config(args.config)

@@ -54,9 +54,8 @@ def box_ellipse(box_xyxy: np.ndarray, y0: int, x0: int, height: int, width: int)
     return xs[None, :] ** 2 + ys[:, None] ** 2 <= 1.0
 
 
-SURFACE_TOL_M = (
-    0.005  # a mask pixel is "on the apple" when its 3-D point lies this close to the apple's sphere
-)
+# a mask pixel is "on the apple" when its 3-D point lies this close to the apple's sphere
+SURFACE_TOL_M = 0.005
 
 
 @dataclass
@@ -287,6 +286,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=Path,
         default=None,
         help="folder of frames with no apples (e.g. ../shared/data/rgbd/redwood/color): false positives per frame",
+    )
+    parser.add_argument(
+        "--lookalikes",
+        type=int,
+        default=0,
+        help="also paste up to N synthetic look-alikes (tags, posts, balls, yellow leaves; seeded per image) "
+        "onto each image away from its apples, and count per kind how many a detection fires on",
     )
     parser.add_argument("--plot", type=Path, default=None, help="write the F1-vs-threshold curve (PNG) here")
     parser.add_argument(
@@ -525,6 +531,33 @@ def negatives_report(model, folder: Path, thr: float) -> dict[str, object]:
     }
 
 
+LOOKALIKE_HIT_IOU = 0.3  # a detection this close to a pasted look-alike's box counts as firing on it
+LOOKALIKE_SEED = 190000  # + image index: the same look-alikes in the same places for every model
+
+
+@dataclass
+class LookalikeTally:
+    """Per kind of pasted look-alike: how many were pasted and how many a detection at the threshold fired on."""
+
+    pasted: dict[str, int] = field(default_factory=dict)
+    fired: dict[str, int] = field(default_factory=dict)
+
+    def add(self, placed: list[tuple[str, tuple[int, int, int, int]]], det_boxes: np.ndarray) -> None:
+        for kind, bx in placed:
+            self.pasted[kind] = self.pasted.get(kind, 0) + 1
+            if len(det_boxes) and box_iou(np.asarray([bx], np.float32), det_boxes).max() >= LOOKALIKE_HIT_IOU:
+                self.fired[kind] = self.fired.get(kind, 0) + 1
+
+    def report(self) -> dict[str, dict[str, float]]:
+        out = {}
+        for kind in sorted(self.pasted):
+            n, f = self.pasted[kind], self.fired.get(kind, 0)
+            out[kind] = {"pasted": n, "fired": f, "rate": f / n}
+        n, f = sum(self.pasted.values()), sum(self.fired.values())
+        out["all"] = {"pasted": n, "fired": f, "rate": f / n if n else 0.0}
+        return out
+
+
 def plot_sweep(tally: Tally, thr: float, path: Path, title: str) -> None:
     """F1, precision and recall over the score threshold as a PNG (drawn with OpenCV: no plotting stack on
     the box)."""
@@ -718,6 +751,7 @@ def run(args: argparse.Namespace) -> int:
         return r
 
     kept_images: list[tuple[np.ndarray, np.ndarray]] = []
+    lookalikes, lookalikes_images = LookalikeTally(), 0
     tally, tally_thr = Tally(), Tally()
     gallery = FalsePositiveGallery() if args.fp_gallery else None
     for img, gt, gt_masks, depth_fx, spheres in tqdm(it, total=total, desc="eval recognition", unit="img"):
@@ -737,6 +771,15 @@ def run(args: argparse.Namespace) -> int:
         )
         if gallery is not None:
             gallery.add(img, res.boxes_xyxy[k], res.scores[k], gt)
+        if args.lookalikes:
+            from services.offline.lookalikes import paste_hard_negatives
+
+            rng = np.random.default_rng(LOOKALIKE_SEED + lookalikes_images)
+            lookalikes_images += 1
+            side = (12.0 / model.frame_scale, 120.0 / model.frame_scale)  # frame px of the training's range
+            pasted, placed = paste_hard_negatives(img, gt, rng, args.lookalikes, side_px=side)
+            r2 = detect_fn(pasted, gt, False, depth_fx)
+            lookalikes.add(placed, r2.boxes_xyxy[r2.scores >= thr])
     m = tally_thr.at(thr)
     out = {
         "model": str(path),
@@ -779,6 +822,12 @@ def run(args: argparse.Namespace) -> int:
         out["near"] = near_report(
             detect_fn, kept_images, zooms, parse_sizes(args.zoom_canvas, "--zoom-canvas"), thr
         )
+    if args.lookalikes:
+        out["lookalikes"] = {
+            "per_image": args.lookalikes,
+            "hit_iou": LOOKALIKE_HIT_IOU,
+            **lookalikes.report(),
+        }
     if args.negatives:
         model.score_threshold = thr
         out["no_apples"] = negatives_report(model, args.negatives, thr)
@@ -803,6 +852,16 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"IoU_mask of the ellipse inscribed in each predicted box (baseline): "
             f"{out['iou_mask_box_ellipse_baseline']:.3f}"
+        )
+    if "lookalikes" in out:
+        la = out["lookalikes"]
+        print(
+            "look-alikes fired on (pasted, a detection at IoU >= 0.3): "
+            + ", ".join(
+                f"{k} {v['fired']}/{v['pasted']} ({v['rate']:.3f})"
+                for k, v in la.items()
+                if isinstance(v, dict)
+            )
         )
     if out["mask_points_on_apple"] is not None:
         print(

@@ -1,6 +1,7 @@
-"""Synthetic look-alikes pasted onto training views as background (issue #19): white plant tags, posts,
-yellow-green balls (a tennis ball in the tree) and yellow leaves, the things the shipped model takes for
-apples. They carry no box, so every detection on them is a false positive the loss punishes.
+"""Synthetic look-alikes pasted onto views as background (issue #19): white plant tags, posts, yellow-green
+balls (a tennis ball in the tree) and yellow leaves, the things the shipped model takes for apples. They carry
+no box: in training (exporters.dasnet.train) every detection on them is a false positive the loss punishes;
+``eval recognition --lookalikes N`` counts how often a model fires on them, by kind.
 
 Pure numpy + OpenCV. A look-alike is placed where it covers at most ``max_cover`` of any labelled apple's
 box, so the labels stay true.
