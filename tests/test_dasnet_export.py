@@ -112,8 +112,8 @@ def test_a_mask_only_leg_changes_nothing_but_the_mask_branch():
         freeze_except(Dasnet(TINY), ["heads.9.mask"])
 
 
-def test_a_conv_mask_head_starts_from_sprnet_weights_and_keeps_their_boxes(tmp_path: Path):
-    """net.mask_head = "conv": --init from a model with the SPRNet head leaves only the new mask layers
+def test_a_prototype_mask_head_starts_from_sprnet_weights_and_keeps_their_boxes(tmp_path: Path):
+    """net.mask_head = "protos": --init from a model with the SPRNet head leaves only the new mask layers
     fresh, boxes and scores are those of the source weights, and the export still matches torch."""
     import dataclasses
 
@@ -123,20 +123,20 @@ def test_a_conv_mask_head_starts_from_sprnet_weights_and_keeps_their_boxes(tmp_p
 
     torch.manual_seed(0)
     source = Dasnet(TINY).eval()
-    conv_cfg = dataclasses.replace(TINY, mask_head="conv", mask_convs=2, mask_channels=8)
+    conv_cfg = dataclasses.replace(TINY, mask_head="protos", mask_protos=4, mask_channels=8, proto_channels=8)
     net = Dasnet(conv_cfg).eval()
-    prefixes = ["heads.0.mask", "heads.1.mask", "heads.2.mask"]
+    prefixes = ["protos", "heads.0.mask", "heads.1.mask", "heads.2.mask"]
     fresh = load_init(net, source.state_dict(), prefixes)
     assert fresh and all(any(k.startswith(p) for p in prefixes) for k in fresh), fresh
     x = torch.randn(1, 3, 128, 128)
     with torch.no_grad():
-        for (b0, c0, m0), (b1, c1, m1) in zip(source(x), net(x)):
+        for (b0, c0, _m0), (b1, c1, m1) in zip(source(x), net(x)):
             assert torch.equal(b0, b1) and torch.equal(c0, c1)
-            assert m1.shape == m0.shape  # the same M x M grid per cell: the runtime is unchanged
+            assert m1.shape[1] == 4  # coefficients per cell
     with pytest.raises(ValueError, match="does not train"):
         load_init(Dasnet(conv_cfg), source.state_dict(), [])  # nothing may start fresh untrained
     wrap = DasnetExport(net).eval()
-    path = tmp_path / "conv_mask.onnx"
+    path = tmp_path / "proto_mask.onnx"
     export.to_onnx(wrap, 128, path)
     diff = export.parity(wrap, path, 128, n=2)
     assert diff["mask_logits"] < 1e-3 and diff["boxes"] < 1e-2, diff
@@ -245,6 +245,60 @@ def test_dynamic_export_runs_whole_frames_at_the_model_scale(tmp_path: Path):
     assert len(res.masks) == len(res)
     assert all(bm.y0 + bm.height <= 720 and bm.x0 + bm.width <= 1280 for bm in res.masks)
     assert (res.boxes_xyxy[:, [0, 2]] <= 1280).all() and (res.boxes_xyxy[:, [1, 3]] <= 720).all()
+
+
+def test_prototype_masks_are_sampled_alike_in_training_and_at_runtime():
+    """The loss's torch sampler and the runtime's numpy one give the same M x M logits (a box partly
+    outside the prototype map included), so what training fits is what the service pastes."""
+    from exporters.dasnet.model import proto_grid_logits
+    from services.recognition.model import grid_logits_from_protos
+
+    rng = np.random.default_rng(0)
+    K, Hp, Wp, M = 5, 24, 32, 16
+    protos = rng.normal(size=(1, K, Hp, Wp)).astype(np.float32)
+    boxes = np.array(
+        [[10, 12, 70, 60], [100, 5, 140, 90], [-8, 80, 20, 110], [3.5, 4.25, 9.0, 11.5]], np.float32
+    )
+    coeffs = rng.normal(size=(len(boxes), K)).astype(np.float32)
+    ref = proto_grid_logits(
+        torch.from_numpy(protos),
+        torch.zeros(len(boxes), dtype=torch.int64),
+        torch.from_numpy(boxes),
+        torch.from_numpy(coeffs),
+        M,
+    ).numpy()
+    got = grid_logits_from_protos(boxes, coeffs, protos[0], 4, M)
+    assert got.shape == (len(boxes), M * M) and got.dtype == np.float32
+    np.testing.assert_allclose(got, ref, atol=1e-4)
+    assert grid_logits_from_protos(boxes[:0], coeffs[:0], protos[0], 4, M).shape == (0, M * M)
+
+
+def test_a_prototype_mask_model_exports_and_runs_whole_frames(tmp_path: Path):
+    import dataclasses
+
+    from exporters.dasnet import export
+    from exporters.dasnet.model import Dasnet, DasnetExport
+    from exporters.onnx_common import write_metadata
+
+    torch.manual_seed(0)
+    cfg = _tiny_cfg()
+    cfg.net = dataclasses.replace(
+        TINY, image_scale=0.8, mask_head="protos", mask_protos=4, mask_channels=8, proto_channels=8
+    )
+    wrap = DasnetExport(Dasnet(cfg.net).eval()).eval()
+    path = tmp_path / "tiny_protos.onnx"
+    export.to_onnx(wrap, cfg.net.input_size, path, dynamic=True)
+    diff = export.parity(wrap, path, 128, n=2)
+    assert set(diff) == {"boxes", "scores", "class_ids", "mask_logits", "mask_protos"}
+    assert diff["mask_protos"] < 1e-3 and diff["mask_logits"] < 1e-3, diff
+    write_metadata(path, export.metadata(cfg, None, 0.0, None))
+    model = DasnetModel.load(path, intra_op_threads=1, score_threshold=0.0)
+    assert model.proto_stride == 4
+    (b, s, _c, grid), _ = model.raw(np.zeros((480, 640, 3), np.uint8))
+    assert grid.shape == (len(b), 8 * 8) and len(s) == len(b)
+    res = model.detect(np.random.default_rng(1).integers(0, 256, (480, 640, 3), dtype=np.uint8))
+    assert len(res) > 0 and len(res.masks) == len(res)
+    assert all(bm.y0 + bm.height <= 480 and bm.x0 + bm.width <= 640 for bm in res.masks)
 
 
 def test_weights_recovered_from_the_onnx_file_reproduce_it(tmp_path: Path):

@@ -23,12 +23,15 @@ class NetConfig:
     mask_size: int = 16  # SPRNet mask: mask_size x mask_size logits reconstructed from one pixel's vector
     mask_hidden: int = 128
     # "sprnet": the mask from the single pixel's vector of the head stem it shares with the boxes (the shipped
-    # models). "conv": its own layers on the level's ASPP output (a 1x1 to mask_channels, then mask_convs 3x3
-    # convolutions with dilations 1, 2, ...), so a cell's mask sees the apple around it and can be trained
-    # alone (train.trainable = heads.*.mask) while the boxes and scores stay bit-identical.
+    # models). "protos" (YOLACT-style): mask_protos prototype maps at stride 4, from the backbone's first stage
+    # beside the upsampled finest level (proto_channels wide), and mask_protos coefficients per cell (a 1x1 of
+    # mask_channels from its level's input); a candidate's mask is the coefficients' combination of the
+    # prototypes over its box, sampled on the same M x M grid (the runtime does that for the candidates it
+    # keeps). It can be trained alone (train.trainable = protos, heads.*.mask): boxes and scores stay as they were.
     mask_head: str = "sprnet"
-    mask_convs: int = 3
+    mask_protos: int = 8
     mask_channels: int = 32
+    proto_channels: int = 32
     num_classes: int = 1
     input_size: int = 320  # square network input, pixels (letterboxed)
     # The paper's anchors (32/80/160 px on C3/C4/C5) are for an image of anchor_ref_px; they scale with

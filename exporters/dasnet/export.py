@@ -87,10 +87,15 @@ def to_onnx(wrap, input_size: int, path: Path, dynamic: bool = False) -> None:
 
     path.parent.mkdir(parents=True, exist_ok=True)
     dummy = torch.zeros(1, input_size, input_size, 3, dtype=torch.uint8)
+    names = ["boxes", "scores", "class_ids", "mask_logits"]
+    if wrap.net.protos is not None:
+        names.append("mask_protos")
     axes = None
     if dynamic:
         axes = {"image_u8": {1: "height", 2: "width"}}
         axes.update({k: {0: "candidates"} for k in ("boxes", "scores", "class_ids", "mask_logits")})
+        if wrap.net.protos is not None:
+            axes["mask_protos"] = {1: "proto_height", 2: "proto_width"}
     with torch.no_grad():
         torch.onnx.export(
             wrap,
@@ -99,7 +104,7 @@ def to_onnx(wrap, input_size: int, path: Path, dynamic: bool = False) -> None:
             opset_version=ONNX_OPSET,
             dynamo=False,
             input_names=["image_u8"],
-            output_names=["boxes", "scores", "class_ids", "mask_logits"],
+            output_names=names,
             dynamic_axes=axes,
         )
 
@@ -113,7 +118,7 @@ def parity(wrap, onnx_path: Path, input_size: int, n: int = 3, seed: int = 0) ->
     sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
     dynamic = not all(isinstance(d, int) for d in sess.get_inputs()[0].shape[1:3])
     rng = np.random.default_rng(seed)
-    worst = {"boxes": 0.0, "scores": 0.0, "class_ids": 0.0, "mask_logits": 0.0}
+    worst = {o.name: 0.0 for o in sess.get_outputs()}
     for i in range(n):
         h, w = (input_size, input_size) if not (dynamic and i % 2) else (input_size - 64, input_size + 96)
         x = rng.integers(0, 256, (1, h, w, 3), dtype=np.uint8)
@@ -146,6 +151,7 @@ def metadata(cfg, ck, score_threshold: float, metrics: dict | None, extra: dict 
         f"scaled by input_size / {cfg.net.anchor_ref_px:.0f}",
         "normalisation": {"mean_rgb": list(PIXEL_MEAN), "std_rgb": list(PIXEL_STD), "in_graph": True},
         "mask_size": cfg.net.mask_size,
+        "mask_head": cfg.net.mask_head,
         "score_threshold": score_threshold,
         "nms_iou": NMS_IOU,
         "max_detections": MAX_DETECTIONS,
@@ -153,6 +159,15 @@ def metadata(cfg, ck, score_threshold: float, metrics: dict | None, extra: dict 
         "git_revision": git_revision(),
         "config": cfg.to_dict(),
     }
+    if cfg.net.mask_head == "protos":
+        from exporters.dasnet.model import PROTO_STRIDE
+
+        meta["mask_proto_stride"] = PROTO_STRIDE
+        meta["mask_note"] = (
+            "mask_logits are K prototype coefficients per candidate; mask_protos (K, h/stride, w/stride); "
+            "a mask's M x M logits are the coefficients' sum of the prototypes sampled bilinearly at the grid "
+            "cells' centres over its box (services.recognition.model.grid_logits_from_protos)"
+        )
     if ck is not None:
         meta["training_data"] = {
             "real": "AppleBBCH81 dev subset (../shared/data/applebbch81)"

@@ -9,7 +9,7 @@ from torch.nn import functional as F  # noqa: N812  (the torch idiom)
 
 from exporters.dasnet.config import LossConfig
 from exporters.dasnet.data import Assignment
-from exporters.dasnet.model import STRIDES
+from exporters.dasnet.model import STRIDES, proto_grid_logits
 
 
 def focal_loss(logits, target, alpha: float, gamma: float):
@@ -45,8 +45,12 @@ def giou(a, b):
     return iou - (hull - union) / hull
 
 
-def dasnet_loss(outs, anchors, assigns: list[Assignment], gt_boxes, gt_masks, gt_mask_w, cfg: LossConfig):
-    """outs: model output per level; gt_boxes (G, 4), gt_masks (G, M*M), gt_mask_w (G,) over the batch.
+def dasnet_loss(
+    outs, anchors, assigns: list[Assignment], gt_boxes, gt_masks, gt_mask_w, cfg: LossConfig, protos=None
+):
+    """outs: model output per level; gt_boxes (G, 4), gt_masks (G, M*M), gt_mask_w (G,) over the batch;
+    ``protos`` (B, K, Hp, Wp) when the mask maps hold prototype coefficients (net.mask_head = "protos"): a
+    positive's mask logits are then its coefficients' prototypes sampled on the M x M grid of its GT box.
 
     Returns (total, parts dict of floats).
     """
@@ -77,6 +81,9 @@ def dasnet_loss(outs, anchors, assigns: list[Assignment], gt_boxes, gt_masks, gt
             l_cls = l_cls + F.binary_cross_entropy_with_logits(cls_logit, cls_t, reduction="sum")
             m_logit = mask[b, :, gy, gx]
             m_t = gt_masks[gt]
+            if protos is not None:
+                grid = round(m_t.shape[1] ** 0.5)
+                m_logit = proto_grid_logits(protos, b, gt_boxes[gt], m_logit, grid)
             bce = F.binary_cross_entropy_with_logits(m_logit, m_t, reduction="none").mean(1)
             p = torch.sigmoid(m_logit)
             dice = 1 - (2 * (p * m_t).sum(1) + 1) / (p.sum(1) + m_t.sum(1) + 1)

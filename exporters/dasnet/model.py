@@ -97,14 +97,16 @@ class ResNet(nn.Module):
             stages.append(nn.Sequential(*blocks))
         self.stages = nn.ModuleList(stages)
         self.out_channels = [width * 2**i * block.expansion for i in (1, 2, 3)]
+        self.c2_channels = width * block.expansion
 
     def forward(self, x):
+        """-> [C2, C3, C4, C5] (strides 4, 8, 16, 32)."""
         x = self.stem(x)
         feats = []
         for stage in self.stages:
             x = stage(x)
             feats.append(x)
-        return feats[1:]
+        return feats
 
 
 class FPN(nn.Module):
@@ -136,7 +138,23 @@ class ASPP(nn.Module):
         return self.fuse(torch.cat([b(x) for b in self.branches], 1)) + x
 
 
-MASK_HEADS = ("sprnet", "conv")
+MASK_HEADS = ("sprnet", "protos")
+PROTO_STRIDE = 4
+
+
+class ProtoNet(nn.Module):
+    """Mask prototypes at stride 4: the backbone's first stage (C2: edges and colour at the finest grid)
+    beside the finest level's ASPP output, upsampled. (B, K, H/4, W/4) logit maps, no activation."""
+
+    def __init__(self, c_c2: int, c_p3: int, c: int, k: int):
+        super().__init__()
+        self.reduce = conv_bn(c_c2 + c_p3, c, 1)
+        self.conv = conv_bn(c, c, 3)
+        self.out = nn.Conv2d(c, k, 1)
+
+    def forward(self, c2, p3):
+        up = F.interpolate(p3, scale_factor=2.0, mode="nearest")
+        return self.out(self.conv(self.reduce(torch.cat([c2, up], 1))))
 
 
 class InstanceBranch(nn.Module):
@@ -148,19 +166,17 @@ class InstanceBranch(nn.Module):
         self.box = nn.Conv2d(c, 5, 1)
         self.cls = nn.Conv2d(c, num_classes, 1)
         # SPRNet: the mask comes from the single pixel's feature vector (1x1 = a per-pixel fully connected
-        # decoder), not from pooled box features. "conv" puts its own 3x3 stack before that decoder, on the
-        # level's input rather than the box stem, so the cell sees its neighbourhood (the apple's outline).
+        # decoder), not from pooled box features. With prototypes the cell gives only their coefficients,
+        # from its level's input rather than the box stem (the boxes' weights can then stay frozen).
         self.mask_from_stem = cfg.mask_head == "sprnet"
-        layers: list[nn.Module] = []
-        c_mask = c
-        if not self.mask_from_stem:
-            # a 1x1 to mask_channels first: the 3x3s run on every cell of every level, so they stay narrow
-            c_mask = cfg.mask_channels
-            layers.append(conv_bn(c_in, c_mask, 1))
-            layers += [conv_bn(c_mask, c_mask, 3, dilation=i + 1) for i in range(cfg.mask_convs)]
-        self.mask = nn.Sequential(
-            *layers, conv_bn(c_mask, mask_hidden, 1), nn.Conv2d(mask_hidden, mask_size * mask_size, 1)
-        )
+        if self.mask_from_stem:
+            self.mask = nn.Sequential(
+                conv_bn(c, mask_hidden, 1), nn.Conv2d(mask_hidden, mask_size * mask_size, 1)
+            )
+        else:
+            self.mask = nn.Sequential(
+                conv_bn(c_in, cfg.mask_channels, 1), nn.Conv2d(cfg.mask_channels, cfg.mask_protos, 1)
+            )
         prior = -math.log((1 - 0.01) / 0.01)
         nn.init.constant_(self.box.bias, 0.0)
         with torch.no_grad():
@@ -185,12 +201,23 @@ class Dasnet(nn.Module):
             )
             for _ in STRIDES
         )
+        self.protos = (
+            ProtoNet(self.backbone.c2_channels, cfg.fpn_channels, cfg.proto_channels, cfg.mask_protos)
+            if cfg.mask_head == "protos"
+            else None
+        )
         self.register_buffer("anchors", torch.tensor(cfg.scaled_anchors_px(), dtype=torch.float32))
 
-    def forward(self, x):
-        """x float32 (B, 3, S, S) normalised -> list over levels of (box, cls, mask) raw maps."""
-        feats = self.fpn(self.backbone(x))
-        return [head(aspp(f)) for head, aspp, f in zip(self.heads, self.aspp, feats)]
+    def forward(self, x, with_protos: bool = False):
+        """x float32 (B, 3, S, S) normalised -> list over levels of (box, cls, mask) raw maps; with_protos:
+        (that list, prototypes (B, K, S/4, S/4) or None). With prototypes, a level's mask map holds K
+        coefficients per cell."""
+        c2, *c345 = self.backbone(x)
+        feats = [aspp(f) for aspp, f in zip(self.aspp, self.fpn(c345))]
+        levels = [head(f) for head, f in zip(self.heads, feats)]
+        if not with_protos:
+            return levels
+        return levels, (self.protos(c2, feats[0]) if self.protos is not None else None)
 
 
 def decode_level(box, cls, mask, stride: int, anchor):
@@ -224,7 +251,8 @@ class DasnetExport(nn.Module):
 
     Outputs (N = sum over levels of H_l * W_l candidates, before threshold/NMS):
       boxes (N, 4) float32 xyxy in network-input pixels; scores (N,) float32 in [0, 1];
-      class_ids (N,) int64; mask_logits (N, M*M) float32 (M x M grid over the box, row-major).
+      class_ids (N,) int64; mask_logits (N, M*M) float32 (M x M grid over the box, row-major), or with
+      prototypes (net.mask_head = "protos") (N, K) coefficients and a fifth output mask_protos (K, h/4, w/4).
     """
 
     def __init__(self, net: Dasnet):
@@ -236,8 +264,11 @@ class DasnetExport(nn.Module):
     def forward(self, image_u8):
         x = image_u8.permute(0, 3, 1, 2).to(torch.float32)
         x = (x - self.mean) * self.inv_std
-        boxes, scores, cls_id, masks = decode_all(self.net(x), self.net.anchors)
-        return boxes[0], scores[0], cls_id[0], masks[0]
+        levels, protos = self.net(x, with_protos=True)
+        boxes, scores, cls_id, masks = decode_all(levels, self.net.anchors)
+        if protos is None:
+            return boxes[0], scores[0], cls_id[0], masks[0]
+        return boxes[0], scores[0], cls_id[0], masks[0], protos[0]
 
 
 def normalise(images_u8_nhwc: torch.Tensor) -> torch.Tensor:
@@ -250,3 +281,22 @@ def normalise(images_u8_nhwc: torch.Tensor) -> torch.Tensor:
 
 def count_parameters(model: nn.Module, trainable_only: bool = False) -> int:
     return sum(p.numel() for p in model.parameters() if p.requires_grad or not trainable_only)
+
+
+def proto_grid_logits(protos, batch_idx, boxes_xyxy, coeffs, grid: int, stride: int = PROTO_STRIDE):
+    """The M x M mask logits of each box from the prototypes, as the runtime samples them
+    (``services.recognition.model.grid_logits_from_protos``): bilinear, border-clamped, at the grid cells'
+    centres. protos (B, K, Hp, Wp); batch_idx (P,) int64; boxes_xyxy (P, 4) network px; coeffs (P, K)
+    -> (P, M*M)."""
+    P = boxes_xyxy.shape[0]
+    t = (torch.arange(grid, dtype=boxes_xyxy.dtype) + 0.5) / grid
+    u = boxes_xyxy[:, 0:1] + t[None] * (boxes_xyxy[:, 2:3] - boxes_xyxy[:, 0:1])  # (P, M) network px
+    v = boxes_xyxy[:, 1:2] + t[None] * (boxes_xyxy[:, 3:4] - boxes_xyxy[:, 1:2])
+    Hp, Wp = protos.shape[-2:]
+    xn = (
+        2 * u / (stride * Wp) - 1
+    )  # align_corners=False: proto cell j's centre is network px (j + 0.5) * stride
+    yn = 2 * v / (stride * Hp) - 1
+    g = torch.stack([xn[:, None, :].expand(P, grid, grid), yn[:, :, None].expand(P, grid, grid)], -1)
+    sampled = F.grid_sample(protos[batch_idx], g, mode="bilinear", padding_mode="border", align_corners=False)
+    return (coeffs[:, :, None, None] * sampled).sum(1).reshape(P, grid * grid)

@@ -177,7 +177,7 @@ def validate(model_eval, val_samples, cfg, max_images: int = 0):
                 img, scale = resize_to_scale(s.image_full, cfg.net.image_scale)
             else:
                 img, scale = letterbox(s.image_full, cfg.net.input_size)
-            outs = [o.numpy() for o in wrap(torch.from_numpy(img[None]))]
+            outs = [o.numpy() for o in wrap(torch.from_numpy(img[None]))][:4]  # boxes only: no prototypes
             r = postprocess(
                 *outs,
                 scale=scale,
@@ -374,8 +374,8 @@ def run(args: argparse.Namespace) -> int:
             for g in opt.param_groups:
                 g["lr"] = lr
             t_net = time.time()
-            outs = model(x)
-            loss, parts = dasnet_loss(outs, anchors, assigns, gt_b, gt_m, gt_w, cfg.loss)
+            outs, protos = model(x, with_protos=True)
+            loss, parts = dasnet_loss(outs, anchors, assigns, gt_b, gt_m, gt_w, cfg.loss, protos)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, 10.0)

@@ -155,6 +155,38 @@ def paste_mask(logits_mm: np.ndarray, box_xyxy: np.ndarray, height: int, width: 
     return BoxMask(y0, x0, vals > 0.0)
 
 
+def grid_logits_from_protos(
+    boxes_xyxy: np.ndarray, coeffs: np.ndarray, protos: np.ndarray, stride: int, grid: int
+) -> np.ndarray:
+    """Prototype masks (net.mask_head = "protos") -> the M x M grid logits ``postprocess`` pastes.
+
+    boxes_xyxy (n, 4) float32 network px; coeffs (n, K) float32; protos (K, Hp, Wp) float32, cell j's centre
+    at network px (j + 0.5) * stride. Bilinear, clamped at the border, at the centres of an M x M grid over
+    each box (what training samples: exporters.dasnet.model.proto_grid_logits). -> (n, M*M) float32."""
+    n = len(boxes_xyxy)
+    K, Hp, Wp = protos.shape
+    if n == 0:
+        return np.zeros((0, grid * grid), np.float32)
+    t = (np.arange(grid, dtype=np.float32) + 0.5) / grid
+    b = boxes_xyxy.astype(np.float32)
+    px = (b[:, 0:1] + t[None] * (b[:, 2:3] - b[:, 0:1])) / stride - 0.5  # (n, M) prototype cells
+    py = (b[:, 1:2] + t[None] * (b[:, 3:4] - b[:, 1:2])) / stride - 0.5
+    px, py = np.clip(px, 0, Wp - 1), np.clip(py, 0, Hp - 1)
+    x0, y0 = np.floor(px).astype(np.int64), np.floor(py).astype(np.int64)
+    x1, y1 = np.minimum(x0 + 1, Wp - 1), np.minimum(y0 + 1, Hp - 1)
+    wx, wy = (px - x0)[:, None, :], (py - y0)[:, :, None]  # (n, 1, M), (n, M, 1)
+    # per box the K prototypes combined first: (n, Hp*Wp) would be large, so gather the 4 corners instead
+    flat = protos.reshape(K, Hp * Wp)
+
+    def corner(yy, xx):  # (n, M, M, K) . coeffs -> (n, M, M)
+        idx = yy[:, :, None] * Wp + xx[:, None, :]
+        return np.einsum("kn...,nk->n...", flat[:, idx], coeffs.astype(np.float32))
+
+    top = corner(y0, x0) * (1 - wx) + corner(y0, x1) * wx
+    bottom = corner(y1, x0) * (1 - wx) + corner(y1, x1) * wx
+    return (top * (1 - wy) + bottom * wy).reshape(n, grid * grid).astype(np.float32)
+
+
 def postprocess(
     boxes: np.ndarray,
     scores: np.ndarray,
@@ -392,6 +424,11 @@ class DasnetModel:
         self.max_detections = int(metadata["max_detections"])
         self.classes = list(metadata["classes"])
         self.frame_scale = frame_scale_from_metadata(metadata)
+        # prototype masks: raw() turns the coefficients of the candidates it keeps into M x M grid logits
+        self.proto_stride = (
+            int(metadata.get("mask_proto_stride", 0)) if metadata.get("mask_head") == "protos" else 0
+        )
+        self.mask_size = int(metadata["mask_size"])
         inp = session.get_inputs()[0]
         self._input_name = inp.name
         self.dynamic = not all(isinstance(d, int) for d in inp.shape[1:3])
@@ -447,7 +484,9 @@ class DasnetModel:
 
     def raw(self, color_rgb: np.ndarray, scale: float | None = None) -> tuple[list[np.ndarray], float]:
         """Resize by ``scale`` (default the model's frame scale) + graph (native mode, or one tile):
-        ([boxes, scores, class_ids, mask_logits], scale); boxes in network px of the resized frame."""
+        ([boxes, scores, class_ids, mask_logits], scale); boxes in network px of the resized frame. A model
+        with prototype masks gives only the candidates at or above the score threshold, with their grid
+        logits."""
         scale = self.frame_scale if scale is None else scale
         if self.mode == "native":
             img, scale = resize_to_scale(color_rgb, scale)
@@ -458,6 +497,13 @@ class DasnetModel:
             pad[: min(S, img.shape[0]), : min(S, img.shape[1])] = img[:S, :S]
             img = pad
         outs = self.session.run(None, {self._input_name: img[None]})
+        if self.proto_stride:
+            boxes, scores, class_ids, coeffs, protos = outs
+            keep = np.nonzero(scores >= self.score_threshold)[0]  # postprocess sees no others
+            grid = grid_logits_from_protos(
+                boxes[keep], coeffs[keep], protos, self.proto_stride, self.mask_size
+            )
+            outs = [boxes[keep], scores[keep], class_ids[keep], grid]
         return outs, scale
 
     def detect(
