@@ -224,3 +224,30 @@ def test_lookalike_tally_counts_what_a_detection_fires_on():
     assert r["ball"] == {"pasted": 2, "fired": 1, "rate": 0.5}  # the second ball's IoU is 100/1600
     assert r["tag"]["fired"] == 0 and r["tag"]["pasted"] == 2
     assert r["all"]["pasted"] == 4 and r["all"]["fired"] == 1
+
+
+def test_mask_gallery_draws_one_row_per_kept_true_positive(tmp_path):
+    import cv2
+
+    from services.offline.eval_recognition import GALLERY_TILE_PX, MaskGallery
+    from services.recognition.model import BoxMask
+
+    H = W = 100
+    yy, xx = np.mgrid[:H, :W]
+    disc = (xx + 0.5 - 50) ** 2 + (yy + 0.5 - 50) ** 2 <= 20**2
+    box = np.array([[30, 30, 70, 70]], np.float32)
+    g = MaskGallery(every=1, limit=3)
+    for _ in range(4):
+        g.add(
+            np.zeros((H, W, 3), np.uint8),
+            box,
+            np.array([0.9]),
+            [BoxMask(30, 30, disc[30:70, 30:70])],
+            box,
+            disc[None],
+        )
+    assert len(g.rows) == 3 and g.rows[0].shape == (GALLERY_TILE_PX, 4 * GALLERY_TILE_PX, 3)
+    g.write(tmp_path / "m.png", "title")
+    assert cv2.imread(str(tmp_path / "m.png")).shape[0] == 30 + 2 * GALLERY_TILE_PX
+    with pytest.raises(SystemExit, match="no true positive"):
+        MaskGallery().write(tmp_path / "e.png", "t")

@@ -296,6 +296,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--plot", type=Path, default=None, help="write the F1-vs-threshold curve (PNG) here")
     parser.add_argument(
+        "--mask-gallery",
+        type=Path,
+        default=None,
+        help="with --synthetic: write a picture (PNG/JPEG) of true positives: the frame, the true mask (green), "
+        "the model's mask (red), the ellipse inscribed in its box (blue)",
+    )
+    parser.add_argument(
         "--fp-gallery",
         type=Path,
         default=None,
@@ -614,6 +621,76 @@ GALLERY_ROWS_PER_KIND = 6
 
 
 @dataclass
+class MaskGallery:
+    """Synthetic true positives side by side: the frame around the box, the true visible mask (green), the
+    model's mask (red) and the ellipse inscribed in its box (blue), one row of four tiles per apple. Every
+    ``every``-th true positive is kept, up to ``limit``, so the rows span the evaluation."""
+
+    every: int = 7
+    limit: int = 12
+    rows: list[np.ndarray] = field(default_factory=list)
+    seen: int = 0
+
+    def add(self, image_rgb, pred_boxes, pred_scores, pred_masks, gt_boxes, gt_masks) -> None:
+        import cv2
+
+        tp, _, gi, order = match(pred_boxes, pred_scores, gt_boxes)
+        H, W = image_rgb.shape[:2]
+        T = GALLERY_TILE_PX
+        for k in np.nonzero(tp)[0]:
+            self.seen += 1
+            if len(self.rows) >= self.limit or (self.seen - 1) % self.every:
+                continue
+            box, pm, gm = pred_boxes[order[k]], pred_masks[order[k]], gt_masks[gi[k]]
+            x0, y0, x1, y1 = box
+            side = max(x1 - x0, y1 - y0) * 1.3 + 4
+            cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+            cx0, cy0 = int(max(0, cx - side / 2)), int(max(0, cy - side / 2))
+            cx1, cy1 = int(min(W, cx + side / 2)), int(min(H, cy + side / 2))
+            full_pred = np.zeros((H, W), bool)
+            full_pred[pm.y0 : pm.y0 + pm.height, pm.x0 : pm.x0 + pm.width] = pm.mask
+            full_ell = np.zeros((H, W), bool)
+            full_ell[pm.y0 : pm.y0 + pm.height, pm.x0 : pm.x0 + pm.width] = box_ellipse(
+                box, pm.y0, pm.x0, pm.height, pm.width
+            )
+            tiles = []
+            for mask, colour in (
+                (None, None),
+                (gm, (0, 200, 0)),
+                (full_pred, (220, 0, 0)),
+                (full_ell, (0, 80, 255)),
+            ):
+                view = image_rgb[cy0:cy1, cx0:cx1].astype(np.float32)
+                if mask is not None:
+                    m = mask[cy0:cy1, cx0:cx1, None]
+                    view = np.where(m, 0.45 * view + 0.55 * np.asarray(colour, np.float32), 0.6 * view)
+                f = T / max(cx1 - cx0, cy1 - cy0)
+                view = cv2.resize(view.astype(np.uint8), None, fx=f, fy=f, interpolation=cv2.INTER_NEAREST)
+                tile = np.full((T, T, 3), 255, np.uint8)
+                tile[: view.shape[0], : view.shape[1]] = view[:T, :T]
+                tiles.append(tile)
+            self.rows.append(np.hstack(tiles))
+
+    def write(self, path: Path, title: str) -> None:
+        import cv2
+
+        if not self.rows:
+            raise SystemExit(f"--mask-gallery {path}: no true positive with a true mask to draw")
+        n = len(self.rows)
+        half = (n + 1) // 2  # two columns of rows
+        left, right = self.rows[:half], self.rows[half:]
+        right += [np.full_like(self.rows[0], 255)] * (half - len(right))
+        body = np.hstack(
+            [np.vstack(left), np.full((half * GALLERY_TILE_PX, 12, 3), 255, np.uint8), np.vstack(right)]
+        )
+        top = np.full((30, body.shape[1], 3), 255, np.uint8)
+        cv2.putText(top, title[:170], (6, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if not cv2.imwrite(str(path), np.vstack([top, body])[..., ::-1]):
+            raise SystemExit(f"--mask-gallery {path}: could not write the picture (suffix .png or .jpg)")
+
+
+@dataclass
 class FalsePositiveGallery:
     """Crops of false positives (frame RGB around each box, the box drawn), kept by kind.
 
@@ -754,6 +831,9 @@ def run(args: argparse.Namespace) -> int:
     lookalikes, lookalikes_images = LookalikeTally(), 0
     tally, tally_thr = Tally(), Tally()
     gallery = FalsePositiveGallery() if args.fp_gallery else None
+    mask_gallery = MaskGallery() if getattr(args, "mask_gallery", None) else None
+    if mask_gallery is not None and not args.synthetic:
+        raise SystemExit("--mask-gallery needs --synthetic (only synthetic frames have true masks)")
     for img, gt, gt_masks, depth_fx, spheres in tqdm(it, total=total, desc="eval recognition", unit="img"):
         if sizes or zooms:
             kept_images.append((img, gt))
@@ -771,6 +851,11 @@ def run(args: argparse.Namespace) -> int:
         )
         if gallery is not None:
             gallery.add(img, res.boxes_xyxy[k], res.scores[k], gt)
+        if mask_gallery is not None and gt_masks is not None:
+            kept = np.nonzero(k)[0]
+            mask_gallery.add(
+                img, res.boxes_xyxy[k], res.scores[k], [res.masks[i] for i in kept], gt, gt_masks
+            )
         if args.lookalikes:
             from services.offline.lookalikes import paste_hard_negatives
 
@@ -835,6 +920,13 @@ def run(args: argparse.Namespace) -> int:
         plot_sweep(
             tally, thr, args.plot, f"{path.name} on {source}: {tally.images} images, {tally.n_gt} apples"
         )
+    if mask_gallery is not None:
+        mask_gallery.write(
+            args.mask_gallery,
+            f"{path.name} on {source}: frame | true mask | model mask (IoU {out['iou_mask']:.3f}) | "
+            f"box ellipse ({out['iou_mask_box_ellipse_baseline']:.3f})",
+        )
+        out["mask_gallery"] = str(args.mask_gallery)
     if gallery is not None:
         gallery.write(args.fp_gallery, f"false positives of {path.name} at threshold {thr:.3f} on {source}")
         out["fp_gallery"] = str(args.fp_gallery)
