@@ -103,8 +103,9 @@ def test_infer_uses_the_services_conversion_and_clamps_scores():
 
 
 def test_infer_finds_near_apples_on_a_1080p_frame_at_06_m_with_the_depth_guided_scale(tmp_path):
-    """Issue #19: at the arm's working distance (canopy 0.6 m, 1920x1080, apples 120-260 px) the fixed
-    training scale boxes the lit top of a near apple (IoU < 0.5); the depth-guided scale boxes it whole."""
+    """Issue #19: at the arm's working distance (canopy 0.6 m, 1920x1080, apples 120-260 px) the depth-guided
+    scale boxes every near apple whole. (Leg 3 at the fixed training scale boxed the lit top of some of them,
+    IoU < 0.5; leg 6, trained with the size-balanced zoom, no longer does, so that is not asserted.)"""
     for name in ("dasnet_int8.onnx", "pointnet.onnx"):
         if not (models_dir() / name).is_file():
             pytest.skip(f"{models_dir() / name} is missing")
@@ -123,7 +124,7 @@ def test_infer_finds_near_apples_on_a_1080p_frame_at_06_m_with_the_depth_guided_
     near = (np.sqrt(area) >= 100) & (visible >= 0.6)  # near, and mostly in view
     assert near.sum() >= 5
     ious = {}
-    for scale in ("fixed", "depth"):
+    for scale in ("depth",):
         out = tmp_path / f"{scale}.json"
         base = ["infer", "--color", str(tmp_path / "c.png"), "--depth", str(tmp_path / "d.png")]
         args = [*base, "--intrinsics", str(tmp_path / "k.json"), "--method", "ransac", "--scale", scale]
@@ -135,4 +136,3 @@ def test_infer_finds_near_apples_on_a_1080p_frame_at_06_m_with_the_depth_guided_
     # the median valid depth: the apples at 0.6 m and the leaves behind them
     assert 0.5 < result["scale"]["canopy_depth_m"] < 1.0, result["scale"]
     assert (ious["depth"] >= 0.7).all(), ious
-    assert (ious["fixed"] < 0.7).sum() >= 2, ious  # what today's fixed scale does on the same frame

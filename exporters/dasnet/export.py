@@ -282,6 +282,10 @@ def quantize_int8(
         activation_type=QuantType.QUInt8,
         weight_type=QuantType.QInt8,
         op_types_to_quantize=["Conv"],
+        # 7-bit weights: onnxruntime's u8 x s8 kernels on CPUs without VNNI (AVX2 only, the harvester box)
+        # sum pairs of products in 16 bits and saturate. With full-range weights the shipped model's int8
+        # F1 fell 0.861 -> 0.847 there (precision 0.905 -> 0.872); with reduce_range it is 0.860.
+        reduce_range=True,
     )
     pre.unlink(missing_ok=True)
 
