@@ -131,7 +131,7 @@ def parity(wrap, onnx_path: Path, input_size: int, n: int = 3, seed: int = 0) ->
 
 
 def metadata(cfg, ck, score_threshold: float, metrics: dict | None, extra: dict | None = None) -> dict:
-    from exporters.dasnet.model import PIXEL_MEAN, PIXEL_STD, STRIDES
+    from exporters.dasnet.model import STRIDES, describe_backbone, pixel_stats
     from exporters.onnx_common import git_revision
     from services.recognition.model import FORMAT_VERSION
 
@@ -149,13 +149,17 @@ def metadata(cfg, ck, score_threshold: float, metrics: dict | None, extra: dict 
         "anchors_px": [round(a, 3) for a in cfg.net.scaled_anchors_px()],
         "anchors_note": f"paper anchors {list(cfg.net.anchors_px)} px at {cfg.net.anchor_ref_px:.0f} px, "
         f"scaled by input_size / {cfg.net.anchor_ref_px:.0f}",
-        "normalisation": {"mean_rgb": list(PIXEL_MEAN), "std_rgb": list(PIXEL_STD), "in_graph": True},
+        "normalisation": {
+            "mean_rgb": list(pixel_stats(cfg.net)[0]),
+            "std_rgb": list(pixel_stats(cfg.net)[1]),
+            "in_graph": True,
+        },
         "mask_size": cfg.net.mask_size,
         "mask_head": cfg.net.mask_head,
         "score_threshold": score_threshold,
         "nms_iou": NMS_IOU,
         "max_detections": MAX_DETECTIONS,
-        "backbone": f"ResNet-{cfg.net.depth} width {cfg.net.width}, FPN {cfg.net.fpn_channels}",
+        "backbone": f"{describe_backbone(cfg.net)}, FPN {cfg.net.fpn_channels}",
         "git_revision": git_revision(),
         "config": cfg.to_dict(),
     }

@@ -19,7 +19,8 @@ from torch.nn import functional as F  # noqa: N812  (the torch idiom)
 
 from exporters.dasnet.config import NetConfig
 
-# ImageNet statistics on 0..255 RGB; there is no pretrained backbone, but normalising keeps activations sane.
+# ImageNet statistics on 0..255 RGB for the ResNet (trained from scratch: normalising keeps activations sane);
+# a pretrained backbone takes the normalisation its weights were trained with (``pixel_stats``).
 PIXEL_MEAN = (123.675, 116.28, 103.53)
 PIXEL_STD = (58.395, 57.12, 57.375)
 STRIDES = (8, 16, 32)
@@ -188,11 +189,34 @@ class InstanceBranch(nn.Module):
         return self.box(h), self.cls(h), self.mask(h if self.mask_from_stem else x)
 
 
+def pixel_stats(cfg: NetConfig) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """(mean, std) of 0..255 RGB that the backbone's input is normalised with."""
+    if cfg.backbone == "resnet":
+        return PIXEL_MEAN, PIXEL_STD
+    from exporters.dasnet.efficientnet_lite import LITE_MEAN, LITE_STD
+
+    return LITE_MEAN, LITE_STD
+
+
+def make_backbone(cfg: NetConfig) -> nn.Module:
+    if cfg.backbone == "resnet":
+        return ResNet(cfg.depth, cfg.width)
+    from exporters.dasnet.efficientnet_lite import EfficientNetLite
+
+    return EfficientNetLite(cfg.backbone)
+
+
+def describe_backbone(cfg: NetConfig) -> str:
+    if cfg.backbone == "resnet":
+        return f"ResNet-{cfg.depth} width {cfg.width}"
+    return f"{cfg.backbone} (ImageNet)"
+
+
 class Dasnet(nn.Module):
     def __init__(self, cfg: NetConfig):
         super().__init__()
         self.cfg = cfg
-        self.backbone = ResNet(cfg.depth, cfg.width)
+        self.backbone = make_backbone(cfg)
         self.fpn = FPN(self.backbone.out_channels, cfg.fpn_channels)
         self.aspp = nn.ModuleList(ASPP(cfg.fpn_channels, cfg.aspp_dilations) for _ in STRIDES)
         self.heads = nn.ModuleList(
@@ -258,8 +282,9 @@ class DasnetExport(nn.Module):
     def __init__(self, net: Dasnet):
         super().__init__()
         self.net = net
-        self.register_buffer("mean", torch.tensor(PIXEL_MEAN).view(1, 3, 1, 1))
-        self.register_buffer("inv_std", 1.0 / torch.tensor(PIXEL_STD).view(1, 3, 1, 1))
+        mean, std = pixel_stats(net.cfg)
+        self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1))
+        self.register_buffer("inv_std", 1.0 / torch.tensor(std).view(1, 3, 1, 1))
 
     def forward(self, image_u8):
         x = image_u8.permute(0, 3, 1, 2).to(torch.float32)
@@ -271,10 +296,12 @@ class DasnetExport(nn.Module):
         return boxes[0], scores[0], cls_id[0], masks[0], protos[0]
 
 
-def normalise(images_u8_nhwc: torch.Tensor) -> torch.Tensor:
-    """uint8 (B, S, S, 3) RGB -> float32 (B, 3, S, S) normalised, channels-last memory."""
-    mean = torch.tensor(PIXEL_MEAN).view(1, 3, 1, 1)
-    std = torch.tensor(PIXEL_STD).view(1, 3, 1, 1)
+def normalise(images_u8_nhwc: torch.Tensor, cfg: NetConfig | None = None) -> torch.Tensor:
+    """uint8 (B, S, S, 3) RGB -> float32 (B, 3, S, S) normalised for ``cfg``'s backbone (default: the ResNet),
+    channels-last memory."""
+    m, sd = pixel_stats(cfg) if cfg is not None else (PIXEL_MEAN, PIXEL_STD)
+    mean = torch.tensor(m).view(1, 3, 1, 1)
+    std = torch.tensor(sd).view(1, 3, 1, 1)
     x = images_u8_nhwc.permute(0, 3, 1, 2).float()
     return ((x - mean) / std).contiguous(memory_format=torch.channels_last)
 

@@ -112,7 +112,7 @@ def calibrate_bn(wrap, images_u8: list[np.ndarray]) -> None:
     hs = [c.register_forward_hook(hook) for c, _ in pairs]
     with torch.no_grad():
         for img in images_u8:
-            wrap.net(normalise(torch.from_numpy(img[None])))
+            wrap.net(normalise(torch.from_numpy(img[None]), wrap.net.cfg))
     for h in hs:
         h.remove()
     with torch.no_grad():

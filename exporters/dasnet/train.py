@@ -141,6 +141,16 @@ def freeze_except(model, prefixes: list[str]) -> list:
     ]
 
 
+def param_groups(model, backbone_lr_scale: float) -> list[dict]:
+    """The trainable parameters as optimiser groups: the backbone's with ``lr_scale`` = backbone_lr_scale."""
+    back = [p for n, p in model.named_parameters() if p.requires_grad and n.startswith("backbone.")]
+    rest = [p for n, p in model.named_parameters() if p.requires_grad and not n.startswith("backbone.")]
+    groups = [{"params": rest, "lr_scale": 1.0}]
+    if back:
+        groups.append({"params": back, "lr_scale": backbone_lr_scale})
+    return groups
+
+
 def load_init(model, state: dict, trainable: list[str]) -> list[str]:
     """Load ``--init`` weights. Layers that the config adds or reshapes (a new mask head) keep their fresh
     initialisation, but only where they are trained (``train.trainable``); anything else must match.
@@ -208,7 +218,7 @@ def run(args: argparse.Namespace) -> int:
     from exporters.dasnet.config import load_config
     from exporters.dasnet.data import assign, augment, load_real, load_synth_cache, mosaic
     from exporters.dasnet.loss import dasnet_loss
-    from exporters.dasnet.model import STRIDES, Dasnet, count_parameters, normalise
+    from exporters.dasnet.model import STRIDES, Dasnet, count_parameters, describe_backbone, normalise
     from services.offline.datasets import split_sets
     from services.offline.lookalikes import paste_hard_negatives
     from services.runtime.paths import data_dir
@@ -265,9 +275,15 @@ def run(args: argparse.Namespace) -> int:
     ema = copy.deepcopy(model).eval()
     for p in ema.parameters():
         p.requires_grad_(False)
+    fresh_start = args.init is None and not (args.resume and (out / "last.pt").is_file())
+    if nc.backbone != "resnet" and fresh_start:
+        from exporters.dasnet.efficientnet_lite import load_imagenet
+
+        print(f"backbone: {load_imagenet(model.backbone, nc.backbone)} ImageNet tensors of {nc.backbone}")
+        ema.load_state_dict(model.state_dict())
     frozen_norms = freeze_except(model, tc.trainable)
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(params, lr=tc.lr, weight_decay=tc.weight_decay)
+    opt = torch.optim.Adam(param_groups(model, tc.backbone_lr_scale), lr=tc.lr, weight_decay=tc.weight_decay)
     start_epoch, it_global, elapsed_prev = 0, 0, 0.0
     ckpt_path = out / "last.pt"
     history: list[dict] = []
@@ -298,7 +314,7 @@ def run(args: argparse.Namespace) -> int:
         rng = np.random.default_rng(tc.seed + start_epoch)
         print(f"resumed from {ckpt_path} at epoch {start_epoch}")
     print(
-        f"model: ResNet-{nc.depth} width {nc.width}, FPN {nc.fpn_channels}, {count_parameters(model) / 1e6:.2f} M "
+        f"model: {describe_backbone(nc)}, FPN {nc.fpn_channels}, {count_parameters(model) / 1e6:.2f} M "
         f"params, input {nc.input_size}, anchors {[round(a, 1) for a in nc.scaled_anchors_px()]} px"
         + (
             f"; training only {tc.trainable} ({count_parameters(model, trainable_only=True)} params)"
@@ -365,14 +381,14 @@ def run(args: argparse.Namespace) -> int:
                 boxes_l.append(bx)
                 masks_l.append(mk.reshape(len(mk), M * M))
                 mw_l.append(np.where(true_m, 1.0, cfg.loss.w_mask_real_ellipse).astype(np.float32))
-            x = normalise(torch.from_numpy(np.stack(imgs)))
+            x = normalise(torch.from_numpy(np.stack(imgs)), nc)
             assigns = assign(boxes_l, nc, STRIDES, cfg.loss.anchor_ratio_max)
             gt_b = torch.from_numpy(np.concatenate(boxes_l) if boxes_l else np.zeros((0, 4), np.float32))
             gt_m = torch.from_numpy(np.concatenate(masks_l))
             gt_w = torch.from_numpy(np.concatenate(mw_l))
             lr = lr_epoch * min(1.0, (it_global + 1) / tc.warmup_iters)
             for g in opt.param_groups:
-                g["lr"] = lr
+                g["lr"] = lr * g.get("lr_scale", 1.0)
             t_net = time.time()
             outs, protos = model(x, with_protos=True)
             loss, parts = dasnet_loss(outs, anchors, assigns, gt_b, gt_m, gt_w, cfg.loss, protos)
