@@ -219,7 +219,7 @@ def run(args: argparse.Namespace) -> int:
     from exporters.dasnet.data import assign, augment, load_real, load_synth_cache, mosaic
     from exporters.dasnet.loss import dasnet_loss
     from exporters.dasnet.model import STRIDES, Dasnet, count_parameters, describe_backbone, normalise
-    from services.offline.datasets import split_sets
+    from services.offline.datasets import committed_test_photos, photo_id, split_sets
     from services.offline.lookalikes import paste_hard_negatives
     from services.runtime.paths import data_dir
 
@@ -253,7 +253,9 @@ def run(args: argparse.Namespace) -> int:
     real, val = [], []
     for set_name, sp in splits.items():
         real += shrink(load_real(sp["train_pairs"]), max_side, shrink_factor)
-        for s in load_real(sp["val_pairs"]):
+        # the committed test photos are held out too, but no leg validates (selects) on them
+        test = set(committed_test_photos(set_name))
+        for s in load_real([p for p in sp["val_pairs"] if photo_id(p[0].name) not in test]):
             s.image_full, s.boxes_full, s.set_name = s.image, s.boxes_xyxy, set_name
             val.append(s)
     train_ph = [f"{k}:{p}" for k, sp in splits.items() for p in sp["train_photos"]]

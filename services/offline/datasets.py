@@ -6,6 +6,7 @@ import goes one way (``exporters`` may import ``services``, never the reverse).
 
 from __future__ import annotations
 
+import json
 import random
 from pathlib import Path
 
@@ -13,6 +14,11 @@ import cv2
 import numpy as np
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+# The test photos: half of each set's held-out photos (seeded, drawn once from the validation photos every
+# leg since leg 3 was trained without), committed so that no leg selects on them. ``--split val`` is the
+# held-out photos less these; ``--split test`` these; ``--split heldout`` both (the earlier cards' "val").
+TEST_SPLIT_FILE = Path(__file__).with_name("dasnet_test_split.json")
+SPLITS = ("all", "train", "val", "test", "heldout")
 
 
 def photo_id(name: str) -> str:
@@ -93,7 +99,45 @@ def split_sets(data_root: Path, sets: list[tuple[str, int, int]]) -> dict[str, d
     return out
 
 
+def committed_test_photos(set_name: str, path: Path = TEST_SPLIT_FILE) -> list[str]:
+    """The committed test photos of one photo set (empty for a set without any)."""
+    sets = json.loads(path.read_text())["sets"]
+    return list(sets.get(set_name, []))
+
+
+def draw_test_split(heldout: dict[str, list[str]], seed: int = 2026) -> dict[str, list[str]]:
+    """Half of each set's held-out photos (rounded down), seeded: how ``TEST_SPLIT_FILE`` was drawn."""
+    rng = random.Random(seed)
+    return {k: sorted(rng.sample(sorted(v), len(v) // 2)) for k, v in sorted(heldout.items())}
+
+
+def set_name_of(images_dir: Path | str) -> str:
+    """The photo set an images folder belongs to: the folder above ``images/`` (or the folder itself)."""
+    p = Path(images_dir).resolve()
+    return p.parent.name if p.name == "images" else p.name
+
+
 def split_photos(split_meta: dict, images_dir: Path | str, which: str) -> list[str] | None:
+    """``which`` of ``SPLITS`` for the set of ``images_dir``: ``train``, ``heldout`` (the model's validation
+    photos), ``val`` (held out less the committed test photos: what legs are compared on) or ``test`` (the
+    committed test photos; an error if the model trained on one)."""
+    if which in ("val", "test"):
+        held = split_photos(split_meta, images_dir, "heldout")
+        if held is None:
+            return None
+        test = set(committed_test_photos(set_name_of(images_dir)))
+        if which == "val":
+            return [p for p in held if p not in test]
+        trained = set(split_photos(split_meta, images_dir, "train") or [])
+        if test & trained:
+            raise ValueError(
+                f"{TEST_SPLIT_FILE.name}: the model trained on test photos {sorted(test & trained)[:3]}"
+            )
+        return [p for p in held if p in test]
+    return _model_split(split_meta, images_dir, "val" if which == "heldout" else which)
+
+
+def _model_split(split_meta: dict, images_dir: Path | str, which: str) -> list[str] | None:
     """The ``which`` (``train``/``val``) photos of the set that ``images_dir`` belongs to, from a model's
     metadata ``split``: ``split["sets"][<set folder>]`` when the model was trained on several sets (the set is
     the folder above ``images/``, e.g. ``applebbch76``), else the top-level list (the AppleBBCH81 split of

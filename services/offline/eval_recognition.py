@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from services.offline.datasets import SPLITS
+
 PAPER_TABLE3 = {"f1": 0.873, "recall": 0.868, "accuracy": 0.88, "iou_mask": 0.873}
 IOU_MATCH = 0.5
 # apple size classes (sqrt of box area, frame px); the near evaluation (--zoom) fills the classes above 80
@@ -235,10 +237,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--labels", type=Path, help="folder of YOLO label .txt files, one per image")
     parser.add_argument(
         "--split",
-        choices=("all", "val", "train"),
+        choices=SPLITS,
         default="all",
         help="keep only the source photos of this split (the model's metadata split; for a model trained on "
-        "several sets, the split of the set whose folder holds --images, e.g. applebbch76)",
+        "several sets, the split of the set whose folder holds --images, e.g. applebbch76): val = the model's "
+        "held-out photos less the committed test photos (services/offline/dasnet_test_split.json), test = "
+        "those, heldout = both",
     )
     parser.add_argument(
         "--split-from",
@@ -335,7 +339,7 @@ def _iter_yolo(args, meta):
     for img_p, lab_p in pairs:
         img = read_rgb(img_p)
         boxes, _ = read_yolo_labels(lab_p, img.shape[1], img.shape[0])
-        yield img, boxes, None, None, None
+        yield img, boxes, None, None, None, photo_id(img_p.name)
 
 
 def parse_sizes(text: str, option: str = "--canvas") -> list[tuple[int, int]]:
@@ -785,12 +789,17 @@ def _iter_synth(args):
                 np.asarray([a.centre_m for a in f.apples], np.float64).reshape(-1, 3),
                 np.asarray([a.radius_m for a in f.apples], np.float64),
             )
-        yield f.color, boxes, masks, (f.depth_mm, cam.fx), spheres
+        yield f.color, boxes, masks, (f.depth_mm, cam.fx), spheres, None
+
+
+def _counts(m: dict[str, float], n_gt: int) -> tuple[int, int, int]:
+    return int(m["tp"]), int(m["detections"]), int(n_gt)
 
 
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    from services.offline.by_photo import by_photo_report
     from services.recognition.model import DasnetModel, default_model_path
 
     path = args.model or default_model_path()
@@ -834,7 +843,10 @@ def run(args: argparse.Namespace) -> int:
     mask_gallery = MaskGallery() if getattr(args, "mask_gallery", None) else None
     if mask_gallery is not None and not args.synthetic:
         raise SystemExit("--mask-gallery needs --synthetic (only synthetic frames have true masks)")
-    for img, gt, gt_masks, depth_fx, spheres in tqdm(it, total=total, desc="eval recognition", unit="img"):
+    per_photo: dict[str, Tally] = {}
+    for img, gt, gt_masks, depth_fx, spheres, photo in tqdm(
+        it, total=total, desc="eval recognition", unit="img"
+    ):
         if sizes or zooms:
             kept_images.append((img, gt))
         res = detect_fn(img, gt, gt_masks is not None, depth_fx)
@@ -849,6 +861,8 @@ def run(args: argparse.Namespace) -> int:
             image_hw=img.shape[:2],
             spheres=spheres,
         )
+        if photo is not None:
+            per_photo.setdefault(photo, Tally()).add(res.boxes_xyxy[k], res.scores[k], gt)
         if gallery is not None:
             gallery.add(img, res.boxes_xyxy[k], res.scores[k], gt)
         if mask_gallery is not None and gt_masks is not None:
@@ -890,6 +904,8 @@ def run(args: argparse.Namespace) -> int:
         "paper_table3": PAPER_TABLE3,
         "breakdown_at_threshold": tally_thr.breakdown(),
     }
+    if per_photo:
+        out["by_photo"] = by_photo_report({p: _counts(t.at(thr), t.n_gt) for p, t in per_photo.items()})
     out["inference"] = {
         "mode": model.mode,
         "scale_policy": policy.policy,
@@ -960,6 +976,14 @@ def run(args: argparse.Namespace) -> int:
             f"mask depth pixels within {SURFACE_TOL_M * 1000:.0f} mm of the apple's true sphere: "
             f"{out['mask_points_on_apple']:.3f} (the ellipse in the same box: "
             f"{out['mask_points_on_apple_box_ellipse_baseline']:.3f})"
+        )
+    if "by_photo" in out and out["by_photo"]["photos"]:
+        bp = out["by_photo"]
+        lo, hi = bp["f1_interval_90_by_photo"]
+        print(
+            f"by source photo ({bp['photos']} photos): F1 90 % interval {lo:.3f}-{hi:.3f} (resampling photos), "
+            f"median photo {bp['f1_median_of_photos']:.3f}, worst {bp['f1_worst_photo'][0]} "
+            f"{bp['f1_worst_photo'][1]:.3f}"
         )
     if args.sweep:
         for t, v in out["sweep"].items():
