@@ -40,6 +40,11 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("eval", "recognition"), "services.offline.eval_recognition", "precision/recall/F1/mask IoU of Dasnet"),
     (("eval", "grasp"), "services.offline.eval_grasp", "the paper's Tables 1-2: IoU_3D, orientation"),
     (
+        ("eval", "sizing"),
+        "services.offline.eval_sizing",
+        "radius error of the whole chain on synthetic orchard frames, per visibility band",
+    ),
+    (
         ("eval", "harvest"),
         "services.offline.eval_harvest",
         "closed-loop harvest of K simulated trees: picks, yield",

@@ -95,6 +95,17 @@ def undistorted_normalised(
     return norm[:, 0], norm[:, 1]
 
 
+def erode_mask(mask: np.ndarray, px: int) -> np.ndarray:
+    """``mask`` (H, W) bool eroded by ``px`` pixels (a disc); 0 = unchanged. A mask's rim is where it spills
+    onto the neighbour or the background and where a real sensor's depth mixes the two (flying pixels)."""
+    if px <= 0:
+        return np.asarray(mask, bool)
+    import cv2
+
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
+    return cv2.erode(np.asarray(mask, np.uint8), k).astype(bool)
+
+
 def points_from_mask(
     mask: np.ndarray,
     depth_mm: np.ndarray,

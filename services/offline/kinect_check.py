@@ -60,6 +60,32 @@ def segment_spheres(rgb: np.ndarray, depth_mm: np.ndarray, cfg: KinectCheckConfi
     return [m for _, m in sorted(masks, key=lambda t: t[0])]
 
 
+RIM_RINGS_PX = ((0, 1), (1, 2), (2, 3), (3, 4))
+RIM_INNER_ERODE_PX = 4
+
+
+def rim_residuals(mask: np.ndarray, depth_mm: np.ndarray, cfg: KinectCheckConfig) -> dict | None:
+    """Where a mask's rim lies against the sphere fitted to its interior: a least-squares sphere on the mask
+    eroded by ``RIM_INNER_ERODE_PX``, then per ring of the rim (px from the mask's edge) the median distance
+    of its points outside that sphere (mm; positive = behind the surface, as a sensor's mixed pixels at a
+    depth edge are). None when the interior is too small to fit."""
+    from services.cloud_processing.preprocess import erode_mask, points_from_mask
+    from services.grasp_estimation.estimators import fit_sphere_lsq
+
+    inner = erode_mask(mask, RIM_INNER_ERODE_PX)
+    if inner.sum() < 200:
+        return None
+    pts = points_from_mask(inner, depth_mm, cfg.fx, cfg.fy, cfg.cx, cfg.cy).astype(np.float64)
+    centre, radius = fit_sphere_lsq(pts)
+    out = {"inner_radius_m": float(radius)}
+    for lo, hi in RIM_RINGS_PX:
+        ring = erode_mask(mask, lo) & ~erode_mask(mask, hi)
+        p = points_from_mask(ring, depth_mm, cfg.fx, cfg.fy, cfg.cx, cfg.cy).astype(np.float64)
+        d = (np.linalg.norm(p - centre, axis=1) - radius) * 1000.0
+        out[f"ring_{lo}_{hi}px_median_mm"] = float(np.median(d)) if d.size else None
+    return out
+
+
 def _residual_rms_mm(points: np.ndarray, centre: np.ndarray, radius: float) -> float:
     return float(np.sqrt(np.mean((np.linalg.norm(points - centre, axis=1) - radius) ** 2)) * 1000.0)
 
@@ -106,6 +132,7 @@ def kinect_check(
                 "n_voxel": res.n_voxel,
             }
             entry["reject_reason"] = res.reject_reason
+            entry["rim"] = rim_residuals(m, depth, cfg)
             if res.points is not None:
                 for name in GRASP_METHODS:
                     g = ests[name].estimate(res.points[None])
