@@ -65,6 +65,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="canopy depth (m) of the depth given to --scale depth (default 0.6, the arm's working distance)",
     )
     parser.add_argument(
+        "--depth-source",
+        choices=DEPTH_SOURCES,
+        default="flat",
+        help="what --scale depth sees: flat (a constant canopy at --canopy-m under the photo frames), orchard "
+        "(rendered orchard_sim frames at --canopy-m with their own depth: the median lies behind the apples, "
+        "as on a real canopy), kinect (the shared Azure Kinect RGB-D frame, resized to each frame size)",
+    )
+    parser.add_argument(
         "--paper-sizes",
         default="416,320",
         help="network input sizes of the ResNet-50 configuration to time (comma separated)",
@@ -72,6 +80,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 FRAME_SIZES = ((640, 480), (1280, 720), (1920, 1080))
+DEPTH_SOURCES = ("flat", "orchard", "kinect")
+ORCHARD_SEED = 100010
+KINECT_FX_1080P = 913.0  # the nominal Azure Kinect 1080p colour camera (kinect_check's assumption)
 # int8 detect p50 targets per frame size (issue #10)
 TARGETS_P50_MS = {"640x480": 40.0, "1280x720": 90.0, "1920x1080": 180.0}
 
@@ -108,6 +119,44 @@ def test_frames(sizes=FRAME_SIZES) -> tuple[dict[str, np.ndarray], str]:
     return frames, f"synthetic orchard_sim frames (no real photos under {root})"
 
 
+def rgbd_frames(source: str, sizes, canopy_m: float) -> tuple[dict[str, tuple], str]:
+    """{'WxH': (RGB (H, W, 3) uint8, depth (H, W) uint16 mm, fx px)} with a depth of its own, and where
+    they come from: rendered orchard frames whose canopy centre lies at ``canopy_m``, or the Kinect frame."""
+    if source == "orchard":
+        from services.orchard_sim import CameraConfig, SceneConfig, render_frame
+
+        out = {}
+        for W, H in sizes:
+            f_px = 615.0 * W / 640
+            cam = CameraConfig(width=W, height=H, fx=f_px, fy=f_px, cx=(W - 1) / 2, cy=(H - 1) / 2)
+            scene = SceneConfig(camera=cam, canopy_distance_m=(canopy_m - 0.1, canopy_m + 0.1))
+            f = render_frame(scene, ORCHARD_SEED)
+            out[f"{W}x{H}"] = (f.color, f.depth_mm, f_px)
+        return (
+            out,
+            f"orchard_sim frames (seed {ORCHARD_SEED}, apples at {canopy_m:.2f} +- 0.1 m) with their depth",
+        )
+    import cv2
+
+    from services.runtime.paths import data_dir
+
+    folder = data_dir() / "rgbd" / "kinect-spheres"
+    bgr = cv2.imread(str(folder / "frame0_color.png"), cv2.IMREAD_COLOR)
+    depth = cv2.imread(str(folder / "frame0_depth.png"), cv2.IMREAD_UNCHANGED)
+    if bgr is None or depth is None:
+        raise SystemExit(f"--depth-source kinect: {folder}/frame0_color.png / frame0_depth.png not found")
+    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    out = {}
+    for W, H in sizes:
+        k = W / rgb.shape[1]
+        out[f"{W}x{H}"] = (
+            np.ascontiguousarray(cv2.resize(rgb, (W, H), interpolation=cv2.INTER_AREA)),
+            cv2.resize(depth, (W, H), interpolation=cv2.INTER_NEAREST),
+            KINECT_FX_1080P * k,
+        )
+    return out, f"the Azure Kinect RGB-D frame {folder}/frame0 resized (fx {KINECT_FX_1080P:g} px at 1080p)"
+
+
 def cpu_flags() -> dict[str, bool]:
     """The CPU features int8 speed depends on (``lscpu`` flags): avx2, avx512_vnni, amx."""
     text = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
@@ -132,6 +181,7 @@ def time_model(
     inference: str = "auto",
     policy: str = "fixed",
     canopy_m: float = 0.6,
+    depth_fx: tuple[np.ndarray, float] | None = None,
 ) -> dict[str, object]:
     from services.offline.eval_recognition import FX_BY_WIDTH_PX
     from services.recognition.config import ScalePolicy
@@ -140,8 +190,11 @@ def time_model(
     model = DasnetModel.load(path, intra_op_threads=threads, inference=inference)
     H, W = frame.shape[:2]
     pol = ScalePolicy(policy=policy)
-    fx = FX_BY_WIDTH_PX.get(W, 615.0 * W / 640)
-    depth = np.full((H, W), round(canopy_m * 1000), np.uint16)
+    if depth_fx is None:
+        fx = FX_BY_WIDTH_PX.get(W, 615.0 * W / 640)
+        depth = np.full((H, W), round(canopy_m * 1000), np.uint16)
+    else:
+        depth, fx = depth_fx
     if policy == "fixed":
 
         def detect():
@@ -181,7 +234,8 @@ def time_model(
         "model": str(path),
         "scale_policy": policy,
         "scales": [round(float(v), 4) for v in scales],
-        "canopy_m": canopy_m if policy == "depth" else None,
+        "canopy_m": canopy_m if policy == "depth" and depth_fx is None else None,
+        "depth_median_m": round(float(np.median(depth[depth > 0])) / 1000, 3) if (depth > 0).any() else None,
         "variant": model.metadata.get("variant"),
         "input_size": model.input_size,
         "frame_scale": model.frame_scale,
@@ -231,7 +285,13 @@ def run(args: argparse.Namespace) -> int:
     paths += paper
     load_before = Path("/proc/loadavg").read_text().split()[:3] if Path("/proc/loadavg").exists() else []
     sizes = parse_frames(args.frames)
-    frames, source = test_frames(sizes)
+    depth_of: dict[str, tuple[np.ndarray, float]] = {}
+    if args.depth_source == "flat":
+        frames, source = test_frames(sizes)
+    else:
+        rgbd, source = rgbd_frames(args.depth_source, sizes, args.canopy_m)
+        frames = {k: v[0] for k, v in rgbd.items()}
+        depth_of = {k: (v[1], v[2]) for k, v in rgbd.items()}
     policies = [v.strip() for v in str(args.scale).split(",") if v.strip()]
     jobs = [
         (p, key, pol)
@@ -241,7 +301,17 @@ def run(args: argparse.Namespace) -> int:
         if not (p in paper and (key != "640x480" or pol != "fixed"))
     ]
     rows = [
-        time_model(p, frames[key], args.threads, args.runs, args.warmup, args.inference, pol, args.canopy_m)
+        time_model(
+            p,
+            frames[key],
+            args.threads,
+            args.runs,
+            args.warmup,
+            args.inference,
+            pol,
+            args.canopy_m,
+            depth_of.get(key),
+        )
         for p, key, pol in tqdm(jobs, desc="bench", unit="row")
     ]
     flags = cpu_flags()
@@ -275,6 +345,7 @@ def run(args: argparse.Namespace) -> int:
                 "rows": rows,
                 "targets": targets,
                 "frames": source,
+                "depth_source": args.depth_source,
                 "loadavg": [load_before, load],
                 "cpu_flags": flags,
             },
