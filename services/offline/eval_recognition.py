@@ -525,7 +525,12 @@ def negatives_report(model, folder: Path, thr: float) -> dict[str, object]:
     """Detections at the operating threshold on frames without apples: false positives per frame."""
     from services.offline.datasets import read_rgb
 
-    files = sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
+    # an RGB-D folder keeps its depth PNGs beside the colour ones (the Kinect's frameN_depth.png): not frames
+    files = sorted(
+        p
+        for p in Path(folder).iterdir()
+        if p.suffix.lower() in (".jpg", ".jpeg", ".png") and "depth" not in p.stem
+    )
     if not files:
         raise SystemExit(f"--negatives {folder}: no .jpg/.png frames there")
     counts = []
