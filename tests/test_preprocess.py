@@ -155,3 +155,13 @@ def test_an_unknown_lens_model_is_refused_when_decoded():
     intr = m.CameraIntrinsics(fx=1, fy=1, cx=0, cy=0, width=4, height=4, distortion_model="fisheye_x")
     with pytest.raises(ValueError, match="distortion_model"):
         intr.check()
+
+
+def test_mask_erode_px_drops_the_rim_before_back_projection():
+    from services.cloud_processing.preprocess import erode_mask
+
+    mask = np.zeros((9, 9), bool)
+    mask[2:7, 2:7] = True  # 5 x 5
+    assert erode_mask(mask, 0).sum() == 25
+    assert erode_mask(mask, 1).sum() == 9  # the 3 x 3 interior
+    assert not erode_mask(mask, 3).any()

@@ -13,4 +13,8 @@ class CloudProcessingConfig:
     voxel_size_m: float = 0.003
     n_points: int = 0  # points per cloud; 0: the PointNet model's metadata n_points (models/pointnet.onnx)
     min_points: int = 200
+    # Erode each mask by this many px before back-projection (0 = the whole mask). A real sensor's rim pixels
+    # sit behind the fruit's surface (the Kinect's outer 1-2 px: 1-4 mm, kinect_check's "rim") and inflate the
+    # sphere; on the synthetic orchard 2 px costs 0.3 mm of bias and 5 % more rejected fruit (eval sizing).
+    mask_erode_px: int = 0
     seed: int = 0

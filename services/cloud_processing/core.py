@@ -6,11 +6,20 @@ from __future__ import annotations
 import numpy as np
 
 from proto.v1 import messages as m
-from services.cloud_processing.preprocess import PreprocessConfig, points_from_mask, preprocess_fruit
+from services.cloud_processing.preprocess import (
+    PreprocessConfig,
+    erode_mask,
+    points_from_mask,
+    preprocess_fruit,
+)
 
 
 def points_from_crops(
-    mask: m.PackedMask, crop: m.DepthCrop, depth_scale_m: float, intr: m.CameraIntrinsics
+    mask: m.PackedMask,
+    crop: m.DepthCrop,
+    depth_scale_m: float,
+    intr: m.CameraIntrinsics,
+    erode_px: int = 0,
 ) -> np.ndarray:
     """The masked pixels' depth crop back-projected: (M, 3) float32 metres in the optical frame O.
 
@@ -26,6 +35,7 @@ def points_from_crops(
     r1, c1 = min(my0 + mask.height, dh), min(mx0 + mask.width, dw)
     if r1 > r0 and c1 > c0:
         window[r0:r1, c0:c1] = bits[r0 - my0 : r1 - my0, c0 - mx0 : c1 - mx0]
+    window = erode_mask(window, erode_px)
     depth_mm = (
         crop.depth
         if depth_scale_m == 0.001
@@ -59,7 +69,7 @@ def fruit_clouds(
         if inst.depth is None:
             rejected.append(m.RejectedFruit(detection_index=i, reason="no_depth"))
             continue
-        pts = points_from_crops(inst.mask, inst.depth, det.depth_scale_m, det.intrinsics)
+        pts = points_from_crops(inst.mask, inst.depth, det.depth_scale_m, det.intrinsics, cfg.mask_erode_px)
         res = preprocess_fruit(pts, cfg, rng)
         if res.points is None:
             rejected.append(m.RejectedFruit(detection_index=i, reason=res.reject_reason or "rejected"))

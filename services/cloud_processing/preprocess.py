@@ -30,6 +30,7 @@ class PreprocessConfig:
     min_points: int = 200  # fewer voxels than this after downsampling: rejected
     min_depth_m: float = 0.1
     max_depth_m: float = 3.0
+    mask_erode_px: int = 0  # erode the mask by this many px before back-projection (erode_mask)
 
     def __post_init__(self) -> None:
         if self.n_points > self.min_points:

@@ -30,6 +30,7 @@ class CloudProcessing(Stage):
             voxel_size_m=cfg.voxel_size_m,
             n_points=cfg.n_points or pointnet_n_points(),
             min_points=cfg.min_points,
+            mask_erode_px=cfg.mask_erode_px,
         )
 
     def load(self) -> None:

@@ -8,7 +8,7 @@ radius compared with the true sphere's. Errors are reported per visibility band 
 
 ``--mask`` chooses what is back-projected, to tell mask error from fit error: ``model`` (the service),
 ``ellipse`` (the ellipse inscribed in the detected box) or ``true`` (the apple's true visible pixels, an
-oracle). ``--erode-px`` erodes that mask before back-projection (an experiment: the service does not).
+oracle). ``--erode-px`` erodes that mask before back-projection (default: cloud processing's ``mask_erode_px``).
 """
 
 from __future__ import annotations
@@ -75,6 +75,7 @@ def mask_for(kind: str, res, k: int, frame, apple_index: int, shape) -> np.ndarr
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    from services.cloud_processing.config import CloudProcessingConfig
     from services.cloud_processing.preprocess import (
         PreprocessConfig,
         erode_mask,
@@ -92,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
 
     dasnet = DasnetModel.load(args.model or default_model_path(), intra_op_threads=args.threads)
     policy = load_config(RecognitionConfig).scale
-    erode = args.erode_px
+    erode = args.erode_px if args.erode_px is not None else load_config(CloudProcessingConfig).mask_erode_px
     est = estimator_from_config(GraspEstimationConfig(method=args.method))
     pre = PreprocessConfig(n_points=getattr(est, "n_points", None) or pointnet_n_points())
     rng = np.random.default_rng(0)
