@@ -212,7 +212,7 @@ def val_tally(onnx_path: Path, split, data_root: Path, threads: int = 2, per_set
     from tqdm import tqdm
 
     from services.offline.datasets import list_yolo_pairs, photo_id, read_rgb, read_yolo_labels
-    from services.offline.eval_recognition import Tally
+    from services.offline.recognition_scoring import Tally
     from services.recognition.model import DasnetModel
 
     model = DasnetModel.load(onnx_path, intra_op_threads=threads, score_threshold=0.05)
@@ -296,7 +296,7 @@ def quantize_int8(
 
 def run(args: argparse.Namespace) -> int:
     from exporters.onnx_common import write_metadata
-    from services.offline.eval_recognition import PAPER_TABLE3
+    from services.offline.recognition_scoring import PAPER_TABLE3
     from services.runtime.paths import data_dir
 
     t0 = time.time()

@@ -97,7 +97,7 @@ def test_frames(sizes=FRAME_SIZES) -> tuple[dict[str, np.ndarray], str]:
     if imgs:
         import cv2
 
-        from services.offline.eval_recognition import compose_canvases
+        from services.offline.recognition_data import compose_canvases
 
         def rgb(k):
             return np.ascontiguousarray(cv2.cvtColor(cv2.imread(str(imgs[k])), cv2.COLOR_BGR2RGB))
@@ -183,7 +183,7 @@ def time_model(
     canopy_m: float = 0.6,
     depth_fx: tuple[np.ndarray, float] | None = None,
 ) -> dict[str, object]:
-    from services.offline.eval_recognition import FX_BY_WIDTH_PX
+    from services.offline.recognition_data import FX_BY_WIDTH_PX
     from services.recognition.config import ScalePolicy
     from services.recognition.model import DasnetModel, resize_to_scale
 
@@ -255,7 +255,7 @@ def time_model(
 
 
 def parse_frames(text: str) -> list[tuple[int, int]]:
-    from services.offline.eval_recognition import parse_sizes
+    from services.offline.recognition_data import parse_sizes
 
     return parse_sizes(text, "--frames")
 
