@@ -259,7 +259,9 @@ def run(args: argparse.Namespace) -> int:
             s.image_full, s.boxes_full, s.set_name = s.image, s.boxes_xyxy, set_name
             val.append(s)
     train_ph = [f"{k}:{p}" for k, sp in splits.items() for p in sp["train_photos"]]
-    val_ph = [f"{k}:{p}" for k, sp in splits.items() for p in sp["val_photos"]]
+    val_ph = [  # the photos validated on: held out, less the committed test photos
+        f"{k}:{p}" for k, sp in splits.items() for p in sp["val_photos"] if p not in committed_test_photos(k)
+    ]
     synth = []
     if tc.synth_frames > 0:
         synth = load_synth_cache(Path(tc.synth_cache), 100000)
