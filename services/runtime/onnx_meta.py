@@ -5,9 +5,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from services.runtime.model_errors import ModelMetadataError
+from services.runtime.onnx_session import create_session
 
-class ModelMetadataError(ValueError):
-    """The model file is missing, unreadable, or its metadata is not what the service expects."""
+__all__ = ["ModelMetadataError", "pointnet_n_points", "read_metadata", "require", "session_metadata"]
 
 
 def session_metadata(session) -> dict[str, object]:
@@ -23,8 +24,6 @@ def session_metadata(session) -> dict[str, object]:
 
 
 def read_metadata(onnx_path: Path) -> dict[str, object]:
-    from services.runtime.onnx_session import create_session
-
     return session_metadata(create_session(Path(onnx_path)))
 
 

@@ -19,12 +19,12 @@ def create_session(
     ``allow_spinning``: onnxruntime's worker threads busy-wait for the next operator (its default). Off
     here: on a shared box spinning roughly doubled Dasnet's CPU time per frame (2 threads) for no
     latency gain, and that CPU is what the other stages need.
-    Raises :class:`services.runtime.onnx_meta.ModelMetadataError` naming the file when it is missing or
+    Raises :class:`services.runtime.model_errors.ModelMetadataError` naming the file when it is missing or
     not a loadable model.
     """
     import onnxruntime as ort
 
-    from services.runtime.onnx_meta import ModelMetadataError
+    from services.runtime.model_errors import ModelMetadataError
 
     path = Path(path)
     if not path.is_file():
