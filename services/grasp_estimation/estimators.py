@@ -415,15 +415,24 @@ def ransac_sphere(
     return centre + mean, radius, True
 
 
+def input_rng(seed: int, points: np.ndarray) -> np.random.Generator:
+    """The random draws of one call, seeded by its input: an estimator is a function of the clouds it is
+    given, whatever came before (frames a loaded worker dropped, another worker's share), so a replayed
+    frame is fitted exactly as it was live."""
+    import zlib
+
+    return np.random.default_rng([seed, zlib.crc32(np.ascontiguousarray(points).tobytes())])
+
+
 class RansacEstimator:
     method = "ransac"
 
     def __init__(self, cfg: RansacConfig = RansacConfig()):
         self.cfg = cfg
-        self.rng = np.random.default_rng(cfg.seed)
 
     def estimate(self, points: np.ndarray) -> GraspEstimate:
-        return _fit_each(points, lambda p: ransac_sphere(p, self.cfg, self.rng), self.method, self.cfg)
+        rng = input_rng(self.cfg.seed, points)
+        return _fit_each(points, lambda p: ransac_sphere(p, self.cfg, rng), self.method, self.cfg)
 
 
 # ----------------------------------------------------------------------------------------------- Hough
@@ -676,13 +685,12 @@ class SupportChecked:
         self.cfg = cfg
         self.method = inner.method
         self.n_points = getattr(inner, "n_points", None)
-        self.rng = np.random.default_rng(cfg.seed)
         self.replaced = 0  # spheres replaced so far (diagnostics)
 
     def estimate(self, points: np.ndarray) -> GraspEstimate:
         g = self.inner.estimate(points)
         if len(g):
-            self.replaced += support_check(points, g, self.cfg, self.rng)
+            self.replaced += support_check(points, g, self.cfg, input_rng(self.cfg.seed, points))
         return g
 
 
