@@ -30,22 +30,27 @@ def target() -> np.ndarray:
     return T
 
 
-def command(i: int, epoch: int = 0) -> bytes:
+EPOCH = m.new_epoch()  # the commander's life (a pose consumer's); commands are refused without one
+
+
+def command(i: int, epoch: int = EPOCH) -> bytes:
+    now = time.time_ns()
     return codec.encode(
         m.ArmCommand(
-            header=m.make_header(m.ArmCommand.SCHEMA, ROBOT, CAMERA, i, time.time_ns(), epoch=epoch),
+            header=m.make_header(m.ArmCommand.SCHEMA, ROBOT, CAMERA, i, now, epoch=epoch),
             command_id=i,
             target_id=i,
             T_base_grasp=target(),
             radius_m=0.04,
+            sent_ns=now,
         )
     )
 
 
-def heartbeat(rearm: bool) -> bytes:
+def heartbeat(rearm: bool, epoch: int = EPOCH) -> bytes:
     return codec.encode(
         m.ArmHeartbeat(
-            header=m.make_header(m.ArmHeartbeat.SCHEMA, ROBOT, CAMERA, 1, time.time_ns()),
+            header=m.make_header(m.ArmHeartbeat.SCHEMA, ROBOT, CAMERA, 1, time.time_ns(), epoch=epoch),
             sender="test",
             seq=1,
             rearm=rearm,
@@ -190,6 +195,15 @@ class AsyncFakeRTDE:
         self._left -= 1
         return 1 if self._left > 0 else -1
 
+    def setWatchdog(self, min_frequency):  # ur-rtde RTDEControlInterface.setWatchdog(min_frequency)
+        self.watchdog_hz = min_frequency
+        self.kicks = 0
+        return True
+
+    def kickWatchdog(self):
+        self.kicks += 1
+        return True
+
     def setStandardDigitalOut(self, n, value):
         self.calls.append(f"out{int(value)}")
 
@@ -307,11 +321,12 @@ def test_statuses_echo_the_commands_epoch_and_id():
     arm = SimulatedArm(SimArmConfig(time_scale=0.0, success_rate=1.0))
     svc, hub, statuses = service(deadman_s=2.0, arm=arm)
     try:
-        hub.deliver(keys.ARM_COMMAND.key(ROBOT, CAMERA), command(5, epoch=77))
-        hub.deliver(keys.ARM_COMMAND.key(ROBOT, CAMERA), command(6, epoch=78))  # busy
+        hub.deliver(keys.ARM_COMMAND.key(ROBOT, CAMERA), command(5, epoch=EPOCH + 77))
+        hub.deliver(keys.ARM_COMMAND.key(ROBOT, CAMERA), command(6, epoch=EPOCH + 78))  # busy
         svc.step()
         got = [(s.header.epoch, s.command_id, s.state) for s in statuses]
-        assert got == [(77, 5, "accepted"), (78, 6, "rejected"), (77, 5, "executing"), (77, 5, "succeeded")]
+        e5, e6 = EPOCH + 77, EPOCH + 78
+        assert got == [(e5, 5, "accepted"), (e6, 6, "rejected"), (e5, 5, "executing"), (e5, 5, "succeeded")]
     finally:
         svc.close()
 
@@ -402,7 +417,8 @@ def test_a_real_arm_releases_its_gripper_on_any_failure():
 
     def deadman_while_pulling_back():
         asked["n"] += 1
-        return "deadman" if asked["n"] > 7 else None  # 3 safe points per move: during the 3rd
+        # 3 safe points per move, 8 while the gripper closes (ArmSpec.grasp_s): during the 3rd move
+        return "deadman" if asked["n"] > 6 + 8 + 1 else None
 
     r = ur(fake).pick(target(), 0.04, deadman_while_pulling_back)
     assert r.reason == "deadman"

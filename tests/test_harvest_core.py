@@ -293,17 +293,19 @@ def test_collision_depth_beside_and_in_front():
     """The open gripper brushes a touching neighbour beside the fruit (it reaches in by the finger
     clearance) and hits one in front of it on the approach."""
     from services.arm_controller.judge import collision_depth
+    from services.runtime.gripper import ArmSpec
 
+    GRIPPER = ArmSpec(finger_clearance_m=0.01, standoff_m=0.08)
     a = _apple()  # centre (1, 0, 1), approach +x, grasp position 0.7 r in front
     T = _grasp(a.grasp_position_m)
     beside = _apple(5, (1.0, 0.08, 1.0))  # touching, same depth
-    depth, apple_id = collision_depth(T, a, [a, beside], 0.01, 0.08)
+    depth, apple_id = collision_depth(T, a, [a, beside], GRIPPER)
     assert apple_id == 5 and depth == pytest.approx(0.01, abs=1e-6)
     front = _apple(6, (0.93, 0.06, 1.0))  # touching, half in front of the target along the approach
-    depth, apple_id = collision_depth(T, a, [a, beside, front], 0.01, 0.08)
+    depth, apple_id = collision_depth(T, a, [a, beside, front], GRIPPER)
     assert apple_id == 6 and depth > 0.02
     behind = _apple(7, (1.09, 0.0, 1.0))  # behind the fruit's centre plane: never reached
-    assert collision_depth(T, a, [a, behind], 0.01, 0.08) == (0.0, None)
+    assert collision_depth(T, a, [a, behind], GRIPPER) == (0.0, None)
 
 
 def test_simulated_arm_fails_a_pick_into_a_neighbour_as_collision():

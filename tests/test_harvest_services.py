@@ -27,7 +27,11 @@ def _T(p) -> np.ndarray:
     return T
 
 
-def _status(command_id: int, state: str, reason: str = "", epoch: int = 0) -> bytes:
+EPOCH = m.new_epoch()  # the commander's life: the arm refuses commands without one
+
+
+def _status(command_id: int, state: str, reason: str = "", epoch: int | None = None) -> bytes:
+    epoch = EPOCH if epoch is None else epoch
     return codec.encode(
         m.ArmStatus(
             header=m.make_header(m.ArmStatus.SCHEMA, ROBOT, CAMERA, command_id, time.time_ns(), epoch=epoch),
@@ -39,13 +43,15 @@ def _status(command_id: int, state: str, reason: str = "", epoch: int = 0) -> by
 
 
 def _command(command_id: int, T: np.ndarray) -> bytes:
+    now = time.time_ns()
     return codec.encode(
         m.ArmCommand(
-            header=m.make_header(m.ArmCommand.SCHEMA, ROBOT, CAMERA, command_id, time.time_ns()),
+            header=m.make_header(m.ArmCommand.SCHEMA, ROBOT, CAMERA, command_id, now, epoch=EPOCH),
             command_id=command_id,
             target_id=command_id,
             T_base_grasp=T,
             radius_m=0.04,
+            sent_ns=now,
         )
     )
 

@@ -25,6 +25,7 @@ from services.recognition.service import Recognition, detections_message
 from services.runtime.bus import FakeBus, FakeHub, key_matches
 from services.runtime.config import CommonConfig, IdentityConfig
 from services.runtime.geometry import default_T_base_camera
+from services.runtime.gripper import ArmSpec
 from services.runtime.service import Dispatcher
 from tests.clouds import sphere_cap
 
@@ -371,14 +372,20 @@ def test_arm_controller_runs_one_pick_at_a_time():
     arm = SimulatedArm(SimArmConfig(time_scale=0.0, success_rate=1.0))
     svc = started(ArmControllerService(ArmControllerConfig(common=common("a1")), FakeBus(hub), arm=arm))
 
+    epoch = m.new_epoch()
+    T = np.eye(4)
+    T[:3, 3] = [1.0, 0.0, 1.0]  # inside the arm's workspace
+
     def cmd(i):
+        now = time.time_ns()
         return codec.encode(
             m.ArmCommand(
-                header=m.make_header(m.ArmCommand.SCHEMA, ROBOT, CAMERA, i, time.time_ns()),
+                header=m.make_header(m.ArmCommand.SCHEMA, ROBOT, CAMERA, i, now, epoch=epoch),
                 command_id=i,
                 target_id=i,
-                T_base_grasp=np.eye(4),
+                T_base_grasp=T,
                 radius_m=0.04,
+                sent_ns=now,
             )
         )
 
@@ -391,14 +398,21 @@ def test_arm_controller_runs_one_pick_at_a_time():
 
 
 def test_simulated_arm_timing_is_realistic():
-    arm = SimulatedArm(SimArmConfig(time_scale=0.0))
     T = np.eye(4)
     T[:3, 3] = [1.42, 0.0, 1.0]  # approach along +x: the stand-off point is 1 m from home
-    r = arm.pick(T, 0.04)
-    # UR5-class: 1 m at 1 m/s (1.5 m/s2) out and back, 12 cm in and out at 0.25 m/s, grasp, detach, drop
+    fast = ArmSpec(speed_m_s=1.0, accel_m_s2=1.5, approach_speed_m_s=0.25)  # a UR5 at full tool speed
+    r = SimulatedArm(SimArmConfig(time_scale=0.0), fast).pick(T, 0.04)
+    # 1 m at 1 m/s (1.5 m/s2) out and back, 12 cm in and out at 0.25 m/s, grasp, detach, drop
     free, straight = 1.0 / 1.0 + 1.0 / 1.5, 0.12 / 0.25 + 0.25 / 1.5
     assert r.duration_s == pytest.approx(2 * free + 2 * straight + 0.4 + 0.6 + 0.3)
     assert 4.0 < r.duration_s < 6.5  # Silwal et al. 2017: about 6 s a fruit
+    # The shipped robot (the UR config's 0.25 m/s, 0.5 m/s2, approach 0.1 m/s): the same cycle, slower.
+    shipped = SimulatedArm(SimArmConfig(time_scale=0.0))
+    free, straight = 1.0 / 0.25 + 0.25 / 0.5, 0.12 / 0.1 + 0.1 / 0.5
+    assert shipped.pick(T, 0.04).duration_s == pytest.approx(2 * free + 2 * straight + 0.4 + 0.6 + 0.3)
+    # A command may ask for a slower approach: honoured.
+    slow = shipped.pick(T, 0.04, approach_speed_m_s=0.05).duration_s
+    assert slow == pytest.approx(2 * free + 2 * (0.12 / 0.05 + 0.05 / 0.5) + 1.3)
 
 
 class FakeRTDE:
@@ -413,6 +427,13 @@ class FakeRTDE:
 
     def getAsyncOperationProgress(self):
         return -1  # every move has finished at once
+
+    def setWatchdog(self, min_frequency):
+        self.watchdog_hz = min_frequency
+        return True
+
+    def kickWatchdog(self):
+        return True
 
     def stopL(self, decel):
         pass
@@ -432,13 +453,14 @@ class FakeRTDE:
 
 def test_ur_arm_sequence_with_fake_rtde():
     fake = FakeRTDE()
-    arm = URArm(URArmConfig(), control=fake, receive=fake, io=fake)
+    arm = URArm(URArmConfig(), control=fake, receive=fake, io=fake, sleep=lambda _s: None)
     T = default_T_base_camera() @ __import__("services.runtime.geometry", fromlist=["x"]).T_camera_grasp(
         np.array([0.0, 0.0, 0.8]), 0.0, 0.0
     )
     assert arm.pick(T, 0.04).success
     pre, at = np.array(fake.moves[0][:3]), np.array(fake.moves[1][:3])
-    assert np.allclose(at, T[:3, 3]) and np.allclose(at - pre, T[:3, 0] * 0.14)  # approach along gripper x
+    # approach along gripper x, from the robot's stand-off (ArmSpec.standoff_m) beyond the fruit's surface
+    assert np.allclose(at, T[:3, 3]) and np.allclose(at - pre, T[:3, 0] * (0.04 + ArmSpec().standoff_m))
     assert fake.outputs == [(0, True), (0, False)]
     failing = FakeRTDE(fail_at=1)
     r = URArm(URArmConfig(), control=failing, receive=failing, io=failing).pick(T, 0.04)

@@ -339,6 +339,10 @@ class ArmCommand:
     T_base_grasp: np.ndarray = array_field("<f8", (4, 4))
     radius_m: float = 0.0
     approach_speed_m_s: float = 0.1
+    # When the commander put it (wall clock, ns): the arm refuses a command older than its
+    # max_command_age_s (a replay, a late delivery). ``header.stamp_ns`` stays the pose's capture time.
+    # 0: a sender that predates it (the arm then ages it by the capture stamp).
+    sent_ns: int = 0
 
 
 @dataclass(kw_only=True)

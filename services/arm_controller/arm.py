@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -11,6 +12,7 @@ from typing import Protocol
 import numpy as np
 
 from services.arm_controller.config import SimArmConfig, URArmConfig
+from services.runtime.gripper import ArmSpec, is_rigid_transform, pick_duration_s, standoff_pose
 
 log = logging.getLogger(__name__)
 
@@ -34,9 +36,22 @@ def _never() -> str | None:
 
 
 class ArmController(Protocol):
-    def pick(self, T_base_grasp: np.ndarray, radius_m: float, should_stop: ShouldStop = _never) -> PickResult:
-        """Approach along the grasp's x axis to ``T_base_grasp`` (4x4, base frame), detach, drop. Blocks;
-        returns early (``PickResult(False, <reason>)``) when ``should_stop`` says so."""
+    def pick(
+        self,
+        T_base_grasp: np.ndarray,
+        radius_m: float,
+        should_stop: ShouldStop = _never,
+        approach_speed_m_s: float | None = None,
+    ) -> PickResult:
+        """Approach along the grasp's x axis to ``T_base_grasp`` (4x4, base frame) at
+        ``approach_speed_m_s`` (None: the spec's), detach, drop. Blocks; returns early
+        (``PickResult(False, <reason>)``) when ``should_stop`` says so."""
+        ...
+
+    def estimate_s(
+        self, T_base_grasp: np.ndarray, radius_m: float, approach_speed_m_s: float | None
+    ) -> float:
+        """Wall-clock seconds this pick is expected to take (the pose consumer's command timeout)."""
         ...
 
     def close(self) -> None: ...
@@ -53,8 +68,9 @@ class SimulatedArm:
     both detaches with probability ``success_rate`` (seeded; the rest: detach_failed). See SimArmConfig
     for what each figure stands for."""
 
-    def __init__(self, cfg: SimArmConfig, sleep=time.sleep) -> None:
+    def __init__(self, cfg: SimArmConfig, spec: ArmSpec | None = None, sleep=time.sleep) -> None:
         self.cfg = cfg
+        self.spec = spec or ArmSpec()
         self._rng = np.random.default_rng(cfg.seed)
         self._sleep = sleep
         self.picks: list[np.ndarray] = []
@@ -76,34 +92,32 @@ class SimulatedArm:
         )
         if reason is None and c.max_push_m > 0:
             target = next(a for a in self.truth if a.apple_id == apple_id)
-            depth, _ = collision_depth(T_base_grasp, target, self.truth, c.finger_clearance_m, c.standoff_m)
+            depth, _ = collision_depth(T_base_grasp, target, self.truth, self.spec)
             if depth > c.max_push_m:
                 return "collision"
         return reason
 
-    @staticmethod
-    def _move_s(distance_m: float, speed_m_s: float, accel_m_s2: float) -> float:
-        """A straight move with a trapezoidal speed profile (a triangle when too short to reach speed)."""
-        d, v, a = max(distance_m, 0.0), speed_m_s, accel_m_s2
-        return d / v + v / a if d >= v * v / a else 2.0 * float(np.sqrt(d / a))
+    def cycle_s(
+        self, T_base_grasp: np.ndarray, radius_m: float, approach_speed_m_s: float | None = None
+    ) -> float:
+        """Seconds of one pick at this pose with the robot's timing (``ArmSpec``): home -> stand-off,
+        approach, grasp, detach, back out, home, drop."""
+        return pick_duration_s(T_base_grasp, radius_m, self.spec, approach_speed_m_s)
 
-    def cycle_s(self, T_base_grasp: np.ndarray, radius_m: float) -> float:
-        """Seconds of one pick at this pose: home -> stand-off, approach, grasp, detach, back out, home,
-        drop."""
-        c = self.cfg
-        T = np.asarray(T_base_grasp, float)
-        approach = T[:3, 0] / max(float(np.linalg.norm(T[:3, 0])), 1e-12)
-        inward_m = max(float(radius_m), 0.0) + c.standoff_m
-        pre = T[:3, 3] - approach * inward_m
-        free_s = self._move_s(
-            float(np.linalg.norm(pre - np.asarray(c.home_xyz_m))), c.speed_m_s, c.accel_m_s2
-        )
-        straight_s = self._move_s(inward_m, c.approach_speed_m_s, c.accel_m_s2)
-        return 2 * free_s + 2 * straight_s + c.grasp_s + c.detach_s + c.drop_s
+    def estimate_s(
+        self, T_base_grasp: np.ndarray, radius_m: float, approach_speed_m_s: float | None
+    ) -> float:
+        return self.cycle_s(T_base_grasp, radius_m, approach_speed_m_s) * self.cfg.time_scale
 
-    def pick(self, T_base_grasp: np.ndarray, radius_m: float, should_stop: ShouldStop = _never) -> PickResult:
+    def pick(
+        self,
+        T_base_grasp: np.ndarray,
+        radius_m: float,
+        should_stop: ShouldStop = _never,
+        approach_speed_m_s: float | None = None,
+    ) -> PickResult:
         target = np.asarray(T_base_grasp, float)[:3, 3]
-        duration_s = self.cycle_s(T_base_grasp, radius_m)
+        duration_s = self.cycle_s(T_base_grasp, radius_m, approach_speed_m_s)
         # The motion in slices of SAFE_POINT_S: between two slices the arm may stop (and holds there).
         left_s, done_s = duration_s * self.cfg.time_scale, 0.0
         while True:
@@ -142,12 +156,26 @@ class URArm:
     On any failed pick the gripper is released (once it was closed), whatever failed. After a stop the
     control script has ended and the arm may be in a protective stop: :meth:`recover`, run on the
     operator's re-arm, leaves both (ur-rtde: ``DashboardClient.unlockProtectiveStop``,
-    ``RTDEControlInterface.reuploadScript``)."""
+    ``RTDEControlInterface.reuploadScript``).
+
+    The pick's geometry and timing are the robot's ``ArmSpec`` (the pose consumer checks the same
+    gripper); a pose that is not a rigid transform is refused, never re-normalised. The robot-side
+    watchdog (``setWatchdog(watchdog_hz)``) stops the control script when :meth:`keepalive` stops
+    coming: the controller kicks it at every safe point and every loop turn, so a dead controller leaves
+    the arm stopped."""
 
     def __init__(
-        self, cfg: URArmConfig, control=None, receive=None, io=None, dashboard=None, sleep=time.sleep
+        self,
+        cfg: URArmConfig,
+        control=None,
+        receive=None,
+        io=None,
+        dashboard=None,
+        sleep=time.sleep,
+        spec: ArmSpec | None = None,
     ):
         self.cfg = cfg
+        self.spec = spec or ArmSpec()
         if control is None:
             import dashboard_client
             import rtde_control
@@ -160,6 +188,24 @@ class URArm:
             dashboard = dashboard_client.DashboardClient(cfg.host)
         self.control, self.receive, self.io, self.dashboard = control, receive, io, dashboard
         self._sleep = sleep
+        self._arm_watchdog()
+
+    def _arm_watchdog(self) -> None:
+        """Set the robot-side watchdog (again after a script re-upload: a new script has none)."""
+        if self.cfg.watchdog_hz > 0:
+            if not self.control.setWatchdog(self.cfg.watchdog_hz):
+                raise RuntimeError("UR: setWatchdog refused by the controller")
+            self.control.kickWatchdog()
+
+    def keepalive(self) -> None:
+        """Kick the robot-side watchdog (called from the controller's loop and every safe point)."""
+        if self.cfg.watchdog_hz > 0:
+            self.control.kickWatchdog()
+
+    def estimate_s(
+        self, T_base_grasp: np.ndarray, radius_m: float, approach_speed_m_s: float | None
+    ) -> float:
+        return pick_duration_s(T_base_grasp, radius_m, self.spec, approach_speed_m_s)
 
     def _move(self, pose: list[float], speed: float, should_stop: ShouldStop) -> str | None:
         """One whole moveL, sent asynchronously and watched: None when it arrived, else why it did not.
@@ -169,9 +215,10 @@ class URArm:
         reason = should_stop()
         if reason is not None:
             return reason
-        if not self.control.moveL(pose, speed, self.cfg.accel_m_s2, True):
+        if not self.control.moveL(pose, speed, self.spec.accel_m_s2, True):
             return "rejected_by_controller"
         while self.control.getAsyncOperationProgress() >= 0:  # < 0: the move has finished
+            self.keepalive()
             reason = should_stop()
             if reason is not None:
                 self.halt(reason)
@@ -197,12 +244,31 @@ class URArm:
         except Exception:  # the link may be what failed: say so, the failure itself is reported anyway
             log.exception("UR: could not release the gripper after a failed pick")
 
-    def pick(self, T_base_grasp: np.ndarray, radius_m: float, should_stop: ShouldStop = _never) -> PickResult:
+    def _dwell(self, seconds: float, should_stop: ShouldStop) -> str | None:
+        """Wait for the gripper (closing, opening) in safe-point slices."""
+        slices = math.ceil(seconds / SAFE_POINT_S - 1e-9)
+        for _ in range(slices):
+            self.keepalive()
+            reason = should_stop()
+            if reason is not None:
+                return reason
+            self._sleep(seconds / slices)
+        return None
+
+    def pick(
+        self,
+        T_base_grasp: np.ndarray,
+        radius_m: float,
+        should_stop: ShouldStop = _never,
+        approach_speed_m_s: float | None = None,
+    ) -> PickResult:
         t0 = time.monotonic()
+        if not is_rigid_transform(T_base_grasp):  # the service refuses these first; never re-normalised
+            return PickResult(False, "bad_rotation", 0.0)
         gripping = False
         result = None
         try:
-            result, gripping = self._pick(T_base_grasp, radius_m, should_stop, t0)
+            result, gripping = self._pick(T_base_grasp, radius_m, should_stop, t0, approach_speed_m_s)
             return result
         except Exception:
             try:  # the driver failed mid-pick: brake what may still move
@@ -215,13 +281,12 @@ class URArm:
             if gripping and (result is None or not result.success):
                 self._release_after_failure()
 
-    def _pick(self, T_base_grasp, radius_m, should_stop, t0) -> tuple[PickResult, bool]:
+    def _pick(self, T_base_grasp, radius_m, should_stop, t0, approach_speed_m_s) -> tuple[PickResult, bool]:
         """The pick's moves: (result, whether the gripper was closed when it ended)."""
         T = np.asarray(T_base_grasp, float)
-        approach = T[:3, 0]  # the gripper moves in along its x axis
-        pre = T.copy()
-        pre[:3, 3] = T[:3, 3] - approach * (radius_m + 0.10)  # stand off 10 cm beyond the fruit's surface
-        s = self.cfg.speed_m_s
+        pre = standoff_pose(T, radius_m, self.spec)  # the gripper moves in along its x axis from here
+        s = self.spec.speed_m_s
+        v_in = approach_speed_m_s or self.spec.approach_speed_m_s
 
         def failed(why: str, gripping: bool) -> tuple[PickResult, bool]:
             return PickResult(False, why, time.monotonic() - t0), gripping
@@ -229,17 +294,23 @@ class URArm:
         why = self._move(pose_vector(pre), s, should_stop)
         if why is not None:
             return failed("unreachable" if why == "rejected_by_controller" else why, False)
-        why = self._move(pose_vector(T), s / 2, should_stop)
+        why = self._move(pose_vector(T), v_in, should_stop)
         if why is not None:
             return failed("approach_failed" if why == "rejected_by_controller" else why, False)
         self._grip(True)
-        why = self._move(pose_vector(pre), s, should_stop)  # pull back: detaches the fruit
+        why = self._dwell(self.spec.grasp_s, should_stop)
+        if why is not None:
+            return failed(why, True)
+        why = self._move(pose_vector(pre), v_in, should_stop)  # pull back: detaches the fruit
         if why is not None:
             return failed(why, True)
         why = self._move(list(self.cfg.drop_pose), s, should_stop)
         if why is not None:
             return failed(why, True)
         self._grip(False)
+        why = self._dwell(self.spec.drop_s, should_stop)
+        if why is not None:
+            return failed(why, False)
         return PickResult(True, "", time.monotonic() - t0), False
 
     def _wait_for(self, ready: Callable[[], bool]) -> bool:
@@ -271,6 +342,7 @@ class URArm:
         if not self.control.isProgramRunning():  # a stop ended the control script (stopScript)
             if not self.control.reuploadScript() or not self._wait_for(self.control.isProgramRunning):
                 return "script_not_running"
+            self._arm_watchdog()
         return None
 
     def close(self) -> None:
@@ -280,9 +352,9 @@ class URArm:
             self.dashboard.disconnect()
 
 
-def make_arm(kind: str, sim: SimArmConfig, ur: URArmConfig) -> ArmController:
+def make_arm(kind: str, sim: SimArmConfig, ur: URArmConfig, spec: ArmSpec | None = None) -> ArmController:
     if kind == "sim":
-        return SimulatedArm(sim)
+        return SimulatedArm(sim, spec)
     if kind == "ur":
-        return URArm(ur)
+        return URArm(ur, spec=spec)
     raise ValueError(f"arm: unknown kind {kind!r} (sim or ur)")

@@ -7,6 +7,7 @@ import math
 import numpy as np
 
 from proto.v1 import messages as m
+from services.runtime.gripper import ArmSpec, gripper_intrusion_m
 
 
 def judge_pick(
@@ -48,13 +49,13 @@ def collision_depth(
     T_base_grasp: np.ndarray,
     target: m.TrueApple,
     apples: list[m.TrueApple],
-    clearance_m: float,
-    standoff_m: float,
+    spec: ArmSpec,
 ) -> tuple[float, int | None]:
     """(deepest intrusion in m, that apple's id) of the target's neighbours into the gripper's path.
 
-    The open gripper is a cylinder of radius target radius + ``clearance_m`` about its approach axis (the
-    pose's x axis through the grasp position), swept from ``standoff_m`` in front of the fruit's surface
+    The open gripper (``spec``, services.runtime.gripper) is a cylinder of radius target radius +
+    ``finger_clearance_m`` about its approach axis (the pose's x axis through the grasp position), swept
+    from ``standoff_m`` in front of the fruit's surface
     to the fruit's centre plane (the fingers close around its equator). A neighbour sphere that reaches
     into it is pushed by the fingers; the paper (Kang et al., robotic grasp tests) names that collision
     with fruit side by side, which shifts the target, as the cause of its failed grasps."""
@@ -67,35 +68,7 @@ def collision_depth(
         float(target.radius_m),
         np.stack([np.asarray(b.centre_m, np.float64) for b in others]),
         np.array([float(b.radius_m) for b in others]),
-        clearance_m,
-        standoff_m,
+        spec,
     )
     k = int(np.argmax(depth))
     return (float(depth[k]), int(others[k].apple_id)) if depth[k] > 0 else (0.0, None)
-
-
-def gripper_intrusion_m(
-    T_base_grasp: np.ndarray,
-    centre_m: np.ndarray,
-    radius_m: float,
-    centres_m: np.ndarray,
-    radii_m: np.ndarray,
-    clearance_m: float,
-    standoff_m: float,
-) -> np.ndarray:
-    """(K,) how far each sphere (``centres_m`` (K, 3), ``radii_m`` (K,)) reaches into the open gripper's
-    path to the fruit (``centre_m``, ``radius_m``) at ``T_base_grasp``; <= 0: clear of it. The gripper
-    is a cylinder of radius ``radius_m + clearance_m`` about the pose's x axis through its position,
-    from ``standoff_m`` in front of the fruit's surface to its centre plane."""
-    T = np.asarray(T_base_grasp, np.float64)
-    p = T[:3, 3]
-    a = T[:3, 0] / max(float(np.linalg.norm(T[:3, 0])), 1e-12)
-    t_lo = -(radius_m + standoff_m)  # along the axis, from the grasp position
-    t_hi = float((np.asarray(centre_m, np.float64) - p) @ a)
-    q = np.asarray(centres_m, np.float64).reshape(-1, 3) - p
-    t = q @ a
-    radial = np.linalg.norm(q - t[:, None] * a, axis=1)
-    # The distance from each centre to the swept cylinder (a solid, capped at both ends).
-    dr = np.maximum(radial - (radius_m + clearance_m), 0.0)
-    dt = np.maximum(np.maximum(t_lo - t, t - t_hi), 0.0)
-    return np.asarray(radii_m, np.float64).reshape(-1) - np.hypot(dr, dt)

@@ -8,8 +8,12 @@ end, with the time of a monotonic clock, and does what the decision says:
   ``disarmed`` rejected ``disarmed``. Nothing is ever queued, so a disarm leaves nothing behind that
   could run later (the bug this replaces: a one-place queue took a second command during a pick and ran
   it after a deadman stop, once heartbeats came back, without a re-arm);
-- the deadman: at a safe point of a pick, nothing from the pose consumer (a command or a plain
-  heartbeat) for more than ``deadman_s`` stops the pick and disarms;
+- the deadman: at a safe point of a pick (or a tick of the service's deadman thread), nothing from
+  the pose consumer (a command or a plain heartbeat) for more than ``deadman_s`` stops the pick and
+  disarms. During a pick only a heartbeat carrying the picking command's epoch (the commander's life)
+  counts: another life's or another sender's is refused ``wrong_epoch`` and keeps nothing alive;
+- a controller that died mid-pick or disarmed (its persisted state, the service's ``state_dir``)
+  starts disarmed (:meth:`ArmSafety.restore`): only the operator's re-arm re-arms it;
 - a pick that ended in a safety stop or a driver error disarms too (the arm's state is not known);
 - a re-arm counts only from the operator's re-arm key (``keys.rearm_key``) and only in ``disarmed``
   once the stopped pick has returned. It asks the service to ``recover`` the arm (a UR leaves its
@@ -83,7 +87,12 @@ class ArmSafety:
         self.last_heard_s = now_s  # the last command or plain heartbeat
         self.disarmed_by = ""  # why the arm is disarmed
         self._recovering = False  # a ``recover`` decision is out; only its report can re-arm
+        self.commander_epoch = 0  # the epoch of the command being picked: only its heartbeats count
         self.counts: Counter[str] = Counter()
+
+    def restore(self, disarmed_by: str) -> None:
+        """Start disarmed (a previous life ended mid-pick or disarmed): only a re-arm leaves it."""
+        self._disarm(disarmed_by)
 
     def _no(self, action: str, reason: str) -> Decision:
         self.counts[reason] += 1
@@ -93,21 +102,24 @@ class ArmSafety:
         self.state = State.DISARMED
         self.disarmed_by = reason
 
-    def on_command(self, now_s: float) -> Decision:
-        self.last_heard_s = now_s  # a command is proof of life too
+    def on_command(self, now_s: float, epoch: int = 0) -> Decision:
+        if not self.picking or epoch == self.commander_epoch:
+            self.last_heard_s = now_s  # a command is proof of life too (of its commander's pick)
         if self.state is State.DISARMED:
             return self._no("reject", "disarmed")
         if self.picking:
             return self._no("reject", "busy")
-        self.state, self.picking = State.EXECUTING, True
+        self.state, self.picking, self.commander_epoch = State.EXECUTING, True, epoch
         return Decision("start")
 
-    def on_heartbeat(self, source: Source, rearm: bool, now_s: float) -> Decision:
+    def on_heartbeat(self, source: Source, rearm: bool, now_s: float, epoch: int = 0) -> Decision:
         if source is Source.OTHER:
             return self._no("refuse", "bad_key")
         if source is Source.HEARTBEAT:
             if rearm:  # only the operator re-arms; a pose consumer that tries is neither obeyed nor heard
                 return self._no("refuse", "rearm_not_operator")
+            if self.picking and epoch != self.commander_epoch:  # not the commander of this pick
+                return self._no("refuse", "wrong_epoch")
             self.last_heard_s = now_s
             return NONE
         if not rearm:

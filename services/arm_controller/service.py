@@ -1,15 +1,20 @@
 from __future__ import annotations
 
+import json
 import logging
+import os
+import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 from proto import codec
 from proto.v1 import keys
 from proto.v1 import messages as m
-from services.arm_controller.arm import ArmController, make_arm
+from services.arm_controller.arm import SAFE_POINT_S, ArmController, make_arm
+from services.arm_controller.commands import CommandGate
 from services.arm_controller.config import ArmControllerConfig
-from services.arm_controller.safety import ArmSafety, State, heartbeat_source
+from services.arm_controller.safety import ArmSafety, Source, State, heartbeat_source
 from services.runtime.bus import Bus
 from services.runtime.service import Incoming, Service
 
@@ -18,6 +23,39 @@ log = logging.getLogger(__name__)
 # Commands waiting for the loop: more than this while the loop is busy means a runaway sender; the
 # oldest are pushed out and answered ``rejected``/``inbox_full`` (never run late).
 COMMAND_INBOX = 16
+STATE_FILE = "arm_safety.json"  # in ``state_dir``
+
+
+class SafetyStateFile:
+    """The safety state on disk, written (atomically, synced) on every change: what a restarted
+    controller needs to start safe. A missing file is a first start; an unreadable one starts disarmed."""
+
+    def __init__(self, state_dir: str) -> None:
+        self.path = Path(state_dir) / STATE_FILE
+        self._last: dict | None = None
+
+    def load(self) -> dict | None:
+        if not self.path.exists():
+            return None
+        try:
+            data = json.loads(self.path.read_text())
+            if not isinstance(data, dict):
+                raise ValueError("not a JSON object")
+            return data
+        except (OSError, ValueError) as exc:
+            return {"state": "disarmed", "disarmed_by": "state_unreadable", "error": str(exc)}
+
+    def save(self, data: dict) -> None:
+        if data == self._last:
+            return
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_suffix(".tmp")
+        with open(tmp, "w") as fh:
+            fh.write(json.dumps(data))
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, self.path)
+        self._last = data
 
 
 class ArmControllerService(Service):
@@ -30,6 +68,14 @@ class ArmControllerService(Service):
     none is ever queued to run later. The deadman stops a pick and disarms; only the operator's re-arm
     key re-arms, after the arm recovered (a UR leaves its protective stop). Statuses echo the command's
     ``header.epoch`` and ``command_id`` (the pose consumer matches them on both).
+
+    Before the state machine, :class:`commands.CommandGate` refuses what no arm should run (stale,
+    duplicate, foreign, out of the workspace, not a rotation). The deadman never waits for the bus: plain
+    heartbeats are taken at receipt on Zenoh's thread (``on_receipt``), and a deadman thread ticks the
+    state machine and halts the arm itself, so a put blocked by a stalled router cannot keep a pick
+    moving. The systemd watchdog and the arm's own (a UR's RTDE watchdog) are kicked at every safe point
+    of a pick. With ``state_dir`` the safety state survives the process: killed mid-pick, it starts
+    disarmed.
     """
 
     name = "arm_controller"
@@ -46,7 +92,62 @@ class ArmControllerService(Service):
         self.arm = arm
         self._clock = clock
         self.safety = ArmSafety(cfg.deadman_s, clock())
+        # The state machine is shared by the loop, Zenoh's thread (heartbeats) and the deadman thread.
+        self._lock = threading.RLock()
+        self.gate = CommandGate(
+            self.robot, self.camera, cfg.max_command_age_s, cfg.max_clock_skew_s, cfg.workspace, cfg.spec
+        )
         self._started: m.ArmCommand | None = None  # accepted by the state machine; step() runs it
+        self._picking: m.ArmCommand | None = None
+        self._deadman_thread: threading.Thread | None = None
+        self.deadman_stops: list[float] = []  # clock() of each deadman stop (tests, diagnostics)
+        self.state_file = SafetyStateFile(cfg.state_dir) if cfg.state_dir else None
+        self.restored_disarmed = ""  # why this life started disarmed ("": it did not)
+        self._restore()
+
+    def _restore(self) -> None:
+        if self.state_file is None:
+            return
+        data = self.state_file.load()
+        if data is None:
+            return
+        newest = data.get("newest_command")
+        if isinstance(newest, list) and len(newest) == 2 and all(isinstance(v, int) for v in newest):
+            self.gate.newest = (newest[0], newest[1])  # a command seen by the last life is a duplicate now
+        if data.get("picking") or data.get("state") == State.EXECUTING:
+            why = "restarted_mid_pick"
+        elif data.get("state") == State.DISARMED:
+            why = str(data.get("disarmed_by") or "disarmed")
+        else:
+            return
+        self.safety.restore(why)
+        self.restored_disarmed = why
+        last = (
+            f"ended mid-pick (command {data.get('command')})"
+            if why == "restarted_mid_pick"
+            else "was disarmed"
+        )
+        log.error(
+            "starting DISARMED: the last life %s (%s); check the arm, then `pomona arm rearm`", last, why
+        )
+
+    def _persist(self) -> None:
+        """Write the safety state (on the calling thread; a file, never the bus). Under ``_lock``."""
+        if self.state_file is None:
+            return
+        cmd = self._picking or self._started
+        data = {
+            "state": str(self.safety.state),
+            "picking": self.safety.picking,
+            "disarmed_by": self.safety.disarmed_by,
+            "command": [cmd.header.epoch, cmd.command_id] if cmd is not None else None,
+            "newest_command": list(self.gate.newest),
+        }
+        try:
+            self.state_file.save(data)
+        except OSError:  # a full or read-only disk must not stop the arm from stopping: say so loudly
+            self.metrics.bad("state_not_saved")
+            log.exception("could not save the safety state to %s", self.state_file.path)
 
     @property
     def disarmed(self) -> bool:
@@ -54,7 +155,7 @@ class ArmControllerService(Service):
 
     def setup(self) -> None:
         if self.arm is None:
-            self.arm = make_arm(self.cfg.arm, self.cfg.sim, self.cfg.ur)
+            self.arm = make_arm(self.cfg.arm, self.cfg.sim, self.cfg.ur, self.cfg.spec)
         self.subscribe(
             keys.ARM_COMMAND,
             keys.ARM_COMMAND.any_key(self.robot, self.camera),
@@ -67,6 +168,7 @@ class ArmControllerService(Service):
             keys.ARM_HEARTBEAT.any_key(self.robot, self.camera),
             self._on_heartbeat,
             count_in=False,
+            on_receipt=self._heartbeat_at_receipt,
         )
         if hasattr(self.arm, "observe_truth"):  # the simulated arm judges picks against the synthetic world
             self.subscribe(
@@ -78,10 +180,64 @@ class ArmControllerService(Service):
                 on_evicted=lambda _item: None,
             )
 
+    def start(self) -> None:
+        super().start()
+        if self.cfg.deadman_s > 0:
+            self._deadman_thread = threading.Thread(target=self._deadman_loop, name="deadman", daemon=True)
+            self._deadman_thread.start()
+
+    def _deadman_loop(self) -> None:
+        """Tick the state machine between the loop's safe points; on a deadman stop, halt the arm from
+        here (never behind a put: this thread publishes nothing)."""
+        while not self.stop_event.wait(SAFE_POINT_S / 2):
+            if self._tick() == "deadman":
+                self._halt("deadman")
+
+    def _halt(self, reason: str) -> None:
+        halt = getattr(self.arm, "halt", None)
+        if halt is None:
+            return
+        try:
+            halt(reason)
+        except Exception:  # the pick's own safe point stops it too; a robot-side watchdog backs both
+            log.exception("halting the arm (%s) failed", reason)
+
+    def _tick(self) -> str | None:
+        """Ask the state machine at a safe point (either thread): None to go on, else why to stop. The
+        deadman is counted and logged once, by the thread that saw it fire."""
+        with self._lock:
+            was = self.safety.state
+            d = self.safety.on_tick(self._clock())
+            if d.action != "stop":
+                return None
+            if was is State.EXECUTING and d.reason == "deadman":
+                self.deadman_stops.append(self._clock())
+                self.metrics.drop("deadman")
+                self._persist()
+                log.error(
+                    "deadman: nothing from the pose consumer for %.1f s while moving: arm stopped and "
+                    "disarmed until `pomona arm rearm`",
+                    self._clock() - self.safety.last_heard_s,
+                )
+            return d.reason
+
+    def _heartbeat_at_receipt(self, hb: m.ArmHeartbeat, key: str, recv_ns: int) -> bool:
+        """On Zenoh's thread: a plain heartbeat is timed here, at receipt, and never queued behind the
+        loop. Anything else under the topic (re-arms, bad keys) goes to the loop."""
+        if hb.rearm or heartbeat_source(key, self.robot) is not Source.HEARTBEAT:
+            return False
+        with self._lock:
+            d = self.safety.on_heartbeat(Source.HEARTBEAT, False, self._clock(), hb.header.epoch)
+        if d.action == "refuse":
+            self.metrics.bad(d.reason)  # wrong_epoch: another commander's heartbeat during a pick
+        return True
+
     def _on_truth(self, truth: m.SimTruth, key: str, recv_ns: int) -> None:
         self.arm.observe_truth(truth.apples)
 
     def _status(self, cmd: m.ArmCommand, state: str, reason: str = "", duration_s: float = 0.0) -> None:
+        """Answer a command (on the loop's thread; a reliable put may block on a stalled router, which
+        is why nothing safety-critical waits for it)."""
         status = m.ArmStatus(
             header=m.make_header(
                 m.ArmStatus.SCHEMA,
@@ -103,10 +259,22 @@ class ArmControllerService(Service):
 
     # -- handlers (on the loop thread) -----------------------------------------------------------
     def _on_command(self, cmd: m.ArmCommand, key: str, recv_ns: int) -> None:
-        d = self.safety.on_command(self._clock())
+        with self._lock:
+            why = self.gate.check(cmd, key, time.time_ns())
+            d = self.safety.on_command(self._clock(), cmd.header.epoch) if why is None else None
+            if d is not None and d.action == "start":
+                self._started = cmd
+            self._persist()
+        if why is not None:
+            self.metrics.drop(why)
+            log.warning("command %d (epoch %d) on %s refused: %s", cmd.command_id, cmd.header.epoch, key, why)
+            self._status(cmd, "rejected", why)
+            return
         if d.action == "start":
-            self._started = cmd
-            self._status(cmd, "accepted")
+            # The arm's own estimate of this pick: the pose consumer's deadline for the answer.
+            estimate = getattr(self.arm, "estimate_s", None)
+            est_s = estimate(cmd.T_base_grasp, cmd.radius_m, cmd.approach_speed_m_s) if estimate else 0.0
+            self._status(cmd, "accepted", duration_s=est_s)
             return
         self.metrics.drop(d.reason)
         self._status(cmd, "rejected", d.reason)
@@ -117,7 +285,11 @@ class ArmControllerService(Service):
         self._status(item.message, "rejected", "inbox_full")
 
     def _on_heartbeat(self, hb: m.ArmHeartbeat, key: str, recv_ns: int) -> None:
-        d = self.safety.on_heartbeat(heartbeat_source(key, self.robot), hb.rearm, self._clock())
+        """Re-arms and refused heartbeats, on the loop (plain ones: :meth:`_heartbeat_at_receipt`)."""
+        with self._lock:
+            d = self.safety.on_heartbeat(
+                heartbeat_source(key, self.robot), hb.rearm, self._clock(), hb.header.epoch
+            )
         if d.action == "recover":
             self._recover(hb.sender)
         elif d.action == "refuse":
@@ -137,7 +309,9 @@ class ArmControllerService(Service):
             except Exception as exc:  # the driver failed: the arm stays disarmed, the operator may retry
                 log.exception("re-arm by %s: recovering the arm failed", sender)
                 why = type(exc).__name__
-        d = self.safety.on_recovered(why is None, self._clock())
+        with self._lock:
+            d = self.safety.on_recovered(why is None, self._clock())
+            self._persist()
         if why is None:
             log.warning("re-armed by %s", sender)
         else:
@@ -145,26 +319,24 @@ class ArmControllerService(Service):
             log.error("re-arm by %s: the arm did not recover (%s); still disarmed, re-arm again", sender, why)
 
     # -- the pick ----------------------------------------------------------------------------------
+    def _keepalive(self) -> None:
+        """The loop is alive: the systemd watchdog and the arm's own (a UR's RTDE watchdog)."""
+        self._watchdog.kick()
+        keepalive = getattr(self.arm, "keepalive", None)
+        if keepalive is not None:
+            keepalive()
+
     def should_stop(self) -> str | None:
         """Asked by the arm at every safe point of a pick (services.arm_controller.arm.ShouldStop)."""
-        self.drain_inbox()  # commands (rejected busy) and heartbeats that came during the pick
+        self._keepalive()  # a pick is many safe points: the watchdog sees the loop alive throughout
+        self.drain_inbox()  # commands (rejected busy) and re-arms that came during the pick
         if self.stop_event.is_set():
             return "stopped"
-        was = self.safety.state
-        d = self.safety.on_tick(self._clock())
-        if d.action != "stop":
-            return None
-        if was is State.EXECUTING and d.reason == "deadman":
-            self.metrics.drop("deadman")
-            log.error(
-                "deadman: nothing from the pose consumer for %.1f s while moving: arm stopped and "
-                "disarmed until `pomona arm rearm`",
-                self._clock() - self.safety.last_heard_s,
-            )
-        return d.reason
+        return self._tick()
 
     def step(self) -> None:
         self.dispatch_inbox(0.1)
+        self._keepalive()
         cmd, self._started = self._started, None
         if cmd is not None:
             self._pick(cmd)
@@ -173,21 +345,28 @@ class ArmControllerService(Service):
         self.metrics.in_progress.labels(self.name, self.instance).inc()
         t0 = time.perf_counter()
         reason = "driver_error"
+        self._picking = cmd
         try:
             self._status(cmd, "executing")
-            result = self.arm.pick(cmd.T_base_grasp, cmd.radius_m, self.should_stop)
+            result = self.arm.pick(cmd.T_base_grasp, cmd.radius_m, self.should_stop, cmd.approach_speed_m_s)
             reason = "" if result.success else result.reason
             self._status(cmd, "succeeded" if result.success else "failed", result.reason, result.duration_s)
         except Exception as exc:  # the driver failed: report it, disarm (the arm's state is unknown)
             log.exception("pick %d failed", cmd.command_id)
             self._status(cmd, "failed", type(exc).__name__)
         finally:
-            self.safety.on_pick_done(reason)
+            with self._lock:
+                self.safety.on_pick_done(reason)
+                self._picking = None
+                self._persist()
             if self.disarmed and self.safety.disarmed_by != "deadman":
                 log.error("pick %d ended in %s: disarmed until `pomona arm rearm`", cmd.command_id, reason)
             self.metrics.in_progress.labels(self.name, self.instance).dec()
             self.metrics.observe_processing(time.perf_counter() - t0)
 
     def teardown(self) -> None:
+        if self._deadman_thread is not None:
+            self.stop_event.set()
+            self._deadman_thread.join(timeout=2.0)
         if self.arm is not None:
             self.arm.close()

@@ -203,13 +203,10 @@ def _attempt_detail(log: TreeLog, status_of: dict) -> list[dict]:
                 rs = np.array([a.radius_m for a in truth.apples])
                 surface = np.linalg.norm(cs - p, axis=1) - rs
                 a = truth.apples[int(np.argmin(surface))]
-                from services.arm_controller.config import SimArmConfig
                 from services.arm_controller.judge import collision_depth
+                from services.runtime.gripper import ArmSpec
 
-                arm = SimArmConfig()
-                depth, blocker = collision_depth(
-                    c.T_base_grasp, a, truth.apples, arm.finger_clearance_m, arm.standoff_m
-                )
+                depth, blocker = collision_depth(c.T_base_grasp, a, truth.apples, ArmSpec())
                 if blocker is not None:  # the neighbour reaching deepest into the gripper's path
                     b = next(x for x in truth.apples if x.apple_id == blocker)
                     row.update(

@@ -3,6 +3,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from services.runtime.config import CommonConfig
+from services.runtime.gripper import ArmSpec
 
 
 @dataclass
@@ -49,13 +50,11 @@ class PoseChecks:
     # position near the surface, 0.9-1.0 r from the centre: that one is right and stays.
     inside_fraction: float = 1.05
     cap_depth_fraction: float = 0.66
-    # The gripper's path (arm_controller's SimArmConfig has the same gripper): an open gripper of the
-    # fruit's radius + finger_clearance_m, from standoff_m in front of the fruit to its centre plane, that
+    # The gripper's path (the robot's gripper, PoseConsumerConfig.arm): an open gripper of the fruit's
+    # radius + finger_clearance_m, from standoff_m in front of the fruit to its centre plane, that
     # would push a known neighbour by more than max_push_m is blocked: that fruit waits while another is
     # ready (its neighbour may be picked first). Below the arm's 15 mm (the fitted centres and
     # radii are a few mm off), above the 10 mm a touching neighbour beside the fruit reaches in. 0: no check.
-    finger_clearance_m: float = 0.01
-    standoff_m: float = 0.08
     max_push_m: float = 0.012
     # A blocked approach may tilt this far (degrees) about the grasp position to clear the neighbour: the
     # arm tolerates 20 degrees from the true approach, the estimate is a few off.
@@ -89,6 +88,14 @@ class PoseConsumerConfig:
     checks: PoseChecks = field(default_factory=PoseChecks)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     max_queue: int = 32
+    # The robot's arm and gripper (services.runtime.gripper.ArmSpec; the arm controller's ``spec`` is the
+    # same description): the clearance check's gripper, the approach speed commands ask for.
+    arm: ArmSpec = field(default_factory=ArmSpec)
+    # A command the arm has not accepted within this is given up (a lost command, a dead arm) ...
+    accept_timeout_s: float = 5.0
+    # ... and an accepted one once the arm's own estimate of the pick (ArmStatus.duration_s of
+    # "accepted") plus this margin has passed. An arm that sends no estimate: command_timeout_s.
+    command_margin_s: float = 10.0
     command_timeout_s: float = 15.0
     lost_after_s: float = 3.0
     budget_warn_every_s: float = 5.0  # at most one budget warning per this interval in the log

@@ -10,6 +10,8 @@ import numpy as np
 
 from proto.v1 import messages as m
 from services.pose_consumer.config import PoseChecks, WorkspaceConfig
+from services.runtime.freshness import age_verdict
+from services.runtime.gripper import ArmSpec, gripper_intrusion_m
 
 log = logging.getLogger(__name__)
 
@@ -22,10 +24,9 @@ def check_grasp(
         return "flagged_invalid"
     if not (np.isfinite(T_base_grasp).all() and math.isfinite(grasp.radius_m)):
         return "non_finite"
-    if age_s > checks.max_age_s:
-        return "stale"
-    if age_s < -checks.max_clock_skew_s:  # from the future: this age says nothing about freshness
-        return "clock_skew"
+    why = age_verdict(age_s, checks.max_age_s, checks.max_clock_skew_s)  # stale, clock_skew
+    if why is not None:
+        return why
     if not checks.min_radius_m <= grasp.radius_m <= checks.max_radius_m:
         return "radius_out_of_range"
     if abs(grasp.theta_rad) > checks.max_angle_rad + 1e-9 or abs(grasp.phi_rad) > checks.max_angle_rad + 1e-9:
@@ -95,24 +96,20 @@ def clear_approach(
     centres_m: np.ndarray,
     radii_m: np.ndarray,
     checks: PoseChecks,
+    spec: ArmSpec | None = None,
 ) -> tuple[np.ndarray, float]:
     """The approach to a fruit that clears its neighbours best -> (pose, deepest intrusion in m).
 
     The grasp position stays; the approach may tilt up to ``max_tilt_deg`` from the estimate (inside
     the arm's tolerance of the true approach), the smallest tilt that clears ``max_push_m`` winning,
-    else the one with the least intrusion (``gripper_intrusion_m``, the simulated arm's geometry)."""
-    from services.arm_controller.judge import gripper_intrusion_m
-
+    else the one with the least intrusion (``gripper_intrusion_m`` of the robot's gripper, ``spec``)."""
+    spec = spec or ArmSpec()
     T0 = np.asarray(T_base_grasp, np.float64)
     best, best_depth = T0, np.inf
     for Rt in _tilts(checks.max_tilt_deg) if checks.max_tilt_deg > 0 else [np.eye(3)]:
         T = T0.copy()
         T[:3, :3] = T0[:3, :3] @ Rt
-        depth = float(
-            gripper_intrusion_m(
-                T, centre_m, radius_m, centres_m, radii_m, checks.finger_clearance_m, checks.standoff_m
-            ).max()
-        )
+        depth = float(gripper_intrusion_m(T, centre_m, radius_m, centres_m, radii_m, spec).max())
         if depth <= checks.max_push_m:
             return T, depth
         if depth < best_depth:
@@ -179,8 +176,11 @@ class TargetBook:
     is that fruit too. A failed pick leaves the fruit on the tree: it is queued again, up to
     ``max_attempts`` picks in all."""
 
-    def __init__(self, checks: PoseChecks, max_queue: int, max_attempts: int = 3) -> None:
+    def __init__(
+        self, checks: PoseChecks, max_queue: int, max_attempts: int = 3, spec: ArmSpec | None = None
+    ) -> None:
         self.checks = checks
+        self.spec = spec or ArmSpec()  # the robot's gripper (services.runtime.gripper)
         self.max_queue = max_queue
         self.max_attempts = max_attempts
         self.targets: list[Target] = []
@@ -308,18 +308,11 @@ class TargetBook:
         if not others.any():
             return 0
         T0 = t.T_estimate if t.T_estimate is not None else t.T_base_grasp
-        T, depth = clear_approach(T0, t.centre_m, t.radius_m, C[others], R[others], c)
+        T, depth = clear_approach(T0, t.centre_m, t.radius_m, C[others], R[others], c, self.spec)
         t.T_base_grasp = T
         if depth <= c.max_push_m:
             return 0
-        from services.arm_controller.judge import gripper_intrusion_m
-
-        hit = (
-            gripper_intrusion_m(
-                T, t.centre_m, t.radius_m, C[others], R[others], c.finger_clearance_m, c.standoff_m
-            )
-            > c.max_push_m
-        )
+        hit = gripper_intrusion_m(T, t.centre_m, t.radius_m, C[others], R[others], self.spec) > c.max_push_m
         return 2 if Q[others][hit].any() else 1
 
     def send(self, target: Target) -> None:

@@ -28,12 +28,14 @@ class PoseConsumer(Service):
         self.cfg = cfg
         self.pipeline = pipeline_metrics(self.metrics.registry)
         self.ledgers = CameraLedgers(lost_after_s=cfg.lost_after_s)
-        self.book = TargetBook(cfg.checks, cfg.max_queue, cfg.checks.max_attempts)
+        self.book = TargetBook(cfg.checks, cfg.max_queue, cfg.checks.max_attempts, cfg.arm)
         tc = cfg.tracking
         self.tracker = FruitTracker(tc.gate_m, tc.max_missed, tc.confirm_hits)
         self.pipeline.arm_picks.labels("succeeded")  # exported from the start: picks per minute reads 0
         self._lock = threading.Lock()
-        self._in_flight: tuple[int, int, float] | None = None  # (command_id, target_id, sent monotonic s)
+        # (command_id, target_id, give-up monotonic s): accept_timeout_s after sending, then the arm's own
+        # estimate of the pick plus command_margin_s once it accepted.
+        self._in_flight: tuple[int, int, float] | None = None
         self._next_command = 1
         # Command ids start at 1 in every life: statuses are matched on (this life's epoch, id), so an
         # earlier life's "succeeded" can never close a new command.
@@ -171,6 +173,15 @@ class PoseConsumer(Service):
             self.metrics.bad("unknown_command")  # another life's status, or one for a command never sent
             return
         if msg.state not in m.ARM_TERMINAL_STATES:
+            if msg.state == "accepted":
+                with self._lock:
+                    if self._in_flight and self._in_flight[0] == msg.command_id:
+                        wait_s = (
+                            msg.duration_s + self.cfg.command_margin_s
+                            if msg.duration_s > 0
+                            else self.cfg.command_timeout_s
+                        )
+                        self._in_flight = (*self._in_flight[:2], time.monotonic() + wait_s)
             return
         with self._lock:
             if self._in_flight and self._in_flight[0] == msg.command_id:
@@ -191,11 +202,9 @@ class PoseConsumer(Service):
         now = time.monotonic()
         with self._lock:
             if self._in_flight is not None:
-                if now - self._in_flight[2] < self.cfg.command_timeout_s:
+                if now < self._in_flight[2]:
                     return
-                log.warning(
-                    "arm command %d timed out after %.1f s", self._in_flight[0], self.cfg.command_timeout_s
-                )
+                log.warning("arm command %d timed out (no answer from the arm in time)", self._in_flight[0])
                 self.pipeline.arm_picks.labels("timeout").inc()
                 self.book.finish(self._in_flight[1], now, picked=False)
                 self._in_flight = None
@@ -205,7 +214,7 @@ class PoseConsumer(Service):
             self.book.send(target)
             command_id = self._next_command
             self._next_command += 1
-            self._in_flight = (command_id, target.target_id, now)
+            self._in_flight = (command_id, target.target_id, now + self.cfg.accept_timeout_s)
         cmd = m.ArmCommand(
             header=m.make_header(
                 m.ArmCommand.SCHEMA, self.robot, self.camera, command_id, target.stamp_ns, epoch=self.epoch
@@ -214,6 +223,8 @@ class PoseConsumer(Service):
             target_id=target.target_id,
             T_base_grasp=target.T_base_grasp,
             radius_m=float(target.radius_m),
+            approach_speed_m_s=self.cfg.arm.approach_speed_m_s,
+            sent_ns=time.time_ns(),  # the arm refuses it once older than its max_command_age_s
         )
         self.bus.put(keys.ARM_COMMAND, keys.ARM_COMMAND.key(self.robot, self.camera), codec.encode(cmd))
         self.metrics.count_out()
@@ -231,7 +242,12 @@ class PoseConsumer(Service):
         self._heartbeat_seq = getattr(self, "_heartbeat_seq", 0) + 1
         hb = m.ArmHeartbeat(
             header=m.make_header(
-                m.ArmHeartbeat.SCHEMA, self.robot, self.camera, self._heartbeat_seq, time.time_ns()
+                m.ArmHeartbeat.SCHEMA,
+                self.robot,
+                self.camera,
+                self._heartbeat_seq,
+                time.time_ns(),
+                epoch=self.epoch,  # keeps alive only this life's command
             ),
             sender=self.instance,
             seq=self._heartbeat_seq,

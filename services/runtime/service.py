@@ -330,6 +330,7 @@ class Service:
         capacity: int = 64,
         on_evicted: Callable[[Incoming], None] | None = None,
         per_camera: bool = False,
+        on_receipt: Callable[[object, str, int], bool] | None = None,
     ) -> None:
         """The one decode -> count -> enqueue path of every subscription.
 
@@ -343,6 +344,9 @@ class Service:
         replaced or pushed out goes to ``on_evicted`` on the loop (default: counted as dropped
         ``inbox_full``). ``per_camera``: one such channel per camera named in the key (a worker shared by
         several cameras: one camera's frames never replace another's), at most :data:`MAX_CAMERA_SLOTS`.
+        ``on_receipt(message, key, recv_ns)``: runs on Zenoh's thread first; True means it took the
+        message (not enqueued). Only for what must be timed at receipt and never wait behind the loop
+        (the arm's deadman heartbeats); it must be short, lock-cheap and never publish.
         """
         received = self.metrics.bus_received.labels(self.name, self.instance, topic.name)
         channel = f"{topic.name} {key_expr}"
@@ -373,6 +377,8 @@ class Service:
                 log.warning("%s: bad %s on %s: %s", self.name, topic.name, key, exc)
                 if on_bad is not None:
                     on_bad(exc)
+                return
+            if on_receipt is not None and on_receipt(message, key, recv_ns):
                 return
             self.inbox.put(channel_for(key), Incoming(message, recv_ns, key, on_message))
 
