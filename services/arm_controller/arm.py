@@ -75,6 +75,13 @@ class SimulatedArm:
         self._sleep = sleep
         self.picks: list[np.ndarray] = []
         self.truth: list | None = None  # the latest SimTruth's apples, base frame
+        self.halts: list[tuple[float, str]] = []  # (monotonic s, reason) of each halt: where a UR brakes
+        self._halted: str | None = None
+
+    def halt(self, reason: str) -> None:
+        """Brake now, from any thread (the service's deadman thread): the pick ends at its next slice."""
+        self.halts.append((time.monotonic(), reason))
+        self._halted = reason
 
     def observe_truth(self, apples: list) -> None:
         self.truth = list(apples)
@@ -120,8 +127,9 @@ class SimulatedArm:
         duration_s = self.cycle_s(T_base_grasp, radius_m, approach_speed_m_s)
         # The motion in slices of SAFE_POINT_S: between two slices the arm may stop (and holds there).
         left_s, done_s = duration_s * self.cfg.time_scale, 0.0
+        self._halted = None
         while True:
-            reason = should_stop()
+            reason = should_stop() or self._halted
             if reason is not None:
                 return PickResult(False, reason, done_s / max(self.cfg.time_scale, 1e-9))
             if left_s <= 0:

@@ -1,0 +1,203 @@
+"""The arm runs only fresh, unique, authorised, sane commands (issue 29): the pure gate
+(services.arm_controller.commands), then through the service on a FakeBus: each refusal answered
+``rejected`` with its reason, counted, and nothing picked. The UR adapter refuses, never repairs."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from proto import codec
+from proto.v1 import keys
+from proto.v1 import messages as m
+from services.arm_controller.arm import SimulatedArm, URArm
+from services.arm_controller.commands import REFUSALS, CommandGate
+from services.arm_controller.config import ArmControllerConfig, ArmWorkspace, SimArmConfig, URArmConfig
+from services.arm_controller.service import ArmControllerService
+from services.runtime.bus import FakeBus, FakeHub
+from services.runtime.config import CommonConfig, IdentityConfig
+from services.runtime.gripper import ArmSpec, is_rigid_transform
+from services.runtime.metrics import FRAMES_DROPPED
+
+ROBOT, CAMERA = "harvester1", "cam0"
+KEY = keys.ARM_COMMAND.key(ROBOT, CAMERA)
+EPOCH = m.new_epoch()
+
+
+def pose(xyz=(1.0, 0.0, 1.0)) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = xyz
+    return T
+
+
+def cmd(i: int = 1, epoch: int = EPOCH, age_s: float = 0.0, **kw) -> m.ArmCommand:
+    now = time.time_ns()
+    sent = now - int(age_s * 1e9)
+    fields = dict(
+        header=m.make_header(
+            m.ArmCommand.SCHEMA, kw.pop("robot", ROBOT), kw.pop("camera", CAMERA), i, sent, epoch=epoch
+        ),
+        command_id=i,
+        target_id=i,
+        T_base_grasp=pose(),
+        radius_m=0.04,
+        sent_ns=sent,
+    )
+    fields.update(kw)
+    return m.ArmCommand(**fields)
+
+
+def gate() -> CommandGate:
+    return CommandGate(ROBOT, CAMERA, 0.5, 0.05, ArmWorkspace(), ArmSpec())
+
+
+def test_a_fresh_sane_command_passes_and_becomes_the_newest():
+    g = gate()
+    assert g.check(cmd(1), KEY, time.time_ns()) is None
+    assert g.newest == (EPOCH, 1)
+    assert g.check(cmd(2), KEY, time.time_ns()) is None
+
+
+@pytest.mark.parametrize(
+    "command, key, reason",
+    [
+        (cmd(age_s=0.6), KEY, "stale"),  # older than max_command_age_s
+        (cmd(age_s=3600.0), KEY, "stale"),  # the hour-old command the issue saw executed
+        (cmd(age_s=-0.2), KEY, "clock_skew"),  # from the future: the pose consumer's guard
+        (cmd(robot="harvester2"), KEY, "foreign"),
+        (cmd(camera="cam1"), KEY, "foreign"),
+        (cmd(), keys.ARM_COMMAND.key(ROBOT, "cam1"), "foreign"),  # the key is another arm's
+        (cmd(), KEY + "/to/x", "foreign"),
+        (cmd(epoch=0), KEY, "unknown_commander"),  # no commander life: repeats are not recognisable
+        (cmd(epoch=time.time_ns() + 3_600_000_000_000), KEY, "unknown_commander"),  # a life not yet begun
+        (cmd(T_base_grasp=pose((0.0, 0.0, 0.0))), KEY, "out_of_workspace"),
+        (cmd(T_base_grasp=pose((1.0, 0.0, 5.0))), KEY, "out_of_workspace"),
+        (cmd(T_base_grasp=pose() * 1.01), KEY, "bad_rotation"),  # scaled: not orthonormal
+        (cmd(T_base_grasp=np.diag([1.0, 1.0, -1.0, 1.0]) @ pose()), KEY, "bad_rotation"),  # a reflection
+        (cmd(radius_m=0.0), KEY, "bad_radius"),
+        (cmd(radius_m=0.5), KEY, "bad_radius"),
+        (cmd(approach_speed_m_s=5.0), KEY, "bad_speed"),  # faster than the arm's approach
+        (cmd(approach_speed_m_s=0.0), KEY, "bad_speed"),
+    ],
+)
+def test_the_gate_refuses_with_a_reason(command, key, reason):
+    assert reason in REFUSALS
+    g = gate()
+    assert g.check(command, key, time.time_ns()) == reason
+    assert g.newest == (0, 0)  # a refused command moves nothing
+
+
+def test_a_repeated_or_older_command_is_a_duplicate():
+    g = gate()
+    assert g.check(cmd(5), KEY, time.time_ns()) is None
+    assert g.check(cmd(5), KEY, time.time_ns()) == "duplicate"  # put twice (the issue: 15 s apart)
+    assert g.check(cmd(4), KEY, time.time_ns()) == "duplicate"  # lower than the newest
+    assert g.check(cmd(9, epoch=EPOCH - 1), KEY, time.time_ns()) == "duplicate"  # an earlier life's
+    assert g.check(cmd(1, epoch=EPOCH + 1), KEY, time.time_ns()) is None  # a later life starts at 1
+
+
+def test_rigid_transforms_only():
+    assert is_rigid_transform(pose())
+    R = np.eye(4)
+    R[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
+    assert is_rigid_transform(R)
+    bad = pose()
+    bad[3] = [0, 0, 0.1, 1]
+    assert not is_rigid_transform(bad)
+    nan = pose()
+    nan[0, 0] = np.nan
+    assert not is_rigid_transform(nan)
+
+
+# -- through the service (FakeBus) ----------------------------------------------------------------
+
+
+def service(time_scale: float = 0.0) -> tuple[ArmControllerService, FakeHub, list, SimulatedArm]:
+    hub = FakeHub()
+    statuses: list[m.ArmStatus] = []
+    FakeBus(hub).subscribe(
+        keys.ARM_STATUS.any_key(ROBOT, "*"), lambda k, p: statuses.append(codec.decode(p, m.ArmStatus))
+    )
+    cfg = ArmControllerConfig(
+        common=CommonConfig(identity=IdentityConfig(robot=ROBOT, camera=CAMERA, instance="arm-t")),
+        deadman_s=0.0,
+    )
+    arm = SimulatedArm(SimArmConfig(time_scale=time_scale, success_rate=1.0))
+    svc = ArmControllerService(cfg, FakeBus(hub), arm=arm)
+    svc.start()
+    return svc, hub, statuses, arm
+
+
+def dropped(svc, reason: str) -> float:
+    v = svc.metrics.registry.get_sample_value(
+        FRAMES_DROPPED, {"service": svc.name, "instance": svc.instance, "reason": reason}
+    )
+    return v or 0.0
+
+
+def test_the_service_rejects_each_refused_command_counted_and_picks_nothing():
+    svc, hub, statuses, arm = service()
+    try:
+        cases = [
+            (cmd(1, age_s=3600.0), KEY, "stale"),
+            (cmd(2, epoch=0), KEY, "unknown_commander"),
+            (cmd(3, camera="cam1"), KEY, "foreign"),
+            (cmd(4, T_base_grasp=pose((3.0, 0.0, 1.0))), KEY, "out_of_workspace"),
+            (cmd(5, T_base_grasp=pose() * 2.0), KEY, "bad_rotation"),
+        ]
+        for c, key, _ in cases:
+            hub.deliver(key, codec.encode(c))
+            svc.step()
+        got = [(s.command_id, s.state, s.reason) for s in statuses]
+        assert got == [(c.command_id, "rejected", why) for c, _, why in cases]
+        for _, _, why in cases:
+            assert dropped(svc, why) == 1
+        assert arm.picks == []
+    finally:
+        svc.close()
+
+
+def test_a_command_put_twice_is_picked_once():
+    svc, hub, statuses, arm = service(time_scale=0.001)
+    try:
+        c = codec.encode(cmd(7))
+        hub.deliver(KEY, c)
+        svc.step()
+        hub.deliver(KEY, c)  # the same bytes again (a replay, a duplicate delivery)
+        svc.step()
+        assert [(s.state, s.reason) for s in statuses] == [
+            ("accepted", ""),
+            ("executing", ""),
+            ("succeeded", ""),
+            ("rejected", "duplicate"),
+        ]
+        assert len(arm.picks) == 1 and dropped(svc, "duplicate") == 1
+        # "accepted" carries the arm's own wall-clock estimate of the pick (the pose consumer's deadline)
+        assert statuses[0].duration_s > 0
+        assert statuses[0].duration_s == pytest.approx(arm.cycle_s(pose(), 0.04) * 0.001)
+    finally:
+        svc.close()
+
+
+class NoRotationFakeRTDE:
+    def __init__(self) -> None:
+        self.moves = 0
+
+    def setWatchdog(self, min_frequency):
+        return True
+
+    def kickWatchdog(self):
+        return True
+
+    def moveL(self, *a, **k):
+        self.moves += 1
+        return True
+
+
+def test_the_ur_adapter_refuses_a_pose_that_is_not_a_rotation():
+    fake = NoRotationFakeRTDE()
+    arm = URArm(URArmConfig(), control=fake, receive=fake, io=fake)
+    r = arm.pick(pose() * 1.5, 0.04)
+    assert (r.success, r.reason) == (False, "bad_rotation") and fake.moves == 0
