@@ -151,7 +151,7 @@ def test_the_deadman_halts_the_arm_while_the_loop_is_blocked_in_a_put():
 
 
 def test_only_the_picking_commanders_heartbeats_keep_a_pick_alive():
-    svc, hub, statuses, arm = make(deadman_s=0.4)
+    svc, hub, statuses, _arm = make(deadman_s=0.4)
     stop = threading.Event()
 
     def beat():  # another life (a second pose consumer, an earlier one) beating on the same key
@@ -201,7 +201,7 @@ def test_the_systemd_watchdog_is_kicked_throughout_a_long_pick(monkeypatch):
     sim_s = SimulatedArm(SimArmConfig()).cycle_s(T, radius, v_in)
     assert sim_s >= 25.0
     scale = 4.0 / sim_s
-    svc, hub, statuses, arm = make(deadman_s=0.0, time_scale=scale)
+    svc, hub, statuses, _arm = make(deadman_s=0.0, time_scale=scale)
     runner = threading.Thread(target=svc.run)
     try:
         runner.start()
@@ -226,7 +226,7 @@ def test_the_systemd_watchdog_is_kicked_throughout_a_long_pick(monkeypatch):
 
 def test_a_controller_that_died_mid_pick_restarts_disarmed_until_the_operator_rearms(tmp_path):
     state_dir = str(tmp_path / "state")
-    first, hub, statuses, arm = make(deadman_s=0.0, time_scale=1.0, state_dir=state_dir)
+    first, hub, statuses, _arm = make(deadman_s=0.0, time_scale=1.0, state_dir=state_dir)
     t = threading.Thread(target=first.step)
     try:
         hub.deliver(CMD_KEY, command(1))

@@ -3,6 +3,10 @@
 Every message goes out reliable, with blocking congestion control and one priority, so ``--speed 0``
 delivers each message in order instead of dropping under a burst (frames are best-effort live).
 
+A replay never moves an arm: arm commands and heartbeats (the deadman's and the operator's re-arm,
+:data:`ARM_TOPICS`) are left out unless ``--include-arm``, and even then every arm controller refuses the
+commands (older than its ``max_command_age_s``: ``stale``; already seen: ``duplicate``).
+
 ``--loop`` sends the recording again and again. The first pass is the recording's bytes; every later pass
 gives each camera life of the file a fresh epoch (``Header.epoch``; frames and what answers them keep
 belonging together), so every frame ledger counts a second pass as new frames instead of duplicates.
@@ -40,10 +44,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="only these keys / key expressions (default: all), e.g. 'pomona/*/*/frame/**'",
     )
     p.add_argument("--loop", action="store_true", help="start again at the end (until Ctrl-C)")
+    p.add_argument(
+        "--include-arm",
+        action="store_true",
+        help="also replay arm commands and heartbeats / re-arms (left out by default; "
+        "arm controllers refuse replayed commands as stale anyway)",
+    )
     add_bus_arguments(p)
     p.add_argument(
-        "--summary-json", type=Path, default=None, help='write {"sent": n, "skipped": n, "passes": n}'
+        "--summary-json",
+        type=Path,
+        default=None,
+        help='write {"sent": n, "skipped": n, "passes": n, "arm_left_out": n}',
     )
+
+
+# What could move or re-arm an arm: never replayed unless asked for.
+ARM_TOPICS = (keys.ARM_COMMAND, keys.ARM_HEARTBEAT)
 
 
 def replay_topic(key: str) -> keys.Topic | None:
@@ -54,8 +71,17 @@ def replay_topic(key: str) -> keys.Topic | None:
 
 
 class Replayer:
-    def __init__(self, bus: Bus, path: Path, speed: float = 1.0, topics: list[str] | None = None) -> None:
+    def __init__(
+        self,
+        bus: Bus,
+        path: Path,
+        speed: float = 1.0,
+        topics: list[str] | None = None,
+        include_arm: bool = False,
+    ) -> None:
         self.bus, self.path, self.speed, self.topics = bus, Path(path), speed, topics
+        self.include_arm = include_arm
+        self.arm_left_out = 0  # arm commands and heartbeats not replayed (no --include-arm)
         self.sent = 0
         self.skipped = 0  # not a Pomona topic (no QoS to publish it with)
         self.filtered = 0  # left out by --topics
@@ -98,6 +124,9 @@ class Replayer:
             if topic is None:
                 self.skipped += 1
                 continue
+            if not self.include_arm and keys.topic_for_key(msg.key) in ARM_TOPICS:
+                self.arm_left_out += 1
+                continue
             if self.speed > 0:
                 if t0_wall is None:
                     t0_wall, t0_log = time.monotonic(), msg.log_ns
@@ -128,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
     bus = open_bus_from_args(args, "pomona replay")
     if bus is None:
         return 2
-    rep = Replayer(bus, args.file, args.speed, args.topics)
+    rep = Replayer(bus, args.file, args.speed, args.topics, include_arm=args.include_arm)
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: rep.stop_event.set())
     code = 0
@@ -147,11 +176,17 @@ def run(args: argparse.Namespace) -> int:
         time.sleep(0.2)  # let the last reliable messages leave before the session closes
         bus.close()
     print(
-        f"sent {rep.sent} in {rep.passes} pass(es), skipped {rep.skipped + rep.filtered} "
-        f"({rep.filtered} left out by --topics)"
+        f"sent {rep.sent} in {rep.passes} pass(es), skipped {rep.skipped + rep.filtered + rep.arm_left_out} "
+        f"({rep.filtered} left out by --topics, {rep.arm_left_out} arm commands/heartbeats without "
+        "--include-arm)"
         + (f"; {rep.unrenamed} without a readable header sent as recorded" if rep.unrenamed else "")
     )
     if args.summary_json:
-        summary = {"sent": rep.sent, "skipped": rep.skipped + rep.filtered, "passes": rep.passes}
+        summary = {
+            "sent": rep.sent,
+            "skipped": rep.skipped + rep.filtered + rep.arm_left_out,
+            "passes": rep.passes,
+            "arm_left_out": rep.arm_left_out,
+        }
         args.summary_json.write_text(json.dumps(summary))
     return code

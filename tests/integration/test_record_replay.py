@@ -129,6 +129,7 @@ def test_replay_at_speed_0_delivers_every_message_in_order(session, router_endpo
                 router_endpoint,
                 "--summary-json",
                 str(summary),
+                "--include-arm",  # every message: this test is about order, not the arm
             ),
             cwd=REPO,
             env=child_env(),
@@ -142,7 +143,12 @@ def test_replay_at_speed_0_delivers_every_message_in_order(session, router_endpo
     finally:
         handle.close()
         bus.close()
-    assert json.loads(summary.read_text()) == {"sent": len(recorded), "skipped": 0, "passes": 1}
+    assert json.loads(summary.read_text()) == {
+        "sent": len(recorded),
+        "skipped": 0,
+        "passes": 1,
+        "arm_left_out": 0,
+    }
     assert len(got) == len(recorded)
     assert [k for k, _ in got] == [k for k, _ in recorded]
     assert got == recorded
