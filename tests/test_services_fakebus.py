@@ -513,3 +513,51 @@ def test_an_earlier_life_s_status_never_closes_a_new_command():
     pc.step()
     assert pc._in_flight is None
     pc.close()
+
+
+def test_the_pose_consumer_waits_for_the_arms_own_estimate_of_the_pick():
+    """Issue 29: a command is given up after accept_timeout_s unless accepted, then after the arm's own
+    estimate (its "accepted" duration_s) plus command_margin_s: a long UR pick is never cut short. The
+    command carries its send time, the commander's epoch and the robot's approach speed; so do heartbeats."""
+    hub = FakeHub()
+    commands = collect(hub, keys.ARM_COMMAND.any_key())
+    beats = collect(hub, keys.ARM_HEARTBEAT.any_key())
+    pc = started(PoseConsumer(one_view_config(), FakeBus(hub)))
+    before = time.time_ns()
+    hub.deliver(keys.GRASPS.key(ROBOT, CAMERA), codec.encode(grasp_poses(0, [[0.0, 0.0, 0.6]])))
+    pc.step()
+    cmd = codec.decode(commands[0][1], m.ArmCommand)
+    assert before <= cmd.sent_ns <= time.time_ns() and cmd.approach_speed_m_s == pc.cfg.arm.approach_speed_m_s
+    assert codec.decode(beats[0][1], m.ArmHeartbeat).header.epoch == pc.epoch
+    sent = time.monotonic()
+    assert pc._in_flight[2] == pytest.approx(sent + pc.cfg.accept_timeout_s, abs=0.5)
+    accepted = m.ArmStatus(
+        header=m.make_header(m.ArmStatus.SCHEMA, ROBOT, CAMERA, 1, time.time_ns(), epoch=pc.epoch),
+        command_id=1,
+        state="accepted",
+        duration_s=30.0,  # a long pick at the shipped UR timing
+    )
+    hub.deliver(keys.ARM_STATUS.key(ROBOT, CAMERA), codec.encode(accepted))
+    pc.step()
+    assert pc._in_flight[2] == pytest.approx(time.monotonic() + 30.0 + pc.cfg.command_margin_s, abs=0.5)
+    pc.close()
+
+
+def test_one_gripper_description_for_the_pose_consumer_the_simulated_arm_and_the_ur():
+    """Issue 29: services.runtime.gripper.ArmSpec is the one description; the pose consumer no longer
+    imports the simulated arm's judge; the shipped config files spell the same robot twice."""
+    import ast
+    import tomllib
+    from pathlib import Path
+
+    from services.pose_consumer.config import PoseConsumerConfig
+
+    root = Path(__file__).resolve().parents[1]
+    for path in (root / "services" / "pose_consumer").glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                assert not (node.module or "").startswith("services.arm_controller"), path
+    assert PoseConsumerConfig().arm == ArmControllerConfig().spec == ArmSpec()
+    arm = tomllib.loads((root / "deploy" / "config" / "arm_controller.toml").read_text())["spec"]
+    pc = tomllib.loads((root / "deploy" / "config" / "pose_consumer.toml").read_text())["arm"]
+    assert arm == pc
