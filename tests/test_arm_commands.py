@@ -60,32 +60,35 @@ def test_a_fresh_sane_command_passes_and_becomes_the_newest():
     assert g.check(cmd(2), KEY, time.time_ns()) is None
 
 
+HOUR_NS = 3_600_000_000_000
+
+
 @pytest.mark.parametrize(
-    "command, key, reason",
+    "fields, key, reason",
     [
-        (cmd(age_s=0.6), KEY, "stale"),  # older than max_command_age_s
-        (cmd(age_s=3600.0), KEY, "stale"),  # the hour-old command the issue saw executed
-        (cmd(age_s=-0.2), KEY, "clock_skew"),  # from the future: the pose consumer's guard
-        (cmd(robot="harvester2"), KEY, "foreign"),
-        (cmd(camera="cam1"), KEY, "foreign"),
-        (cmd(), keys.ARM_COMMAND.key(ROBOT, "cam1"), "foreign"),  # the key is another arm's
-        (cmd(), KEY + "/to/x", "foreign"),
-        (cmd(epoch=0), KEY, "unknown_commander"),  # no commander life: repeats are not recognisable
-        (cmd(epoch=time.time_ns() + 3_600_000_000_000), KEY, "unknown_commander"),  # a life not yet begun
-        (cmd(T_base_grasp=pose((0.0, 0.0, 0.0))), KEY, "out_of_workspace"),
-        (cmd(T_base_grasp=pose((1.0, 0.0, 5.0))), KEY, "out_of_workspace"),
-        (cmd(T_base_grasp=pose() * 1.01), KEY, "bad_rotation"),  # scaled: not orthonormal
-        (cmd(T_base_grasp=np.diag([1.0, 1.0, -1.0, 1.0]) @ pose()), KEY, "bad_rotation"),  # a reflection
-        (cmd(radius_m=0.0), KEY, "bad_radius"),
-        (cmd(radius_m=0.5), KEY, "bad_radius"),
-        (cmd(approach_speed_m_s=5.0), KEY, "bad_speed"),  # faster than the arm's approach
-        (cmd(approach_speed_m_s=0.0), KEY, "bad_speed"),
+        (dict(age_s=0.6), KEY, "stale"),  # older than max_command_age_s
+        (dict(age_s=3600.0), KEY, "stale"),  # the hour-old command the issue saw executed
+        (dict(age_s=-0.2), KEY, "clock_skew"),  # from the future: the pose consumer's guard
+        (dict(robot="harvester2"), KEY, "foreign"),
+        (dict(camera="cam1"), KEY, "foreign"),
+        (dict(), keys.ARM_COMMAND.key(ROBOT, "cam1"), "foreign"),  # the key is another arm's
+        (dict(), KEY + "/to/x", "foreign"),
+        (dict(epoch=0), KEY, "unknown_commander"),  # no commander life: repeats are not recognisable
+        (dict(epoch=EPOCH + HOUR_NS), KEY, "unknown_commander"),  # a life not yet begun
+        (dict(T_base_grasp=pose((0.0, 0.0, 0.0))), KEY, "out_of_workspace"),
+        (dict(T_base_grasp=pose((1.0, 0.0, 5.0))), KEY, "out_of_workspace"),
+        (dict(T_base_grasp=pose() * 1.01), KEY, "bad_rotation"),  # scaled: not orthonormal
+        (dict(T_base_grasp=np.diag([1.0, 1.0, -1.0, 1.0]) @ pose()), KEY, "bad_rotation"),  # a reflection
+        (dict(radius_m=0.0), KEY, "bad_radius"),
+        (dict(radius_m=0.5), KEY, "bad_radius"),
+        (dict(approach_speed_m_s=5.0), KEY, "bad_speed"),  # faster than the arm's approach
+        (dict(approach_speed_m_s=0.0), KEY, "bad_speed"),
     ],
 )
-def test_the_gate_refuses_with_a_reason(command, key, reason):
+def test_the_gate_refuses_with_a_reason(fields, key, reason):
     assert reason in REFUSALS
     g = gate()
-    assert g.check(command, key, time.time_ns()) == reason
+    assert g.check(cmd(**fields), key, time.time_ns()) == reason  # built now: its age is what it says
     assert g.newest == (0, 0)  # a refused command moves nothing
 
 

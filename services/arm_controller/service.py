@@ -12,7 +12,7 @@ from proto import codec
 from proto.v1 import keys
 from proto.v1 import messages as m
 from services.arm_controller.arm import SAFE_POINT_S, ArmController, make_arm
-from services.arm_controller.commands import CommandGate
+from services.arm_controller.commands import CommandGate, command_sent_ns
 from services.arm_controller.config import ArmControllerConfig
 from services.arm_controller.safety import ArmSafety, Source, State, heartbeat_source
 from services.runtime.bus import Bus
@@ -63,7 +63,8 @@ class ArmControllerService(Service):
 
     Subscriptions only enqueue (``Service.subscribe``); every handler, and every status put, runs on
     the service loop: in :meth:`step`, and during a pick at each of its safe points
-    (:meth:`should_stop`), so commands and heartbeats that come while the arm moves are handled then.
+    (:meth:`should_stop`), so commands and re-arms that come while the arm moves are handled then
+    (plain heartbeats are taken at receipt, below).
     A command while the arm is busy is rejected ``busy`` and a command while it is disarmed ``disarmed``:
     none is ever queued to run later. The deadman stops a pick and disarms; only the operator's re-arm
     key re-arms, after the arm recovered (a UR leaves its protective stop). Statuses echo the command's
@@ -260,14 +261,20 @@ class ArmControllerService(Service):
     # -- handlers (on the loop thread) -----------------------------------------------------------
     def _on_command(self, cmd: m.ArmCommand, key: str, recv_ns: int) -> None:
         with self._lock:
-            why = self.gate.check(cmd, key, time.time_ns())
+            # Aged at receipt (Zenoh's thread): the time it waited in our own inbox is ours, not the
+            # commander's; a replayed or held-up command is as old at receipt.
+            why = self.gate.check(cmd, key, recv_ns)
             d = self.safety.on_command(self._clock(), cmd.header.epoch) if why is None else None
             if d is not None and d.action == "start":
                 self._started = cmd
             self._persist()
         if why is not None:
             self.metrics.drop(why)
-            log.warning("command %d (epoch %d) on %s refused: %s", cmd.command_id, cmd.header.epoch, key, why)
+            age_s = (recv_ns - command_sent_ns(cmd)) / 1e9
+            log.warning(
+                "command %d (epoch %d) on %s refused: %s (sent %.3f s before it came)",
+                *(cmd.command_id, cmd.header.epoch, key, why, age_s),
+            )
             self._status(cmd, "rejected", why)
             return
         if d.action == "start":
