@@ -159,7 +159,7 @@ def test_a_truncated_recording_replays_up_to_the_damage_with_one_error_line(sess
     cut = session["tmp"] / "cut.mcap"
     cut.write_bytes(data[: len(data) // 2])
     r = subprocess.run(
-        cli("replay", str(cut), "--speed", "0", "--connect", router_endpoint),
+        cli("replay", str(cut), "--speed", "0", "--connect", router_endpoint, "--include-arm"),
         cwd=REPO,
         env=child_env(),
         capture_output=True,
