@@ -129,6 +129,7 @@ def test_replay_at_speed_0_delivers_every_message_in_order(session, router_endpo
                 router_endpoint,
                 "--summary-json",
                 str(summary),
+                "--include-arm",  # every message: this test is about order, not the arm
             ),
             cwd=REPO,
             env=child_env(),
@@ -142,7 +143,12 @@ def test_replay_at_speed_0_delivers_every_message_in_order(session, router_endpo
     finally:
         handle.close()
         bus.close()
-    assert json.loads(summary.read_text()) == {"sent": len(recorded), "skipped": 0, "passes": 1}
+    assert json.loads(summary.read_text()) == {
+        "sent": len(recorded),
+        "skipped": 0,
+        "passes": 1,
+        "arm_left_out": 0,
+    }
     assert len(got) == len(recorded)
     assert [k for k, _ in got] == [k for k, _ in recorded]
     assert got == recorded
@@ -153,7 +159,7 @@ def test_a_truncated_recording_replays_up_to_the_damage_with_one_error_line(sess
     cut = session["tmp"] / "cut.mcap"
     cut.write_bytes(data[: len(data) // 2])
     r = subprocess.run(
-        cli("replay", str(cut), "--speed", "0", "--connect", router_endpoint),
+        cli("replay", str(cut), "--speed", "0", "--connect", router_endpoint, "--include-arm"),
         cwd=REPO,
         env=child_env(),
         capture_output=True,
