@@ -403,3 +403,25 @@ def test_bench_record_prints_and_writes_its_figures(tmp_path, capsys):
     res = json.loads((tmp_path / "b.json").read_text())
     assert res["frames"] == 3 and 0 < res["file_mb_per_frame"] < res["frame_mb"]
     assert res["write_frames_per_s"] > 0 and "write (frames/s" in capsys.readouterr().out
+
+
+def test_replay_topics_match_as_zenoh_does_and_a_bad_expression_is_an_error(tmp_path, capsys):
+    """``--topics`` follows Zenoh's rule (``$*`` included; ``a/**/**`` is taken as ``a/**``), and an
+    expression Zenoh refuses exits 2 with the reason instead of silently replaying nothing."""
+    from services.cli import main
+    from services.recorder.replay import Replayer
+
+    bus = FakeBus()
+    rec = Recorder(bus, tmp_path / "s.mcap")
+    rec.start()
+    for fid, camera in enumerate(("cam1", "cam2", "left")):
+        bus.put(keys.DROPPED, keys.DROPPED.key(ROBOT, camera), codec.encode(make_dropped(fid)))
+    rec.stop()
+    out = FakeBus()
+    rep = Replayer(out, tmp_path / "s.mcap", speed=0, topics=["pomona/*/cam$*/**"])
+    rep.run_once()
+    assert (rep.sent, rep.filtered) == (2, 1)
+    assert sorted(k.split("/")[2] for k, _ in out.published) == ["cam1", "cam2"]
+
+    assert main(["replay", str(tmp_path / "s.mcap"), "--topics", "pomona//x"]) == 2
+    assert "--topics: not a key expression: 'pomona//x'" in capsys.readouterr().err

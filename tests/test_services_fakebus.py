@@ -87,6 +87,33 @@ def test_key_matching_follows_zenoh_rules():
     assert key_matches("a/*/c", "a/b/c") and not key_matches("a/*/c", "a/b/x/c")
     assert key_matches("a/**", "a") and key_matches("a/**", "a/b/c")
     assert key_matches("pomona/r/c/frame/v1/**", "pomona/r/c/frame/v1/to/w1")
+    # Zenoh's "$*" (a part of a chunk): the hand-written matcher said no here, Zenoh says yes.
+    assert key_matches("pomona/*/cam$*/**", "pomona/harvester1/cam1/frame/v1")
+    assert key_matches("pomona/*/cam$*/**", "pomona/harvester1/cam/frame/v1")
+    assert not key_matches("pomona/*/cam$*/**", "pomona/harvester1/left/frame/v1")
+    # Not a key expression Zenoh takes: matches nothing (it could never be published or subscribed).
+    assert not key_matches("a//b", "a//b") and not key_matches("a/**", "a//b")
+
+
+def test_key_matching_many_double_stars_is_not_exponential():
+    """Eight ``**`` against a 23-chunk key took the backtracking matcher 6.7 s; Zenoh's is linear."""
+    import time
+
+    miss = "/".join(["**", "x"] * 8), "/".join(["y"] * 23)
+    hit = "/".join(["a"] + ["**", "b"] * 8), "/".join(["a"] + ["b"] * 22)
+    t0 = time.perf_counter()
+    for _ in range(10):
+        assert not key_matches(*miss)
+        assert key_matches(*hit)
+    assert time.perf_counter() - t0 < 2.0  # 20 calls; the old matcher took seconds for one
+
+
+def test_fake_bus_delivers_by_zenoh_rules():
+    hub = FakeHub()
+    got = collect(hub, "pomona/*/cam$*/**")
+    FakeBus(hub).put(keys.FRAME, keys.FRAME.key(ROBOT, "cam7"), b"x")
+    FakeBus(hub).put(keys.FRAME, keys.FRAME.key(ROBOT, "left"), b"y")
+    assert [p for _, p in got] == [b"x"]
 
 
 def test_recognition_latest_value_bad_input_and_no_fruit():

@@ -23,7 +23,7 @@ from proto.errors import DecodeError
 from proto.v1 import keys
 from proto.v1 import messages as m
 from services.recorder.mcap_io import RecordingDamagedError, RecordingError, check_file, read_messages
-from services.runtime.bus import Bus, key_matches
+from services.runtime.bus import Bus, canonical_key_expr, key_matches
 from services.runtime.bus_cli import add_bus_arguments, open_bus_from_args
 
 
@@ -124,6 +124,11 @@ def run(args: argparse.Namespace) -> int:
         check_file(args.file)
     except RecordingError as exc:
         print(f"pomona replay: {exc}", file=sys.stderr)
+        return 2
+    try:  # Zenoh's own rule decides what --topics means: an expression it refuses is an error, not "none"
+        args.topics = None if args.topics is None else [canonical_key_expr(t) for t in args.topics]
+    except ValueError as exc:
+        print(f"pomona replay: --topics: {exc}", file=sys.stderr)
         return 2
     bus = open_bus_from_args(args, "pomona replay")
     if bus is None:

@@ -10,6 +10,7 @@ Both implement the same small interface, so service logic is tested without Zeno
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import threading
@@ -215,20 +216,33 @@ class ZenohBus:
         self.session.close()
 
 
+@functools.lru_cache(maxsize=4096)  # bounded: keys and expressions come from the network and the CLI
+def _keyexpr(text: str):
+    import zenoh
+
+    return zenoh.KeyExpr(text)
+
+
+def canonical_key_expr(text: str) -> str:
+    """``text`` as a canonical Zenoh key expression (``a/**/**`` -> ``a/**``); ValueError if it is none."""
+    import zenoh
+
+    try:
+        return str(zenoh.KeyExpr.autocanonize(text))
+    except zenoh.ZError as exc:
+        raise ValueError(f"not a key expression: {text!r} ({exc})") from None
+
+
 def key_matches(key_expr: str, key: str) -> bool:
-    """Zenoh key-expression matching for ``*`` (one chunk) and ``**`` (zero or more chunks)."""
-    pat, parts = key_expr.split("/"), key.split("/")
+    """Whether a subscriber on ``key_expr`` receives a put on ``key``: Zenoh's own rule (``KeyExpr``
+    intersection, ``$*`` included, linear in the chunks), so the fake bus and ``replay --topics`` agree with
+    the real bus. Something Zenoh refuses as a key expression matches nothing (it could not be published)."""
+    import zenoh
 
-    def match(i: int, j: int) -> bool:
-        if i == len(pat):
-            return j == len(parts)
-        if pat[i] == "**":
-            return any(match(i + 1, k) for k in range(j, len(parts) + 1))
-        if j == len(parts):
-            return False
-        return (pat[i] == "*" or pat[i] == parts[j]) and match(i + 1, j + 1)
-
-    return match(0, 0)
+    try:
+        return _keyexpr(key_expr).intersects(_keyexpr(key))
+    except zenoh.ZError:
+        return False
 
 
 class FakeBus:
