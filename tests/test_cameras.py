@@ -80,7 +80,7 @@ def test_a_shared_worker_serves_every_camera_and_one_camera_never_replaces_anoth
         rec.close()
 
 
-def test_invented_camera_names_share_one_slot_past_the_cap():
+def test_invented_camera_names_past_the_cap_are_refused_and_counted():
     hub = FakeHub()
     dropped = drops(hub)
     rec = _Recorder(hub)
@@ -92,8 +92,13 @@ def test_invented_camera_names_share_one_slot_past_the_cap():
         assert rec.inbox.count() <= MAX_CAMERA_SLOTS
         while rec.dispatch_inbox(0.0):
             pass
-        # Every frame processed or reported stale: none vanished.
-        assert len(rec.seen) + len(dropped) == n
+        # Every frame processed, reported stale, or refused past the cap (counted): none vanished.
+        refused = rec.metrics.registry.get_sample_value(
+            "pomona_bad_messages_total",
+            {"service": rec.name, "instance": rec.instance, "reason": "too_many_cameras"},
+        )
+        assert refused == 20
+        assert len(rec.seen) + len(dropped) + refused == n
         assert {r for _, _, r in dropped} <= {"stale"}
     finally:
         rec.close()

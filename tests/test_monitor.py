@@ -156,7 +156,7 @@ def test_a_header_naming_another_camera_adds_no_ledger():
             msg = grasps(k)
             msg.header.camera = f"cam-x{k}"
             bus.put(keys.GRASPS, keys.GRASPS.key(R, C), codec.encode(msg))
-        assert state.bad["grasps:other_camera"] == 50
+        assert state.bad["grasps:bad_input"] == 50
         assert len(state.ledgers._ledgers) == 1 and state.ledger.totals() == {}
     finally:
         state.close()

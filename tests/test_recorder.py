@@ -168,8 +168,39 @@ def test_frame_gaps_are_bounded_and_per_camera_life():
         gaps.add("h/cam0", fid, epoch=2)
     gaps.add("h/cam0", 49, epoch=2)  # a repeat is not a frame
     life = gaps.lives[("h/cam0", 1)]
-    assert len(life.recent) == len(life.recent_set) == 64
+    assert len(life.recent) == 64 // 8  # a bitmap of the window, whatever the ids
     assert gaps.by_camera() == {"h/cam0": (20, 20_000 - 20 + 50, 2)}
+
+
+def test_frame_gaps_bound_lives_per_camera_and_absurd_jumps():
+    """Invented epochs (100k took 119 MB) cost at most the lives' bound (the retired ones stay in the totals), and ids
+    0 and 2**62 in one life report no 4.6e18 missed frames: the jump is refused and counted."""
+    import tracemalloc
+
+    from services.recorder.record import FrameGaps
+
+    gaps = FrameGaps(window=4096, max_lives_per_camera=16, max_lives=64)
+    for fid in range(100):
+        gaps.add("h/cam0", fid, epoch=7)  # the real camera, active throughout
+    tracemalloc.start()
+    before = tracemalloc.get_traced_memory()[0]
+    for epoch in range(10_000):
+        gaps.add("h/cam0", 5, epoch=1000 + epoch)
+        if epoch % 100 == 0:
+            gaps.add("h/cam0", 100 + epoch // 100, epoch=7)
+        gaps.add(f"h/x{epoch % 500}", 1, epoch=epoch)  # and many cameras' lives
+    grown = tracemalloc.get_traced_memory()[0] - before
+    tracemalloc.stop()
+    assert len(gaps.lives) <= 64 and grown < 2_000_000, (len(gaps.lives), grown)
+    assert ("h/cam0", 7) in gaps.lives  # the active life is never the one retired
+    missed, recorded, lives = gaps.by_camera()["h/cam0"]
+    assert (missed, lives) == (0, 10_001) and recorded == 100 + 100 + 10_000
+
+    jumpy = FrameGaps()
+    jumpy.add("h/cam0", 0, epoch=1)
+    jumpy.add("h/cam0", 2**62, epoch=1)
+    jumpy.add("h/cam0", 1, epoch=1)
+    assert jumpy.missed() == 0 and jumpy.refused == {"frame_id_jump": 1}
 
 
 def test_keys_beyond_the_cap_are_counted_not_recorded(tmp_path, monkeypatch):

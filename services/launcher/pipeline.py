@@ -27,7 +27,9 @@ from proto import codec
 from proto.errors import DecodeError
 from proto.v1 import keys
 from proto.v1 import messages as m
+from services.runtime import metrics as mn
 from services.runtime.accounting import CameraLedgers, trail_latency
+from services.runtime.bounds import MAX_LIVE_TOKENS, MAX_TRAIL_NAMES, bounded_key, header_fault
 from services.runtime.bus import open_bus
 from services.runtime.config import BusConfig
 from services.runtime.graph import PipelineSpec, load_pipeline
@@ -373,9 +375,10 @@ class Observer:
         bus_config: BusConfig | None = None,
     ) -> None:
         self.bus = open_bus(bus_config or BusConfig(mode="client", connect=[endpoint]))
-        self.ledgers = CameraLedgers(lost_after_s=lost_after_s)
         self.camera = camera
         self.cameras = tuple(dict.fromkeys((camera, *cameras)))
+        self.ledgers = CameraLedgers(lost_after_s=lost_after_s, cameras=self.cameras)
+        self.bad: Counter = Counter()  # reason -> messages not taken (names not the key's, a bound)
         self.window = window
         self.views = {c: CameraView(self.ledgers, c, window) for c in self.cameras}
         self.live: Counter = Counter()
@@ -427,7 +430,7 @@ class Observer:
         except DecodeError:
             return
         h = msg.header
-        v = self.views.get(h.camera)
+        v = self._view_of(h, key)
         if v is None:
             return
         with self._lock:
@@ -514,6 +517,9 @@ class Observer:
     def _on_live(self, key: str, alive: bool) -> None:
         with self._lock:
             if alive and key not in self._live_keys:
+                if len(self._live_keys) >= MAX_LIVE_TOKENS:
+                    self.bad[mn.TOO_MANY_TOKENS] += 1
+                    return
                 self._live_keys.add(key)
             elif not alive:
                 self._live_keys.discard(key)
@@ -547,12 +553,21 @@ class Observer:
 
     # Only the launcher's cameras are accounted: a header naming any other camera (a test's injected
     # frame, a stray publisher inventing names) would each add a ledger.
+    def _view_of(self, header: m.Header, key: str) -> CameraView | None:
+        """The view of one of this run's cameras the header names, if it is the key's own; else None."""
+        v = self.views.get(header.camera)
+        if v is None or header_fault(header, key) is not None:
+            with self._lock:
+                self.bad[mn.BAD_INPUT] += 1
+            return None
+        return v
+
     def _on_skipped(self, key: str, payload: bytes) -> None:
         try:
             msg = codec.decode(payload, m.FramesSkipped)
         except DecodeError:
             return
-        if msg.header.camera in self.views:
+        if self._view_of(msg.header, key) is not None:
             self.ledgers.skip(msg)
 
     def _on_grasps(self, key: str, payload: bytes) -> None:
@@ -560,7 +575,7 @@ class Observer:
             msg = codec.decode(payload, m.GraspPoses)
         except DecodeError:
             return
-        v = self.views.get(msg.header.camera)
+        v = self._view_of(msg.header, key)
         if v is None:
             return
         now_ns = time.time_ns()
@@ -574,17 +589,17 @@ class Observer:
             v.e2e_s.append(lat.e2e_s)
             v.n_processed += 1
             v.over_budget += lat.e2e_s > BUDGET_S
-            for stage, s in lat.stages_s.items():
-                v.stage_s.setdefault(stage, deque(maxlen=self.window)).append(s)
+            for stage, s in lat.stages_s.items():  # the sender's names: known ones only
+                v.stage_s.setdefault(mn.label(stage, mn.STAGE_LABELS), deque(maxlen=self.window)).append(s)
             v.stage_s.setdefault("bus", deque(maxlen=self.window)).append(lat.transit_s)
             v.processed_at.append(time.monotonic())
             v.last_processed_s = v.processed_at[-1]
             if v.first_processed_s is None:
                 v.first_processed_s = v.last_processed_s
-            v.by_instance.update(st.instance for st in msg.header.trail)
-            for st in msg.header.trail:
-                last = v.last_id_by_instance.get(st.instance, -1)
-                v.last_id_by_instance[st.instance] = max(last, msg.header.frame_id)
+            for st in msg.header.trail:  # instance names from the trail: MAX_TRAIL_NAMES, then "other"
+                name = bounded_key(v.last_id_by_instance, st.instance, MAX_TRAIL_NAMES, mn.OTHER)
+                v.by_instance[name] += 1
+                v.last_id_by_instance[name] = max(v.last_id_by_instance.get(name, -1), msg.header.frame_id)
             v.poses.append(msg)
             v.n_grasps += sum(g.valid for g in msg.grasps)
 
@@ -593,7 +608,7 @@ class Observer:
             msg = codec.decode(payload, m.FrameDropped)
         except DecodeError:
             return
-        v = self.views.get(msg.header.camera)
+        v = self._view_of(msg.header, key)
         if v is None:
             return
         if self.ledgers.resolve(msg.header, "dropped", msg.stage, msg.reason) is not None:
@@ -604,7 +619,7 @@ class Observer:
             msg = codec.decode(payload, m.ArmStatus)
         except DecodeError:
             return
-        v = self.views.get(msg.header.camera)
+        v = self._view_of(msg.header, key)
         if v is not None and msg.state in m.ARM_TERMINAL_STATES:
             with self._lock:
                 v.arm[msg.state] += 1

@@ -17,6 +17,8 @@ from proto.errors import DecodeError
 from proto.v1 import keys
 from proto.v1 import messages as m
 from services.runtime.accounting import CameraLedgers, trail_latency
+from services.runtime import metrics as mn
+from services.runtime.bounds import MAX_LIVE_TOKENS, header_fault
 from services.runtime.bus import Bus
 from services.runtime.metrics import BUDGET_S
 
@@ -41,7 +43,7 @@ class MonitorState:
         housekeep_s: float = HOUSEKEEP_S,
     ) -> None:
         self.robot, self.camera = robot, camera
-        self.ledgers = CameraLedgers(lost_after_s=lost_after_s)
+        self.ledgers = CameraLedgers(lost_after_s=lost_after_s, cameras=(camera,))
         self.ledger = self.ledgers.for_camera(camera)
         self._lock = threading.Lock()
         # Keyed by (epoch, frame id): a restarted camera's ids start again (under systemd at 0).
@@ -120,7 +122,7 @@ class MonitorState:
             with self._lock:
                 self.bad[f"grasps:{exc.reason}"] += 1
             return
-        if not self._mine(msg.header, "grasps") or self.ledgers.resolve(msg.header, "processed") is None:
+        if not self._mine(msg.header, key, "grasps") or self.ledgers.resolve(msg.header, "processed") is None:
             return
         trail, end_ns = msg.header.trail, now_ns
         if trail and now_ns - trail[-1].pub_ns > REPLAY_AFTER_NS:
@@ -128,7 +130,8 @@ class MonitorState:
             # recorded one, up to the last stage's publish time, not "now minus capture".
             end_ns = trail[-1].pub_ns
         lat = trail_latency(msg.header, end_ns)
-        stages = dict(lat.stages_s, bus=lat.transit_s)
+        stages = {mn.label(k, mn.STAGE_LABELS): v for k, v in lat.stages_s.items()}  # the sender's names
+        stages["bus"] = lat.transit_s
         with self._lock:
             self.n_messages["grasps"] += 1
             self._latency.append((now_ns / 1e9, lat.e2e_s, stages))
@@ -136,13 +139,13 @@ class MonitorState:
             self.grasps_valid += sum(g.valid for g in msg.grasps)
             self._keep(self._poses, (msg.header.epoch, msg.header.frame_id), msg)
 
-    def _mine(self, header: m.Header, what: str) -> bool:
-        """A header of the watched camera (one naming another, on this camera's key, is counted and left
-        out: each camera name would add a ledger)."""
-        if header.camera == self.camera and header.robot == self.robot:
+    def _mine(self, header: m.Header, key: str, what: str) -> bool:
+        """A header of the watched camera, the key's own (one naming another, or another's key, is counted
+        and left out: each camera name would add a ledger)."""
+        if header_fault(header, key) is None and (header.robot, header.camera) == (self.robot, self.camera):
             return True
         with self._lock:
-            self.bad[f"{what}:other_camera"] += 1
+            self.bad[f"{what}:{mn.BAD_INPUT}"] += 1
         return False
 
     def _on_skipped(self, key: str, payload: bytes) -> None:
@@ -152,7 +155,7 @@ class MonitorState:
             with self._lock:
                 self.bad[f"frames_skipped:{exc.reason}"] += 1
             return
-        if self._mine(msg.header, "frames_skipped"):
+        if self._mine(msg.header, key, "frames_skipped"):
             self.ledgers.skip(msg)
 
     def _on_dropped(self, key: str, payload: bytes) -> None:
@@ -164,11 +167,14 @@ class MonitorState:
             return
         with self._lock:
             self.n_messages["dropped"] += 1
-        if self._mine(msg.header, "dropped"):
+        if self._mine(msg.header, key, "dropped"):
             self.ledgers.resolve(msg.header, "dropped", msg.stage, msg.reason)
 
     def _on_live(self, key: str, alive: bool) -> None:
         with self._lock:
+            if alive and key not in self._live_keys and len(self._live_keys) >= MAX_LIVE_TOKENS:
+                self.bad[f"alive:{mn.TOO_MANY_TOKENS}"] += 1
+                return
             (self._live_keys.add if alive else self._live_keys.discard)(key)
 
     # -- readers ------------------------------------------------------------------------------------
@@ -186,7 +192,7 @@ class MonitorState:
             self._trim()
             lat = list(self._latency)
             recent = list(self._processed_at)
-            live = Counter(k.split("/")[-2] for k in self._live_keys)
+            live = Counter(mn.label(k.split("/")[-2], mn.STAGE_LABELS) for k in self._live_keys)
             overlay_key = self._overlay_candidate()
             grasps_valid = self.grasps_valid
             messages = dict(self.n_messages)

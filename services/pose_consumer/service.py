@@ -14,6 +14,8 @@ from services.pose_consumer.core import TargetBook, check_grasp
 from services.pose_consumer.tracking import FruitTracker
 from services.runtime.accounting import CameraLedgers, trail_latency
 from services.runtime.bus import Bus
+from services.runtime import metrics as mn
+from services.runtime.bounds import MAX_LIVE_TOKENS, valid_name
 from services.runtime.metrics import BUDGET_S, pipeline_metrics
 from services.runtime.service import Service
 
@@ -27,7 +29,7 @@ class PoseConsumer(Service):
         super().__init__(cfg.common, bus)
         self.cfg = cfg
         self.pipeline = pipeline_metrics(self.metrics.registry)
-        self.ledgers = CameraLedgers(lost_after_s=cfg.lost_after_s)
+        self.ledgers = CameraLedgers(lost_after_s=cfg.lost_after_s, cameras=(self.camera,))
         self.book = TargetBook(cfg.checks, cfg.max_queue, cfg.checks.max_attempts)
         tc = cfg.tracking
         self.tracker = FruitTracker(tc.gate_m, tc.max_missed, tc.confirm_hits)
@@ -40,6 +42,7 @@ class PoseConsumer(Service):
         self.epoch = m.new_epoch()
         self._last_budget_warning = 0.0
         self.arm_results: dict[str, int] = {}
+        self._arm_reasons: set[str] = set()
 
     def setup(self) -> None:
         self.subscribe(keys.GRASPS, keys.GRASPS.any_key(self.robot, self.camera), self._on_grasps)
@@ -57,18 +60,23 @@ class PoseConsumer(Service):
         )
 
     def _on_live(self, key: str, alive: bool) -> None:
-        """Keep ``pomona_live_instances{stage}`` = live instances of each service seen on the bus."""
+        """Keep ``pomona_live_instances{stage}`` = live instances of each service seen on the bus (at most
+        ``bounds.MAX_LIVE_TOKENS`` tokens; a service name not of the pipeline counts as "other")."""
+        service = mn.label(key.split("/")[-2], mn.STAGE_LABELS)
         with self._lock:
+            if alive and key not in self._live and len(self._live) >= MAX_LIVE_TOKENS:
+                self.metrics.bad(mn.TOO_MANY_TOKENS)
+                return
             (self._live.add if alive else self._live.discard)(key)
-            service = key.split("/")[-2]
-            n = sum(1 for k in self._live if k.split("/")[-2] == service)
+            n = sum(1 for k in self._live if mn.label(k.split("/")[-2], mn.STAGE_LABELS) == service)
         self.pipeline.live_instances.labels(service).set(n)
 
     # -- frame accounting and latency ------------------------------------------------------------
     def _on_dropped(self, msg: m.FrameDropped, key: str, recv_ns: int) -> None:
         outcome = self.ledgers.resolve(msg.header, "dropped", msg.stage, msg.reason)
         if outcome is not None:
-            self.pipeline.accounted.labels("dropped", msg.stage, msg.reason).inc()
+            # the ledger's labels: the message's stage and reason when they are known ones, else "other"
+            self.pipeline.accounted.labels("dropped", outcome.stage, outcome.reason).inc()
             if outcome.found_after_lost:
                 self.metrics.bad("frame_found_after_lost")
 
@@ -84,8 +92,8 @@ class PoseConsumer(Service):
         lat = trail_latency(msg.header, now_ns)
         self.pipeline.clock_skew.set(max(0.0, -lat.e2e_s))
         self.pipeline.e2e.observe(max(0.0, lat.e2e_s))
-        for stage, seconds in lat.stages_s.items():
-            self.pipeline.stage.labels(stage).observe(seconds)
+        for stage, seconds in lat.stages_s.items():  # trail names are the sender's: only known ones
+            self.pipeline.stage.labels(mn.label(stage, mn.STAGE_LABELS)).observe(seconds)
         self.pipeline.stage.labels("bus").observe(lat.transit_s)
         if lat.e2e_s > BUDGET_S:
             self.pipeline.over_budget.inc()
@@ -161,7 +169,7 @@ class PoseConsumer(Service):
                     self.pipeline.poses_rejected.labels(reason).inc()
         self.bus.put(
             keys.FRUIT_TRACKS,
-            keys.FRUIT_TRACKS.key(msg.header.robot, msg.header.camera),
+            keys.FRUIT_TRACKS.key(self.robot, self.camera),
             codec.encode(tracks),
         )
 
@@ -183,9 +191,18 @@ class PoseConsumer(Service):
                 )
                 self._in_flight = None
         self.pipeline.arm_picks.labels(
-            msg.state if msg.state != "failed" else f"failed_{msg.reason or 'unknown'}"
+            msg.state if msg.state != "failed" else f"failed_{self._arm_reason(msg.reason or 'unknown')}"
         ).inc()
         self.arm_results[msg.state] = self.arm_results.get(msg.state, 0) + 1
+
+    def _arm_reason(self, reason: str) -> str:
+        """An arm's failure reason as a label: the first ``MAX_ARM_REASONS`` valid names, else "other"."""
+        if reason in self._arm_reasons:
+            return reason
+        if not valid_name(reason) or len(self._arm_reasons) >= mn.MAX_ARM_REASONS:
+            return mn.OTHER
+        self._arm_reasons.add(reason)
+        return reason
 
     def _maybe_send(self) -> None:
         now = time.monotonic()

@@ -14,7 +14,7 @@ import signal
 import sys
 import threading
 import time
-from collections import Counter, deque
+from collections import Counter, OrderedDict
 from pathlib import Path
 
 from proto import codec
@@ -22,7 +22,9 @@ from proto.errors import DecodeError
 from proto.v1 import keys
 from proto.v1 import messages as m
 from services.recorder.mcap_io import PomonaWriter, configs_metadata
+from services.runtime.bounds import header_fault
 from services.runtime.bus import Bus
+from services.runtime.metrics import BAD_INPUT, FRAME_ID_JUMP
 from services.runtime.bus_cli import add_bus_arguments, open_bus_from_args
 from services.runtime.config import ConfigError, load_config, parse_set_options
 from services.runtime.paths import git_revision
@@ -105,43 +107,112 @@ def header_of(payload: bytes) -> m.Header | None:
         return None
 
 
+# FrameGaps' bounds (what a publisher inventing epochs or ids can cost the recorder, docs/deploy.md):
+MAX_GAP_LIVES_PER_CAMERA = 16  # camera lives kept per camera (a real camera has one at a time)
+MAX_GAP_LIVES = 1024  # camera lives kept in all; past either bound the least recently active is retired
+MAX_GAP_JUMP = 100_000  # an id this far above its life's highest is refused (a camera's ids go up by 1)
+
+
 class _Life:
-    """The frame ids one camera life (robot/camera, epoch) recorded: span, count, the recent ones."""
+    """The frame ids one camera life (robot/camera, epoch) recorded: span, count, and which of the last
+    ``window`` ids came (a bitmap: ``window`` bits, whatever the ids)."""
 
-    __slots__ = ("hi", "lo", "n", "recent", "recent_set")
+    __slots__ = ("hi", "lo", "n", "recent")
 
-    def __init__(self, frame_id: int) -> None:
+    def __init__(self, frame_id: int, window: int) -> None:
         self.lo = self.hi = frame_id
         self.n = 0
-        self.recent: deque[int] = deque()
-        self.recent_set: set[int] = set()
+        self.recent = bytearray((window + 7) // 8)
+
+    def _bit(self, frame_id: int, window: int) -> tuple[int, int]:
+        i = frame_id % window
+        return i >> 3, 1 << (i & 7)
+
+    def seen(self, frame_id: int, window: int) -> bool:
+        byte, bit = self._bit(frame_id, window)
+        return bool(self.recent[byte] & bit)
+
+    def mark(self, frame_id: int, window: int) -> None:
+        if frame_id > self.hi:  # the window moves up: forget the ids that fall out of it
+            if frame_id - self.hi >= window:
+                self.recent[:] = bytes(len(self.recent))
+            else:
+                for old in range(self.hi + 1, frame_id + 1):
+                    byte, bit = self._bit(old, window)
+                    self.recent[byte] &= ~bit & 0xFF
+        byte, bit = self._bit(frame_id, window)
+        self.recent[byte] |= bit
 
 
 class FrameGaps:
     """Frame ids seen per camera life; ``missed`` counts the ids between a life's first and last that
-    never came. Bounded for a season: per life a span, a count and the last ``window`` ids (to tell a
-    repeat from a new frame; frames of one camera arrive about in order)."""
+    never came. Bounded for a season whatever arrives: per life a span, a count and a bitmap of the last
+    ``window`` ids (to tell a repeat from a new frame; frames of one camera arrive about in order); at
+    most :data:`MAX_GAP_LIVES_PER_CAMERA` lives per camera and :data:`MAX_GAP_LIVES` in all (a retired
+    life's figures stay in its camera's totals); an id more than :data:`MAX_GAP_JUMP` above its life's
+    highest is refused (``refused["frame_id_jump"]``), so ids 0 and 2**62 never report 4.6e18 missed."""
 
-    def __init__(self, window: int = 4096) -> None:
+    def __init__(
+        self,
+        window: int = 4096,
+        max_lives_per_camera: int = MAX_GAP_LIVES_PER_CAMERA,
+        max_lives: int = MAX_GAP_LIVES,
+        max_jump: int = MAX_GAP_JUMP,
+    ) -> None:
         self.window = window
-        self.lives: dict[tuple[str, int], _Life] = {}
+        self.max_lives_per_camera, self.max_lives, self.max_jump = max_lives_per_camera, max_lives, max_jump
+        self.lives: OrderedDict[tuple[str, int], _Life] = OrderedDict()  # least recently active first
+        self._per_camera: Counter = Counter()  # camera -> lives kept
+        self.retired: dict[str, list[int]] = {}  # camera -> [missed, recorded, lives] of retired lives
+        self.refused: Counter = Counter()  # reason -> frames not counted
+
+    def _retire(self, key: tuple[str, int]) -> None:
+        life = self.lives.pop(key)
+        self._per_camera[key[0]] -= 1
+        if not self._per_camera[key[0]]:
+            del self._per_camera[key[0]]
+        r = self.retired.setdefault(key[0], [0, 0, 0])
+        r[0] += life.hi - life.lo + 1 - life.n
+        r[1] += life.n
+        r[2] += 1
+
+    def _oldest(self, which) -> tuple[str, int]:
+        """The least recently active life ``which`` takes, one with a single frame first (what a flood of
+        invented epochs makes): a life that keeps sending frames is retired last."""
+        first = None
+        for i, (k, life) in enumerate(self.lives.items()):
+            if which(k):
+                if life.n <= 1:
+                    return k
+                first = first or k
+            if i >= 64 and first is not None:  # a bounded look: each new life costs O(1)
+                break
+        return first
 
     def add(self, camera: str, frame_id: int, epoch: int = 0) -> None:
-        life = self.lives.get((camera, epoch))
+        key = (camera, epoch)
+        life = self.lives.get(key)
         if life is None:
-            life = self.lives[(camera, epoch)] = _Life(frame_id)
-        if frame_id in life.recent_set or frame_id < life.hi - self.window:
+            if self._per_camera[camera] >= self.max_lives_per_camera:
+                self._retire(self._oldest(lambda k: k[0] == camera))
+            elif len(self.lives) >= self.max_lives:
+                self._retire(self._oldest(lambda k: True))
+            life = self.lives[key] = _Life(frame_id, self.window)
+            self._per_camera[camera] += 1
+        else:
+            self.lives.move_to_end(key)
+        if frame_id > life.hi + self.max_jump:
+            self.refused[FRAME_ID_JUMP] += 1
+            return
+        if frame_id <= life.hi and (frame_id <= life.hi - self.window or life.seen(frame_id, self.window)):
             return  # a repeat (a replay's), or too late to tell: not a new frame
+        life.mark(frame_id, self.window)
         life.lo, life.hi = min(life.lo, frame_id), max(life.hi, frame_id)
         life.n += 1
-        life.recent.append(frame_id)
-        life.recent_set.add(frame_id)
-        if len(life.recent) > self.window:
-            life.recent_set.discard(life.recent.popleft())
 
     def by_camera(self) -> dict[str, tuple[int, int, int]]:
         """camera -> (ids missed, frames recorded, camera lives), over its lives."""
-        out: dict[str, list[int]] = {}
+        out: dict[str, list[int]] = {cam: list(v) for cam, v in self.retired.items()}
         for (cam, _), life in self.lives.items():
             o = out.setdefault(cam, [0, 0, 0])
             o[0] += life.hi - life.lo + 1 - life.n
@@ -303,7 +374,10 @@ class Recorder:
             publish_ns = header.trail[-1].pub_ns if header.trail else header.stamp_ns
             sequence = header.frame_id
             if topic is keys.FRAME:
-                self.gaps.add(f"{header.robot}/{header.camera}", header.frame_id, header.epoch)
+                if header_fault(header, key) is None:  # the key's own names: as many cameras as keys
+                    self.gaps.add(f"{header.robot}/{header.camera}", header.frame_id, header.epoch)
+                else:
+                    self.gaps.refused[BAD_INPUT] += 1
         self._writer.add(key, payload, log_ns, publish_ns, sequence)
         self.channels[key] += 1
         if self._foxglove is not None and topic is not None:
@@ -346,6 +420,8 @@ class Recorder:
             lines.append(f"dropped by the recorder (writer behind): {self.dropped_behind}")
         if self.error is not None:
             lines.append(f"NOT written after a write error ({self.error}): {self.not_written}")
+        for reason, n in sorted(self.gaps.refused.items()):
+            lines.append(f"frames left out of the missed count ({reason}): {n}")
         if self.beyond_max_keys:
             lines.append(f"not recorded, on keys beyond the first {MAX_KEYS}: {self.beyond_max_keys}")
         for key, n in sorted(self.undecodable.items()):

@@ -14,6 +14,8 @@ from collections import Counter, deque
 from dataclasses import dataclass, field
 
 from proto.v1 import messages as m
+from services.runtime import metrics as mn
+from services.runtime.bounds import MAX_CAMERAS, valid_name
 
 
 @dataclass
@@ -171,6 +173,9 @@ class FrameLedger:
         """Record a frame's outcome; returns it, or None for a duplicate, an id already given up on, or an
         implausible id (``refused``)."""
         now = time.monotonic()
+        # Stage and reason come from the message: counted (and exported) only as known values.
+        stage = mn.label(stage, mn.STAGE_LABELS) if stage else ""
+        reason = mn.label(reason, mn.DROP_REASONS) if outcome == "dropped" else reason
         with self._lock:
             life = self._lives.get(epoch)
             if life is not None and epoch == 0 and frame_id < life.max_id - 1000:
@@ -332,29 +337,57 @@ class FrameLedger:
 
 
 class CameraLedgers:
-    """One :class:`FrameLedger` per camera (frame ids are per camera)."""
+    """One :class:`FrameLedger` per camera (frame ids are per camera): only for ``cameras`` when given
+    (the deployment's), else for at most ``max_cameras`` valid names; a message about any other camera
+    is refused and counted in ``refused`` (a publisher inventing names costs nothing)."""
 
-    def __init__(self, lost_after_s: float = 3.0) -> None:
+    def __init__(
+        self,
+        lost_after_s: float = 3.0,
+        cameras: tuple[str, ...] | list[str] | None = None,
+        max_cameras: int = MAX_CAMERAS,
+    ) -> None:
         self.lost_after_s = lost_after_s
+        self.cameras = None if cameras is None else frozenset(cameras)
+        self.max_cameras = max_cameras
         self._ledgers: dict[str, FrameLedger] = {}
+        self.refused: Counter = Counter()  # reason -> messages about a camera not taken
         self._lock = threading.Lock()
 
     def for_camera(self, camera: str) -> FrameLedger:
+        led = self.get(camera)
+        if led is None:
+            raise KeyError(f"camera {camera!r} is not accounted here ({self.refused})")
+        return led
+
+    def get(self, camera: str) -> FrameLedger | None:
+        """The camera's ledger (made on first use), or None for a camera not taken (counted)."""
         with self._lock:
             led = self._ledgers.get(camera)
             if led is None:
+                if self.cameras is not None and camera not in self.cameras:
+                    self.refused[mn.BAD_INPUT] += 1
+                    return None
+                if not valid_name(camera):
+                    self.refused[mn.BAD_INPUT] += 1
+                    return None
+                if len(self._ledgers) >= self.max_cameras:
+                    self.refused[mn.TOO_MANY_CAMERAS] += 1
+                    return None
                 led = self._ledgers[camera] = FrameLedger(lost_after_s=self.lost_after_s)
             return led
 
     def skip(self, msg: m.FramesSkipped) -> None:
         """A restarted camera's announced gap: those ids were never sent, so none of them is lost."""
-        led = self.for_camera(msg.header.camera)
-        led.skip(msg.first_skipped_id, msg.last_skipped_id, msg.header.epoch or None)
+        led = self.get(msg.header.camera)
+        if led is not None:
+            led.skip(msg.first_skipped_id, msg.last_skipped_id, msg.header.epoch or None)
 
     def resolve(self, header: m.Header, outcome: str, stage: str = "", reason: str = "") -> Outcome | None:
-        return self.for_camera(header.camera).resolve(
-            header.frame_id, outcome, stage, reason, epoch=header.epoch
-        )
+        led = self.get(header.camera)
+        if led is None:
+            return None
+        return led.resolve(header.frame_id, outcome, stage, reason, epoch=header.epoch)
 
     def expire(self, final: bool = False) -> list[Outcome]:
         with self._lock:

@@ -10,6 +10,7 @@ Both implement the same small interface, so service logic is tested without Zeno
 
 from __future__ import annotations
 
+import collections
 import functools
 import json
 import logging
@@ -102,8 +103,14 @@ class _Handle:
             self._close()
 
 
+# Publishers one session keeps declared (a process publishes on a few keys per camera it serves, and
+# serves at most bounds.MAX_CAMERAS): past this the least recently used one is undeclared.
+MAX_PUBLISHERS = 256
+
+
 class ZenohBus:
-    """A real Zenoh session. Publishers are declared once per key and reused."""
+    """A real Zenoh session. Publishers are declared once per key and reused, at most
+    :data:`MAX_PUBLISHERS` (the least recently used is undeclared past that)."""
 
     def __init__(self, cfg: BusConfig) -> None:
         import zenoh
@@ -127,7 +134,8 @@ class ZenohBus:
                         f"{cfg.open_timeout_s} s: {exc}"
                     ) from None
                 time.sleep(0.2)
-        self._publishers: dict[str, object] = {}
+        self._publishers: collections.OrderedDict[str, object] = collections.OrderedDict()
+        self.publishers_undeclared = 0
         self._lock = threading.Lock()
         self.shm_threshold_bytes = cfg.shm_threshold_bytes
         self.shm_provider = self._shm_provider(cfg, shm_enabled)
@@ -150,7 +158,9 @@ class ZenohBus:
     def _publisher(self, topic: Topic, key: str):
         with self._lock:
             pub = self._publishers.get(key)
-            if pub is None:
+            if pub is not None:
+                self._publishers.move_to_end(key)
+            else:
                 z = self._zenoh
                 latest = topic.delivery is Delivery.LATEST
                 may_drop = latest or topic.delivery is Delivery.OBSERVED
@@ -162,9 +172,26 @@ class ZenohBus:
                     express=not latest,
                 )
                 self._publishers[key] = pub
+                while len(self._publishers) > MAX_PUBLISHERS:
+                    _, old = self._publishers.popitem(last=False)
+                    self.publishers_undeclared += 1
+                    try:
+                        old.undeclare()
+                    except Exception:  # already gone
+                        pass
             return pub
 
     def put(self, topic: Topic, key: str, payload: bytes) -> None:
+        try:
+            self._put(topic, key, payload)
+        except self._zenoh.ZError:
+            with self._lock:
+                evicted = key not in self._publishers
+            if not evicted:
+                raise
+            self._put(topic, key, payload)  # its publisher was undeclared under us (past MAX_PUBLISHERS)
+
+    def _put(self, topic: Topic, key: str, payload: bytes) -> None:
         pub = self._publisher(topic, key)
         if self.shm_provider is not None and len(payload) >= self.shm_threshold_bytes:
             try:

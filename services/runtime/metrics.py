@@ -65,6 +65,43 @@ ROS2_PUBLISHED = "pomona_ros2_published_total"
 ROS2_PUBLISHED_BYTES = "pomona_ros2_published_bytes_total"
 ROS2_SKIPPED = "pomona_ros2_skipped_total"
 
+# Label values that come from the network (a FrameDropped's stage and reason, a trail's stage names, a
+# liveliness key's service, an arm status's reason) are taken only from these fixed sets; anything else
+# is the label OTHER, so a publisher inventing names cannot add series (issue 30).
+OTHER = "other"
+STAGE_LABELS = frozenset(
+    {
+        "camera_ingest",
+        "recognition",
+        "cloud_processing",
+        "grasp_estimation",
+        "pose_consumer",
+        "arm_controller",
+        "ros2_bridge",
+        "monitor",
+        "bus",  # the timing trail's transit between stages (pomona_stage_latency_seconds)
+    }
+)
+# FrameDropped.reason values the stages send (Service.report_drop callers; a test keeps this complete).
+DROP_REASONS = frozenset({"stale", "no_worker", "error", "no_fruit", "no_depth", "no_valid_cloud"})
+# ArmStatus.reason values become part of pomona_arm_picks_total{result}: the first few distinct valid
+# names are kept as they are, the rest are OTHER (arm drivers name their own failures).
+MAX_ARM_REASONS = 16
+
+# pomona_bad_messages_total reasons for what the bounds refuse (services/runtime/bounds.py).
+BAD_INPUT = "bad_input"  # header names not [A-Za-z0-9_-]{1,64}, or not the key's own
+TOO_MANY_CAMERAS = "too_many_cameras"  # a camera name past bounds.MAX_CAMERAS in use at once
+TOO_MANY_TOKENS = "too_many_tokens"  # a liveliness token past bounds.MAX_LIVE_TOKENS
+FRAME_ID_JUMP = "frame_id_jump"  # an id implausibly far above its camera life's (ledgers, recorder)
+UNCONFIRMED_LIFE = "unconfirmed_life"  # an outcome for a camera life its camera never confirmed, refused
+TOO_MANY_CHANNELS = "too_many_channels"  # the recorder: a key past its channel bound, not written
+
+
+def label(value: str, allowed: frozenset[str]) -> str:
+    """``value`` when it is one of ``allowed``, else :data:`OTHER`: the one way a network value becomes a
+    Prometheus label value."""
+    return value if value in allowed else OTHER
+
 
 @dataclass
 class ServiceMetrics:

@@ -16,6 +16,7 @@ A stage service subclasses :class:`Stage` and implements ``process(message, recv
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import signal
@@ -30,6 +31,8 @@ from proto import codec
 from proto.errors import DecodeError
 from proto.v1 import keys
 from proto.v1 import messages as m
+from services.runtime import metrics as mn
+from services.runtime.bounds import BoundedNames, header_fault
 from services.runtime.bus import Bus, Closeable, open_bus
 from services.runtime.config import CommonConfig
 from services.runtime.graph import load_pipeline
@@ -52,6 +55,18 @@ class Incoming:
     handler: Callable[[object, str, int], None] | None = None
 
 
+class Evicted:
+    """What the inbox keeps of a message it pushed out, to report it: the header and the scalar fields
+    (a command's id), never arrays, payloads or nested messages (a frame's 1.5 MB stays unreferenced)."""
+
+    def __init__(self, message: object) -> None:
+        self.type = type(message)
+        for f in dataclasses.fields(message):
+            value = getattr(message, f.name)
+            if f.name == "header" or isinstance(value, int | float | str | bool):
+                setattr(self, f.name, value)
+
+
 @dataclass
 class _Channel:
     capacity: int
@@ -69,9 +84,9 @@ class Inbox:
     - ``latest`` (a stage's frame input): holds one message; a newer one replaces it;
     - ``fifo`` (arm traffic, drop notices, grasps): holds up to ``capacity``; beyond that the oldest goes.
 
-    A replaced or pushed-out message is kept (at most ``max_evicted``) for the loop to hand to the
-    channel's ``on_evicted`` (a stage reports the frame dropped as ``stale``), so even an overflow
-    is accounted on the loop's thread. Past ``max_evicted`` the oldest evicted one is forgotten and
+    A replaced or pushed-out message is kept (at most ``max_evicted``, as an :class:`Evicted`: its header
+    and scalars, not its payload) for the loop to hand to the channel's ``on_evicted`` (a stage reports
+    the frame dropped as ``stale``), so even an overflow is accounted on the loop's thread. Past ``max_evicted`` the oldest evicted one is forgotten and
     counted in ``forgotten`` (the frame then ends as lost in the ledgers, never silently).
     """
 
@@ -117,7 +132,8 @@ class Inbox:
                     # the one whose messages happen to arrive first in each period over and over.
                     seq = old_seq
                 self.evicted_total[name] += 1
-                self._evicted.append((name, old))
+                shed = Evicted(old.message) if dataclasses.is_dataclass(old.message) else old.message
+                self._evicted.append((name, Incoming(shed, old.recv_ns, old.key)))
                 if len(self._evicted) > self.max_evicted:
                     self._evicted.popleft()
                     self.forgotten += 1
@@ -243,6 +259,10 @@ class Service:
         self._http = None
         self._watchdog = _Watchdog()
         self.inbox = Inbox()
+        # The cameras whose messages this process takes (a shared worker: every camera of the robot that
+        # speaks; a camera's own services: their one camera), bounded against invented names.
+        self.cameras = BoundedNames()
+        self._last_bad_log: dict[str, float] = {}
         self.ready = False  # set once started (token announced): later failures are runtime errors
 
     @property
@@ -368,15 +388,34 @@ class Service:
                 self.metrics.count_in()
             try:
                 message = codec.decode(payload, topic.message)
+                self._admit(getattr(message, "header", None), key)
             except DecodeError as exc:
                 self.metrics.bad(exc.reason)
-                log.warning("%s: bad %s on %s: %s", self.name, topic.name, key, exc)
+                self._log_bad(exc.reason, "%s: bad %s on %s: %s", self.name, topic.name, key, exc)
                 if on_bad is not None:
                     on_bad(exc)
                 return
             self.inbox.put(channel_for(key), Incoming(message, recv_ns, key, on_message))
 
         self._handles.append(self.bus.subscribe(key_expr, on_payload))
+
+    def _admit(self, header, key: str) -> None:
+        """Refuse (as a DecodeError: counted by reason, like any bad message) a header whose names are
+        not valid or not the key's, or a camera past :data:`bounds.MAX_CAMERAS` in use at once."""
+        if not isinstance(header, m.Header):
+            return
+        fault = header_fault(header, key)
+        if fault is not None:
+            raise DecodeError(mn.BAD_INPUT, fault)
+        if not self.cameras.admit(header.camera):
+            raise DecodeError(mn.TOO_MANY_CAMERAS, f"camera {header.camera!r}: {self.cameras.max_names} in use")
+
+    def _log_bad(self, reason: str, fmt: str, *args) -> None:
+        """A warning per reason at most once a second: a flood of bad messages is counted, not logged."""
+        now = time.monotonic()
+        if now - self._last_bad_log.get(reason, -1e9) >= 1.0:
+            self._last_bad_log[reason] = now
+            log.warning(fmt, *args)
 
     def _count_evicted(self, item: Incoming) -> None:
         self.metrics.drop("inbox_full")
@@ -427,7 +466,8 @@ class Service:
             reason=reason,
             detail=detail[:200],
         )
-        self.bus.put(keys.DROPPED, keys.DROPPED.key(header.robot, header.camera), codec.encode(notice))
+        # This service's robot, never the header's: a header cannot choose where things are published.
+        self.bus.put(keys.DROPPED, keys.DROPPED.key(self.robot, header.camera), codec.encode(notice))
 
 
 class Stage(Service):
@@ -496,14 +536,16 @@ class Stage(Service):
         assert topic is not None
         header: m.Header = message.header
         payload = codec.encode(message)
-        base = topic.key(header.robot, header.camera)
+        # The key's robot is this service's own and the camera one that came in on this robot's key (the
+        # input's header was checked against its key): publishers exist only for those.
+        base = topic.key(self.robot, header.camera)
         if self._dispatcher is not None and topic is self.output_topic:
             worker = self._dispatcher.choose(header.frame_id)
             if worker is None:
                 self.bus.put(topic, base, payload)  # observers still see it
                 self.report_drop(header, "no_worker", f"no live {self.downstream} instance")
                 return
-            self.bus.put(topic, topic.worker_key(header.robot, header.camera, worker), payload)
+            self.bus.put(topic, topic.worker_key(self.robot, header.camera, worker), payload)
         else:
             self.bus.put(topic, base, payload)
         self.metrics.count_out()
