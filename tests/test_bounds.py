@@ -69,7 +69,9 @@ def test_a_stage_refuses_a_header_that_disagrees_with_its_key_and_never_republis
     assert [k for k, _ in everything if not k.startswith(in_key)] == []
     hub.deliver(in_key, codec.encode(frame_msg(2)))  # and it carries on
     rec.step()
-    assert [k for k, _ in everything if "detections" in k] == [keys.DETECTIONS.worker_key(ROBOT, CAMERA, "c1")]
+    assert [k for k, _ in everything if "detections" in k] == [
+        keys.DETECTIONS.worker_key(ROBOT, CAMERA, "c1")
+    ]
 
 
 def test_a_shared_worker_serves_a_bounded_number_of_cameras():

@@ -24,9 +24,9 @@ from proto.v1 import messages as m
 from services.recorder.mcap_io import PomonaWriter, configs_metadata
 from services.runtime.bounds import header_fault
 from services.runtime.bus import Bus
-from services.runtime.metrics import BAD_INPUT, FRAME_ID_JUMP
 from services.runtime.bus_cli import add_bus_arguments, open_bus_from_args
 from services.runtime.config import ConfigError, load_config, parse_set_options
+from services.runtime.metrics import BAD_INPUT, FRAME_ID_JUMP
 from services.runtime.paths import git_revision
 
 FLUSH_EVERY_S = 1.0

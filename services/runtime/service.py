@@ -408,7 +408,9 @@ class Service:
         if fault is not None:
             raise DecodeError(mn.BAD_INPUT, fault)
         if not self.cameras.admit(header.camera):
-            raise DecodeError(mn.TOO_MANY_CAMERAS, f"camera {header.camera!r}: {self.cameras.max_names} in use")
+            raise DecodeError(
+                mn.TOO_MANY_CAMERAS, f"camera {header.camera!r}: {self.cameras.max_names} in use"
+            )
 
     def _log_bad(self, reason: str, fmt: str, *args) -> None:
         """A warning per reason at most once a second: a flood of bad messages is counted, not logged."""
