@@ -61,3 +61,10 @@ def test_process_wide_allocator_settings_are_made_at_process_start_not_by_openin
 
     assert "keep_big_buffers" not in inspect.getsource(bus.ZenohBus)
     assert "keep_big_buffers()" in inspect.getsource(entry.service_main)
+
+
+def test_an_identity_name_that_is_no_key_chunk_exits_2(capsys, caplog):
+    """Robot and camera names are key chunks and what every header says: [A-Za-z0-9_-]{1,64} (issue 30)."""
+    argv = ["--set", "fail_in=never", "--set", 'common.identity.camera="cam/0"']
+    assert service_main(_Flaky, _Cfg, argv) == EXIT_CANNOT_START
+    assert "common.identity.camera 'cam/0': expected [A-Za-z0-9_-]{1,64}" in caplog.text

@@ -32,9 +32,9 @@ from proto.errors import DecodeError
 from proto.v1 import keys
 from proto.v1 import messages as m
 from services.runtime import metrics as mn
-from services.runtime.bounds import BoundedNames, header_fault
+from services.runtime.bounds import BoundedNames, header_fault, valid_name
 from services.runtime.bus import Bus, Closeable, open_bus
-from services.runtime.config import CommonConfig
+from services.runtime.config import CommonConfig, ConfigError
 from services.runtime.graph import load_pipeline
 from services.runtime.metrics import ServiceMetrics, service_metrics
 
@@ -272,6 +272,9 @@ class Service:
 
     # -- lifecycle -------------------------------------------------------------------------------
     def start(self) -> None:
+        for what, name in (("robot", self.robot), ("camera", self.camera)):
+            if not valid_name(name):  # a key chunk, and what every header this service sends will say
+                raise ConfigError(f"common.identity.{what} {name!r}: expected [A-Za-z0-9_-]{{1,64}}")
         if self._bus is None:
             self._bus = open_bus(self.common.bus)
         if self.common.metrics.port:
