@@ -119,12 +119,22 @@ def _header(frame_id: int, epoch: int, camera: str = "cam0") -> m.Header:
     return m.make_header(m.GraspPoses.SCHEMA, "r", camera, frame_id, 0, epoch=epoch)
 
 
+def _status(epoch: int, next_frame_id: int, first_frame_id: int = 0, camera: str = "cam0") -> m.CameraStatus:
+    return m.CameraStatus(
+        header=m.make_header(m.CameraStatus.SCHEMA, "r", camera, next_frame_id, 0, epoch=epoch),
+        frames_sent=next_frame_id - first_frame_id,
+        first_frame_id=first_frame_id,
+    )
+
+
 def test_a_camera_restarted_from_zero_with_a_new_epoch_is_a_new_life():
     """Under systemd a restarted camera starts again at id 0: with its new epoch, its frames are neither
     duplicates of the old life's nor a reason to declare the old life's in-flight frames lost early."""
     ledgers = CameraLedgers(lost_after_s=0.0)
+    assert ledgers.camera_status(_status(111, next_frame_id=1))  # each life's camera speaks for it
     for k in range(50):
         assert ledgers.resolve(_header(k, epoch=111), "processed") is not None
+    assert ledgers.camera_status(_status(222, next_frame_id=1))
     for k in range(3):  # the new life's ids 0..2: not duplicates
         assert ledgers.resolve(_header(k, epoch=222), "processed") is not None
     assert ledgers.resolve(_header(1, epoch=222), "processed") is None  # a real duplicate still is
@@ -166,3 +176,110 @@ def test_a_drop_for_a_frame_never_sent_costs_the_real_frames_nothing():
     assert led.resolve(3, "processed") is None  # and only once
     assert led.totals() == {"processed": 4, "dropped": 1, "lost": 96}
     assert led.found_after_lost == 1
+
+
+# -- issue 30: a ledger forged messages cannot skew (lives confirmed by their camera) ---------------------
+
+
+def confirmed_ledger(**kw) -> FrameLedger:
+    return FrameLedger(lost_after_s=0.0, confirm_lives=True, **kw)
+
+
+def test_forged_epochs_never_close_the_real_life_nor_count():
+    """Four FrameDropped with new epochs closed the real camera's life (max 4 lives), declared its frames
+    in flight lost, and the real frame was then counted again: 11 outcomes for 10 frames."""
+    led = confirmed_ledger()
+    led.confirm(7, next_frame_id=1, first_frame_id=0)
+    for k in range(9):
+        led.resolve(k, "processed", epoch=7)
+    for e in range(1000, 1100):  # forged lives: many more than max_lives
+        led.resolve(9, "dropped", "recognition", "stale", epoch=e)
+    led.confirm(7, next_frame_id=10, first_frame_id=0)
+    led.resolve(9, "processed", epoch=7)  # the real frame 9, after all that
+    led.expire(final=True)
+    assert led.totals() == {"processed": 10}
+    assert led.refused["unconfirmed_life"] == 100 and led.lives() == 1
+
+
+def test_stepping_ids_cannot_walk_the_count_past_the_camera_s_own():
+    """Ten drops of +9,999 each stepped past max_jump (99,980 lost): ids are bounded by what the camera
+    itself counted (plus max_ahead)."""
+    led = confirmed_ledger()
+    led.confirm(7, next_frame_id=10, first_frame_id=0)
+    for k in range(10):
+        led.resolve(k, "processed", epoch=7)
+    for step in range(1, 11):
+        assert led.resolve(9 + step * 9_999, "dropped", "recognition", "stale", epoch=7) is None
+    led.expire(final=True)
+    assert led.totals() == {"processed": 10} and led.refused["frame_id_jump"] == 10
+    # and a count itself cannot jump either
+    assert not led.confirm(7, next_frame_id=10**12)
+
+
+def test_outcomes_before_the_camera_speaks_are_held_then_counted():
+    led = confirmed_ledger()
+    for k in (1, 0, 2):  # outcomes come before the camera's first count (a fake bus's order)
+        assert led.resolve(k, "processed", epoch=7) is not None
+    assert led.totals() == {}  # held
+    led.confirm(7, next_frame_id=5, first_frame_id=0)
+    assert led.totals() == {"processed": 3}
+    lost = led.expire()
+    assert [(o.frame_id, o.count) for o in lost] == [(3, 2)]  # the camera sent 3 and 4: lost now
+    assert led.totals() == {"processed": 3, "lost": 2}
+
+
+def test_a_life_its_camera_never_confirms_is_forgotten_uncounted():
+    led = confirmed_ledger(unconfirmed_s=5.0)
+    for k in range(10):
+        led.resolve(k, "dropped", "recognition", "stale", epoch=99)
+    led.expire(now=time.monotonic() + 10.0)
+    assert led.totals() == {} and led.lives() == 0 and led.refused["unconfirmed_life"] == 10
+    held = confirmed_ledger(max_held=4)
+    for k in range(10):
+        held.resolve(k, "processed", epoch=5)
+    assert held.refused["unconfirmed_life"] == 6  # held outcomes are bounded too
+
+
+def test_the_camera_s_count_makes_its_frames_lost_with_nothing_behind_them():
+    """A dead stage with no later frame's outcome: only the camera's own count says those frames exist
+    (what made PomonaFramesLost silent without the launcher)."""
+    led = confirmed_ledger()
+    led.confirm(7, next_frame_id=1, first_frame_id=0)
+    led.resolve(0, "processed", epoch=7)
+    led.confirm(7, next_frame_id=6, first_frame_id=0)  # frames 1..5 sent, no outcome ever comes
+    assert [(o.frame_id, o.count) for o in led.expire()] == [(1, 5)]
+
+
+def test_a_late_joiner_does_not_count_the_frames_before_it_lost():
+    led = confirmed_ledger()
+    led.confirm(7, next_frame_id=100_000, first_frame_id=0)  # a pose consumer restarted mid-life
+    led.resolve(99_998, "processed", epoch=7)  # in flight when it joined: counted, never lost
+    led.resolve(100_000, "processed", epoch=7)
+    led.confirm(7, next_frame_id=100_001, first_frame_id=0)
+    assert led.expire(final=True) == []
+    assert led.totals() == {"processed": 2}
+
+
+def test_skipped_gaps_are_bounded_per_life():
+    led = confirmed_ledger(max_skipped=16)
+    led.confirm(7, next_frame_id=1000, first_frame_id=1000)
+    for k in range(10_000):
+        led.skip(k, k, epoch=7)
+    assert len(led._lives[7].skipped) == 16 and led.refused["too_many_gaps"] == 10_000 - 16
+
+
+def test_a_count_that_does_not_add_up_is_refused():
+    ledgers = CameraLedgers()
+    bad = _status(7, next_frame_id=10)
+    bad.frames_sent = 3
+    assert not ledgers.camera_status(bad) and ledgers.refused == {"bad_input": 1}
+
+
+def test_counted_outcomes_reach_the_sink_once():
+    counted = []
+    ledgers = CameraLedgers(lost_after_s=0.0, on_count=lambda *a: counted.append(a))
+    ledgers.resolve(_header(0, epoch=7), "dropped", "recognition", "stale")  # held: not yet
+    assert counted == []
+    ledgers.camera_status(_status(7, next_frame_id=3))
+    ledgers.expire()
+    assert counted == [("cam0", "dropped", "recognition", "stale", 1), ("cam0", "lost", "", "timeout", 2)]

@@ -182,7 +182,7 @@ def test_camera_ledgers_take_only_their_cameras_or_a_bounded_number():
 
 
 def test_the_ledger_s_labels_are_from_fixed_sets():
-    led = CameraLedgers(cameras=("cam0",))
+    led = CameraLedgers(cameras=("cam0",), confirm_lives=False)
     for k in range(500):
         led.resolve(dropped(k).header, "dropped", f"s{k}", f"r{k}")
     assert led.for_camera("cam0").drops_by_reason() == {"other:other": 500}

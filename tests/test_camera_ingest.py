@@ -325,6 +325,7 @@ def test_a_restarted_camera_says_its_skipped_ids_once_and_a_ledger_skips_them():
     new_epoch = said[0].header.epoch
     assert new_epoch > 0  # the new life says its epoch
     header = m.make_header(m.GraspPoses.SCHEMA, "harvester1", "cam0", 8, 0, epoch=new_epoch - 1)
+    ledgers.for_camera("cam0").confirm(new_epoch - 1, next_frame_id=9, first_frame_id=8)  # its camera's word
     ledgers.resolve(header, "processed")  # the earlier life's last frame
     ledgers.skip(said[0])  # the new life starts at 20
     header.epoch = new_epoch

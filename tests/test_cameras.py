@@ -156,6 +156,9 @@ def test_the_monitor_page_shows_each_camera():
     states = {c: MonitorState(bus, ROBOT, c) for c in ("cam0", "cam1")}
     try:
         for cam, n in (("cam0", 2), ("cam1", 3)):
+            said = m.make_header(m.CameraStatus.SCHEMA, ROBOT, cam, n, time.time_ns())
+            status = m.CameraStatus(header=said, frames_sent=n)  # the camera's count: its life counts
+            bus.put(keys.CAMERA_STATUS, keys.CAMERA_STATUS.key(ROBOT, cam), codec.encode(status))
             for k in range(n):
                 h = m.make_header(m.GraspPoses.SCHEMA, ROBOT, cam, k, time.time_ns())
                 bus.put(keys.GRASPS, keys.GRASPS.key(ROBOT, cam), codec.encode(m.GraspPoses(header=h)))

@@ -56,6 +56,12 @@ def grasps(fid: int) -> m.GraspPoses:
     return m.GraspPoses(header=header(m.GraspPoses.SCHEMA, fid), grasps=[g])
 
 
+def camera_status(next_frame_id: int, camera: str = C) -> bytes:
+    """The camera's own count (ids 0..next_frame_id - 1 sent): what confirms its life to a ledger."""
+    h = m.make_header(m.CameraStatus.SCHEMA, R, camera, next_frame_id, time.time_ns())
+    return codec.encode(m.CameraStatus(header=h, frames_sent=next_frame_id))
+
+
 def test_snapshot_counts_frames_latency_and_instances():
     bus = FakeBus()
     state = MonitorState(bus, R, C)
@@ -128,6 +134,7 @@ def test_bounded_with_no_browser_polling():
     bus = FakeBus()
     state = MonitorState(bus, R, C, lost_after_s=0.2, housekeep_s=0.05)
     try:
+        bus.put(keys.CAMERA_STATUS, keys.CAMERA_STATUS.key(R, C), camera_status(1))
         for fid in range(0, 200, 2):  # every odd frame never gets an outcome
             bus.put(keys.GRASPS, keys.GRASPS.key(R, C), codec.encode(grasps(fid)))
         deadline = time.monotonic() + 20
@@ -141,6 +148,8 @@ def test_bounded_with_no_browser_polling():
     bus = FakeBus()
     state = MonitorState(bus, R, C, housekeep_s=3600.0)
     try:
+        for n in (1, MAX_POINTS + 500):  # heard from its start, then its count
+            bus.put(keys.CAMERA_STATUS, keys.CAMERA_STATUS.key(R, C), camera_status(n))
         for fid in range(MAX_POINTS + 500):
             bus.put(keys.GRASPS, keys.GRASPS.key(R, C), codec.encode(grasps(fid)))
         assert len(state._latency) == MAX_POINTS and len(state._processed_at) == MAX_POINTS

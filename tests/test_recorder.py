@@ -368,7 +368,7 @@ def test_replay_loop_gives_every_later_pass_fresh_frame_identities(tmp_path):
     # A frame ledger listening to the drop notices counts both passes: 2 x 3 frames, none a duplicate.
     from services.runtime.accounting import CameraLedgers
 
-    ledgers = CameraLedgers()
+    ledgers = CameraLedgers(confirm_lives=False)  # no camera in this recording to confirm its lives
     for _, k, p in got:
         if keys.topic_for_key(k) is keys.DROPPED:
             d = codec.decode(p, m.FrameDropped)

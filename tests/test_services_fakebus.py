@@ -315,10 +315,18 @@ def one_view_config() -> PoseConsumerConfig:
     )
 
 
+def camera_says(hub: FakeHub, next_frame_id: int, epoch: int = 0, camera: str = CAMERA) -> None:
+    """The camera's own count (``CameraStatus``): the pose consumer's ledger counts a life it confirmed."""
+    h = m.make_header(m.CameraStatus.SCHEMA, ROBOT, camera, next_frame_id, time.time_ns(), epoch=epoch)
+    status = m.CameraStatus(header=h, frames_sent=next_frame_id)
+    hub.deliver(keys.CAMERA_STATUS.key(ROBOT, camera), codec.encode(status))
+
+
 def test_pose_consumer_checks_dedups_orders_and_accounts():
     hub = FakeHub()
     commands = collect(hub, keys.ARM_COMMAND.any_key())
     pc = started(PoseConsumer(one_view_config(), FakeBus(hub)))
+    camera_says(hub, 1)
     reg = pc.metrics.registry
     gkey = keys.GRASPS.key(ROBOT, CAMERA)
     near, far = [0.0, 0.0, 0.6], [0.1, 0.0, 1.2]

@@ -433,6 +433,11 @@ class Observer:
         v = self._view_of(h, key)
         if v is None:
             return
+        # The one ledger hears the camera's count as the pose consumer's and the monitor's do (it confirms
+        # the life: what only a forged message said is never counted); a count that does not add up stops
+        # here.
+        if not self.ledgers.camera_status(msg):
+            return
         with self._lock:
             life = self._life(v, h.epoch)
             if msg.frames_sent < life.frames_sent or life.final:

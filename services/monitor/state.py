@@ -63,6 +63,7 @@ class MonitorState:
             bus.subscribe(keys.GRASPS.any_key(robot, camera), self._on_grasps),
             bus.subscribe(keys.DROPPED.any_key(robot, camera), self._on_dropped),
             bus.subscribe(keys.FRAMES_SKIPPED.any_key(robot, camera), self._on_skipped),
+            bus.subscribe(keys.CAMERA_STATUS.any_key(robot, camera), self._on_camera_status),
             bus.watch_liveliness(keys.liveliness_pattern(robot, "*"), self._on_live),
         ]
 
@@ -83,13 +84,17 @@ class MonitorState:
             self._trim()
 
     # -- bus callbacks: short, no decoding of frames ---------------------------------------------------
-    @staticmethod
-    def _frame_key(payload: bytes) -> tuple[int, int] | None:
-        """(epoch, frame id) from the header only (the codec's reader: a frame's arrays stay views)."""
+    def _frame_key(self, payload: bytes, key: str | None = None) -> tuple[int, int] | None:
+        """(epoch, frame id) from the header only (the codec's reader: a frame's arrays stay views). With
+        ``key``: a frame on the camera's own key, which confirms its camera life to the ledger."""
         try:
             h = codec.decode_header(payload, m.Header)
         except DecodeError:
             return None
+        if key is not None:
+            if not self._mine(h, key, "frame"):
+                return None
+            self.ledgers.frame_seen(h)
         return h.epoch, h.frame_id
 
     def _keep(self, store: OrderedDict, fid: tuple[int, int], item) -> None:
@@ -99,7 +104,7 @@ class MonitorState:
             store.popitem(last=False)
 
     def _on_frame(self, key: str, payload: bytes) -> None:
-        fid = self._frame_key(payload)
+        fid = self._frame_key(payload, key)
         with self._lock:
             self.n_messages["frame"] += 1
             if fid is None:
@@ -147,6 +152,16 @@ class MonitorState:
         with self._lock:
             self.bad[f"{what}:{mn.BAD_INPUT}"] += 1
         return False
+
+    def _on_camera_status(self, key: str, payload: bytes) -> None:
+        try:
+            msg = codec.decode(payload, m.CameraStatus)
+        except DecodeError as exc:
+            with self._lock:
+                self.bad[f"camera_status:{exc.reason}"] += 1
+            return
+        if self._mine(msg.header, key, "camera_status"):
+            self.ledgers.camera_status(msg)
 
     def _on_skipped(self, key: str, payload: bytes) -> None:
         try:

@@ -29,7 +29,11 @@ class PoseConsumer(Service):
         super().__init__(cfg.common, bus)
         self.cfg = cfg
         self.pipeline = pipeline_metrics(self.metrics.registry)
-        self.ledgers = CameraLedgers(lost_after_s=cfg.lost_after_s, cameras=(self.camera,))
+        # The one ledger (services/runtime/accounting.py), fed by the camera's own CameraStatus as well:
+        # every frame it counts reaches pomona_frames_accounted_total (PomonaFramesLost) through _counted.
+        self.ledgers = CameraLedgers(
+            lost_after_s=cfg.lost_after_s, cameras=(self.camera,), on_count=self._counted
+        )
         self.book = TargetBook(cfg.checks, cfg.max_queue, cfg.checks.max_attempts)
         tc = cfg.tracking
         self.tracker = FruitTracker(tc.gate_m, tc.max_missed, tc.confirm_hits)
@@ -54,6 +58,12 @@ class PoseConsumer(Service):
             lambda msg, key, recv_ns: self.ledgers.skip(msg),
             count_in=False,
         )
+        self.subscribe(
+            keys.CAMERA_STATUS,
+            keys.CAMERA_STATUS.any_key(self.robot, self.camera),
+            self._on_camera_status,
+            count_in=False,
+        )
         self._live: set[str] = set()
         self._handles.append(
             self.bus.watch_liveliness(keys.liveliness_pattern(self.robot, "*"), self._on_live)
@@ -72,13 +82,20 @@ class PoseConsumer(Service):
         self.pipeline.live_instances.labels(service).set(n)
 
     # -- frame accounting and latency ------------------------------------------------------------
+    def _counted(self, camera: str, outcome: str, stage: str, reason: str, n: int) -> None:
+        """The ledger counted ``n`` frames (its labels: known stage and reason names, else "other"). A
+        frame declared lost whose outcome came after all is -1 lost: a counter only goes up, so that
+        shows as ``frame_found_after_lost`` instead."""
+        if n > 0:
+            self.pipeline.accounted.labels(outcome, stage, reason).inc(n)
+
+    def _on_camera_status(self, msg: m.CameraStatus, key: str, recv_ns: int) -> None:
+        self.ledgers.camera_status(msg)  # one that is refused is counted from the ledger's refusals
+
     def _on_dropped(self, msg: m.FrameDropped, key: str, recv_ns: int) -> None:
         outcome = self.ledgers.resolve(msg.header, "dropped", msg.stage, msg.reason)
-        if outcome is not None:
-            # the ledger's labels: the message's stage and reason when they are known ones, else "other"
-            self.pipeline.accounted.labels("dropped", outcome.stage, outcome.reason).inc()
-            if outcome.found_after_lost:
-                self.metrics.bad("frame_found_after_lost")
+        if outcome is not None and outcome.found_after_lost:
+            self.metrics.bad("frame_found_after_lost")
 
     def _on_grasps(self, msg: m.GraspPoses, key: str, recv_ns: int) -> None:
         t0 = time.perf_counter()
@@ -88,7 +105,6 @@ class PoseConsumer(Service):
             return  # a duplicate delivery: already accounted for
         if outcome.found_after_lost:  # counted lost before: an earlier outcome claimed a later id
             self.metrics.bad("frame_found_after_lost")
-        self.pipeline.accounted.labels("processed", "", "").inc()
         lat = trail_latency(msg.header, now_ns)
         self.pipeline.clock_skew.set(max(0.0, -lat.e2e_s))
         self.pipeline.e2e.observe(max(0.0, lat.e2e_s))
@@ -257,7 +273,8 @@ class PoseConsumer(Service):
 
     def step(self) -> None:
         self.dispatch_inbox(0.02)
-        for lost in self.ledgers.expire():  # ranges of consecutive ids
-            self.pipeline.accounted.labels("lost", lost.stage, lost.reason).inc(lost.count)
+        self.ledgers.expire()  # lost ranges reach the counter through _counted
+        for reason, n in self.ledgers.take_refused().items():  # forged or implausible: PomonaBadMessages
+            self.metrics.bad_messages.labels(self.name, self.instance, reason).inc(n)
         self._maybe_send()
         self._heartbeat()

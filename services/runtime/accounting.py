@@ -11,6 +11,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import Counter, deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from proto.v1 import messages as m
@@ -69,12 +70,18 @@ class Outcome:
 
 @dataclass
 class _Life:
-    """The ids of one camera life (one epoch): which are resolved, which are known to exist and since when."""
+    """The ids of one camera life (one epoch): which are resolved, which are known to exist and since when.
+
+    A life is *confirmed* once its camera spoke for it (its ``CameraStatus``, a frame on its own key, the
+    launcher): until then what is said about it (outcomes from any stage, anyone's FrameDropped) is held,
+    not counted, and it can never declare a frame lost nor push a confirmed life out."""
 
     first_id: int
     next_unresolved: int
     max_id: int
     last_active_s: float
+    confirmed: bool = True
+    camera_high: int = -1  # the highest id its camera said it sent (-1: it said nothing yet)
     done: set[int] = field(default_factory=set)
     # (highest id known at that time, monotonic time): ids up to that high mark were known from then on.
     known: deque = field(default_factory=deque)
@@ -82,6 +89,7 @@ class _Life:
     skipped: list = field(default_factory=list)  # [(lo, hi)]: ids no camera sent, never declared lost
     # [(lo, hi)] the newest ranges declared lost: an outcome that still comes for one is taken (bounded)
     lost: deque = field(default_factory=lambda: deque(maxlen=64))
+    held: dict = field(default_factory=dict)  # frame id -> (outcome, stage, reason), until confirmed
 
     def take_lost(self, frame_id: int) -> bool:
         for i, (lo, hi) in enumerate(self.lost):
@@ -108,25 +116,45 @@ class _Life:
         return max(0, self.max_id - self.next_unresolved + 1 - len(self.done))
 
 
+OutcomeSink = Callable[[str, str, str, int], None]  # (outcome, stage, reason, n): n frames counted
+
+
 @dataclass
 class FrameLedger:
     """Tracks each frame of one camera until its outcome is known. Thread-safe; bounded memory and time
-    whatever ids arrive.
+    whatever ids arrive; with ``confirm_lives`` (every service's ledger) forged messages cannot skew it.
 
     A frame is ``(epoch, frame_id)``: each camera life (epoch, see ``proto.v1.messages.Header``) has its own
-    run of ids, kept until its frames are resolved or expired. An id more than ``max_jump`` above the
-    highest one of its life is refused (counted in ``refused``): a buggy or hostile stage cannot make the
-    ledger wait for, or declare lost, ids no camera sent. Lost frames are counted as ranges. An outcome
-    that still comes for a frame declared lost (an outcome for a later id came early: a FrameDropped for
-    a frame never sent, say) is that frame's outcome after all (``found_after_lost``), so such a message
-    costs a late correction, never the real frames. Epoch 0 (a
-    sender that predates epochs) keeps the old rule: an id far below the highest one is a restart.
+    run of ids, kept until its frames are resolved or expired. Lost frames are counted as ranges. An
+    outcome that still comes for a frame declared lost is that frame's outcome after all
+    (``found_after_lost``). Epoch 0 (a sender that predates epochs) keeps the old rule: an id far below the
+    highest one is a restart.
+
+    ``confirm_lives``: a life counts only once its camera confirmed it (:meth:`confirm`, from the camera's
+    ``CameraStatus``, or :meth:`mark_expected`); outcomes before that are held (``max_held`` per life) and
+    counted when it comes, or dropped uncounted (``refused["unconfirmed_life"]``) when it never does
+    (``unconfirmed_s``). At most ``max_unconfirmed`` unconfirmed lives are kept, the oldest going first;
+    they never push out a confirmed one (``max_lives``). An id more than ``max_ahead`` above the camera's
+    own highest is refused, so a run of drops each a little higher cannot walk the count up. The camera's
+    count also makes its frames known: one without an outcome ``lost_after_s`` later is lost, even when
+    no later frame came (a dead stage with nothing behind it).
+
+    Without ``confirm_lives`` (an offline tool with no camera to hear): every life counts at once and an
+    id more than ``max_jump`` above its life's highest one is refused (``refused["frame_id_jump"]``).
     """
 
     lost_after_s: float = 3.0
     max_pending: int = 10_000
     max_jump: int = 10_000
     max_lives: int = 4
+    confirm_lives: bool = False
+    max_unconfirmed: int = 4
+    max_held: int = 1024
+    max_ahead: int = 1000  # ids a camera may be past its last count (it says it every second)
+    unconfirmed_s: float = 30.0
+    max_skipped: int = 16  # announced gaps kept per life
+    join_window: int = 64  # a first count this short: the life was heard from its start
+    on_count: OutcomeSink | None = None  # told of every change of ``outcomes`` (Prometheus counters)
     outcomes: Counter = field(default_factory=Counter)  # (outcome, stage, reason) -> n
     refused: Counter = field(default_factory=Counter)  # reason -> outcomes refused (never counted as frames)
     found_after_lost: int = 0  # frames declared lost whose outcome came after all (counted once, as that)
@@ -134,13 +162,18 @@ class FrameLedger:
     # below the first one seen are still counted when they come, but never declared lost.
     reorder_window: int = 32
     _lives: dict = field(default_factory=dict)  # epoch -> _Life, oldest activity first
-    _newest: object = None  # the epoch of the life created last
+    _newest: object = None  # the epoch of the confirmed life created or confirmed last
     _expect_first: int | None = None
     _closed_lost: list = field(default_factory=list)  # lost ranges of closed lives, for the next expire()
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
+    def _count(self, key: tuple[str, str, str], n: int) -> None:
+        self.outcomes[key] += n
+        if self.on_count is not None and n:
+            self.on_count(*key, n)
+
     # -- lives ---------------------------------------------------------------------------------------
-    def _life(self, epoch, first_id: int, now: float) -> _Life:
+    def _life(self, epoch, first_id: int, now: float, confirmed: bool = False) -> _Life:
         life = self._lives.get(epoch)
         if life is None:
             unbound = self._lives.pop(None, None)  # a life the launcher announced before its epoch was known
@@ -152,45 +185,71 @@ class FrameLedger:
                     first = self._expect_first
                 self._expect_first = None
                 life = _Life(first_id=first, next_unresolved=first, max_id=first - 1, last_active_s=now)
+                life.confirmed = confirmed or not self.confirm_lives
             self._lives[epoch] = life
-            self._newest = epoch
-            while len(self._lives) > self.max_lives:  # the least recently active life is closed
-                old_epoch = next(iter(self._lives))
-                self._close(self._lives.pop(old_epoch), old_epoch)
+            if life.confirmed:
+                self._newest = epoch
+            self._bound()
         else:
             self._lives[epoch] = self._lives.pop(epoch)  # most recently active last
         life.last_active_s = now
         return life
 
+    def _bound(self) -> None:
+        """Unconfirmed lives beyond ``max_unconfirmed`` are forgotten (oldest first, uncounted); confirmed
+        ones beyond ``max_lives`` are closed (the least recently active; its unresolved ids lost)."""
+        unconfirmed = [e for e, life in self._lives.items() if not life.confirmed]
+        for epoch in unconfirmed[: max(0, len(unconfirmed) - self.max_unconfirmed)]:
+            self._forget(epoch)
+        confirmed = [e for e, life in self._lives.items() if life.confirmed]
+        for epoch in confirmed[: max(0, len(confirmed) - self.max_lives)]:
+            self._close(self._lives.pop(epoch), epoch)
+
+    def _forget(self, epoch) -> None:
+        life = self._lives.pop(epoch)
+        self.refused[mn.UNCONFIRMED_LIFE] += len(life.held)
+
     def _close(self, life: _Life, epoch) -> None:
         """Declare every unresolved id of a finished life lost (as ranges; the next ``expire`` returns them)."""
         self._closed_lost += self._expire_to(life, life.max_id, epoch or 0)
+
+    def _ceiling(self, life: _Life) -> int:
+        """The highest id an outcome may name in this life."""
+        if self.confirm_lives and life.confirmed and life.camera_high >= 0:
+            return life.camera_high + self.max_ahead
+        return max(life.max_id, life.first_id) + self.max_jump
 
     # -- outcomes ------------------------------------------------------------------------------------
     def resolve(
         self, frame_id: int, outcome: str, stage: str = "", reason: str = "", epoch: int = 0
     ) -> Outcome | None:
         """Record a frame's outcome; returns it, or None for a duplicate, an id already given up on, or an
-        implausible id (``refused``)."""
+        implausible id (``refused``). An outcome of an unconfirmed life is returned but only held."""
         now = time.monotonic()
         # Stage and reason come from the message: counted (and exported) only as known values.
         stage = mn.label(stage, mn.STAGE_LABELS) if stage else ""
         reason = mn.label(reason, mn.DROP_REASONS) if outcome == "dropped" else reason
+        key = (outcome, stage, reason)
         with self._lock:
             life = self._lives.get(epoch)
-            if life is not None and epoch == 0 and frame_id < life.max_id - 1000:
+            # (Against the resolved ids when the camera's count raised the highest one.)
+            top = -1 if life is None else life.next_unresolved if self.confirm_lives else life.max_id
+            if life is not None and epoch == 0 and life.confirmed and frame_id < top - 1000:
                 # An epoch-less camera restarted (its ids begin again): close the old run.
                 self._close(self._lives.pop(epoch), epoch)
             life = self._life(epoch, frame_id, now)
-            if frame_id > life.max_id + self.max_jump and frame_id > life.first_id + self.max_jump:
-                self.refused["frame_id_jump"] += 1
+            if frame_id > self._ceiling(life):
+                self.refused[mn.FRAME_ID_JUMP] += 1
+                return None
+            if not life.confirmed and len(life.held) >= self.max_held:
+                self.refused[mn.UNCONFIRMED_LIFE] += 1
                 return None
             if frame_id < life.next_unresolved:
                 if life.take_lost(frame_id):
                     # Declared lost, yet here it is: an outcome for a later id came early (a stage's bug,
                     # or a FrameDropped for a frame never sent). It is this frame's outcome after all.
-                    self.outcomes[("lost", "", "timeout")] -= 1
-                    self.outcomes[(outcome, stage, reason)] += 1
+                    self._count(("lost", "", "timeout"), -1)
+                    self._count(key, 1)
                     self.found_after_lost += 1
                     return Outcome(frame_id, outcome, stage, reason, epoch=epoch, found_after_lost=True)
                 if (
@@ -199,15 +258,21 @@ class FrameLedger:
                 ):
                     return None
                 life.early.add(frame_id)
-                self.outcomes[(outcome, stage, reason)] += 1
+                self._take(life, frame_id, key)
                 return Outcome(frame_id, outcome, stage, reason, epoch=epoch)
             if frame_id in life.done:
                 return None
             life.done.add(frame_id)
             life.raise_max(frame_id, now)
-            self.outcomes[(outcome, stage, reason)] += 1
+            self._take(life, frame_id, key)
             life.advance()
             return Outcome(frame_id, outcome, stage, reason, epoch=epoch)
+
+    def _take(self, life: _Life, frame_id: int, key: tuple[str, str, str]) -> None:
+        if life.confirmed:
+            self._count(key, 1)
+        else:
+            life.held[frame_id] = key
 
     def _expire_to(self, life: _Life, limit: int, epoch: int) -> list[Outcome]:
         """Resolve every id up to ``limit``: the unresolved, unskipped ones as lost ranges. Costs
@@ -227,7 +292,7 @@ class FrameLedger:
                 cur = max(cur, hi + 1)
             if cur <= limit:
                 lost.append(Outcome(cur, "lost", "", "timeout", limit, epoch))
-            self.outcomes[("lost", "", "timeout")] += sum(o.count for o in lost)
+            self._count(("lost", "", "timeout"), sum(o.count for o in lost))
             life.lost.extend((o.frame_id, o.last_frame_id) for o in lost)
             life.done.difference_update(done)
             life.next_unresolved = limit + 1
@@ -239,11 +304,16 @@ class FrameLedger:
 
     def expire(self, now: float | None = None, final: bool = False) -> list[Outcome]:
         """Declare lost every unresolved id known for ``lost_after_s`` or longer (every one, when final),
-        as ranges; a life with nothing pending and no activity for ``lost_after_s`` is forgotten."""
+        as ranges; a life with nothing pending and no activity for ``lost_after_s`` is forgotten, an
+        unconfirmed one after ``unconfirmed_s`` (uncounted: its camera never spoke for it)."""
         now = time.monotonic() if now is None else now
         with self._lock:
             lost, self._closed_lost = self._closed_lost, []
             for epoch, life in list(self._lives.items()):
+                if not life.confirmed:
+                    if final or now - life.last_active_s > self.unconfirmed_s:
+                        self._forget(epoch)
+                    continue
                 if final:
                     limit = life.max_id
                 else:
@@ -264,22 +334,92 @@ class FrameLedger:
 
     # -- what the camera (or the launcher) says ----------------------------------------------------
     def _announced(self, epoch) -> _Life | None:
-        """The life a camera-side announcement is about: ``epoch``'s, else the newest one."""
+        """The life a camera-side announcement is about: ``epoch``'s, else the newest confirmed one."""
         if epoch is not None and epoch in self._lives:
             return self._lives[epoch]
         if self._newest in self._lives:
             return self._lives[self._newest]
         return None
 
+    def confirm(
+        self, epoch: int, next_frame_id: int, first_frame_id: int | None = None, now: float | None = None
+    ) -> bool:
+        """The camera itself says life ``epoch`` sent the ids below ``next_frame_id`` (from
+        ``first_frame_id``, when it says): the life counts from now on (its held outcomes too, those
+        within its count), and its ids up to there are known to exist. A life first heard this way
+        with a long count was joined late: counted from here, earlier frames are not ours. Returns
+        False for a count implausibly far above the life's own (refused)."""
+        now = time.monotonic() if now is None else now
+        high = next_frame_id - 1
+        with self._lock:
+            life = self._lives.get(epoch)
+            if life is None:
+                if first_frame_id is None:  # a frame on the camera's key: that frame exists
+                    start = high
+                elif 0 <= high - first_frame_id < self.join_window:  # heard from its start
+                    start = first_frame_id
+                else:  # joined late: the frames before are not ours to count
+                    start = high + 1
+                life = self._life(epoch, start, now, confirmed=True)
+            elif high > (life.camera_high if life.camera_high >= 0 else max(life.max_id, life.first_id)) + (
+                self.max_jump
+            ):
+                self.refused[mn.FRAME_ID_JUMP] += 1
+                return False
+            elif not life.confirmed:
+                self._confirm_held(life, high, first_frame_id)
+                self._newest = epoch
+                self._bound()
+            life.last_active_s = now
+            if high > life.camera_high:
+                life.camera_high = high
+                life.raise_max(high, now)
+            return True
+
+    def _confirm_held(self, life: _Life, high: int, first_frame_id: int | None) -> None:
+        """An unconfirmed life's camera spoke: count what was held (within its count), and start the life
+        where the camera says it started when that is just below the first outcome heard."""
+        life.confirmed = True
+        ceiling = high + self.max_ahead
+        for frame_id, key in sorted(life.held.items()):
+            if frame_id <= ceiling:
+                self._count(key, 1)
+            else:  # named an id its camera never sent: refused, and forgotten as if never said
+                self.refused[mn.FRAME_ID_JUMP] += 1
+                life.done.discard(frame_id)
+                life.early.discard(frame_id)
+        life.held.clear()
+        if life.max_id > ceiling:
+            life.max_id = max([high, life.next_unresolved - 1, *life.done])
+            life.known = deque((h, t) for h, t in life.known if h <= life.max_id)
+        if (
+            first_frame_id is not None
+            and life.first_id - self.reorder_window <= first_frame_id < life.first_id
+            and life.next_unresolved - first_frame_id <= self.join_window
+        ):
+            # Heard from its start after all: its first frames are expected too (those already counted
+            # as early, and the contiguous run already resolved, stay resolved).
+            resolved = set(range(life.first_id, life.next_unresolved)) | {
+                e for e in life.early if e >= first_frame_id
+            }
+            life.known.appendleft((life.first_id - 1, time.monotonic()))
+            life.done |= resolved
+            life.first_id = life.next_unresolved = first_frame_id
+            life.early = {e for e in life.early if e < first_frame_id}
+            life.advance()
+
     def skip(self, lo: int, hi: int, epoch: int | None = None) -> None:
         """Ids ``lo..hi`` were never sent (a restarted camera continues after a gap): an outcome for one is
-        still counted, but a missing one is not lost."""
+        still counted, but a missing one is not lost. At most ``max_skipped`` gaps per life (refused past)."""
         if hi >= lo:
             with self._lock:
                 if epoch is not None:  # the life that starts after the gap: its first id is hi + 1
                     life = self._lives.get(epoch) or self._life(epoch, hi + 1, time.monotonic())
                 else:
                     life = self._announced(None) or self._life(None, hi + 1, time.monotonic())
+                if len(life.skipped) >= self.max_skipped:
+                    self.refused[mn.TOO_MANY_GAPS] += 1
+                    return
                 life.skipped.append((lo, hi))
 
     def expect_from(self, first_frame_id: int) -> None:
@@ -291,16 +431,23 @@ class FrameLedger:
     def mark_expected(self, last_frame_id: int, epoch: int | None = None, first_frame_id: int = 0) -> None:
         """Frames up to ``last_frame_id`` of the newest life (or of life ``epoch``, which starts at
         ``first_frame_id`` if it is new: a camera's own CameraStatus) were sent; unseen ones can then
-        expire."""
+        expire. Camera-side word: it confirms the life."""
         with self._lock:
             now = time.monotonic()
-            life = self._life(epoch, first_frame_id, now) if epoch is not None else self._announced(None)
+            if epoch is not None:
+                life = self._life(epoch, first_frame_id, now, confirmed=True)
+            else:
+                life = self._announced(None)
             if life is None:
                 first = 0 if self._expect_first is None else self._expect_first
-                life = self._life(None, first, now)
+                life = self._life(None, first, now, confirmed=True)
             if last_frame_id > life.max_id + self.max_jump:
-                self.refused["frame_id_jump"] += 1
+                self.refused[mn.FRAME_ID_JUMP] += 1
                 return
+            if not life.confirmed:
+                self._confirm_held(life, last_frame_id, None)
+                self._newest = epoch
+            life.camera_high = max(life.camera_high, last_frame_id)
             life.raise_max(last_frame_id, now)
 
     # -- figures -------------------------------------------------------------------------------------
@@ -346,10 +493,14 @@ class CameraLedgers:
         lost_after_s: float = 3.0,
         cameras: tuple[str, ...] | list[str] | None = None,
         max_cameras: int = MAX_CAMERAS,
+        confirm_lives: bool = True,
+        on_count: Callable[[str, str, str, str, int], None] | None = None,
     ) -> None:
         self.lost_after_s = lost_after_s
         self.cameras = None if cameras is None else frozenset(cameras)
         self.max_cameras = max_cameras
+        self.confirm_lives = confirm_lives
+        self.on_count = on_count  # (camera, outcome, stage, reason, n)
         self._ledgers: dict[str, FrameLedger] = {}
         self.refused: Counter = Counter()  # reason -> messages about a camera not taken
         self._lock = threading.Lock()
@@ -374,20 +525,61 @@ class CameraLedgers:
                 if len(self._ledgers) >= self.max_cameras:
                     self.refused[mn.TOO_MANY_CAMERAS] += 1
                     return None
-                led = self._ledgers[camera] = FrameLedger(lost_after_s=self.lost_after_s)
+                sink = self.on_count
+                led = self._ledgers[camera] = FrameLedger(
+                    lost_after_s=self.lost_after_s,
+                    confirm_lives=self.confirm_lives,
+                    on_count=None if sink is None else lambda o, st, r, n: sink(camera, o, st, r, n),
+                )
             return led
 
     def skip(self, msg: m.FramesSkipped) -> None:
-        """A restarted camera's announced gap: those ids were never sent, so none of them is lost."""
+        """A restarted camera's announced gap: those ids were never sent, so none of them is lost. Said
+        by the camera on its own key when its life starts (at ``header.frame_id``): it confirms the life."""
         led = self.get(msg.header.camera)
         if led is not None:
+            if msg.header.epoch:
+                led.confirm(msg.header.epoch, msg.header.frame_id, msg.header.frame_id)
             led.skip(msg.first_skipped_id, msg.last_skipped_id, msg.header.epoch or None)
+
+    def camera_status(self, msg: m.CameraStatus) -> bool:
+        """The camera's own count of a life (``CameraStatus``): confirms the life and makes its frames
+        known. A count that does not add up (ids ``first..next - 1`` are ``frames_sent`` frames) is
+        refused (False, counted)."""
+        h = msg.header
+        led = self.get(h.camera)
+        if led is None:
+            return False
+        if h.frame_id - msg.first_frame_id != msg.frames_sent:
+            with self._lock:
+                self.refused[mn.BAD_INPUT] += 1
+            return False
+        return led.confirm(h.epoch, h.frame_id, msg.first_frame_id)
+
+    def frame_seen(self, header: m.Header) -> None:
+        """A frame on the camera's own key (an observer that takes frames): its life exists."""
+        led = self.get(header.camera)
+        if led is not None:
+            led.confirm(header.epoch, header.frame_id + 1)
 
     def resolve(self, header: m.Header, outcome: str, stage: str = "", reason: str = "") -> Outcome | None:
         led = self.get(header.camera)
         if led is None:
             return None
         return led.resolve(header.frame_id, outcome, stage, reason, epoch=header.epoch)
+
+    def take_refused(self) -> Counter:
+        """What was refused (by reason) since the last call, here and in every camera's ledger: for
+        ``pomona_bad_messages_total``."""
+        with self._lock:
+            total = Counter(self.refused)
+            ledgers = list(self._ledgers.values())
+        for led in ledgers:
+            with led._lock:
+                total.update(led.refused)
+        new = total - getattr(self, "_reported", Counter())
+        self._reported = total
+        return new
 
     def expire(self, final: bool = False) -> list[Outcome]:
         with self._lock:

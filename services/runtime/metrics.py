@@ -94,7 +94,7 @@ TOO_MANY_CAMERAS = "too_many_cameras"  # a camera name past bounds.MAX_CAMERAS i
 TOO_MANY_TOKENS = "too_many_tokens"  # a liveliness token past bounds.MAX_LIVE_TOKENS
 FRAME_ID_JUMP = "frame_id_jump"  # an id implausibly far above its camera life's (ledgers, recorder)
 UNCONFIRMED_LIFE = "unconfirmed_life"  # an outcome for a camera life its camera never confirmed, refused
-TOO_MANY_CHANNELS = "too_many_channels"  # the recorder: a key past its channel bound, not written
+TOO_MANY_GAPS = "too_many_gaps"  # a FramesSkipped past a camera life's bound of announced gaps
 
 
 def label(value: str, allowed: frozenset[str]) -> str:
