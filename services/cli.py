@@ -57,6 +57,7 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
         "pre-processing, PointNet, RANSAC, Hough timings",
     ),
     (("bench", "record"), "services.offline.bench_record", "pomona record write/read speed, MB per frame"),
+    (("bench", "fuzz"), "services.offline.bench_fuzz", "fuzz every message type's decoder (Hypothesis)"),
     (
         ("calibrate", "hand-eye"),
         "services.offline.hand_eye",
