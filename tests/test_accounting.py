@@ -283,3 +283,19 @@ def test_counted_outcomes_reach_the_sink_once():
     ledgers.camera_status(_status(7, next_frame_id=3))
     ledgers.expire()
     assert counted == [("cam0", "dropped", "recognition", "stale", 1), ("cam0", "lost", "", "timeout", 2)]
+
+
+def test_an_outcome_above_the_camera_s_final_count_is_taken_back():
+    """A FrameDropped just ahead of the camera (within max_ahead) is counted while the camera may still
+    send that id; its final count says it never did: taken back, so the totals are what it sent."""
+    led = confirmed_ledger()
+    led.confirm(7, next_frame_id=1, first_frame_id=0)
+    for k in range(5):
+        led.resolve(k, "processed", epoch=7)
+    led.resolve(40, "dropped", "recognition", "stale", epoch=7)  # never sent: the camera stops at 9
+    led.confirm(7, next_frame_id=10, first_frame_id=0, final=True)
+    for k in range(5, 10):
+        led.resolve(k, "processed", epoch=7)
+    assert led.resolve(41, "dropped", "recognition", "stale", epoch=7) is None  # past the final count
+    led.expire(final=True)
+    assert led.totals() == {"processed": 10} and led.refused["frame_id_jump"] == 2

@@ -90,6 +90,10 @@ class _Life:
     # [(lo, hi)] the newest ranges declared lost: an outcome that still comes for one is taken (bounded)
     lost: deque = field(default_factory=lambda: deque(maxlen=64))
     held: dict = field(default_factory=dict)  # frame id -> (outcome, stage, reason), until confirmed
+    # Counted outcomes for ids above the camera's count so far (at most max_ahead): taken back if the
+    # camera's final count says it never sent them.
+    ahead: dict = field(default_factory=dict)
+    final: bool = False  # the camera said its final count: no id above it exists
 
     def take_lost(self, frame_id: int) -> bool:
         for i, (lo, hi) in enumerate(self.lost):
@@ -216,7 +220,7 @@ class FrameLedger:
     def _ceiling(self, life: _Life) -> int:
         """The highest id an outcome may name in this life."""
         if self.confirm_lives and life.confirmed and life.camera_high >= 0:
-            return life.camera_high + self.max_ahead
+            return life.camera_high + (0 if life.final else self.max_ahead)
         return max(life.max_id, life.first_id) + self.max_jump
 
     # -- outcomes ------------------------------------------------------------------------------------
@@ -271,6 +275,8 @@ class FrameLedger:
     def _take(self, life: _Life, frame_id: int, key: tuple[str, str, str]) -> None:
         if life.confirmed:
             self._count(key, 1)
+            if self.confirm_lives and frame_id > life.camera_high >= 0:
+                life.ahead[frame_id] = key
         else:
             life.held[frame_id] = key
 
@@ -342,7 +348,12 @@ class FrameLedger:
         return None
 
     def confirm(
-        self, epoch: int, next_frame_id: int, first_frame_id: int | None = None, now: float | None = None
+        self,
+        epoch: int,
+        next_frame_id: int,
+        first_frame_id: int | None = None,
+        now: float | None = None,
+        final: bool = False,
     ) -> bool:
         """The camera itself says life ``epoch`` sent the ids below ``next_frame_id`` (from
         ``first_frame_id``, when it says): the life counts from now on (its held outcomes too, those
@@ -374,7 +385,25 @@ class FrameLedger:
             if high > life.camera_high:
                 life.camera_high = high
                 life.raise_max(high, now)
+            for frame_id in [k for k in life.ahead if k <= life.camera_high]:
+                del life.ahead[frame_id]  # the camera did send it
+            if final:
+                self._take_back_ahead(life)
             return True
+
+    def _take_back_ahead(self, life: _Life) -> None:
+        """The camera's final count: outcomes for ids above it named frames never sent. They are taken
+        back (uncounted, refused), so that processed + dropped + lost is what the camera sent."""
+        life.final = True
+        for frame_id, key in life.ahead.items():
+            self._count(key, -1)
+            self.refused[mn.FRAME_ID_JUMP] += 1
+            life.done.discard(frame_id)
+            life.early.discard(frame_id)
+        life.ahead.clear()
+        if life.max_id > life.camera_high:
+            life.max_id = max([life.camera_high, life.next_unresolved - 1, *life.done])
+            life.known = deque((h, t) for h, t in life.known if h <= life.max_id)
 
     def _confirm_held(self, life: _Life, high: int, first_frame_id: int | None) -> None:
         """An unconfirmed life's camera spoke: count what was held (within its count), and start the life
@@ -456,7 +485,7 @@ class FrameLedger:
             out: dict[str, int] = Counter()
             for (outcome, _, _), n in self.outcomes.items():
                 out[outcome] += n
-            return dict(out)
+            return {k: v for k, v in out.items() if v}  # (a count taken back to 0 is no outcome)
 
     def drops_by_reason(self) -> dict[str, int]:
         """Dropped frames by ``stage:reason``. Lost frames are not drops (no stage gave a reason): see
@@ -466,7 +495,7 @@ class FrameLedger:
             for (outcome, stage, reason), n in self.outcomes.items():
                 if outcome == "dropped":
                     out[f"{stage + ':' if stage else ''}{reason}"] += n
-            return dict(out)
+            return {k: v for k, v in out.items() if v}
 
     def highest_known(self) -> int:
         """The highest frame id known to exist in the newest life (-1: none)."""
@@ -554,7 +583,7 @@ class CameraLedgers:
             with self._lock:
                 self.refused[mn.BAD_INPUT] += 1
             return False
-        return led.confirm(h.epoch, h.frame_id, msg.first_frame_id)
+        return led.confirm(h.epoch, h.frame_id, msg.first_frame_id, final=msg.final)
 
     def frame_seen(self, header: m.Header) -> None:
         """A frame on the camera's own key (an observer that takes frames): its life exists."""
