@@ -1,10 +1,17 @@
-"""Hostile frame ids, stamps and replies against a running ``pomona up`` (issue 23).
+"""Hostile frame ids, stamps, replies, names and lives against a running ``pomona up`` (issues 23, 30).
 
 The reproduction: one well-formed ``FrameDropped`` with ``frame_id = 10**12`` on ``.../dropped/v1`` made
 the pose consumer and ``pomona up`` grow by a gigabyte in 40 s (one ledger object per missing id), froze
 the status line and made SIGINT useless. Here that message and its relatives go onto the bus of a real
 ``pomona up``; every process must stay within +20 MB RSS, the pipeline must keep its rate, and SIGINT
 must still stop everything within 8 s.
+
+Issue 30 adds what made memory grow or the count skew after that: 20,000 camera names (each with its own
+stage and reason, the label flood) and 1,000 robot names in headers on the real camera's key, FrameDropped
+for the real frames with 4 forged epochs, ids stepping up by 9,999, and a frame whose header names another
+robot than its key. The real camera's frames must still be counted exactly (processed + dropped + lost =
+sent), nothing may be republished under the invented robot, and the pose consumer's /metrics must not
+grow label series.
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ import urllib.request
 from pathlib import Path
 
 import msgpack
+import numpy as np
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
@@ -89,6 +97,24 @@ def _wait_processed(port: int, n: float, timeout_s: float) -> float:
     raise TimeoutError(f"the pose consumer did not reach {n} processed frames in {timeout_s} s")
 
 
+def _metric_samples(port: int) -> list:
+    text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
+    return [s for fam in text_string_to_metric_families(text) for s in fam.samples]
+
+
+def _series(port: int) -> int:
+    """Label sets exported (a counter's ``_created`` twin not counted twice)."""
+    return len([s for s in _metric_samples(port) if not s.name.endswith("_created")])
+
+
+def _bad_input(port: int) -> float:
+    return sum(
+        s.value
+        for s in _metric_samples(port)
+        if s.name == "pomona_bad_messages_total" and s.labels.get("reason") == "bad_input"
+    )
+
+
 def _dropped(frame_id: int, epoch: int, stamp_ns: int | None = None) -> m.FrameDropped:
     return m.FrameDropped(
         header=m.make_header(
@@ -113,7 +139,7 @@ def test_hostile_ids_stamps_and_replies_leave_pomona_up_bounded_and_stoppable(tm
     # A new scene every frame: the processed rate stays flat (on the default row the arm empties the tree,
     # and later frames are dropped as no_fruit).
     args = ["--port", str(port), "--metrics-offset", str(offset), "--no-monitor", "--rate-hz", str(RATE_HZ)]
-    args += ["--scene", "random"]
+    args += ["--scene", "random", "--summary", str(tmp_path / "summary.json")]
     up = subprocess.Popen(
         [sys.executable, "-m", "services.cli", "up", *args, "--log-dir", str(tmp_path / "logs")],
         cwd=REPO,
@@ -167,9 +193,45 @@ def test_hostile_ids_stamps_and_replies_leave_pomona_up_bounded_and_stoppable(tm
             state="succeeded",
         )
         bus.put(keys.ARM_STATUS, keys.ARM_STATUS.key(ROBOT, CAMERA), codec.encode(status))
-
         time.sleep(8.0)
         rate_hz = (_processed(pc_port) - processed_before) / (time.monotonic() - t0)
+        # Issue 30: names, labels, lives, stepping ids, a header that disagrees with its key.
+        republished: list[str] = []
+        elsewhere = bus.subscribe("pomona/x/**", lambda key, payload: republished.append(key))
+        series_before = _series(pc_port)
+        n = int(processed_before)
+        for k in range(20_000):  # each its own camera, stage and reason, on the real camera's key
+            d = _dropped(n + k % 50, epoch)
+            d.header.camera, d.stage, d.reason = f"cam{k + 1}", f"stage{k}", f"reason{k}"
+            bus.put(keys.DROPPED, dk, codec.encode(d))
+        for k in range(1_000):
+            d = _dropped(n + k % 50, epoch)
+            d.header.robot = f"robot{k}"
+            bus.put(keys.DROPPED, dk, codec.encode(d))
+        for e in range(4):  # the real frames, in lives that never were (they closed the real life)
+            for k in range(10):
+                bus.put(keys.DROPPED, dk, codec.encode(_dropped(n + 20 + k, 10**18 + e)))
+        for step in range(1, 11):  # up by 9,999 at a time, past max_jump in ten steps
+            bus.put(keys.DROPPED, dk, codec.encode(_dropped(n + 100 + step * 9_999, epoch)))
+        frame = m.Frame(
+            header=m.make_header(m.Frame.SCHEMA, "x", CAMERA, 10**6, time.time_ns(), epoch=epoch),
+            color=np.zeros((4, 4, 3), np.uint8),
+            depth=np.zeros((4, 4), np.uint16),
+            intrinsics=m.CameraIntrinsics(fx=1.0, fy=1.0, cx=2.0, cy=2.0, width=4, height=4),
+        )
+        for worker in ("recognition-0", "recognition-1"):
+            bus.put(keys.FRAME, keys.FRAME.worker_key(ROBOT, CAMERA, worker), codec.encode(frame))
+
+        deadline = time.monotonic() + 90
+        while _bad_input(pc_port) < 21_000 and time.monotonic() < deadline:
+            time.sleep(0.5)
+        time.sleep(2.0)  # what the router still forwards to the other subscribers
+        elsewhere.close()
+        assert republished == [], republished[:5]
+        bad = _bad_input(pc_port)
+        assert bad >= 21_000, f"pomona_bad_messages_total{{reason=bad_input}} at the pose consumer: {bad}"
+        grown = _series(pc_port) - series_before
+        assert grown <= 10, f"{grown} new series on the pose consumer's /metrics (9,796 before issue 30)"
         # The processes the hostile messages reach (subscribers of dropped/ and arm/status, and the
         # router): the stages upstream never see them, and their own warm-up (onnxruntime arenas grow
         # in steps over a loaded box's first minute) is not what this test is about.
@@ -211,3 +273,10 @@ def test_hostile_ids_stamps_and_replies_leave_pomona_up_bounded_and_stoppable(tm
     assert stop_s <= 8.0
     text = b"".join(output).decode(errors="replace")
     assert "frames sent" in text, text[-3000:]
+    # Every real frame counted once, whatever was said about it (the launcher's ledger, the one ledger).
+    import json
+
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["frames_sent"] == s["processed"] + s["dropped"] + s["lost"], {
+        k: s[k] for k in ("frames_sent", "processed", "dropped", "lost", "drops_by_reason")
+    }
