@@ -185,11 +185,14 @@ class FrameLedger:
                 life = unbound
             else:
                 first = first_id
-                if self._expect_first is not None and self._expect_first <= first_id:
-                    first = self._expect_first
-                self._expect_first = None
+                confirmed = confirmed or not self.confirm_lives
+                # (the launcher's word is about the camera's life: a forged one does not take it)
+                if confirmed:
+                    if self._expect_first is not None and self._expect_first <= first_id:
+                        first = self._expect_first
+                    self._expect_first = None
                 life = _Life(first_id=first, next_unresolved=first, max_id=first - 1, last_active_s=now)
-                life.confirmed = confirmed or not self.confirm_lives
+                life.confirmed = confirmed
             self._lives[epoch] = life
             if life.confirmed:
                 self._newest = epoch
