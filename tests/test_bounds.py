@@ -231,7 +231,7 @@ def test_every_pipeline_stage_is_a_known_stage_label():
     from services.runtime.graph import load_pipeline
 
     spec = load_pipeline()
-    assert set(spec.names()) | {o.name for o in spec.observers} <= mn.STAGE_LABELS
+    assert set(spec.names()) | {o.name for o in spec.observers} <= mn.stage_labels()
 
 
 def test_a_zenoh_session_keeps_a_bounded_number_of_publishers():

@@ -595,7 +595,7 @@ class Observer:
             v.n_processed += 1
             v.over_budget += lat.e2e_s > BUDGET_S
             for stage, s in lat.stages_s.items():  # the sender's names: known ones only
-                v.stage_s.setdefault(mn.label(stage, mn.STAGE_LABELS), deque(maxlen=self.window)).append(s)
+                v.stage_s.setdefault(mn.label(stage, mn.stage_labels()), deque(maxlen=self.window)).append(s)
             v.stage_s.setdefault("bus", deque(maxlen=self.window)).append(lat.transit_s)
             v.processed_at.append(time.monotonic())
             v.last_processed_s = v.processed_at[-1]

@@ -135,7 +135,7 @@ class MonitorState:
             # recorded one, up to the last stage's publish time, not "now minus capture".
             end_ns = trail[-1].pub_ns
         lat = trail_latency(msg.header, end_ns)
-        stages = {mn.label(k, mn.STAGE_LABELS): v for k, v in lat.stages_s.items()}  # the sender's names
+        stages = {mn.label(k, mn.stage_labels()): v for k, v in lat.stages_s.items()}  # the sender's names
         stages["bus"] = lat.transit_s
         with self._lock:
             self.n_messages["grasps"] += 1
@@ -207,7 +207,7 @@ class MonitorState:
             self._trim()
             lat = list(self._latency)
             recent = list(self._processed_at)
-            live = Counter(mn.label(k.split("/")[-2], mn.STAGE_LABELS) for k in self._live_keys)
+            live = Counter(mn.label(k.split("/")[-2], mn.stage_labels()) for k in self._live_keys)
             overlay_key = self._overlay_candidate()
             grasps_valid = self.grasps_valid
             messages = dict(self.n_messages)

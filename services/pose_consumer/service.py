@@ -72,13 +72,13 @@ class PoseConsumer(Service):
     def _on_live(self, key: str, alive: bool) -> None:
         """Keep ``pomona_live_instances{stage}`` = live instances of each service seen on the bus (at most
         ``bounds.MAX_LIVE_TOKENS`` tokens; a service name not of the pipeline counts as "other")."""
-        service = mn.label(key.split("/")[-2], mn.STAGE_LABELS)
+        service = mn.label(key.split("/")[-2], mn.stage_labels())
         with self._lock:
             if alive and key not in self._live and len(self._live) >= MAX_LIVE_TOKENS:
                 self.metrics.bad(mn.TOO_MANY_TOKENS)
                 return
             (self._live.add if alive else self._live.discard)(key)
-            n = sum(1 for k in self._live if mn.label(k.split("/")[-2], mn.STAGE_LABELS) == service)
+            n = sum(1 for k in self._live if mn.label(k.split("/")[-2], mn.stage_labels()) == service)
         self.pipeline.live_instances.labels(service).set(n)
 
     # -- frame accounting and latency ------------------------------------------------------------
@@ -109,7 +109,7 @@ class PoseConsumer(Service):
         self.pipeline.clock_skew.set(max(0.0, -lat.e2e_s))
         self.pipeline.e2e.observe(max(0.0, lat.e2e_s))
         for stage, seconds in lat.stages_s.items():  # trail names are the sender's: only known ones
-            self.pipeline.stage.labels(mn.label(stage, mn.STAGE_LABELS)).observe(seconds)
+            self.pipeline.stage.labels(mn.label(stage, mn.stage_labels())).observe(seconds)
         self.pipeline.stage.labels("bus").observe(lat.transit_s)
         if lat.e2e_s > BUDGET_S:
             self.pipeline.over_budget.inc()

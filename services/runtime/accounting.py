@@ -234,7 +234,7 @@ class FrameLedger:
         implausible id (``refused``). An outcome of an unconfirmed life is returned but only held."""
         now = time.monotonic()
         # Stage and reason come from the message: counted (and exported) only as known values.
-        stage = mn.label(stage, mn.STAGE_LABELS) if stage else ""
+        stage = mn.label(stage, mn.stage_labels()) if stage else ""
         reason = mn.label(reason, mn.DROP_REASONS) if outcome == "dropped" else reason
         key = (outcome, stage, reason)
         with self._lock:

@@ -7,6 +7,7 @@ Dashboards (``deploy/grafana``) and alert rules (``deploy/prometheus``) use thes
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 
@@ -69,19 +70,24 @@ ROS2_SKIPPED = "pomona_ros2_skipped_total"
 # liveliness key's service, an arm status's reason) are taken only from these fixed sets; anything else
 # is the label OTHER, so a publisher inventing names cannot add series (issue 30).
 OTHER = "other"
-STAGE_LABELS = frozenset(
-    {
-        "camera_ingest",
-        "recognition",
-        "cloud_processing",
-        "grasp_estimation",
-        "pose_consumer",
-        "arm_controller",
-        "ros2_bridge",
-        "monitor",
-        "bus",  # the timing trail's transit between stages (pomona_stage_latency_seconds)
-    }
-)
+
+
+def stage_labels() -> frozenset[str]:
+    """The stage label values: the stages and observers of the pipeline description (deploy/pipeline.toml,
+    the one place stage names are spelled), the monitor, and ``bus`` (the timing trail's transit)."""
+    from services.runtime.graph import PipelineFileError, load_pipeline
+
+    try:
+        return _stage_labels(load_pipeline())  # both cached: a dict look-up per call
+    except PipelineFileError:  # the services refuse to start then; a tool still labels safely
+        return frozenset({"bus", "monitor"})
+
+
+@functools.cache
+def _stage_labels(spec) -> frozenset[str]:
+    return frozenset({*spec.names(), *(o.name for o in spec.observers), "monitor", "bus"})
+
+
 # FrameDropped.reason values the stages send (Service.report_drop callers; a test keeps this complete).
 DROP_REASONS = frozenset({"stale", "no_worker", "error", "no_fruit", "no_depth", "no_valid_cloud"})
 # ArmStatus.reason values become part of pomona_arm_picks_total{result}: the first few distinct valid
