@@ -12,7 +12,9 @@ from proto.v1 import messages as m
 from services.pose_consumer.config import PoseConsumerConfig
 from services.pose_consumer.core import TargetBook, check_grasp
 from services.pose_consumer.tracking import FruitTracker
+from services.runtime import metrics as mn
 from services.runtime.accounting import CameraLedgers, trail_latency
+from services.runtime.bounds import MAX_LIVE_TOKENS, valid_name
 from services.runtime.bus import Bus
 from services.runtime.metrics import BUDGET_S, pipeline_metrics
 from services.runtime.service import Service
@@ -27,7 +29,11 @@ class PoseConsumer(Service):
         super().__init__(cfg.common, bus)
         self.cfg = cfg
         self.pipeline = pipeline_metrics(self.metrics.registry)
-        self.ledgers = CameraLedgers(lost_after_s=cfg.lost_after_s)
+        # The one ledger (services/runtime/accounting.py), fed by the camera's own CameraStatus as well:
+        # every frame it counts reaches pomona_frames_accounted_total (PomonaFramesLost) through _counted.
+        self.ledgers = CameraLedgers(
+            lost_after_s=cfg.lost_after_s, cameras=(self.camera,), on_count=self._counted
+        )
         self.book = TargetBook(cfg.checks, cfg.max_queue, cfg.checks.max_attempts, cfg.arm)
         tc = cfg.tracking
         self.tracker = FruitTracker(tc.gate_m, tc.max_missed, tc.confirm_hits)
@@ -42,6 +48,7 @@ class PoseConsumer(Service):
         self.epoch = m.new_epoch()
         self._last_budget_warning = 0.0
         self.arm_results: dict[str, int] = {}
+        self._arm_reasons: set[str] = set()
 
     def setup(self) -> None:
         self.subscribe(keys.GRASPS, keys.GRASPS.any_key(self.robot, self.camera), self._on_grasps)
@@ -53,26 +60,44 @@ class PoseConsumer(Service):
             lambda msg, key, recv_ns: self.ledgers.skip(msg),
             count_in=False,
         )
+        self.subscribe(
+            keys.CAMERA_STATUS,
+            keys.CAMERA_STATUS.any_key(self.robot, self.camera),
+            self._on_camera_status,
+            count_in=False,
+        )
         self._live: set[str] = set()
         self._handles.append(
             self.bus.watch_liveliness(keys.liveliness_pattern(self.robot, "*"), self._on_live)
         )
 
     def _on_live(self, key: str, alive: bool) -> None:
-        """Keep ``pomona_live_instances{stage}`` = live instances of each service seen on the bus."""
+        """Keep ``pomona_live_instances{stage}`` = live instances of each service seen on the bus (at most
+        ``bounds.MAX_LIVE_TOKENS`` tokens; a service name not of the pipeline counts as "other")."""
+        service = mn.label(key.split("/")[-2], mn.stage_labels())
         with self._lock:
+            if alive and key not in self._live and len(self._live) >= MAX_LIVE_TOKENS:
+                self.metrics.bad(mn.TOO_MANY_TOKENS)
+                return
             (self._live.add if alive else self._live.discard)(key)
-            service = key.split("/")[-2]
-            n = sum(1 for k in self._live if k.split("/")[-2] == service)
+            n = sum(1 for k in self._live if mn.label(k.split("/")[-2], mn.stage_labels()) == service)
         self.pipeline.live_instances.labels(service).set(n)
 
     # -- frame accounting and latency ------------------------------------------------------------
+    def _counted(self, camera: str, outcome: str, stage: str, reason: str, n: int) -> None:
+        """The ledger counted ``n`` frames (its labels: known stage and reason names, else "other"). A
+        frame declared lost whose outcome came after all is -1 lost: a counter only goes up, so that
+        shows as ``frame_found_after_lost`` instead."""
+        if n > 0:
+            self.pipeline.accounted.labels(outcome, stage, reason).inc(n)
+
+    def _on_camera_status(self, msg: m.CameraStatus, key: str, recv_ns: int) -> None:
+        self.ledgers.camera_status(msg)  # one that is refused is counted from the ledger's refusals
+
     def _on_dropped(self, msg: m.FrameDropped, key: str, recv_ns: int) -> None:
         outcome = self.ledgers.resolve(msg.header, "dropped", msg.stage, msg.reason)
-        if outcome is not None:
-            self.pipeline.accounted.labels("dropped", msg.stage, msg.reason).inc()
-            if outcome.found_after_lost:
-                self.metrics.bad("frame_found_after_lost")
+        if outcome is not None and outcome.found_after_lost:
+            self.metrics.bad("frame_found_after_lost")
 
     def _on_grasps(self, msg: m.GraspPoses, key: str, recv_ns: int) -> None:
         t0 = time.perf_counter()
@@ -82,12 +107,11 @@ class PoseConsumer(Service):
             return  # a duplicate delivery: already accounted for
         if outcome.found_after_lost:  # counted lost before: an earlier outcome claimed a later id
             self.metrics.bad("frame_found_after_lost")
-        self.pipeline.accounted.labels("processed", "", "").inc()
         lat = trail_latency(msg.header, now_ns)
         self.pipeline.clock_skew.set(max(0.0, -lat.e2e_s))
         self.pipeline.e2e.observe(max(0.0, lat.e2e_s))
-        for stage, seconds in lat.stages_s.items():
-            self.pipeline.stage.labels(stage).observe(seconds)
+        for stage, seconds in lat.stages_s.items():  # trail names are the sender's: only known ones
+            self.pipeline.stage.labels(mn.label(stage, mn.stage_labels())).observe(seconds)
         self.pipeline.stage.labels("bus").observe(lat.transit_s)
         if lat.e2e_s > BUDGET_S:
             self.pipeline.over_budget.inc()
@@ -163,7 +187,7 @@ class PoseConsumer(Service):
                     self.pipeline.poses_rejected.labels(reason).inc()
         self.bus.put(
             keys.FRUIT_TRACKS,
-            keys.FRUIT_TRACKS.key(msg.header.robot, msg.header.camera),
+            keys.FRUIT_TRACKS.key(self.robot, self.camera),
             codec.encode(tracks),
         )
 
@@ -194,9 +218,18 @@ class PoseConsumer(Service):
                 )
                 self._in_flight = None
         self.pipeline.arm_picks.labels(
-            msg.state if msg.state != "failed" else f"failed_{msg.reason or 'unknown'}"
+            msg.state if msg.state != "failed" else f"failed_{self._arm_reason(msg.reason or 'unknown')}"
         ).inc()
         self.arm_results[msg.state] = self.arm_results.get(msg.state, 0) + 1
+
+    def _arm_reason(self, reason: str) -> str:
+        """An arm's failure reason as a label: the first ``MAX_ARM_REASONS`` valid names, else "other"."""
+        if reason in self._arm_reasons:
+            return reason
+        if not valid_name(reason) or len(self._arm_reasons) >= mn.MAX_ARM_REASONS:
+            return mn.OTHER
+        self._arm_reasons.add(reason)
+        return reason
 
     def _maybe_send(self) -> None:
         now = time.monotonic()
@@ -256,7 +289,8 @@ class PoseConsumer(Service):
 
     def step(self) -> None:
         self.dispatch_inbox(0.02)
-        for lost in self.ledgers.expire():  # ranges of consecutive ids
-            self.pipeline.accounted.labels("lost", lost.stage, lost.reason).inc(lost.count)
+        self.ledgers.expire()  # lost ranges reach the counter through _counted
+        for reason, n in self.ledgers.take_refused().items():  # forged or implausible: PomonaBadMessages
+            self.metrics.bad_messages.labels(self.name, self.instance, reason).inc(n)
         self._maybe_send()
         self._heartbeat()

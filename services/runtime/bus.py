@@ -10,6 +10,8 @@ Both implement the same small interface, so service logic is tested without Zeno
 
 from __future__ import annotations
 
+import collections
+import functools
 import json
 import logging
 import threading
@@ -101,8 +103,14 @@ class _Handle:
             self._close()
 
 
+# Publishers one session keeps declared (a process publishes on a few keys per camera it serves, and
+# serves at most bounds.MAX_CAMERAS): past this the least recently used one is undeclared.
+MAX_PUBLISHERS = 256
+
+
 class ZenohBus:
-    """A real Zenoh session. Publishers are declared once per key and reused."""
+    """A real Zenoh session. Publishers are declared once per key and reused, at most
+    :data:`MAX_PUBLISHERS` (the least recently used is undeclared past that)."""
 
     def __init__(self, cfg: BusConfig) -> None:
         import zenoh
@@ -126,7 +134,8 @@ class ZenohBus:
                         f"{cfg.open_timeout_s} s: {exc}"
                     ) from None
                 time.sleep(0.2)
-        self._publishers: dict[str, object] = {}
+        self._publishers: collections.OrderedDict[str, object] = collections.OrderedDict()
+        self.publishers_undeclared = 0
         self._lock = threading.Lock()
         self.shm_threshold_bytes = cfg.shm_threshold_bytes
         self.shm_provider = self._shm_provider(cfg, shm_enabled)
@@ -149,7 +158,9 @@ class ZenohBus:
     def _publisher(self, topic: Topic, key: str):
         with self._lock:
             pub = self._publishers.get(key)
-            if pub is None:
+            if pub is not None:
+                self._publishers.move_to_end(key)
+            else:
                 z = self._zenoh
                 latest = topic.delivery is Delivery.LATEST
                 may_drop = latest or topic.delivery is Delivery.OBSERVED
@@ -161,9 +172,26 @@ class ZenohBus:
                     express=not latest,
                 )
                 self._publishers[key] = pub
+                while len(self._publishers) > MAX_PUBLISHERS:
+                    _, old = self._publishers.popitem(last=False)
+                    self.publishers_undeclared += 1
+                    try:
+                        old.undeclare()
+                    except Exception:  # already gone
+                        pass
             return pub
 
     def put(self, topic: Topic, key: str, payload: bytes) -> None:
+        try:
+            self._put(topic, key, payload)
+        except self._zenoh.ZError:
+            with self._lock:
+                evicted = key not in self._publishers
+            if not evicted:
+                raise
+            self._put(topic, key, payload)  # its publisher was undeclared under us (past MAX_PUBLISHERS)
+
+    def _put(self, topic: Topic, key: str, payload: bytes) -> None:
         pub = self._publisher(topic, key)
         if self.shm_provider is not None and len(payload) >= self.shm_threshold_bytes:
             try:
@@ -215,20 +243,33 @@ class ZenohBus:
         self.session.close()
 
 
+@functools.lru_cache(maxsize=4096)  # bounded: keys and expressions come from the network and the CLI
+def _keyexpr(text: str):
+    import zenoh
+
+    return zenoh.KeyExpr(text)
+
+
+def canonical_key_expr(text: str) -> str:
+    """``text`` as a canonical Zenoh key expression (``a/**/**`` -> ``a/**``); ValueError if it is none."""
+    import zenoh
+
+    try:
+        return str(zenoh.KeyExpr.autocanonize(text))
+    except zenoh.ZError as exc:
+        raise ValueError(f"not a key expression: {text!r} ({exc})") from None
+
+
 def key_matches(key_expr: str, key: str) -> bool:
-    """Zenoh key-expression matching for ``*`` (one chunk) and ``**`` (zero or more chunks)."""
-    pat, parts = key_expr.split("/"), key.split("/")
+    """Whether a subscriber on ``key_expr`` receives a put on ``key``: Zenoh's own rule (``KeyExpr``
+    intersection, ``$*`` included, linear in the chunks), so the fake bus and ``replay --topics`` agree with
+    the real bus. Something Zenoh refuses as a key expression matches nothing (it could not be published)."""
+    import zenoh
 
-    def match(i: int, j: int) -> bool:
-        if i == len(pat):
-            return j == len(parts)
-        if pat[i] == "**":
-            return any(match(i + 1, k) for k in range(j, len(parts) + 1))
-        if j == len(parts):
-            return False
-        return (pat[i] == "*" or pat[i] == parts[j]) and match(i + 1, j + 1)
-
-    return match(0, 0)
+    try:
+        return _keyexpr(key_expr).intersects(_keyexpr(key))
+    except zenoh.ZError:
+        return False
 
 
 class FakeBus:
