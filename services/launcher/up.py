@@ -89,8 +89,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-monitor", action="store_true", help="do not start the monitor web page")
     p.add_argument(
         "--ros2",
-        action="store_true",
-        help="also start the ROS 2 bridge: grasps, fruits, tf on rmw_zenoh keys",
+        nargs="?",
+        const="zenoh",
+        choices=("zenoh", "dds"),
+        default=None,
+        help="also start the ROS 2 bridge: grasps, fruits, tf; zenoh (default: rmw_zenoh keys on this "
+        "router, no ROS install) or dds (a real rclpy node through the installed RMW: the ros2 extra)",
     )
     p.add_argument(
         "--ros2-domain", type=int, default=None, help="ROS domain of --ros2 (default $ROS_DOMAIN_ID, else 0)"
@@ -440,6 +444,12 @@ def run(args: argparse.Namespace) -> int:
     if args.print_units and not args.box:
         print("pomona up: --print-units needs --box", file=sys.stderr)
         return 2
+    if args.ros2 == "dds":
+        from services.ros2_bridge.dds import rclpy_missing
+
+        if rclpy_missing():
+            print(f"pomona up --ros2 dds: {rclpy_missing()}", file=sys.stderr)
+            return 2
     if args.box:
         try:
             apply_box(opts, args.box)
@@ -508,7 +518,8 @@ def run(args: argparse.Namespace) -> int:
             )
             print(note, flush=True)
         if args.ros2:  # an observer, like the monitor (docs/ros2.md)
-            bridge, note = start_with_pipeline(pipe, args.ros2_domain)
+            transport = "rclpy" if args.ros2 == "dds" else "zenoh"
+            bridge, note = start_with_pipeline(pipe, args.ros2_domain, transport)
             print(note, flush=True)
         obs = Observer(pipe.endpoint, opts.robot, opts.camera_names()[0], cameras=opts.camera_names())
         want = expected_instances(opts)

@@ -275,6 +275,7 @@ OUTPUTS = {
     "grasps": (POSE_ARRAY, "grasps"),
     "fruits": (MARKER_ARRAY, "fruits"),
     "tf": (TF_MESSAGE, "tf"),
+    "tf_static": (TF_MESSAGE, "tf_static"),
     "color": (IMAGE, "color_image"),
     "depth": (IMAGE, "depth_image"),
     "camera_info": (CAMERA_INFO, "camera_info"),
@@ -286,14 +287,20 @@ class Translator:
     """Pomona messages in arrival order -> the ROS messages to send, by output name, and what was left out
     by reason. One per camera; the live bridge and ``pomona export-ros2`` both run it."""
 
-    def __init__(self, conv: Converter, publish_tf: bool = True, publish_images: bool = False) -> None:
+    def __init__(
+        self, conv: Converter, publish_tf: bool = True, publish_images: bool = False, static_tf: bool = False
+    ) -> None:
         self.conv = conv
         self.publish_tf = publish_tf
         self.publish_images = publish_images
+        # The camera mounting as a static transform: sent when it first arrives and when it changes.
+        self.static_tf = static_tf
+        self._static_T: np.ndarray | None = None
         self._grasps: dict[tuple[int, int], m.GraspPoses] = {}
 
     def outputs(self) -> list[str]:
-        out = ["grasps", "fruits"] + (["tf"] if self.publish_tf else [])
+        tf = "tf_static" if self.static_tf else "tf"
+        out = ["grasps", "fruits"] + ([tf] if self.publish_tf else [])
         return out + (["color", "depth", "camera_info"] if self.publish_images else [])
 
     def inputs(self) -> list[str]:
@@ -334,5 +341,8 @@ class Translator:
     def _tf(self, T_base_camera, header: m.Header, sends: list, skipped: dict) -> None:
         if T_base_camera is None:
             skipped["no_camera_pose"] = 1
-        else:
+        elif not self.static_tf:
             sends.append(("tf", self.conv.tf(T_base_camera, header.stamp_ns)))
+        elif self._static_T is None or not np.array_equal(self._static_T, T_base_camera):
+            self._static_T = np.array(T_base_camera, float)
+            sends.append(("tf_static", self.conv.tf(T_base_camera, header.stamp_ns)))

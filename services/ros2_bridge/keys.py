@@ -25,6 +25,20 @@ GID_SIZE = 16  # RMW_GID_STORAGE_SIZE since Jazzy
 DEFAULT_QOS = "::,:,:,:,,"
 
 
+@dataclass(frozen=True)
+class RosQos:
+    """A publisher's ROS QoS (keep last ``depth``), as the DDS transport (``dds.py``) declares it."""
+
+    reliable: bool = True
+    transient_local: bool = False
+    depth: int = 10
+
+
+DEFAULT_PROFILE = RosQos()  # rmw's default profile: reliable, volatile, keep last 10 (DEFAULT_QOS above)
+# tf2_ros' static broadcaster: a subscriber that joins later still gets the latest /tf_static message.
+STATIC_TF_PROFILE = RosQos(transient_local=True, depth=1)
+
+
 def mangle(name: str) -> str:
     return name.replace("/", "%")
 

@@ -25,8 +25,10 @@ def start_bridge(
     domain_id: int,
     metrics_port: int,
     extra_sets: list[str] | None = None,
+    transport: str = "zenoh",
 ) -> tuple[subprocess.Popen, str]:
-    """(process, message). ``metrics_port`` 0: no /metrics endpoint."""
+    """(process, message). ``metrics_port`` 0: no /metrics endpoint. ``transport``: ``zenoh`` (rmw_zenoh
+    keys on this router) or ``rclpy`` (a real ROS 2 node, DDS; its environment from ``dds.rclpy_env``)."""
     log_path.parent.mkdir(parents=True, exist_ok=True)
     args = [
         sys.executable,
@@ -44,17 +46,28 @@ def start_bridge(
         f"common.metrics.port={metrics_port}",
         "--set",
         f"domain_id={domain_id}",
+        "--set",
+        f'transport="{transport}"',
     ]
     for s in extra_sets or []:
         args += ["--set", s]
+    if transport == "rclpy":
+        from services.ros2_bridge.dds import rclpy_env
+
+        env = rclpy_env(env, domain_id)
+        where = "a ROS 2 node through rclpy (DDS)"
+    else:
+        where = "rmw_zenoh keys on this router"
     fh = open(log_path, "w")  # noqa: SIM115 - the child owns it
     proc = subprocess.Popen(
         args, cwd=cwd, env=env, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True
     )
-    return proc, f"ROS 2 bridge on domain {domain_id} (rmw_zenoh keys on this router; log {log_path})"
+    return proc, f"ROS 2 bridge on domain {domain_id} ({where}; log {log_path})"
 
 
-def start_with_pipeline(pipe, domain_id: int | None) -> tuple[subprocess.Popen, str]:
+def start_with_pipeline(
+    pipe, domain_id: int | None, transport: str = "zenoh"
+) -> tuple[subprocess.Popen, str]:
     """The bridge on ``pomona up``'s router, with its identity, log folder and /metrics port (the
     description's, plus --metrics-offset)."""
     from services.launcher.pipeline import REPO, graph
@@ -70,4 +83,5 @@ def start_with_pipeline(pipe, domain_id: int | None) -> tuple[subprocess.Popen, 
         o.camera,
         default_domain() if domain_id is None else domain_id,
         port,
+        transport=transport,
     )

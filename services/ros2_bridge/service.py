@@ -6,6 +6,7 @@ import logging
 
 from proto.v1 import keys
 from services.ros2_bridge import convert
+from services.ros2_bridge import keys as rk
 from services.ros2_bridge.config import Ros2BridgeConfig
 from services.ros2_bridge.rmw import RosNode, RosPublisher
 from services.runtime.bus import Bus
@@ -30,17 +31,46 @@ class Ros2Bridge(Service):
             marker_lifetime_s=cfg.fruit_marker_lifetime_s,
             default_radius_m=cfg.default_fruit_radius_m,
         )
-        self.translator = convert.Translator(conv, cfg.publish_tf, cfg.publish_images)
+        static_tf = cfg.transport == "rclpy" and cfg.static_camera_mount
+        self.translator = convert.Translator(conv, cfg.publish_tf, cfg.publish_images, static_tf)
         self.published, self.published_bytes, self.skipped = ros2_bridge_counters(self.metrics.registry)
-        self.node: RosNode | None = None
+        self.node = None  # RosNode (rmw_zenoh keys) or dds.RclpyNode
         self.pubs: dict[str, RosPublisher] = {}
+        self.unavailable: set[str] = set()  # outputs whose message package is not installed (rclpy)
 
     def setup(self) -> None:
         c = self.cfg
-        self.node = RosNode(self.bus, self.types, c.domain_id, c.namespace, c.node_name)
+        if c.transport == "rclpy":
+            from services.ros2_bridge import dds
+
+            self.node = dds.RclpyNode(self.types, c.domain_id, c.namespace, c.node_name)
+            log.info(
+                "ros2: node %s%s on %s, domain %d",
+                self.node.namespace,
+                c.node_name,
+                self.node.rmw,
+                c.domain_id,
+            )
+        elif c.transport == "zenoh":
+            self.node = RosNode(self.bus, self.types, c.domain_id, c.namespace, c.node_name)
+        else:
+            raise ValueError(f"ros2_bridge: transport {c.transport!r} is not zenoh or rclpy")
         for what in self.translator.outputs():
             msgtype, attr = convert.OUTPUTS[what]
-            self.pubs[what] = self.node.publisher(getattr(c.topics, attr), msgtype)
+            name = getattr(c.topics, attr)
+            if c.transport == "rclpy":
+                qos = rk.STATIC_TF_PROFILE if what == "tf_static" else rk.DEFAULT_PROFILE
+                try:
+                    self.pubs[what] = self.node.publisher(name, msgtype, qos)
+                except dds.Ros2UnavailableError as exc:
+                    if msgtype != convert.TF_MESSAGE:
+                        raise
+                    # No tf2_msgs wheel exists: the rest still goes out; each left-out tf is counted.
+                    log.warning("ros2: %s not published: %s", name, exc)
+                    self.unavailable.add(what)
+                    continue
+            else:
+                self.pubs[what] = self.node.publisher(name, msgtype)
             log.info("ros2: %s as %s on %s", self.pubs[what].fq_name, msgtype, self.pubs[what].key)
         for name in self.translator.inputs():
             topic = topic_named(name)
@@ -60,6 +90,9 @@ class Ros2Bridge(Service):
         for reason, n in skipped.items():
             self.skipped.labels(self.name, self.instance, reason).inc(n)
         for what, ros_msg in sends:
+            if what in self.unavailable:
+                self.skipped.labels(self.name, self.instance, "type_unavailable").inc()
+                continue
             pub = self.pubs[what]
             n = pub.publish(ros_msg)
             self.published.labels(self.name, self.instance, pub.fq_name).inc()

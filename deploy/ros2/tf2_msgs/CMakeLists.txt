@@ -1,0 +1,17 @@
+cmake_minimum_required(VERSION 3.16)
+project(tf2_msgs)
+find_package(ament_cmake REQUIRED)
+find_package(rosidl_default_generators REQUIRED)
+find_package(geometry_msgs REQUIRED)
+# The PyPI wheels' CMake exports name the include folder of the interpreter they were built with
+# (/opt/python/...): drop it, rosidl_generator_py adds this interpreter's own.
+get_property(_targets DIRECTORY PROPERTY IMPORTED_TARGETS)
+foreach(_t IN LISTS _targets)
+  get_target_property(_dirs ${_t} INTERFACE_INCLUDE_DIRECTORIES)
+  if(_dirs)
+    list(FILTER _dirs EXCLUDE REGEX "^/opt/python/")
+    set_target_properties(${_t} PROPERTIES INTERFACE_INCLUDE_DIRECTORIES "${_dirs}")
+  endif()
+endforeach()
+rosidl_generate_interfaces(${PROJECT_NAME} "msg/TFMessage.msg" DEPENDENCIES geometry_msgs)
+ament_package()
