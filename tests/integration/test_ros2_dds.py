@@ -245,7 +245,7 @@ def test_pomona_up_ros2_dds_to_a_real_subscriber(tmp_path):
         stderr=subprocess.STDOUT,
         text=True,
     )
-    session = None
+    session, subs = None, []
     try:
         wait_port(port, 60)
         import zenoh
@@ -312,6 +312,8 @@ def test_pomona_up_ros2_dds_to_a_real_subscriber(tmp_path):
         if up.poll() is None:
             up.kill()
             up.wait(10)
+        for z in subs:
+            z.undeclare()
         if session is not None:
             session.close()
         sub.close()
