@@ -258,3 +258,45 @@ def test_tokens_while_running_and_images_when_asked(types):
         "h1/pomona/color/camera_info",
         "h1/pomona/aligned_depth/image_raw",
     }
+
+
+def test_the_zenoh_transport_refuses_distributions_without_type_hashes():
+    with pytest.raises(ValueError, match="humble.*no type hashes"):
+        _bridge(FakeHub(), ros_distro="humble")
+    with pytest.raises(ValueError, match="transport 'ddsx'"):
+        _bridge(FakeHub(), transport="ddsx")
+
+
+def test_without_rclpy_the_dds_transport_says_what_to_install(monkeypatch, capsys):
+    import importlib.util
+
+    from services.ros2_bridge import dds
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "rclpy" else real(name, *a)
+    )
+    assert dds.rclpy_missing() == dds.INSTALL_HINT and "pomona[ros2]" in dds.INSTALL_HINT
+    with pytest.raises(dds.Ros2UnavailableError, match=r"pip install 'pomona\[ros2\]'"):
+        _bridge(FakeHub(), transport="rclpy")
+    from services.launcher import up
+
+    parser = __import__("argparse").ArgumentParser()
+    up.add_arguments(parser)
+    assert up.run(parser.parse_args(["--ros2", "dds", "--frames", "1"])) == 2  # nothing started
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith("pomona up --ros2 dds: ") and "pomona[ros2]" in line
+    assert parser.parse_args(["--ros2"]).ros2 == "zenoh"  # the default stays rmw_zenoh
+
+
+def test_a_static_camera_mount_goes_out_once_per_change(types):
+    tr = convert.Translator(convert.Converter(types), publish_tf=True, static_tf=True)
+    assert "tf_static" in tr.outputs() and "tf" not in tr.outputs()
+    clouds = samples()["FruitClouds"]
+    clouds.T_base_camera = np.eye(4)
+    sends = [tr.feed("clouds", clouds)[0] for _ in range(3)]
+    assert [[w for w, _ in s] for s in sends] == [["tf_static"], [], []]
+    clouds.T_base_camera = np.eye(4)
+    clouds.T_base_camera[0, 3] = 0.01  # re-mounted
+    ((what, msg),) = tr.feed("clouds", clouds)[0]
+    assert what == "tf_static" and msg.transforms[0].transform.translation.x == 0.01

@@ -28,8 +28,8 @@ class Ros2BridgeConfig:
     namespace: str = ""  # ROS namespace of the node and its relative topics ("" = "/")
     node_name: str = "pomona_bridge"
     # The ROS 2 distribution whose message definitions (and so RIHS01 type hashes) the bridge speaks:
-    # rosbags' type store of that name (humble has no type hashes: rmw_zenoh on humble writes
-    # TypeHashNotSupported).
+    # rosbags' type store of that name. The zenoh transport needs jazzy or newer (humble has no type
+    # hashes and 24-byte GIDs: refused at start).
     ros_distro: str = "jazzy"
     base_frame: str = "base_link"  # the robot base frame of T_base_camera and T_base_grasp
     camera_frame: str = "camera_color_optical_frame"  # Pomona's camera frame is the optical frame

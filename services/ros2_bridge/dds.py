@@ -44,7 +44,8 @@ def rclpy_env(env: dict[str, str], domain_id: int) -> dict[str, str]:
     The wheels keep their shared libraries in ``<venv>/lib`` and ``site-packages/ros_*.libs`` and need
     them on ``LD_LIBRARY_PATH``; their ``ros_wheels_bootstrapper.pth`` sets it by re-executing every
     interpreter of the venv once. Set here, the child starts once (the bootstrapper sees its guard).
-    Nothing else is needed: no ``AMENT_PREFIX_PATH``, and ``RMW_IMPLEMENTATION`` is left to the user
+    rclpy itself needs nothing else; ``AMENT_PREFIX_PATH`` (the venv's prefix, for ament_index_python:
+    package share folders, type descriptions) is added. ``RMW_IMPLEMENTATION`` is left to the user
     (unset: the distribution's default, Fast DDS)."""
     site = Path(sysconfig.get_paths()["purelib"])
     dirs = [str(Path(sys.prefix) / "lib"), *(str(p) for p in sorted(site.glob("ros_*.libs")))]
@@ -52,6 +53,8 @@ def rclpy_env(env: dict[str, str], domain_id: int) -> dict[str, str]:
     out = dict(env)
     out["LD_LIBRARY_PATH"] = os.pathsep.join(dict.fromkeys(dirs))
     out["_ROS_WHEELS_BOOTSTRAP_COMPLETE"] = "1"
+    prefixes = [sys.prefix, *(p for p in env.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p)]
+    out["AMENT_PREFIX_PATH"] = os.pathsep.join(dict.fromkeys(prefixes))
     out["ROS_DOMAIN_ID"] = str(domain_id)
     return out
 

@@ -52,6 +52,12 @@ class Ros2Bridge(Service):
                 c.domain_id,
             )
         elif c.transport == "zenoh":
+            if self.types.type_hash(convert.POSE_ARRAY) == convert.NO_TYPE_HASH:
+                # rmw_zenoh before Jazzy also has 24-byte GIDs and another attachment: not spoken here.
+                raise ValueError(
+                    f"ros2_bridge: ros_distro {c.ros_distro!r} has no type hashes; the zenoh transport speaks "
+                    'rmw_zenoh of Jazzy or newer (for older distributions: transport = "rclpy")'
+                )
             self.node = RosNode(self.bus, self.types, c.domain_id, c.namespace, c.node_name)
         else:
             raise ValueError(f"ros2_bridge: transport {c.transport!r} is not zenoh or rclpy")

@@ -105,8 +105,8 @@ def main(argv: list[str] | None = None) -> int:
     rclpy.init()
     node = rclpy.create_node("pomona_test_subscriber", start_parameter_services=False)
     reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
-    latched = QoSProfile(
-        depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+    latched = QoSProfile(  # the depth: every change while running, not only the newest
+        depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
     )
     topics = {"grasps": f"{ns}/pomona/grasps", "fruits": f"{ns}/pomona/fruits"}
     node.create_subscription(PoseArray, topics["grasps"], on_poses, reliable)

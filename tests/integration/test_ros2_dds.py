@@ -302,11 +302,22 @@ def test_pomona_up_ros2_dds_to_a_real_subscriber(tmp_path):
             assert spheres == [f.fruit_id for f in t.fruits]
             assert labels == [str(f.fruit_id) for f in t.fruits]
         if "tf_static" in sub.graph():
-            (static,) = sub.wait(lambda _: sub.messages("tf_static"), 30, "/tf_static")
-            mounts = {c.T_base_camera.tobytes(): c.T_base_camera for c in clouds.values()}
-            assert len(mounts) == 1 and len(static["transforms"]) == 1  # a fixed mount: sent once
-            (T,) = mounts.values()
-            np.testing.assert_allclose(static["transforms"][0]["xyz"], T[:3, 3], rtol=0, atol=1e-9)
+            # The mounting on /tf_static, sent again only when it changes (the row scene shakes the
+            # camera: then with most frames), each with the stamp of the FruitClouds it came from.
+            by_frame = sorted(clouds.values(), key=lambda c: c.header.frame_id)
+            changes = [
+                c
+                for i, c in enumerate(by_frame)
+                if i == 0 or not np.array_equal(c.T_base_camera, by_frame[i - 1].T_base_camera)
+            ]
+            mounts = {c.header.stamp_ns: c.T_base_camera for c in by_frame}
+            statics = sub.wait(
+                lambda _: (r := sub.messages("tf_static")) and len(r) >= len(changes) and r, 30, "/tf_static"
+            )
+            assert len(statics) == len(changes)
+            for st in statics:
+                (tf,) = st["transforms"]
+                np.testing.assert_allclose(tf["xyz"], mounts[tf["stamp_ns"]][:3, 3], rtol=0, atol=1e-9)
             assert not sub.messages("tf")
     finally:
         if up.poll() is None:
