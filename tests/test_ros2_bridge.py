@@ -261,7 +261,7 @@ def test_tokens_while_running_and_images_when_asked(types):
 
 
 def test_the_zenoh_transport_refuses_distributions_without_type_hashes():
-    with pytest.raises(ValueError, match="humble.*no type hashes"):
+    with pytest.raises(ValueError, match=r"humble.*no type hashes"):
         _bridge(FakeHub(), ros_distro="humble")
     with pytest.raises(ValueError, match="transport 'ddsx'"):
         _bridge(FakeHub(), transport="ddsx")

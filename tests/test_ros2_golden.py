@@ -168,7 +168,7 @@ def test_the_bridges_cdr_is_rclpys_byte_for_byte(msgtype):
         pad, length = padding(TYPES.store, msgtype, msg)
         assert len(theirs) == length, "rclpy's CDR is not the length the definition walks to"
 
-        def masked(b: bytes) -> bytes:
+        def masked(b: bytes, pad=pad, length=length) -> bytes:
             return bytes(0 if i in pad else x for i, x in enumerate(b[:length]))
 
         assert masked(ours) == masked(theirs), f"{msgtype}: bytes differ outside the padding"
