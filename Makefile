@@ -8,8 +8,9 @@ SUDO   := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 # libusb: open3d's runtime dependency. prometheus: promtool and the server the integration tests start.
 # chromium: the headless browser the monitor page's Playwright test drives (Playwright cannot download
 # its own browsers here). iproute2, iptables, openssl: the network-box tests (namespaces, a veth pair, tc,
-# a partition by packet filter, the hardened routers' certificates).
-APT_PACKAGES := libusb-1.0-0 prometheus chromium iproute2 iptables openssl
+# a partition by packet filter, the hardened routers' certificates). cmake, g++: tf2_msgs for ROS 2's
+# wheels (deploy/ros2/build_tf2_msgs.sh; PyPI has no tf2_msgs wheel).
+APT_PACKAGES := libusb-1.0-0 prometheus chromium iproute2 iptables openssl cmake g++
 
 .PHONY: up test system lint clean
 
@@ -38,9 +39,11 @@ $(VENV)/.runtime: pyproject.toml | $(VENV)/bin/python
 	$(BIN)/pip install -q -e .
 	touch $@
 
-# Training/export (torch pinned to the CPU wheel 2.13.0) and the test tools.
-$(VENV)/.dev: pyproject.toml | $(VENV)/bin/python
-	$(BIN)/pip install -q -e ".[train,dev]"
+# Training/export (torch pinned to the CPU wheel 2.13.0), the test tools, and ROS 2 Kilted from PyPI (the
+# ros2 extra: the real-subscriber and real-camera tests) with tf2_msgs built into the venv.
+$(VENV)/.dev: pyproject.toml deploy/ros2/tf2_msgs/msg/TFMessage.msg | $(VENV)/bin/python system
+	$(BIN)/pip install -q -e ".[train,dev,ros2]"
+	deploy/ros2/build_tf2_msgs.sh $(VENV)
 	touch $@ $(VENV)/.runtime
 
 clean:

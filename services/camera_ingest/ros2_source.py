@@ -1,9 +1,12 @@
-"""A ROS 2 camera as Pomona's source: ``sensor_msgs/Image`` colour + aligned depth and ``CameraInfo`` from
-rmw_zenoh keys on the same Zenoh (what the RealSense ROS driver publishes), paired by stamp.
+"""A ROS 2 camera as Pomona's source: ``sensor_msgs/Image`` colour + aligned depth and ``CameraInfo`` (what
+the RealSense ROS driver publishes), paired by stamp; over rmw_zenoh keys on the same Zenoh
+(``transport = "zenoh"``) or through rclpy and the installed RMW, DDS (``transport = "rclpy"``).
 
-Subscribes to each topic under any type hash (``<domain>/<topic>/<type>/*``, so a Humble publisher's
-``TypeHashNotSupported`` matches too) and decodes the CDR with ``rosbags``. Colour ``rgb8`` or ``bgr8``;
-depth ``16UC1`` (millimetres) or ``32FC1`` (metres, stored as millimetres). A colour and a depth image
+zenoh: subscribes to each topic under any type hash (``<domain>/<topic>/<type>/*``, so a Humble
+publisher's ``TypeHashNotSupported`` matches too). rclpy: a node of its own that takes the serialised
+messages (best effort by default: it matches a reliable or a best-effort camera). Either way the CDR is
+decoded with ``rosbags``. Colour ``rgb8`` or ``bgr8``, or a ``sensor_msgs/CompressedImage`` (jpeg or
+png, image_transport's ``.../image_raw/compressed``) with ``color_compressed``; depth ``16UC1`` (millimetres) or ``32FC1`` (metres, stored as millimetres). A colour and a depth image
 whose stamps lie within ``pair_tolerance_s`` make a frame; ``read()`` hands on the newest pair (older
 unread pairs are superseded, as a busy camera loop would drop them). A message that cannot be used
 (unknown encoding, a size that does not add up, a lens model Pomona cannot undistort) is counted by
@@ -14,6 +17,7 @@ reason and said once on the next ``read()`` as a missed frame, which the camera 
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections import Counter
@@ -33,9 +37,17 @@ class Ros2SourceConfig:
     pair_tolerance_s: float = 0.01  # colour and depth stamps this close are one capture
     timeout_s: float = 2.0  # read() waits this long for a pair, then the frame counts as missed
     max_stamp_age_s: float = 1.0  # a header stamp further than this from the host clock is not trusted
+    # "zenoh": rmw_zenoh keys on Pomona's router; "rclpy": a ROS 2 node through the installed RMW (DDS).
+    transport: str = "zenoh"
+    # colour_topic carries sensor_msgs/CompressedImage (jpeg or png), e.g. ".../color/image_raw/compressed".
+    color_compressed: bool = False
+    reliable: bool = False  # rclpy: a reliable subscription (matches only a reliable camera)
 
+
+log = logging.getLogger("camera_ingest")
 
 IMAGE = "sensor_msgs/msg/Image"
+COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 KEEP = 8  # unpaired images kept per stream
 
@@ -63,6 +75,19 @@ def decode_color(img) -> np.ndarray:
         )
     a = np.asarray(img.data, np.uint8).reshape(h, step)[:, : 3 * w].reshape(h, w, 3)
     return np.ascontiguousarray(a[:, :, ::-1] if img.encoding == "bgr8" else a)
+
+
+def decode_compressed(img) -> np.ndarray:
+    """(H, W, 3) RGB uint8 of a jpeg or png CompressedImage (image_transport's ``format`` says which)."""
+    import cv2
+
+    fmt = img.format.lower()
+    if "jpeg" not in fmt and "jpg" not in fmt and "png" not in fmt:
+        raise UnusableMessageError("color_format", f"compressed colour format {img.format!r} (jpeg or png)")
+    bgr = cv2.imdecode(np.asarray(img.data, np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise UnusableMessageError("color_decode", f"compressed colour ({img.format}) does not decode")
+    return np.ascontiguousarray(bgr[:, :, ::-1])
 
 
 def decode_depth(img) -> np.ndarray:
@@ -124,9 +149,12 @@ class Ros2Source:
             self.types = RosTypes(cfg.ros_distro)
         except ValueError as exc:
             raise SourceError(f"ros2 source: {exc}") from None
+        if cfg.transport not in ("zenoh", "rclpy"):
+            raise SourceError(f"ros2 source: transport {cfg.transport!r} is not zenoh or rclpy")
         self.cfg = cfg
-        self._own_bus = bus is None
-        if bus is None:
+        self._own_bus = bus is None and cfg.transport == "zenoh"
+        self._listener = None
+        if self._own_bus:
             from services.runtime.bus import open_bus
 
             bus = open_bus(bus_cfg)
@@ -139,15 +167,39 @@ class Ros2Source:
         self.rejected: Counter[str] = Counter()  # by reason, since the start
         self._unsaid: Counter[str] = Counter()  # not yet reported by read()
         self.superseded = 0  # pairs replaced by a newer one before read() took them
+        self.unpaired = 0  # images dropped without a partner (older than a pair, or past KEEP)
         self.arrival_stamps = 0
         self.frames = 0
         self.last_rejection = ""
         self._handles = []
-        for topic, msgtype, handler in (
-            (cfg.color_topic, IMAGE, self._on_color),
+        streams = (
+            (
+                cfg.color_topic,
+                *(
+                    (COMPRESSED_IMAGE, self._on_compressed)
+                    if cfg.color_compressed
+                    else (IMAGE, self._on_color)
+                ),
+            ),
             (cfg.depth_topic, IMAGE, self._on_depth),
             (cfg.camera_info_topic, CAMERA_INFO, self._on_info),
-        ):
+        )
+        if cfg.transport == "rclpy":
+            from services.ros2_bridge import dds
+
+            try:
+                self._listener = dds.RclpyListener(cfg.domain_id, "pomona_camera_ingest")
+                qos = rk.RosQos(reliable=True, depth=5) if cfg.reliable else rk.SENSOR_DATA_PROFILE
+                for topic, msgtype, handler in streams:
+                    guarded = self._guard(msgtype, handler)
+                    self._listener.subscribe(topic, msgtype, qos, lambda data, t=topic, g=guarded: g(t, data))
+            except dds.Ros2UnavailableError as exc:
+                if self._listener is not None:
+                    self._listener.close()
+                raise SourceError(f"ros2 source: {exc}") from None
+            self._listener.start()
+            return
+        for topic, msgtype, handler in streams:
             key = rk.topic_key_any_hash(cfg.domain_id, topic, msgtype)
             self._handles.append(bus.subscribe(key, self._guard(msgtype, handler)))
 
@@ -181,6 +233,10 @@ class Ros2Source:
         color = decode_color(img)
         self._add(self._color, self._depth, stamp_ns(img.header), color, is_color=True)
 
+    def _on_compressed(self, img) -> None:
+        color = decode_compressed(img)
+        self._add(self._color, self._depth, stamp_ns(img.header), color, is_color=True)
+
     def _on_depth(self, img) -> None:
         depth = decode_depth(img)
         self._add(self._depth, self._color, stamp_ns(img.header), depth, is_color=False)
@@ -193,6 +249,7 @@ class Ros2Source:
                 partner = other.pop(match)
                 for s in [s for s in other if s < match]:  # older than the pair: never paired now
                     del other[s]
+                    self.unpaired += 1
                 color, depth = (image, partner) if is_color else (partner, image)
                 stamp_c = stamp if is_color else match
                 if self._pair is not None:
@@ -203,6 +260,7 @@ class Ros2Source:
             mine[stamp] = image
             while len(mine) > KEEP:
                 del mine[min(mine)]
+                self.unpaired += 1
 
     def read(self):
         from services.camera_ingest.sources import MissedFrameError, RawFrame
@@ -237,5 +295,16 @@ class Ros2Source:
         for h in self._handles:
             h.close()
         self._handles.clear()
+        if self._listener is not None:
+            self._listener.close()
+            self._listener = None
         if self._own_bus:
             self.bus.close()
+        log.info(
+            "ros2 source: %d frames, %d pairs superseded, %d images unpaired, rejected %s, %d arrival-stamped",
+            self.frames,
+            self.superseded,
+            self.unpaired,
+            dict(self.rejected) or "none",
+            self.arrival_stamps,
+        )

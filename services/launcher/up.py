@@ -77,7 +77,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--source",
         default=None,
-        help="camera source: synthetic, folder, realsense, ros2, or a FILE.mcap recording to re-process",
+        help="camera source: synthetic, folder, realsense, ros2 (a ROS 2 camera on rmw_zenoh keys), ros2-dds "
+        "(the same through rclpy: DDS), or a FILE.mcap recording to re-process",
     )
     p.add_argument(
         "--scene",
@@ -389,6 +390,8 @@ def source_sets(source: str) -> list[str]:
         if not Path(source).is_file():
             raise SystemExit(f"--source {source}: no such recording")
         return ['source="mcap"', f'mcap.path="{Path(source).resolve()}"']
+    if source == "ros2-dds":  # a ROS 2 camera through rclpy and the installed RMW (the ros2 extra)
+        return ['source="ros2"', 'ros2.transport="rclpy"']
     return [f'source="{source}"']
 
 
@@ -444,11 +447,14 @@ def run(args: argparse.Namespace) -> int:
     if args.print_units and not args.box:
         print("pomona up: --print-units needs --box", file=sys.stderr)
         return 2
-    if args.ros2 == "dds":
+    for wants_rclpy, flag in (
+        (args.ros2 == "dds", "--ros2 dds"),
+        (args.source == "ros2-dds", "--source ros2-dds"),
+    ):
         from services.ros2_bridge.dds import rclpy_missing
 
-        if rclpy_missing():
-            print(f"pomona up --ros2 dds: {rclpy_missing()}", file=sys.stderr)
+        if wants_rclpy and rclpy_missing():
+            print(f"pomona up {flag}: {rclpy_missing()}", file=sys.stderr)
             return 2
     if args.box:
         try:

@@ -135,3 +135,48 @@ class RclpyNode:
         self.publishers.clear()
         self.node.destroy_node()
         self.context.try_shutdown()
+
+
+class RclpyListener:
+    """A ROS 2 node of its own rclpy context that only subscribes, spun on its own thread. Each callback
+    gets the serialised message (CDR bytes, ``raw=True``): the caller decodes it (``rosbags``), as the
+    rmw_zenoh path does. Subscribe first, then :meth:`start`."""
+
+    def __init__(self, domain_id: int, name: str) -> None:
+        missing = rclpy_missing()
+        if missing:
+            raise Ros2UnavailableError(missing)
+        import threading
+
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.signals import SignalHandlerOptions
+
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node(
+            name, context=self.context, start_parameter_services=False, enable_rosout=False
+        )
+        self.rmw = rclpy.get_rmw_implementation_identifier()
+        self._executor = SingleThreadedExecutor(context=self.context)
+        self._executor.add_node(self.node)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._spin, name="rclpy-listener", daemon=True)
+
+    def subscribe(self, topic: str, msgtype: str, qos: rk.RosQos, on_bytes) -> None:
+        self.node.create_subscription(message_class(msgtype), topic, on_bytes, qos_profile(qos), raw=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _spin(self) -> None:
+        while not self._stop.is_set():
+            self._executor.spin_once(timeout_sec=0.1)
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(5)
+        self._executor.shutdown()
+        self.node.destroy_node()
+        self.context.try_shutdown()

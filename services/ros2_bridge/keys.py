@@ -35,6 +35,8 @@ class RosQos:
 
 
 DEFAULT_PROFILE = RosQos()  # rmw's default profile: reliable, volatile, keep last 10 (DEFAULT_QOS above)
+# rclpy's qos_profile_sensor_data: best effort matches a camera driver's reliable or best-effort publisher.
+SENSOR_DATA_PROFILE = RosQos(reliable=False, depth=5)
 # tf2_ros' static broadcaster: a subscriber that joins later still gets the latest /tf_static message.
 STATIC_TF_PROFILE = RosQos(transient_local=True, depth=1)
 
