@@ -41,7 +41,9 @@ class Ros2SourceConfig:
     transport: str = "zenoh"
     # colour_topic carries sensor_msgs/CompressedImage (jpeg or png), e.g. ".../color/image_raw/compressed".
     color_compressed: bool = False
-    reliable: bool = False  # rclpy: a reliable subscription (matches only a reliable camera)
+    # rclpy: a reliable subscription, as realsense2_camera publishes (its default QoS); a best-effort
+    # camera needs false (said as incompatible_qos). Best effort loses most 640x480 images on the way.
+    reliable: bool = True
 
 
 log = logging.getLogger("camera_ingest")
@@ -167,6 +169,7 @@ class Ros2Source:
         self.rejected: Counter[str] = Counter()  # by reason, since the start
         self._unsaid: Counter[str] = Counter()  # not yet reported by read()
         self.superseded = 0  # pairs replaced by a newer one before read() took them
+        self.received: Counter[str] = Counter()  # messages by type (Image counts colour and depth)
         self.unpaired = 0  # images dropped without a partner (older than a pair, or past KEEP)
         self.arrival_stamps = 0
         self.frames = 0
@@ -192,7 +195,15 @@ class Ros2Source:
                 qos = rk.RosQos(reliable=True, depth=5) if cfg.reliable else rk.SENSOR_DATA_PROFILE
                 for topic, msgtype, handler in streams:
                     guarded = self._guard(msgtype, handler)
-                    self._listener.subscribe(topic, msgtype, qos, lambda data, t=topic, g=guarded: g(t, data))
+                    self._listener.subscribe(
+                        topic,
+                        msgtype,
+                        qos,
+                        lambda data, t=topic, g=guarded: g(t, data),
+                        on_incompatible=lambda t=topic: self._reject(
+                            "incompatible_qos", f"{t}: the publisher's QoS does not match (ros2.reliable)"
+                        ),
+                    )
             except dds.Ros2UnavailableError as exc:
                 if self._listener is not None:
                     self._listener.close()
@@ -205,6 +216,8 @@ class Ros2Source:
 
     def _guard(self, msgtype: str, handler):
         def on_payload(key: str, payload: bytes) -> None:
+            with self._cv:
+                self.received[msgtype.rsplit("/", 1)[-1]] += 1
             try:
                 msg = self.types.deserialize(payload, msgtype)
             except Exception:  # rosbags raises several types on a truncated or foreign payload
@@ -301,10 +314,12 @@ class Ros2Source:
         if self._own_bus:
             self.bus.close()
         log.info(
-            "ros2 source: %d frames, %d pairs superseded, %d images unpaired, rejected %s, %d arrival-stamped",
+            "ros2 source: %d frames, %d pairs superseded, %d images unpaired, rejected %s, %d arrival-stamped; "
+            "received %s",
             self.frames,
             self.superseded,
             self.unpaired,
             dict(self.rejected) or "none",
             self.arrival_stamps,
+            dict(self.received),
         )

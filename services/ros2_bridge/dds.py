@@ -163,8 +163,16 @@ class RclpyListener:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._spin, name="rclpy-listener", daemon=True)
 
-    def subscribe(self, topic: str, msgtype: str, qos: rk.RosQos, on_bytes) -> None:
-        self.node.create_subscription(message_class(msgtype), topic, on_bytes, qos_profile(qos), raw=True)
+    def subscribe(self, topic: str, msgtype: str, qos: rk.RosQos, on_bytes, on_incompatible=None) -> None:
+        """``on_incompatible()``: a publisher of the topic whose QoS cannot match this subscription's."""
+        from rclpy.event_handler import SubscriptionEventCallbacks
+
+        events = SubscriptionEventCallbacks(
+            incompatible_qos=(lambda _event: on_incompatible()) if on_incompatible else None
+        )
+        self.node.create_subscription(
+            message_class(msgtype), topic, on_bytes, qos_profile(qos), raw=True, event_callbacks=events
+        )
 
     def start(self) -> None:
         self._thread.start()
