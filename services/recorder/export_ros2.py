@@ -32,6 +32,86 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
+class Ros2BagWriter:
+    """A rosbag2 folder of what the bridge would publish, written as Pomona messages come in: ``pomona
+    export-ros2`` feeds it a recording, ``pomona record --ros2 BAG`` the live bus. ``feed`` takes a
+    Pomona key and its msgpack payload; one Translator per camera; bag time is ``log_ns``."""
+
+    def __init__(
+        self,
+        out: Path,
+        images: bool = False,
+        camera: str = "",
+        ros_distro: str = "jazzy",
+        namespace: str = "",
+        base_frame: str = "base_link",
+        camera_frame: str = "camera_color_optical_frame",
+    ) -> None:
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        from services.ros2_bridge import convert
+        from services.ros2_bridge.config import Ros2TopicsConfig
+        from services.ros2_bridge.keys import fully_qualified
+
+        if out.exists():
+            raise FileExistsError(f"{out}: exists (a rosbag2 folder is written new)")
+        self.out = out
+        self.camera = camera
+        self.images = images
+        self.types = convert.RosTypes(ros_distro)
+        self.conv = convert.Converter(self.types, base_frame=base_frame, camera_frame=camera_frame)
+        self.translators: dict[str, convert.Translator] = {}
+        probe = convert.Translator(self.conv, True, images)
+        self.wanted = set(probe.inputs())
+        names = Ros2TopicsConfig()
+        self.written: dict[str, int] = {}
+        self.skipped: dict[str, int] = {}
+        self.undecodable = 0
+        self.bag = Writer(out, version=9, storage_plugin=StoragePlugin.MCAP)
+        self.bag.open()
+        self.conns = {}
+        for what in probe.outputs():
+            msgtype, attr = convert.OUTPUTS[what]
+            topic = fully_qualified(namespace, getattr(names, attr))
+            self.conns[what] = (
+                topic,
+                self.bag.add_connection(topic, msgtype, typestore=self.types.store),
+                msgtype,
+            )
+
+    def feed(self, key: str, payload: bytes, log_ns: int) -> None:
+        from proto import codec
+        from proto.codec import DecodeError
+        from proto.v1 import keys
+        from services.ros2_bridge import convert
+
+        topic = keys.topic_for_key(key)
+        if topic is None or topic.name not in self.wanted:
+            return
+        cam = key.split("/")[2]
+        if self.camera and cam != self.camera:
+            return
+        try:
+            msg = codec.decode(payload, topic.message)
+        except DecodeError:
+            self.undecodable += 1
+            return
+        tr = self.translators.setdefault(cam, convert.Translator(self.conv, True, self.images))
+        sends, skips = tr.feed(topic.name, msg)
+        for reason, n in skips.items():
+            self.skipped[reason] = self.skipped.get(reason, 0) + n
+        for what, ros_msg in sends:
+            name, conn, msgtype = self.conns[what]
+            self.bag.write(conn, log_ns, self.types.serialize(ros_msg, msgtype))
+            self.written[name] = self.written.get(name, 0) + 1
+
+    def close(self) -> None:
+        self.bag.close()  # metadata.yaml: a bag is complete only once closed
+
+    def counts(self) -> dict:
+        return {"written": self.written, "skipped": self.skipped, "undecodable": self.undecodable}
+
+
 def export(
     recording: Path,
     out: Path,
@@ -43,54 +123,18 @@ def export(
     camera_frame: str = "camera_color_optical_frame",
 ) -> dict:
     """Write the bag; returns counts: messages written per ROS topic, skipped by reason, undecodable."""
-    from rosbags.rosbag2 import StoragePlugin, Writer
-
-    from proto import codec
-    from proto.codec import DecodeError
-    from proto.v1 import keys
     from services.recorder.mcap_io import read_messages
-    from services.ros2_bridge import convert
-    from services.ros2_bridge.config import Ros2TopicsConfig
-    from services.ros2_bridge.keys import fully_qualified
 
-    if out.exists():
-        raise SystemExit(f"--out {out}: exists (a rosbag2 folder is written new)")
-    types = convert.RosTypes(ros_distro)
-    conv = convert.Converter(types, base_frame=base_frame, camera_frame=camera_frame)
-    translators: dict[str, convert.Translator] = {}
-    probe = convert.Translator(conv, True, images)
-    wanted = set(probe.inputs())
-    names = Ros2TopicsConfig()
-    written: dict[str, int] = {}
-    skipped: dict[str, int] = {}
-    undecodable = 0
-    with Writer(out, version=9, storage_plugin=StoragePlugin.MCAP) as bag:
-        conns = {}
-        for what in probe.outputs():
-            msgtype, attr = convert.OUTPUTS[what]
-            topic = fully_qualified(namespace, getattr(names, attr))
-            conns[what] = (topic, bag.add_connection(topic, msgtype, typestore=types.store), msgtype)
+    try:
+        bag = Ros2BagWriter(out, images, camera, ros_distro, namespace, base_frame, camera_frame)
+    except FileExistsError:
+        raise SystemExit(f"--out {out}: exists (a rosbag2 folder is written new)") from None
+    try:
         for rec in read_messages(recording):
-            topic = keys.topic_for_key(rec.key)
-            if topic is None or topic.name not in wanted:
-                continue
-            cam = rec.key.split("/")[2]
-            if camera and cam != camera:
-                continue
-            try:
-                msg = codec.decode(rec.payload, topic.message)
-            except DecodeError:
-                undecodable += 1
-                continue
-            tr = translators.setdefault(cam, convert.Translator(conv, True, images))
-            sends, skips = tr.feed(topic.name, msg)
-            for reason, n in skips.items():
-                skipped[reason] = skipped.get(reason, 0) + n
-            for what, ros_msg in sends:
-                name, conn, msgtype = conns[what]
-                bag.write(conn, rec.log_ns, types.serialize(ros_msg, msgtype))
-                written[name] = written.get(name, 0) + 1
-    return {"written": written, "skipped": skipped, "undecodable": undecodable}
+            bag.feed(rec.key, rec.payload, rec.log_ns)
+    finally:
+        bag.close()
+    return bag.counts()
 
 
 def run(args: argparse.Namespace) -> int:

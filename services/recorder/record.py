@@ -70,6 +70,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--foxglove", action="store_true", help="also write Foxglove image, annotation and 3D scene channels"
     )
     p.add_argument(
+        "--ros2",
+        type=Path,
+        default=None,
+        metavar="BAG",
+        help="also write a rosbag2 folder BAG (MCAP storage, CDR) of what the ROS 2 bridge publishes "
+        "(grasps, fruits, tf), as pomona export-ros2 does; complete once the recorder stops",
+    )
+    p.add_argument(
         "--summary-json", type=Path, default=None, help='write {"channels": {key: n}, "missed": n}'
     )
 
@@ -168,6 +176,7 @@ class Recorder:
         max_seconds: float = 0.0,
         metadata: dict[str, dict[str, str]] | None = None,
         foxglove: bool = False,
+        ros2_bag: Path | None = None,
     ) -> None:
         self.bus = bus
         self.out = Path(out)
@@ -199,6 +208,11 @@ class Recorder:
             from services.recorder.foxglove import FoxgloveDeriver
 
             self._foxglove = FoxgloveDeriver()
+        self._ros2 = None
+        if ros2_bag is not None:
+            from services.recorder.export_ros2 import Ros2BagWriter
+
+            self._ros2 = Ros2BagWriter(Path(ros2_bag))  # FileExistsError (an OSError) when it exists
         self._thread = threading.Thread(target=self._write_loop, name="mcap-writer", daemon=True)
         self._handle = None
 
@@ -308,6 +322,8 @@ class Recorder:
         self.channels[key] += 1
         if self._foxglove is not None and topic is not None:
             self._foxglove.feed(topic, payload, log_ns)
+        if self._ros2 is not None:
+            self._ros2.feed(key, payload, log_ns)
 
     def stop(self) -> None:
         if self._handle is not None:
@@ -315,6 +331,8 @@ class Recorder:
             self._handle = None
         self._queue.put(None)
         self._thread.join()
+        if self._ros2 is not None:
+            self._ros2.close()
         if self._writer is not None and not self.failed.is_set():
             try:
                 self._writer.finish()
@@ -342,6 +360,10 @@ class Recorder:
             lines.append(
                 f"Foxglove messages derived: {self._foxglove.written} ({self._foxglove.bad} undecodable)"
             )
+        if self._ros2 is not None:
+            c = self._ros2.counts()
+            per_topic = ", ".join(f"{t} {n}" for t, n in sorted(c["written"].items())) or "nothing"
+            lines.append(f"ROS 2 bag {self._ros2.out}: {per_topic}")
         if self.dropped_behind:
             lines.append(f"dropped by the recorder (writer behind): {self.dropped_behind}")
         if self.error is not None:
@@ -371,7 +393,9 @@ def run(args: argparse.Namespace) -> int:
     if bus is None:
         return 2
     try:
-        rec = Recorder(bus, args.out, args.key, args.max_bytes, args.max_seconds, metadata, args.foxglove)
+        rec = Recorder(
+            bus, args.out, args.key, args.max_bytes, args.max_seconds, metadata, args.foxglove, args.ros2
+        )
         rec.start()
     except OSError as exc:
         print(f"pomona record: {args.out}: {exc.strerror or exc}", file=sys.stderr)
