@@ -453,6 +453,60 @@ def test_real_services_work_under_the_hardened_router(net, tmp_path):
             log.close()
 
 
+def test_the_ros2_bridge_publishes_under_the_hardened_router_and_a_rogue_cannot(net, tmp_path):
+    """The real bridge (in this process, on its hardened config) turns grasp estimation's GraspPoses into
+    PoseArrays on rmw_zenoh's key, and its ROS graph tokens get through; a certified service that is not
+    the bridge can neither put on a ROS topic nor announce itself as the bridge's node."""
+    from services.ros2_bridge import convert
+    from services.ros2_bridge import keys as rk
+    from services.ros2_bridge.config import Ros2BridgeConfig
+    from services.ros2_bridge.service import Ros2Bridge
+    from services.runtime.config import CommonConfig, IdentityConfig
+
+    observer = net.bus("operator")
+    arrays, live = Inbox(), set()
+    observer.subscribe(rk.topic_key_any_hash(0, "/pomona/grasps", convert.POSE_ARRAY), arrays)
+    observer.watch_liveliness(
+        f"{rk.ADMIN_SPACE}/0/**", lambda key, alive: live.add(key) if alive else live.discard(key)
+    )
+    bus_cfg = BusConfig(config_file=str(localize("ros2_bridge", net.tls_dir, net.port, tmp_path)))
+    cfg = Ros2BridgeConfig(
+        common=CommonConfig(identity=IdentityConfig(robot=ROBOT, camera=CAMERA, instance="b0"), bus=bus_cfg)
+    )
+    bridge = Ros2Bridge(cfg)
+    runner = threading.Thread(target=bridge.run, daemon=True)
+    runner.start()
+    rogue = net.bus("grasp_estimation")
+    try:
+        deadline = time.monotonic() + 30
+        while not any(k.endswith("/NN/%/%/pomona_bridge") for k in live):
+            assert time.monotonic() < deadline, f"the bridge's node token never got through: {live}"
+            time.sleep(0.1)
+        key = next(k for k in live if "/MP/" in k and "%pomona%grasps" in k)
+        data_key = rk.topic_key(0, "/pomona/grasps", convert.POSE_ARRAY, key.split("/")[-2])
+        fake_token = rogue.declare_token(f"{rk.ADMIN_SPACE}/0/{'ab' * 16}/0/0/NN/%/%/pomona_bridge")
+        for i in range(3):
+            rogue.session.put(data_key, b"rogue-" + bytes([i]))
+        frame_id = 0
+        while not arrays.items:
+            rogue.put(keys.GRASPS, keys.GRASPS.key(ROBOT, CAMERA), codec.encode(fresh_grasps(frame_id)))
+            frame_id += 1
+            assert time.monotonic() < deadline, "no PoseArray through the hardened router"
+            time.sleep(0.2)
+        for i in range(3, 6):
+            rogue.session.put(data_key, b"rogue-" + bytes([i]))
+        time.sleep(0.5)  # the rogue's later puts, given the time the allowed ones took
+        got = arrays.payloads()
+        assert not [p for p in got if p.startswith(b"rogue-")], "a rogue's ROS 2 sample got through"
+        pa = convert.RosTypes("jazzy").deserialize(got[0], convert.POSE_ARRAY)
+        assert len(pa.poses) == 1
+        assert not [k for k in live if "/abababab" in k], "a rogue announced itself as the bridge"
+        fake_token.close()
+    finally:
+        bridge.stop()
+        runner.join(10)
+
+
 # -- static checks (no sessions) -----------------------------------------------------------------------
 
 

@@ -5,7 +5,7 @@
 #
 # OUT_DIR gets ca.crt, and for each router and each service a <name>.crt / <name>.key pair whose
 # certificate common name is the name the router's access control matches (camera_ingest,
-# recognition, ..., pose_consumer, arm_controller; "operator" for the tools: subscribe, and re-arm). The
+# recognition, ..., pose_consumer, arm_controller, ros2_bridge; "operator" for the tools: subscribe, and re-arm). The
 # harvester box's router certificate (router.crt, common name pomona-router) is valid for localhost,
 # 127.0.0.1 and every ROUTER_NAME (DNS names or IPv4 addresses under which the other box reaches it);
 # a second box's router gets its own (router-remote.crt, common name pomona-router-remote).
@@ -50,8 +50,8 @@ issue router pomona-router "$sans"
 # A second box's router (router-remote.json5) has its own key: its services reach it on localhost.
 issue router-remote pomona-router-remote "DNS:localhost,IP:127.0.0.1"
 # Client certificates still carry a SAN: rustls rejects certificates without one.
-for svc in camera_ingest recognition cloud_processing grasp_estimation pose_consumer arm_controller operator; do
+for svc in camera_ingest recognition cloud_processing grasp_estimation pose_consumer arm_controller ros2_bridge operator; do
   issue "$svc" "$svc" "DNS:$(echo "$svc" | tr _ -).pomona"
 done
 chmod 644 ./*.crt
-echo "certificates in $out: ca.crt, router, router-remote, camera_ingest ... arm_controller, operator"
+echo "certificates in $out: ca.crt, router, router-remote, camera_ingest ... arm_controller, ros2_bridge, operator"
