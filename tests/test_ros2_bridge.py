@@ -300,3 +300,21 @@ def test_a_static_camera_mount_goes_out_once_per_change(types):
     clouds.T_base_camera[0, 3] = 0.01  # re-mounted
     ((what, msg),) = tr.feed("clouds", clouds)[0]
     assert what == "tf_static" and msg.transforms[0].transform.translation.x == 0.01
+
+
+def test_the_rviz_config_shows_the_bridges_topics():
+    import yaml
+
+    from services.runtime.paths import REPO_ROOT as REPO
+
+    rviz = yaml.safe_load((REPO / "deploy" / "ros2" / "pomona.rviz").read_text())
+    cfg = Ros2BridgeConfig()
+    manager = rviz["Visualization Manager"]
+    assert manager["Global Options"]["Fixed Frame"] == cfg.base_frame
+    topics = {d["Class"].split("/")[-1]: d.get("Topic", {}).get("Value") for d in manager["Displays"]}
+    assert topics["PoseArray"] == rk.fully_qualified(cfg.namespace, cfg.topics.grasps)
+    assert topics["MarkerArray"] == rk.fully_qualified(cfg.namespace, cfg.topics.fruits)
+    assert topics["Image"] == rk.fully_qualified(cfg.namespace, cfg.topics.color_image)
+    assert "TF" in topics
+    ns = next(d for d in manager["Displays"] if d["Class"].endswith("MarkerArray"))["Namespaces"]
+    assert set(ns) == {convert.FRUIT_NS, convert.LABEL_NS}
