@@ -276,8 +276,8 @@ def test_without_rclpy_the_dds_transport_says_what_to_install(monkeypatch, capsy
     monkeypatch.setattr(
         importlib.util, "find_spec", lambda name, *a: None if name == "rclpy" else real(name, *a)
     )
-    assert dds.rclpy_missing() == dds.INSTALL_HINT and "pomona[ros2]" in dds.INSTALL_HINT
-    with pytest.raises(dds.Ros2UnavailableError, match=r"pip install 'pomona\[ros2\]'"):
+    assert dds.rclpy_missing() == dds.INSTALL_HINT and "pip install -e '.[ros2]'" in dds.INSTALL_HINT
+    with pytest.raises(dds.Ros2UnavailableError, match=r"pip install -e '\.\[ros2\]'"):
         _bridge(FakeHub(), transport="rclpy")
     from services.launcher import up
 
@@ -285,7 +285,7 @@ def test_without_rclpy_the_dds_transport_says_what_to_install(monkeypatch, capsy
     up.add_arguments(parser)
     assert up.run(parser.parse_args(["--ros2", "dds", "--frames", "1"])) == 2  # nothing started
     (line,) = capsys.readouterr().err.splitlines()
-    assert line.startswith("pomona up --ros2 dds: ") and "pomona[ros2]" in line
+    assert line.startswith("pomona up --ros2 dds: ") and "[ros2]" in line
     assert parser.parse_args(["--ros2"]).ros2 == "zenoh"  # the default stays rmw_zenoh
 
 
@@ -318,3 +318,40 @@ def test_the_rviz_config_shows_the_bridges_topics():
     assert "TF" in topics
     ns = next(d for d in manager["Displays"] if d["Class"].endswith("MarkerArray"))["Namespaces"]
     assert set(ns) == {convert.FRUIT_NS, convert.LABEL_NS}
+
+
+@pytest.mark.skipif(
+    __import__("importlib").util.find_spec("rclpy") is None, reason="ROS 2's rclpy is not installed"
+)
+def test_without_tf2_msgs_the_rclpy_bridge_sends_the_rest_and_counts_each_tf(monkeypatch):
+    from services.ros2_bridge import dds
+
+    real = dds.message_class
+
+    def no_tf2(msgtype):
+        if msgtype.startswith("tf2_msgs/"):
+            raise dds.Ros2UnavailableError("ROS 2 message package tf2_msgs is not installed")
+        return real(msgtype)
+
+    monkeypatch.setattr(dds, "message_class", no_tf2)
+    from tests.integration.test_ros2_dds import LOOPBACK_ONLY
+
+    for k, v in LOOPBACK_ONLY.items():
+        monkeypatch.setenv(k, v)
+    hub = FakeHub()
+    bridge = _bridge(hub, transport="rclpy", domain_id=200)
+    try:
+        assert set(bridge.pubs) == {"grasps", "fruits"} and bridge.unavailable == {"tf_static"}
+        clouds = samples()["FruitClouds"]
+        clouds.T_base_camera = np.eye(4)
+        FakeBus(hub).put(
+            keys.CLOUDS, keys.CLOUDS.worker_key("harvester1", "cam0", "g1"), codec.encode(clouds)
+        )
+        FakeBus(hub).put(keys.GRASPS, keys.GRASPS.key("harvester1", "cam0"), codec.encode(_grasp_poses()))
+        bridge.step()
+    finally:
+        bridge.close()
+    reg = bridge.metrics.registry
+    labels = {"service": "ros2_bridge", "instance": "b1"}
+    assert reg.get_sample_value("pomona_ros2_skipped_total", {**labels, "reason": "type_unavailable"}) == 1
+    assert reg.get_sample_value("pomona_ros2_published_total", {**labels, "ros_topic": "/pomona/grasps"}) == 1

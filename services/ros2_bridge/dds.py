@@ -24,8 +24,8 @@ from services.ros2_bridge import keys as rk
 from services.ros2_bridge.convert import RosTypes
 
 INSTALL_HINT = (
-    "ROS 2's rclpy is not installed: pip install 'pomona[ros2]' (ROS 2 Kilted's wheels: rclpy, Fast DDS, "
-    "the message packages), then deploy/ros2/build_tf2_msgs.sh for /tf"
+    "ROS 2's rclpy is not installed: pip install -e '.[ros2]' in Pomona's folder (the ros2 extra: ROS 2 "
+    "Kilted's wheels, rclpy and Fast DDS), then deploy/ros2/build_tf2_msgs.sh .venv for /tf"
 )
 
 
@@ -65,7 +65,7 @@ def message_class(msgtype: str):
     try:
         return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
     except (ImportError, AttributeError):
-        hint = "deploy/ros2/build_tf2_msgs.sh" if pkg == "tf2_msgs" else "pip install 'pomona[ros2]'"
+        hint = "deploy/ros2/build_tf2_msgs.sh .venv" if pkg == "tf2_msgs" else "pip install -e '.[ros2]'"
         raise Ros2UnavailableError(f"ROS 2 message package {pkg} is not installed ({hint})") from None
 
 

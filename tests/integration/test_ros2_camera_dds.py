@@ -48,7 +48,9 @@ def run_on_a_ros_camera(tmp_path, frames: int, compressed: bool):
     )
     port = free_port()
     summary = tmp_path / "summary.json"
-    sets = [f"camera_ingest.ros2.domain_id={domain}"]
+    # The camera's stamps are what the frames are matched by: trusted however late a loaded box delivers
+    # them (the arrival-time fallback is tests/test_ros2_source.py's).
+    sets = [f"camera_ingest.ros2.domain_id={domain}", "camera_ingest.ros2.max_stamp_age_s=600"]
     if compressed:
         sets += [
             "camera_ingest.ros2.color_compressed=true",

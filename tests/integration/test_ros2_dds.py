@@ -41,10 +41,16 @@ def test_domain() -> int:
 test_domain.__test__ = False
 
 
+LOOPBACK_ONLY = {
+    # Discovery on this host only; and Fast DDS through shared memory alone: with UDP even a localhost
+    # participant joins its multicast group on every interface (an IGMP report went out on eth0 here).
+    "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+    "FASTDDS_BUILTIN_TRANSPORTS": "SHM",
+}
+
+
 def dds_env(domain_id: int) -> dict[str, str]:
-    env = rclpy_env(child_env(), domain_id)
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # discovery on the loopback only
-    return env
+    return rclpy_env(child_env(), domain_id) | LOOPBACK_ONLY
 
 
 class RosSubscriber:
@@ -120,8 +126,7 @@ def test_the_rclpy_bridge_reaches_a_real_ros2_subscriber(router_endpoint, tmp_pa
 
     domain = test_domain()
     sub = RosSubscriber(tmp_path, domain)
-    env = child_env()
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env = child_env() | LOOPBACK_ONLY
     bridge, note = start_bridge(
         router_endpoint,
         tmp_path / "bridge.log",
@@ -215,8 +220,7 @@ def test_pomona_up_ros2_dds_to_a_real_subscriber(tmp_path):
     sub = RosSubscriber(tmp_path, domain)
     port = free_port()
     frames = 8
-    env = child_env()
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env = child_env() | LOOPBACK_ONLY
     up = subprocess.Popen(
         [
             sys.executable,
