@@ -1,4 +1,6 @@
-"""``ros2_bridge``: Pomona's results as ROS 2 topics on the same Zenoh, as rmw_zenoh speaks them.
+"""``ros2_bridge``: Pomona's results as ROS 2 topics: on the same Zenoh as rmw_zenoh speaks them
+(``transport = "zenoh"``, below), or as a real rclpy node through the installed RMW, DDS
+(``transport = "rclpy"``, ``dds.py``: the same messages and CDR, ``/tf_static`` transient local).
 
 An observer (like the monitor): it only listens to the Pomona bus and re-publishes in ROS 2's form; no
 stage waits for it. A ROS 2 node running ``RMW_IMPLEMENTATION=rmw_zenoh_cpp`` against the same Zenoh
