@@ -447,13 +447,13 @@ def run(args: argparse.Namespace) -> int:
     if args.print_units and not args.box:
         print("pomona up: --print-units needs --box", file=sys.stderr)
         return 2
+    from services.ros2_bridge.dds import rclpy_missing
+
     for wants_rclpy, flag in (
         (args.ros2 == "dds", "--ros2 dds"),
         (args.source == "ros2-dds", "--source ros2-dds"),
     ):
-        from services.ros2_bridge.dds import rclpy_missing
-
-        if wants_rclpy and rclpy_missing():
+        if wants_rclpy and rclpy_missing():  # one line, before anything starts
             print(f"pomona up {flag}: {rclpy_missing()}", file=sys.stderr)
             return 2
     if args.box:

@@ -141,10 +141,16 @@ def test_the_rclpy_bridge_reaches_a_real_ros2_subscriber(router_endpoint, tmp_pa
     bus = open_bus(BusConfig(connect=[router_endpoint]))
     try:
         assert "rclpy" in note
+        # The node's name and its publishers are discovered separately: wait for both.
         sub.wait(
-            lambda _: sub.graph().get("grasps") == 1 and sub.graph().get("fruits") == 1, 60, "the bridge"
+            lambda _: (
+                (g := sub.graph()).get("grasps") == 1
+                and g.get("fruits") == 1
+                and "pomona_bridge" in g.get("nodes", [])
+            ),
+            60,
+            "the bridge's node and publishers",
         )
-        assert "pomona_bridge" in sub.graph()["nodes"]
         # The camera mounting, before any subscriber that joins later: /tf_static is transient local.
         from tests.proto_samples import samples
 
