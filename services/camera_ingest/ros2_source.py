@@ -4,9 +4,11 @@ the RealSense ROS driver publishes), paired by stamp; over rmw_zenoh keys on the
 
 zenoh: subscribes to each topic under any type hash (``<domain>/<topic>/<type>/*``, so a Humble
 publisher's ``TypeHashNotSupported`` matches too). rclpy: a node of its own that takes the serialised
-messages (best effort by default: it matches a reliable or a best-effort camera). Either way the CDR is
-decoded with ``rosbags``. Colour ``rgb8`` or ``bgr8``, or a ``sensor_msgs/CompressedImage`` (jpeg or
-png, image_transport's ``.../image_raw/compressed``) with ``color_compressed``; depth ``16UC1`` (millimetres) or ``32FC1`` (metres, stored as millimetres). A colour and a depth image
+messages (reliable by default, as realsense2_camera publishes; a publisher whose QoS cannot match is
+counted as ``incompatible_qos``). Either way the CDR is decoded with ``rosbags``. Colour ``rgb8`` or
+``bgr8``, or a ``sensor_msgs/CompressedImage`` (jpeg or png, image_transport's
+``.../image_raw/compressed``) with ``color_compressed``; depth ``16UC1`` (millimetres) or ``32FC1``
+(metres, stored as millimetres). A colour and a depth image
 whose stamps lie within ``pair_tolerance_s`` make a frame; ``read()`` hands on the newest pair (older
 unread pairs are superseded, as a busy camera loop would drop them). A message that cannot be used
 (unknown encoding, a size that does not add up, a lens model Pomona cannot undistort) is counted by

@@ -45,9 +45,8 @@ class Ros2Bridge(Service):
 
             self.node = dds.RclpyNode(self.types, c.domain_id, c.namespace, c.node_name)
             log.info(
-                "ros2: node %s%s on %s, domain %d",
-                self.node.namespace,
-                c.node_name,
+                "ros2: node %s on %s, domain %d",
+                self.node.node.get_fully_qualified_name(),
                 self.node.rmw,
                 c.domain_id,
             )

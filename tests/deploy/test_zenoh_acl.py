@@ -479,10 +479,17 @@ def test_the_ros2_bridge_publishes_under_the_hardened_router_and_a_rogue_cannot(
     rogue = net.bus("grasp_estimation")
     try:
         deadline = time.monotonic() + 30
-        while not any(k.endswith("/NN/%/%/pomona_bridge") for k in live):
-            assert time.monotonic() < deadline, f"the bridge's node token never got through: {live}"
+
+        def grasps_token():  # the node's token and its PoseArray publisher's (declared one after the other)
+            node = any(k.endswith("/NN/%/%/pomona_bridge") for k in live)
+            return (
+                next((k for k in list(live) if "/MP/" in k and "%pomona%grasps" in k), None) if node else None
+            )
+
+        while grasps_token() is None:
+            assert time.monotonic() < deadline, f"the bridge's tokens never got through: {live}"
             time.sleep(0.1)
-        key = next(k for k in live if "/MP/" in k and "%pomona%grasps" in k)
+        key = grasps_token()
         data_key = rk.topic_key(0, "/pomona/grasps", convert.POSE_ARRAY, key.split("/")[-2])
         fake_token = rogue.declare_token(f"{rk.ADMIN_SPACE}/0/{'ab' * 16}/0/0/NN/%/%/pomona_bridge")
         for i in range(3):
