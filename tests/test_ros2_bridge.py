@@ -258,3 +258,100 @@ def test_tokens_while_running_and_images_when_asked(types):
         "h1/pomona/color/camera_info",
         "h1/pomona/aligned_depth/image_raw",
     }
+
+
+def test_the_zenoh_transport_refuses_distributions_without_type_hashes():
+    with pytest.raises(ValueError, match=r"humble.*no type hashes"):
+        _bridge(FakeHub(), ros_distro="humble")
+    with pytest.raises(ValueError, match="transport 'ddsx'"):
+        _bridge(FakeHub(), transport="ddsx")
+
+
+def test_without_rclpy_the_dds_transport_says_what_to_install(monkeypatch, capsys):
+    import importlib.util
+
+    from services.ros2_bridge import dds
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "rclpy" else real(name, *a)
+    )
+    assert dds.rclpy_missing() == dds.INSTALL_HINT and "pip install -e '.[ros2]'" in dds.INSTALL_HINT
+    with pytest.raises(dds.Ros2UnavailableError, match=r"pip install -e '\.\[ros2\]'"):
+        _bridge(FakeHub(), transport="rclpy")
+    from services.launcher import up
+
+    parser = __import__("argparse").ArgumentParser()
+    up.add_arguments(parser)
+    assert up.run(parser.parse_args(["--ros2", "dds", "--frames", "1"])) == 2  # nothing started
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith("pomona up --ros2 dds: ") and "[ros2]" in line
+    assert parser.parse_args(["--ros2"]).ros2 == "zenoh"  # the default stays rmw_zenoh
+
+
+def test_a_static_camera_mount_goes_out_once_per_change(types):
+    tr = convert.Translator(convert.Converter(types), publish_tf=True, static_tf=True)
+    assert "tf_static" in tr.outputs() and "tf" not in tr.outputs()
+    clouds = samples()["FruitClouds"]
+    clouds.T_base_camera = np.eye(4)
+    sends = [tr.feed("clouds", clouds)[0] for _ in range(3)]
+    assert [[w for w, _ in s] for s in sends] == [["tf_static"], [], []]
+    clouds.T_base_camera = np.eye(4)
+    clouds.T_base_camera[0, 3] = 0.01  # re-mounted
+    ((what, msg),) = tr.feed("clouds", clouds)[0]
+    assert what == "tf_static" and msg.transforms[0].transform.translation.x == 0.01
+
+
+def test_the_rviz_config_shows_the_bridges_topics():
+    import yaml
+
+    from services.runtime.paths import REPO_ROOT as REPO
+
+    rviz = yaml.safe_load((REPO / "deploy" / "ros2" / "pomona.rviz").read_text())
+    cfg = Ros2BridgeConfig()
+    manager = rviz["Visualization Manager"]
+    assert manager["Global Options"]["Fixed Frame"] == cfg.base_frame
+    topics = {d["Class"].split("/")[-1]: d.get("Topic", {}).get("Value") for d in manager["Displays"]}
+    assert topics["PoseArray"] == rk.fully_qualified(cfg.namespace, cfg.topics.grasps)
+    assert topics["MarkerArray"] == rk.fully_qualified(cfg.namespace, cfg.topics.fruits)
+    assert topics["Image"] == rk.fully_qualified(cfg.namespace, cfg.topics.color_image)
+    assert "TF" in topics
+    ns = next(d for d in manager["Displays"] if d["Class"].endswith("MarkerArray"))["Namespaces"]
+    assert set(ns) == {convert.FRUIT_NS, convert.LABEL_NS}
+
+
+@pytest.mark.skipif(
+    __import__("importlib").util.find_spec("rclpy") is None, reason="ROS 2's rclpy is not installed"
+)
+def test_without_tf2_msgs_the_rclpy_bridge_sends_the_rest_and_counts_each_tf(monkeypatch):
+    from services.ros2_bridge import dds
+
+    real = dds.message_class
+
+    def no_tf2(msgtype):
+        if msgtype.startswith("tf2_msgs/"):
+            raise dds.Ros2UnavailableError("ROS 2 message package tf2_msgs is not installed")
+        return real(msgtype)
+
+    monkeypatch.setattr(dds, "message_class", no_tf2)
+    from tests.integration.test_ros2_dds import LOOPBACK_ONLY
+
+    for k, v in LOOPBACK_ONLY.items():
+        monkeypatch.setenv(k, v)
+    hub = FakeHub()
+    bridge = _bridge(hub, transport="rclpy", domain_id=200)
+    try:
+        assert set(bridge.pubs) == {"grasps", "fruits"} and bridge.unavailable == {"tf_static"}
+        clouds = samples()["FruitClouds"]
+        clouds.T_base_camera = np.eye(4)
+        FakeBus(hub).put(
+            keys.CLOUDS, keys.CLOUDS.worker_key("harvester1", "cam0", "g1"), codec.encode(clouds)
+        )
+        FakeBus(hub).put(keys.GRASPS, keys.GRASPS.key("harvester1", "cam0"), codec.encode(_grasp_poses()))
+        bridge.step()
+    finally:
+        bridge.close()
+    reg = bridge.metrics.registry
+    labels = {"service": "ros2_bridge", "instance": "b1"}
+    assert reg.get_sample_value("pomona_ros2_skipped_total", {**labels, "reason": "type_unavailable"}) == 1
+    assert reg.get_sample_value("pomona_ros2_published_total", {**labels, "ros_topic": "/pomona/grasps"}) == 1

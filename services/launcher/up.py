@@ -77,7 +77,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--source",
         default=None,
-        help="camera source: synthetic, folder, realsense, ros2, or a FILE.mcap recording to re-process",
+        help="camera source: synthetic, folder, realsense, ros2 (a ROS 2 camera on rmw_zenoh keys), ros2-dds "
+        "(the same through rclpy: DDS), or a FILE.mcap recording to re-process",
     )
     p.add_argument(
         "--scene",
@@ -89,8 +90,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-monitor", action="store_true", help="do not start the monitor web page")
     p.add_argument(
         "--ros2",
-        action="store_true",
-        help="also start the ROS 2 bridge: grasps, fruits, tf on rmw_zenoh keys",
+        nargs="?",
+        const="zenoh",
+        choices=("zenoh", "dds"),
+        default=None,
+        help="also start the ROS 2 bridge: grasps, fruits, tf; zenoh (default: rmw_zenoh keys on this "
+        "router, no ROS install) or dds (a real rclpy node through the installed RMW: the ros2 extra)",
     )
     p.add_argument(
         "--ros2-domain", type=int, default=None, help="ROS domain of --ros2 (default $ROS_DOMAIN_ID, else 0)"
@@ -385,6 +390,8 @@ def source_sets(source: str) -> list[str]:
         if not Path(source).is_file():
             raise SystemExit(f"--source {source}: no such recording")
         return ['source="mcap"', f'mcap.path="{Path(source).resolve()}"']
+    if source == "ros2-dds":  # a ROS 2 camera through rclpy and the installed RMW (the ros2 extra)
+        return ['source="ros2"', 'ros2.transport="rclpy"']
     return [f'source="{source}"']
 
 
@@ -440,6 +447,15 @@ def run(args: argparse.Namespace) -> int:
     if args.print_units and not args.box:
         print("pomona up: --print-units needs --box", file=sys.stderr)
         return 2
+    from services.ros2_bridge.dds import rclpy_missing
+
+    for wants_rclpy, flag in (
+        (args.ros2 == "dds", "--ros2 dds"),
+        (args.source == "ros2-dds", "--source ros2-dds"),
+    ):
+        if wants_rclpy and rclpy_missing():  # one line, before anything starts
+            print(f"pomona up {flag}: {rclpy_missing()}", file=sys.stderr)
+            return 2
     if args.box:
         try:
             apply_box(opts, args.box)
@@ -508,7 +524,8 @@ def run(args: argparse.Namespace) -> int:
             )
             print(note, flush=True)
         if args.ros2:  # an observer, like the monitor (docs/ros2.md)
-            bridge, note = start_with_pipeline(pipe, args.ros2_domain)
+            transport = "rclpy" if args.ros2 == "dds" else "zenoh"
+            bridge, note = start_with_pipeline(pipe, args.ros2_domain, transport)
             print(note, flush=True)
         obs = Observer(pipe.endpoint, opts.robot, opts.camera_names()[0], cameras=opts.camera_names())
         want = expected_instances(opts)
