@@ -146,17 +146,24 @@ def test_the_service_rejects_each_refused_command_counted_and_picks_nothing():
         cases = [
             (cmd(1, age_s=3600.0), KEY, "stale"),
             (cmd(2, epoch=0), KEY, "unknown_commander"),
-            (cmd(3, camera="cam1"), KEY, "foreign"),
             (cmd(4, T_base_grasp=pose((3.0, 0.0, 1.0))), KEY, "out_of_workspace"),
             (cmd(5, T_base_grasp=pose() * 2.0), KEY, "bad_rotation"),
         ]
         for c, key, _ in cases:
             hub.deliver(key, codec.encode(c))
             svc.step()
+        # Another camera's header on this arm's key never reaches the gate: the subscription refuses a
+        # header that is not its key's own (bad_input, issue 30), and nothing is answered on its behalf.
+        hub.deliver(KEY, codec.encode(cmd(3, camera="cam1")))
+        svc.step()
         got = [(s.command_id, s.state, s.reason) for s in statuses]
         assert got == [(c.command_id, "rejected", why) for c, _, why in cases]
         for _, _, why in cases:
             assert dropped(svc, why) == 1
+        bad = svc.metrics.registry.get_sample_value(
+            "pomona_bad_messages_total", {"service": svc.name, "instance": svc.instance, "reason": "bad_input"}
+        )
+        assert bad == 1
         assert arm.picks == []
     finally:
         svc.close()
