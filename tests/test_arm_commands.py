@@ -161,7 +161,8 @@ def test_the_service_rejects_each_refused_command_counted_and_picks_nothing():
         for _, _, why in cases:
             assert dropped(svc, why) == 1
         bad = svc.metrics.registry.get_sample_value(
-            "pomona_bad_messages_total", {"service": svc.name, "instance": svc.instance, "reason": "bad_input"}
+            "pomona_bad_messages_total",
+            {"service": svc.name, "instance": svc.instance, "reason": "bad_input"},
         )
         assert bad == 1
         assert arm.picks == []

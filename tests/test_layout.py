@@ -140,3 +140,13 @@ def test_pipeline_runs_without_torch(tmp_path):
     assert r.returncode == 0, (
         f"pomona up --frames 5 failed without torch:\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}"
     )
+
+
+def test_the_import_contracts_hold():
+    """pyproject.toml's [tool.importlinter] contracts: torch only in exporters, proto below services, the
+    stages independent, and no import cycle between files or folders."""
+    lint = Path(sys.executable).with_name("lint-imports")
+    if not lint.exists():
+        pytest.skip("import-linter is not installed (pip install -e '.[dev]')")
+    r = subprocess.run([str(lint), "--no-cache"], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-2000:]

@@ -145,7 +145,7 @@ class Ros2Source:
     by default a Zenoh session of ``bus_cfg``."""
 
     def __init__(self, cfg: Ros2SourceConfig, bus_cfg=None, bus=None) -> None:
-        from services.camera_ingest.sources import SourceError
+        from services.camera_ingest.frames import SourceError
         from services.ros2_bridge import keys as rk
         from services.ros2_bridge.convert import RosTypes
 
@@ -278,7 +278,7 @@ class Ros2Source:
                 self.unpaired += 1
 
     def read(self):
-        from services.camera_ingest.sources import MissedFrameError, RawFrame
+        from services.camera_ingest.frames import MissedFrameError, RawFrame
 
         deadline = time.monotonic() + self.cfg.timeout_s
         with self._cv:

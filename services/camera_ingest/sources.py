@@ -8,28 +8,15 @@ import json
 import logging
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
 
 import numpy as np
 
 from proto.v1 import messages as m
 from services.camera_ingest.config import FolderSourceConfig, RealSenseSourceConfig, SyntheticSourceConfig
+from services.camera_ingest.frames import MissedFrameError, RawFrame, Source, SourceError
 
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class RawFrame:
-    color: np.ndarray  # (H, W, 3) uint8 RGB
-    depth: np.ndarray  # (H, W) uint16, aligned to colour; 0 = no reading
-    depth_scale_m: float
-    intrinsics: m.CameraIntrinsics
-    stamp_ns: int  # capture time: when the image exists (sensor timestamp, end of rendering)
-    T_base_camera: np.ndarray | None = None  # (4, 4) the camera's pose at capture when the source knows it
-    truth: m.SimTruth | None = None  # simulation only (header filled in by the service)
-    source_s: float = 0.0  # time the source spent making the image (rendering, decoding), before stamp_ns
 
 
 def rendered_frame(f, camera, stamp_ns: int, **extra) -> RawFrame:
@@ -37,19 +24,6 @@ def rendered_frame(f, camera, stamp_ns: int, **extra) -> RawFrame:
     c = camera
     intrinsics = m.CameraIntrinsics(fx=c.fx, fy=c.fy, cx=c.cx, cy=c.cy, width=c.width, height=c.height)
     return RawFrame(f.color, f.depth_mm, 0.001, intrinsics, stamp_ns, **extra)
-
-
-class Source(Protocol):
-    def read(self) -> RawFrame | None: ...
-    def close(self) -> None: ...
-
-
-class SourceError(ValueError):
-    pass
-
-
-class MissedFrameError(Exception):
-    """No frame this time, but the source is not exhausted (the camera loop counts it and reads on)."""
 
 
 def synthetic_scene(cfg: SyntheticSourceConfig):

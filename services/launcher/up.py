@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -35,8 +36,26 @@ from services.launcher.pipeline import (
 )
 from services.launcher.supervisor import RestartPolicy, Supervisor
 from services.monitor.launch import start_monitor, stop_child
-from services.ros2_bridge.launch import start_with_pipeline
+from services.ros2_bridge.launch import default_domain, start_bridge
 from services.runtime.metrics import BUDGET_S, restarts_counter
+
+
+def start_ros2_bridge(pipe, domain_id: int | None, transport: str = "zenoh") -> tuple[subprocess.Popen, str]:
+    """The bridge on ``pomona up``'s router, with its identity, log folder and /metrics port (the
+    description's, plus --metrics-offset)."""
+    o = pipe.opts
+    port = graph().observer("ros2_bridge").metrics_port + o.metrics_offset
+    return start_bridge(
+        pipe.endpoint,
+        o.log_dir / "ros2_bridge-0.log",
+        REPO,
+        pipe.env,
+        o.robot,
+        o.camera,
+        default_domain() if domain_id is None else domain_id,
+        port,
+        transport=transport,
+    )
 
 
 def add_common_arguments(p: argparse.ArgumentParser) -> None:
@@ -525,7 +544,7 @@ def run(args: argparse.Namespace) -> int:
             print(note, flush=True)
         if args.ros2:  # an observer, like the monitor (docs/ros2.md)
             transport = "rclpy" if args.ros2 == "dds" else "zenoh"
-            bridge, note = start_with_pipeline(pipe, args.ros2_domain, transport)
+            bridge, note = start_ros2_bridge(pipe, args.ros2_domain, transport)
             print(note, flush=True)
         obs = Observer(pipe.endpoint, opts.robot, opts.camera_names()[0], cameras=opts.camera_names())
         want = expected_instances(opts)

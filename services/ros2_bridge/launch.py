@@ -63,25 +63,3 @@ def start_bridge(
         args, cwd=cwd, env=env, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True
     )
     return proc, f"ROS 2 bridge on domain {domain_id} ({where}; log {log_path})"
-
-
-def start_with_pipeline(
-    pipe, domain_id: int | None, transport: str = "zenoh"
-) -> tuple[subprocess.Popen, str]:
-    """The bridge on ``pomona up``'s router, with its identity, log folder and /metrics port (the
-    description's, plus --metrics-offset)."""
-    from services.launcher.pipeline import REPO, graph
-
-    o = pipe.opts
-    port = graph().observer("ros2_bridge").metrics_port + o.metrics_offset
-    return start_bridge(
-        pipe.endpoint,
-        o.log_dir / "ros2_bridge-0.log",
-        REPO,
-        pipe.env,
-        o.robot,
-        o.camera,
-        default_domain() if domain_id is None else domain_id,
-        port,
-        transport=transport,
-    )
