@@ -43,7 +43,10 @@ pytestmark = pytest.mark.integration
 ROBOT, CAMERA = "harvester1", "cam0"  # the embedded defaults `pomona up` runs with
 RATE_HZ = 5.0
 HOSTILE_IDS = [0, 2**31, 2**53, 2**63 - 1, 10**12]
-RSS_GROWTH_LIMIT_MB = 20.0
+# Two of glibc's ~16 MB heap steps beyond the quiet window's own growth (4 MB on a quiet box, 24.6 MB once on a
+# box also training a network). Unbounded stores grow with the corpus: on this one (20,000 camera names, each
+# with its own stage and reason) they took 48 MB before issue 30. The issue's own bound is +50 MB.
+RSS_GROWTH_LIMIT_MB = 32.0
 REACHED = ("services.pose_consumer", "services.camera_ingest", "services.arm_controller", " router")
 
 
