@@ -206,18 +206,26 @@ def _set_photos(split, which: str) -> dict[str, list[str]]:
 
 
 def val_tally(onnx_path: Path, split, data_root: Path, threads: int = 2, per_set: dict | None = None):
-    """Evaluate an ONNX file on the validation photos of every set of ``split`` (a checkpoint's split dict,
-    or a list of AppleBBCH81 photos) through DasnetModel.detect (low threshold): one Tally over all of them;
+    """Evaluate an ONNX file on the validation photos (held out, less the committed test photos) of every set
+    of ``split`` (a checkpoint's split dict, or a list of AppleBBCH81 photos) through DasnetModel.detect (low threshold): one Tally over all of them;
     ``per_set`` (a dict) receives one Tally per set."""
     from tqdm import tqdm
 
-    from services.offline.datasets import list_yolo_pairs, photo_id, read_rgb, read_yolo_labels
+    from services.offline.datasets import (
+        committed_test_photos,
+        list_yolo_pairs,
+        photo_id,
+        read_rgb,
+        read_yolo_labels,
+    )
     from services.offline.recognition_scoring import Tally
     from services.recognition.model import DasnetModel
 
     model = DasnetModel.load(onnx_path, intra_op_threads=threads, score_threshold=0.05)
     tally = Tally()
-    for set_name, photos in _set_photos(split, "val").items():
+    for set_name, held_out in _set_photos(split, "val").items():
+        # the operating threshold is chosen on the validation photos, never on the committed test photos
+        photos = [p for p in held_out if p not in committed_test_photos(set_name)]
         root = data_root / set_name
         pairs = [
             p for p in list_yolo_pairs(root / "images", root / "labels") if photo_id(p[0].name) in set(photos)
