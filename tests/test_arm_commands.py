@@ -19,7 +19,7 @@ from services.arm_controller.service import ArmControllerService
 from services.runtime.bus import FakeBus, FakeHub
 from services.runtime.config import CommonConfig, IdentityConfig
 from services.runtime.gripper import ArmSpec, is_rigid_transform
-from services.runtime.metrics import FRAMES_DROPPED
+from services.runtime.metrics import BAD_MESSAGES, FRAMES_DROPPED
 
 ROBOT, CAMERA = "harvester1", "cam0"
 KEY = keys.ARM_COMMAND.key(ROBOT, CAMERA)
@@ -161,7 +161,7 @@ def test_the_service_rejects_each_refused_command_counted_and_picks_nothing():
         for _, _, why in cases:
             assert dropped(svc, why) == 1
         bad = svc.metrics.registry.get_sample_value(
-            "pomona_bad_messages_total",
+            BAD_MESSAGES,
             {"service": svc.name, "instance": svc.instance, "reason": "bad_input"},
         )
         assert bad == 1
