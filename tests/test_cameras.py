@@ -11,7 +11,8 @@ import numpy as np
 from proto import codec
 from proto.v1 import keys
 from proto.v1 import messages as m
-from services.launcher.pipeline import PipelineOptions, camera_names, expected_instances, per_camera
+from services.launcher.processes import PipelineOptions, expected_instances
+from services.launcher.stages import camera_names, per_camera
 from services.runtime.bus import FakeBus, FakeHub
 from services.runtime.config import CommonConfig, IdentityConfig
 from services.runtime.service import MAX_CAMERA_SLOTS, Stage, camera_of_key

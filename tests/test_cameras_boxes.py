@@ -6,7 +6,8 @@ from __future__ import annotations
 import pytest
 
 from services.launcher.boxes import BOXES_DIR, BoxFileError, check_deployment, load_box, parse_box
-from services.launcher.pipeline import Pipeline, PipelineOptions, box_of_instance, expected_instances
+from services.launcher.processes import Pipeline, PipelineOptions, expected_instances
+from services.launcher.stages import box_of_instance
 
 
 def test_the_shipped_boxes_run_every_stage_once_per_camera_stage():

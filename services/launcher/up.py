@@ -19,21 +19,10 @@ from pathlib import Path
 
 from proto.v1 import keys
 from services.launcher.boxes import BoxFileError, load_box, systemd_units
-from services.launcher.pipeline import (
-    REPO,
-    Observer,
-    Pipeline,
-    PipelineOptions,
-    StartupError,
-    camera_names,
-    expected_instances,
-    graph,
-    scrape_accounted,
-    services,
-    source,
-    tail,
-    wait_live,
-)
+from services.launcher.observer import Observer, scrape_accounted
+from services.launcher.pipeline import StartupError, wait_live
+from services.launcher.processes import REPO, Pipeline, PipelineOptions, expected_instances, tail
+from services.launcher.stages import camera_names, graph, services, source
 from services.launcher.supervisor import RestartPolicy, Supervisor
 from services.monitor.launch import start_monitor, stop_child
 from services.ros2_bridge.launch import default_domain, start_bridge

@@ -27,7 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from proto.v1 import messages as m
-from services.launcher.pipeline import PipelineOptions, pipeline_running
+from services.launcher.pipeline import pipeline_running
+from services.launcher.processes import PipelineOptions
 from services.launcher.up import add_common_arguments, options_from_args
 from services.runtime.accounting import trail_latency
 from services.runtime.metrics import BUDGET_S, CAMERA_SOURCE_SECONDS, PROCESSING_SECONDS
@@ -212,17 +213,17 @@ def measure(opts: PipelineOptions, frames: int, rate_hz: float, warmup: int) -> 
         camera = pipe.start_camera([f"max_frames={frames}"])
         camera_cpu_first = None  # the camera's CPU when its first frame is out: start-up left out
         deadline = t0 + 60 + frames * 2
-        while sum(obs.ledger.totals().values()) < frames and time.monotonic() < deadline:
-            if camera_cpu_first is None and sum(obs.ledger.totals().values()) >= 1:
+        while sum(obs.first.ledger.totals().values()) < frames and time.monotonic() < deadline:
+            if camera_cpu_first is None and sum(obs.first.ledger.totals().values()) >= 1:
                 camera_cpu_first = proc_stats(camera.proc.pid)[0]
             newest = obs.newest_life()
             if newest is not None and newest.frames_sent >= frames:
                 obs.expect_sent()  # the camera's own word that its frames are out (not a clock guess)
-            obs.ledger.expire()
+            obs.first.ledger.expire()
             if pipe.dead():
                 raise RuntimeError(f"{pipe.dead()[0].instance} died; logs in {opts.log_dir}")
             time.sleep(0.1)
-        obs.ledger.expire(final=True)
+        obs.first.ledger.expire(final=True)
         elapsed_s = time.monotonic() - t0
         load1 = os.getloadavg()
         services = {}
@@ -257,7 +258,8 @@ def measure(opts: PipelineOptions, frames: int, rate_hz: float, warmup: int) -> 
     e2e, stages = [], {}
     e2e_by_frame = {}
     hops: dict[str, list[float]] = {}
-    for msg, e2e_s in zip(obs.poses, obs.e2e_s):
+    cam = obs.first  # the one camera of the bench
+    for msg, e2e_s in zip(cam.poses, cam.e2e_s):
         if msg.header.frame_id < warmup:
             continue
         e2e.append(e2e_s)
@@ -274,8 +276,8 @@ def measure(opts: PipelineOptions, frames: int, rate_hz: float, warmup: int) -> 
         hops.setdefault(f"{prev}->observer", []).append(
             max(0, msg.header.stamp_ns + int(e2e_s * 1e9) - prev_pub) / 1e9
         )
-    totals = obs.ledger.totals()
-    span = (obs.processed_at[-1] - obs.processed_at[0]) if len(obs.processed_at) > 1 else 0.0
+    totals = cam.ledger.totals()
+    span = (cam.processed_at[-1] - cam.processed_at[0]) if len(cam.processed_at) > 1 else 0.0
     e = pct(e2e)
     return {
         "benchmark": "pipeline",
@@ -286,14 +288,14 @@ def measure(opts: PipelineOptions, frames: int, rate_hz: float, warmup: int) -> 
         "processed": totals.get("processed", 0),
         "dropped": totals.get("dropped", 0),
         "lost": totals.get("lost", 0),
-        "drops_by_reason": obs.ledger.drops_by_reason(),
+        "drops_by_reason": cam.ledger.drops_by_reason(),
         "e2e_p50_s": e.get("p50"),
         "e2e_p95_s": e.get("p95"),
         "e2e_p99_s": e.get("p99"),
-        "fps": (len(obs.processed_at) - 1) / span if span > 0 else 0.0,
+        "fps": (len(cam.processed_at) - 1) / span if span > 0 else 0.0,
         "frames_over_budget": int(sum(v > BUDGET_S for v in e2e)),
         "budget_s": BUDGET_S,
-        "fruits_per_frame_mean": float(np.mean([len(msg.grasps) for msg in obs.poses])) if obs.poses else 0.0,
+        "fruits_per_frame_mean": float(np.mean([len(msg.grasps) for msg in cam.poses])) if cam.poses else 0.0,
         "stages": {s: pct(v) for s, v in stages.items()},
         "bus_hops": {h: pct(v) for h, v in hops.items()},
         "bus_share_p50": (pct(stages["bus"])["p50"] / e["p50"]) if stages.get("bus") and e else None,

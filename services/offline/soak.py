@@ -55,7 +55,7 @@ def proc_stats(pid: int) -> dict[str, float] | None:
 
 def window_latency(obs, t_from: float, t_to: float) -> dict[str, float]:
     with obs._lock:
-        pairs = list(zip(obs.processed_at, obs.e2e_s, strict=False))
+        pairs = list(zip(obs.first.processed_at, obs.first.e2e_s, strict=False))
     e2e = np.array([e for t, e in pairs if t_from <= t < t_to])
     if e2e.size == 0:
         return {"frames": 0}
@@ -87,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
             now = time.monotonic()
             procs = {"router": pipe.router.pid, "launcher": os.getpid()}
             procs.update({p.instance: p.proc.pid for p in pipe.procs})
-            totals = obs.ledger.totals()
+            totals = obs.first.ledger.totals()
             samples.append(
                 {
                     "t_s": round(now - t0, 1),
@@ -109,15 +109,15 @@ def run(args: argparse.Namespace) -> int:
         pipe.stop_camera()
         obs.wait_final_status(timeout_s=2.0)  # the camera's own count of this run, on the bus
         obs.drain(timeout_s=obs.ledgers.lost_after_s + 1.0)
-        totals = obs.ledger.totals()
+        totals = obs.first.ledger.totals()
         final = {
             "frames_sent": obs.camera_sent(),
             "accounted": sum(totals.values()),
             "processed": totals.get("processed", 0),
             "dropped": totals.get("dropped", 0),
             "lost": totals.get("lost", 0),
-            "drops_by_reason": obs.ledger.drops_by_reason(),
-            "duplicates": obs.duplicates,
+            "drops_by_reason": obs.first.ledger.drops_by_reason(),
+            "duplicates": obs.first.duplicates,
         }
     names = sorted({n for s in samples for n in s["processes"]})
 

@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-from services.launcher.pipeline import GRAPH, METRICS_PORTS, SERVICES
+from services.launcher import stages
 from tests.deploy.conftest import DEPLOY, REPO, child_env, need_tool
 
 CONTAINER = DEPLOY / "container"
@@ -41,16 +41,16 @@ def test_dockerfile_copies_existing_paths():
 
 def test_compose_has_every_service_and_the_monitoring():
     services = compose()["services"]
-    assert set(services) == {*SERVICES, "router", "monitor", "prometheus", "grafana"}
+    assert set(services) == {*stages.services(), "router", "monitor", "prometheus", "grafana"}
 
 
-@pytest.mark.parametrize("service", SERVICES)
+@pytest.mark.parametrize("service", stages.services())
 def test_compose_command_runs(service):
     """The compose command line, with this checkout's config, is accepted by the service's entry point."""
     cmd = list(compose()["services"][service]["command"])
-    assert cmd[0] == GRAPH.stage(service).module
+    assert cmd[0] == stages.graph().stage(service).module
     assert cmd[1] == f"--config=/etc/pomona/{service}.toml"
-    assert f"--set=common.metrics.port={METRICS_PORTS[service]}" in cmd
+    assert f"--set=common.metrics.port={stages.metrics_ports()[service]}" in cmd
     cmd[1] = f"--config={DEPLOY / 'config' / f'{service}.toml'}"
     out = subprocess.run(
         [sys.executable, "-m", *cmd, "--print-config"],
@@ -78,7 +78,7 @@ def test_compose_prometheus_config(tmp_path):
     assert out.returncode == 0, out.stdout + out.stderr
     text = (CONTAINER / "prometheus.yml").read_text()
     found = dict(re.findall(r"names: \[(\w+)\], type: A, port: (\d+)", text))
-    assert {k: int(v) for k, v in found.items()} == METRICS_PORTS
+    assert {k: int(v) for k, v in found.items()} == stages.metrics_ports()
 
 
 def test_docker_compose_config():

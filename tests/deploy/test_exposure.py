@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-from services.launcher.pipeline import SERVICES
+from services.launcher.stages import services as stage_names
 from tests.deploy.conftest import DEPLOY, REPO, child_env
 
 CONTAINER = DEPLOY / "container"
@@ -57,7 +57,7 @@ def test_only_the_hardened_router_is_published_beyond_the_host():
             assert all(p.startswith("127.0.0.1:") for p in published(service)), name
 
 
-@pytest.mark.parametrize("service", [*SERVICES, "monitor"])
+@pytest.mark.parametrize("service", [*stage_names(), "monitor"])
 def test_every_hardened_container_connects_with_its_own_certificate(service):
     cmd = load("compose.hardened.yaml")["services"][service]["command"]
     own = "operator" if service == "monitor" else service

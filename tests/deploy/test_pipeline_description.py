@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from services.launcher import pipeline as launcher
+from services.launcher import stages
+from services.launcher.processes import PipelineOptions, expected_instances
 from services.runtime.graph import PipelineFileError, load_pipeline, parse_pipeline
 from services.runtime.service import Service, Stage
 from tests.deploy.conftest import DEPLOY, REPO
@@ -34,7 +35,7 @@ def service_class(module: str) -> type:
 
 def test_the_shipped_description_is_the_one_loaded():
     assert GRAPH.path == DEPLOY / "pipeline.toml"
-    assert NAMES[0] == launcher.SOURCE and not GRAPH.stage(launcher.SOURCE).inputs
+    assert NAMES[0] == stages.source() and not GRAPH.stage(stages.source()).inputs
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -72,12 +73,12 @@ def test_no_service_spells_another_stage_s_name():
 
 
 def test_launcher_tables_come_from_the_description():
-    assert tuple(reversed(NAMES)) == launcher.SERVICES
-    assert {s.name: s.metrics_port for s in GRAPH.stages} == launcher.METRICS_PORTS
-    assert set(launcher.SCALABLE) == {s.name for s in GRAPH.stages if s.scalable}
-    opts = launcher.PipelineOptions(workers={"recognition": 3, "pose_consumer": 2})
-    assert launcher.expected_instances(opts)["recognition"] == 3
-    assert launcher.expected_instances(opts)["pose_consumer"] == 1  # not scalable: the description's
+    assert tuple(reversed(NAMES)) == stages.services()
+    assert {s.name: s.metrics_port for s in GRAPH.stages} == stages.metrics_ports()
+    assert set(stages.scalable()) == {s.name for s in GRAPH.stages if s.scalable}
+    opts = PipelineOptions(workers={"recognition": 3, "pose_consumer": 2})
+    assert expected_instances(opts)["recognition"] == 3
+    assert expected_instances(opts)["pose_consumer"] == 1  # not scalable: the description's
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -198,11 +199,12 @@ def test_importing_the_launcher_reads_no_description(tmp_path):
 
     env = child_env() | {"POMONA_PIPELINE_FILE": str(tmp_path / "none.toml")}
     code = (
-        "import services.launcher.up, services.launcher.pipeline as p, services.offline.soak, "
+        "import services.launcher.up, services.launcher.pipeline, services.launcher.stages as p, "
+        "services.offline.soak, "
         "services.offline.bench_pipeline\n"
         "from services.runtime.graph import _cached\n"
         "assert _cached.cache_info().currsize == 0, _cached.cache_info()\n"
-        "try:\n    p.SERVICES\nexcept Exception as exc:\n    print(type(exc).__name__)"
+        "try:\n    p.services()\nexcept Exception as exc:\n    print(type(exc).__name__)"
     )
     r = subprocess.run(
         [sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, timeout=60

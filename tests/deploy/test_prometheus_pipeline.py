@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 
-from services.launcher.pipeline import METRICS_PORTS, metrics_port
+from services.launcher.stages import metrics_port, metrics_ports
 from services.runtime.paths import models_dir
 from tests.deploy.conftest import DEPLOY, REPO, child_env, free_port, need_tool
 
@@ -41,7 +41,7 @@ def port_free(port: int) -> bool:
 def pick_metrics_offset() -> int:
     """An offset for `pomona up --metrics-offset` whose every /metrics port is free."""
     for offset in range(21000, 40000, 1000):
-        ports = [metrics_port(s, k, offset) for s in METRICS_PORTS for k in range(2)]
+        ports = [metrics_port(s, k, offset) for s in metrics_ports() for k in range(2)]
         if all(port_free(p) for p in ports):
             return offset
     pytest.skip("no free block of /metrics ports")
@@ -64,7 +64,7 @@ def write_prometheus_config(root: Path, offset: int, web_port: int) -> Path:
     # file_sd reads YAML; JSON is YAML.
     groups = [
         {"targets": [f"127.0.0.1:{metrics_port(s, 0, offset)}"], "labels": {"service": s}}
-        for s in METRICS_PORTS
+        for s in metrics_ports()
     ]
     for f in (root / "targets").glob("*.yml"):
         f.unlink()
@@ -205,7 +205,7 @@ def test_every_panel_query_returns_data(pipeline_and_prometheus):
     # Every service's target is scraped and up.
     targets = api(port, "targets")["activeTargets"]
     pomona = [t for t in targets if t["labels"]["job"] == "pomona"]
-    assert sorted(t["labels"]["service"] for t in pomona) == sorted(METRICS_PORTS)
+    assert sorted(t["labels"]["service"] for t in pomona) == sorted(metrics_ports())
     assert all(t["health"] == "up" for t in pomona), [(t["scrapeUrl"], t["lastError"]) for t in pomona]
 
     # The shipped alert rules load and evaluate on real series without error.

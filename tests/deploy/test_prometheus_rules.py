@@ -7,7 +7,7 @@ import subprocess
 
 import pytest
 
-from services.launcher.pipeline import METRICS_PORTS
+from services.launcher.stages import metrics_ports
 from services.runtime import metrics as pm
 from tests.deploy.conftest import DEPLOY, need_tool
 
@@ -91,4 +91,4 @@ def test_rules_use_only_pomona_metric_names():
 def test_targets_cover_every_service_on_its_port():
     groups = load_yaml(PROM / "targets" / "pomona.yml")
     got = {g["labels"]["service"]: g["targets"] for g in groups}
-    assert got == {s: [f"127.0.0.1:{p}"] for s, p in METRICS_PORTS.items()}
+    assert got == {s: [f"127.0.0.1:{p}"] for s, p in metrics_ports().items()}

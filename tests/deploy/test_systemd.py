@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from services.launcher.pipeline import GRAPH, METRICS_PORTS, SCALABLE, SERVICES, metrics_port
+from services.launcher import stages
+from services.launcher.stages import metrics_port
 from services.launcher.supervisor import unit_policy
 from tests.deploy.conftest import DEPLOY, REPO, child_env, need_tool
 
@@ -22,7 +23,7 @@ VENV_PYTHON = "/opt/pomona/.venv/bin/python"
 
 def unit_name(service: str) -> str:
     stem = "pomona-" + service.replace("_", "-")
-    return f"{stem}@.service" if service in SCALABLE else f"{stem}.service"
+    return f"{stem}@.service" if service in stages.scalable() else f"{stem}.service"
 
 
 def parse_unit(path: Path) -> dict[str, dict[str, list[str]]]:
@@ -64,7 +65,7 @@ def test_one_unit_per_service_and_a_target():
     names = sorted(p.name for p in UNITS.iterdir())
     expected = sorted(
         [
-            *(unit_name(s) for s in SERVICES),
+            *(unit_name(s) for s in stages.services()),
             "pomona-router.service",
             "pomona-monitor.service",
             "pomona-ros2-bridge.service",  # an observer, not in pomona.target
@@ -74,7 +75,7 @@ def test_one_unit_per_service_and_a_target():
     assert names == expected
 
 
-@pytest.mark.parametrize("service", SERVICES)
+@pytest.mark.parametrize("service", stages.services())
 def test_service_unit(service):
     unit = parse_unit(UNITS / unit_name(service))
     # Restart with backoff and a start limit; watchdog fed from the loop; clean stop.
@@ -86,28 +87,28 @@ def test_service_unit(service):
     assert one(unit, "Unit", "PartOf") == "pomona.target"
     assert "pomona-router.service" in one(unit, "Unit", "After")
     assert one(unit, "Install", "WantedBy") == "pomona.target"
-    if service in SCALABLE:
+    if service in stages.scalable():
         assert one(unit, "Install", "DefaultInstance") == "0"
 
     argv = shlex.split(one(unit, "Service", "ExecStart"))
-    assert argv[:3] == [VENV_PYTHON, "-m", GRAPH.stage(service).module]
-    assert importlib.util.find_spec(f"{GRAPH.stage(service).module}.__main__") is not None
+    assert argv[:3] == [VENV_PYTHON, "-m", stages.graph().stage(service).module]
+    assert importlib.util.find_spec(f"{stages.graph().stage(service).module}.__main__") is not None
     config = argv[argv.index("--config") + 1]
     assert config == f"/etc/pomona/{service}.toml"
     assert (DEPLOY / "config" / f"{service}.toml").is_file()
 
     # The metrics port each instance gets is the launcher's (and prometheus targets') scheme.
     port_value = next(v for v in unit["Service"]["Environment"] if v.startswith("METRICS_PORT="))
-    for k in range(4 if service in SCALABLE else 1):
+    for k in range(4 if service in stages.scalable() else 1):
         port = int(expand(port_value.split("=", 1)[1], str(k), {}))
         assert port == metrics_port(service, k), f"{service} worker {k}"
 
 
-@pytest.mark.parametrize("service", SERVICES)
+@pytest.mark.parametrize("service", stages.services())
 def test_exec_start_runs(service):
     """The unit's exact command line, with this checkout's paths, is accepted by the service's entry point."""
     unit = parse_unit(UNITS / unit_name(service))
-    env = {"METRICS_PORT": str(METRICS_PORTS[service] + 10)}
+    env = {"METRICS_PORT": str(stages.metrics_ports()[service] + 10)}
     argv = shlex.split(expand(one(unit, "Service", "ExecStart"), "1", env))
     argv[0] = sys.executable
     argv[argv.index("--config") + 1] = str(DEPLOY / "config" / f"{service}.toml")
@@ -125,7 +126,7 @@ RESTART_KEY = re.compile(r"^(Restart\w*|StartLimit\w+|SuccessExitStatus)$")
 @pytest.mark.parametrize(
     "name",
     [
-        *(unit_name(s) for s in SERVICES),
+        *(unit_name(s) for s in stages.services()),
         "pomona-monitor.service",
         "pomona-ros2-bridge.service",
         "pomona-router.service",
@@ -234,7 +235,7 @@ def test_target_wants_every_unit():
     target = parse_unit(UNITS / "pomona.target")
     wants = " ".join(target["Unit"]["Wants"]).split()
     expected = ["pomona-router.service", "pomona-monitor.service"]
-    expected += [unit_name(s).replace("@.", "@0.") for s in SERVICES]
+    expected += [unit_name(s).replace("@.", "@0.") for s in stages.services()]
     assert sorted(wants) == sorted(expected)
 
 

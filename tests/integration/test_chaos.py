@@ -21,7 +21,8 @@ from pathlib import Path
 
 import pytest
 
-from services.launcher.pipeline import Observer, port_free
+from services.launcher.observer import Observer
+from services.launcher.processes import port_free
 from tests.integration.conftest import REPO, child_env, free_metrics_offset, free_port, require_models
 
 pytestmark = pytest.mark.integration
@@ -65,11 +66,12 @@ def test_random_start_orders(tmp_path):
     (frames processed) every time. Seeded, so a failing order can be replayed."""
     import random
 
-    from services.launcher.pipeline import SERVICES, Pipeline, PipelineOptions
+    from services.launcher.processes import Pipeline, PipelineOptions
+    from services.launcher.stages import services
 
     require_models()
     rng = random.Random(13)
-    names = ["router", *SERVICES]
+    names = ["router", *services()]
     for k in range(START_ORDERS):
         order = rng.sample(names, len(names))
         opts = PipelineOptions(
@@ -155,7 +157,7 @@ def up(request):
     try:
         wait_for(lambda: not port_free(u.port), 30, "the router listening")
         obs = Observer(f"tcp/127.0.0.1:{u.port}", "harvester1", "cam0")
-        wait_for(lambda: obs.n_processed >= 5, 120, "the pipeline processing frames")
+        wait_for(lambda: obs.first.n_processed >= 5, 120, "the pipeline processing frames")
         yield u, obs
     finally:
         code = u.stop()
@@ -174,7 +176,7 @@ def up(request):
 
 def by_worker(obs: Observer, since_ns: int) -> dict[str, int]:
     out: dict[str, int] = {}
-    for msg in list(obs.poses):
+    for msg in list(obs.first.poses):
         if msg.header.stamp_ns >= since_ns:
             for s in msg.header.trail:
                 if s.stage == "recognition":
@@ -184,7 +186,7 @@ def by_worker(obs: Observer, since_ns: int) -> dict[str, int]:
 
 def test_kill_a_worker_with_a_spare(up):
     u, obs = up
-    n0, since = obs.n_processed, len(u.lines)
+    n0, since = obs.first.n_processed, len(u.lines)
     os.kill(u.pid("recognition-1"), signal.SIGKILL)
     kill_ns = time.time_ns()
     wait_for(lambda: u.said("recognition-1 killed by SIGKILL", since), 5, "the death said")
@@ -195,10 +197,10 @@ def test_kill_a_worker_with_a_spare(up):
         "recognition-0 going on",
     )
     wait_for(lambda: u.said("recognition-1 restarted", since), 15, "the worker restarted")
-    assert obs.n_processed > n0
-    assert obs.duplicates == 0, "a frame was processed twice"
+    assert obs.first.n_processed > n0
+    assert obs.first.duplicates == 0, "a frame was processed twice"
     # Frames lost are only those in flight at the dead worker around the kill (at most ~lease * rate).
-    assert obs.ledger.totals().get("lost", 0) <= 10, obs.ledger.totals()
+    assert obs.first.ledger.totals().get("lost", 0) <= 10, obs.first.ledger.totals()
 
 
 def test_kill_the_only_grasp_worker(up):
@@ -207,8 +209,8 @@ def test_kill_the_only_grasp_worker(up):
     os.kill(u.pid("grasp_estimation-0"), signal.SIGKILL)
     t_kill = time.monotonic()
     wait_for(lambda: u.said("grasp_estimation-0 killed by SIGKILL", since), 5, "the death said")
-    n_at = obs.n_processed
-    wait_for(lambda: obs.n_processed >= n_at + 3, 30, "processing resumed")
+    n_at = obs.first.n_processed
+    wait_for(lambda: obs.first.n_processed >= n_at + 3, 30, "processing resumed")
     assert time.monotonic() - t_kill <= 10 + 5, "processing resumed too late"
     assert u.said("grasp_estimation-0 restarted", since)
 
@@ -221,8 +223,8 @@ def test_kill_the_router(up):
     wait_for(lambda: u.said("router killed by SIGKILL", since), 2, "the router's death said at once")
     wait_for(lambda: u.said("router restarted", since), 5, "the router restarted")
     t_restart = time.monotonic()
-    n_at = obs.n_processed
-    wait_for(lambda: obs.n_processed >= n_at + 2, 30, "the services rejoined the new router")
+    n_at = obs.first.n_processed
+    wait_for(lambda: obs.first.n_processed >= n_at + 2, 30, "the services rejoined the new router")
     print(f"router: restarted {t_restart - t_kill:.1f} s after the kill, processing again after "
           f"{time.monotonic() - t_kill:.1f} s")  # fmt: skip
 
@@ -249,7 +251,7 @@ def lost_at_pose_consumer(u: Up) -> float:
     """``pomona_frames_accounted_total{outcome="lost"}`` of the pipeline's pose consumer (its /metrics)."""
     from urllib.request import urlopen
 
-    from services.launcher.pipeline import metrics_port
+    from services.launcher.stages import metrics_port
     from services.runtime.metrics import FRAMES_ACCOUNTED
 
     port = metrics_port("pose_consumer", 0, u.offset)
@@ -272,9 +274,9 @@ def test_a_restarted_camera_is_counted_exactly(up):
     seen = []
 
     def settled() -> tuple[float, int]:  # no frame of an earlier test's faults still expiring
-        before = (lost_at_pose_consumer(u), obs.ledger.totals().get("lost", 0))
+        before = (lost_at_pose_consumer(u), obs.first.ledger.totals().get("lost", 0))
         time.sleep(4.0)
-        after = (lost_at_pose_consumer(u), obs.ledger.totals().get("lost", 0))
+        after = (lost_at_pose_consumer(u), obs.first.ledger.totals().get("lost", 0))
         seen.append((before, after))
         return after if after == before else None
 
@@ -282,26 +284,26 @@ def test_a_restarted_camera_is_counted_exactly(up):
         consumer_lost0, observer_lost0 = wait_for(settled, 40, "lost counts settled", step_s=0)
     except AssertionError as exc:
         raise AssertionError(f"{exc}: (pose consumer, observer) lost before/after 4 s: {seen}") from None
-    duplicates0 = obs.duplicates
+    duplicates0 = obs.first.duplicates
     old_epochs = {life.epoch for life in obs.camera_lives() if life.heard}
     since = len(u.lines)
     os.kill(u.pid("camera_ingest-0"), signal.SIGKILL)
     wait_for(lambda: u.said("camera_ingest-0 killed by SIGKILL", since), 5, "the death said")
     wait_for(lambda: u.said("camera_ingest-0 restarted", since), 15, "the camera restarted")
-    n_at = obs.n_processed
+    n_at = obs.first.n_processed
     # 25 frames of the new life (5 s at 5 Hz): the gap's ids have been known longer than lost_after_s.
-    wait_for(lambda: obs.n_processed >= n_at + 25, 60, "the new camera life processed")
+    wait_for(lambda: obs.first.n_processed >= n_at + 25, 60, "the new camera life processed")
     consumer_lost = lost_at_pose_consumer(u) - consumer_lost0
-    observer_lost = obs.ledger.totals().get("lost", 0) - observer_lost0
+    observer_lost = obs.first.ledger.totals().get("lost", 0) - observer_lost0
     print(f"camera kill ({u.camera_restart}): lost at the pose consumer +{consumer_lost:.0f}, "
           f"at the observer +{observer_lost}")  # fmt: skip
     # A frame the camera was putting when it died may be lost; the gap's 11 ids must not be.
     assert consumer_lost <= 2, consumer_lost
     assert observer_lost <= 2, observer_lost
-    assert obs.duplicates == duplicates0, "a new life's frame was taken for an old one"
+    assert obs.first.duplicates == duplicates0, "a new life's frame was taken for an old one"
     new = [life for life in obs.camera_lives() if life.heard and life.epoch not in old_epochs]
     assert len(new) == 1 and new[0].sent() >= 25, new
-    poses = [p for p in list(obs.poses) if p.header.epoch == new[0].epoch]
+    poses = [p for p in list(obs.first.poses) if p.header.epoch == new[0].epoch]
     assert poses, "no grasps of the new camera life"
     if u.camera_restart == "fresh":
         assert new[0].first_frame_id == 0 and min(p.header.frame_id for p in poses) < 25

@@ -33,7 +33,7 @@ from prometheus_client.parser import text_string_to_metric_families
 from proto import codec
 from proto.v1 import keys
 from proto.v1 import messages as m
-from services.launcher.pipeline import metrics_port
+from services.launcher.stages import metrics_port
 from services.runtime.bus import open_bus
 from services.runtime.config import BusConfig
 from tests.integration.conftest import REPO, child_env, free_metrics_offset, free_port, require_models

@@ -14,7 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from services.launcher.pipeline import PipelineOptions, pipeline_running
+from services.launcher.pipeline import pipeline_running
+from services.launcher.processes import PipelineOptions
 from tests.integration.conftest import REPO, child_env, free_metrics_offset, free_port, require_models
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
@@ -99,9 +100,9 @@ def test_the_monitor_page_moves_and_matches_the_bus(tmp_path):
                 page.screenshot(path=str(tmp_path / "monitor.png"))
                 # Every frame accounted for on the bus; then the page must show the same figures.
                 deadline = time.monotonic() + 90
-                while sum(obs.ledger.totals().values()) < N_FRAMES and time.monotonic() < deadline:
+                while sum(obs.first.ledger.totals().values()) < N_FRAMES and time.monotonic() < deadline:
                     time.sleep(0.2)
-                totals = obs.ledger.totals()
+                totals = obs.first.ledger.totals()
                 assert sum(totals.values()) == N_FRAMES, totals
                 end = wait_for(
                     page,
@@ -112,9 +113,9 @@ def test_the_monitor_page_moves_and_matches_the_bus(tmp_path):
                 assert int(end["processed"]) == totals.get("processed", 0)
                 assert int(end["dropped"]) == totals.get("dropped", 0)
                 assert int(end["lost"]) == totals.get("lost", 0) == 0
-                assert int(end["graspsValid"]) == obs.n_grasps
+                assert int(end["graspsValid"]) == obs.first.n_grasps
                 assert int(end["e2eN"]) == totals.get("processed", 0)  # all within the last minute
-                drops = {k: v for k, v in obs.ledger.drops_by_reason().items()}
+                drops = {k: v for k, v in obs.first.ledger.drops_by_reason().items()}
                 assert rows(page, "drops", "reason") == drops
                 assert rows(page, "live", "stage") == dict(obs.live)
                 browser.close()

@@ -19,7 +19,9 @@ from proto.v1 import keys
 from proto.v1 import messages as m
 from services.camera_ingest.config import SyntheticSourceConfig
 from services.camera_ingest.sources import synthetic_scene
-from services.launcher.pipeline import PipelineOptions, expected_instances, metrics_port, pipeline_running
+from services.launcher.pipeline import pipeline_running
+from services.launcher.processes import PipelineOptions, expected_instances
+from services.launcher.stages import metrics_port
 from services.runtime.bus import open_bus
 from services.runtime.config import BusConfig
 from tests.integration.conftest import free_metrics_offset, free_port, require_models
@@ -59,19 +61,19 @@ def pipeline(tmp_path_factory):
     with pipeline_running(opts) as (pipe, obs):
         pipe.start_camera([f"max_frames={N_FRAMES}"])
         deadline = time.monotonic() + 90
-        while sum(obs.ledger.totals().values()) < N_FRAMES and time.monotonic() < deadline:
+        while sum(obs.first.ledger.totals().values()) < N_FRAMES and time.monotonic() < deadline:
             time.sleep(0.2)
         yield pipe, obs, opts
 
 
 def test_every_frame_is_accounted_for(pipeline):
     _, obs, _ = pipeline
-    totals = obs.ledger.totals()
+    totals = obs.first.ledger.totals()
     assert sum(totals.values()) == N_FRAMES, (
-        f"accounted {totals} of {N_FRAMES}: {obs.ledger.drops_by_reason()}"
+        f"accounted {totals} of {N_FRAMES}: {obs.first.ledger.drops_by_reason()}"
     )
-    assert totals.get("lost", 0) == 0, obs.ledger.drops_by_reason()
-    assert totals.get("processed", 0) >= N_FRAMES // 2, obs.ledger.drops_by_reason()
+    assert totals.get("lost", 0) == 0, obs.first.ledger.drops_by_reason()
+    assert totals.get("processed", 0) >= N_FRAMES // 2, obs.first.ledger.drops_by_reason()
 
 
 def test_poses_match_the_generator_truth(pipeline):
@@ -80,8 +82,8 @@ def test_poses_match_the_generator_truth(pipeline):
     _, obs, _ = pipeline
     scene = synthetic_scene(SyntheticSourceConfig())
     errors, clear, matched = [], 0, 0
-    assert obs.poses, "no GraspPoses arrived"
-    for msg in obs.poses:
+    assert obs.first.poses, "no GraspPoses arrived"
+    for msg in obs.first.poses:
         truth = render_frame(scene, msg.header.frame_id)  # the camera renders frame k with seed 0 + k
         predicted = np.array([g.centre_m for g in msg.grasps if g.valid]).reshape(-1, 3)
         for apple in truth.apples:

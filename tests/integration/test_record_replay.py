@@ -20,7 +20,8 @@ pytest.importorskip("mcap", reason="the mcap package is needed: pip install -e '
 from proto import codec
 from proto.v1 import keys
 from proto.v1 import messages as m
-from services.launcher.pipeline import PipelineOptions, pipeline_running
+from services.launcher.pipeline import pipeline_running
+from services.launcher.processes import PipelineOptions
 from services.recorder.mcap_io import read_messages, read_metadata
 from services.runtime.bus import open_bus
 from services.runtime.config import BusConfig
@@ -38,9 +39,9 @@ def cli(*args: str) -> list[str]:
 
 def wait_accounted(obs, n: int, timeout_s: float = 120.0) -> None:
     deadline = time.monotonic() + timeout_s
-    while sum(obs.ledger.totals().values()) < n and time.monotonic() < deadline:
+    while sum(obs.first.ledger.totals().values()) < n and time.monotonic() < deadline:
         time.sleep(0.2)
-    obs.ledger.expire(final=True)
+    obs.first.ledger.expire(final=True)
 
 
 def start_recorder(endpoint: str, out, summary) -> subprocess.Popen:
@@ -77,7 +78,7 @@ def session(tmp_path_factory):
         rec.send_signal(signal.SIGTERM)
         report = rec.communicate(timeout=30)[0]
         assert rec.returncode == 0, report
-        live = {p.header.frame_id: p for p in obs.poses}
+        live = {p.header.frame_id: p for p in obs.first.poses}
     return {
         "path": out,
         "summary": json.loads(summary.read_text()),
@@ -194,10 +195,14 @@ def test_reprocessing_the_recording_reproduces_the_recorded_grasps(session, tmp_
     with pipeline_running(opts) as (pipe, obs):
         pipe.start_camera(['source="mcap"', f'mcap.path="{session["path"]}"'])
         wait_accounted(obs, N_FRAMES)
-        again = {p.header.frame_id: p for p in obs.poses}
+        again = {p.header.frame_id: p for p in obs.first.poses}
     both = sorted(set(recorded) & set(again))
     # Frames a busy stage dropped (stale) in one run but not in the other cannot be compared.
-    assert len(both) >= max(10, 0.5 * len(recorded)), (len(both), len(recorded), obs.ledger.drops_by_reason())
+    assert len(both) >= max(10, 0.5 * len(recorded)), (
+        len(both),
+        len(recorded),
+        obs.first.ledger.drops_by_reason(),
+    )
     worst_mm = 0.0
     for fid in both:
         a, b = valid_centres(recorded[fid]), valid_centres(again[fid])

@@ -20,7 +20,8 @@ from proto.v1 import messages as m
 from services.arm_controller.arm import SimulatedArm
 from services.arm_controller.config import ArmControllerConfig, SimArmConfig
 from services.arm_controller.service import ArmControllerService
-from services.launcher.pipeline import PipelineOptions, pipeline_running
+from services.launcher.pipeline import pipeline_running
+from services.launcher.processes import PipelineOptions
 from services.runtime.config import BusConfig, CommonConfig
 from tests.integration.conftest import REPO, child_env, free_metrics_offset, free_port, require_models
 
