@@ -276,7 +276,12 @@ def test_without_rclpy_the_dds_transport_says_what_to_install(monkeypatch, capsy
     monkeypatch.setattr(
         importlib.util, "find_spec", lambda name, *a: None if name == "rclpy" else real(name, *a)
     )
-    assert dds.rclpy_missing() == dds.INSTALL_HINT and "pip install -e '.[ros2]'" in dds.INSTALL_HINT
+    from services.runtime import ros2_env
+
+    assert (
+        ros2_env.rclpy_missing() == ros2_env.INSTALL_HINT
+        and "pip install -e '.[ros2]'" in ros2_env.INSTALL_HINT
+    )
     with pytest.raises(dds.Ros2UnavailableError, match=r"pip install -e '\.\[ros2\]'"):
         _bridge(FakeHub(), transport="rclpy")
     from services.launcher import up

@@ -27,7 +27,7 @@ import pytest
 from proto.v1 import messages as m
 from services.ros2_bridge import convert
 from services.ros2_bridge import keys as rk
-from services.ros2_bridge.dds import rclpy_missing
+from services.runtime.ros2_env import rclpy_missing
 from tests.proto_samples import samples
 
 needs_rclpy = pytest.mark.skipif(rclpy_missing() is not None, reason=str(rclpy_missing()))
@@ -181,8 +181,8 @@ def test_the_bridges_cdr_is_rclpys_byte_for_byte(msgtype):
 
 @pytest.fixture(autouse=True)
 def ament_prefix(monkeypatch):
-    """ament_index_python finds packages only through AMENT_PREFIX_PATH (dds.rclpy_env sets it)."""
-    from services.ros2_bridge.dds import rclpy_env
+    """ament_index_python finds packages only through AMENT_PREFIX_PATH (ros2_env.rclpy_env sets it)."""
+    from services.runtime.ros2_env import rclpy_env
 
     monkeypatch.setenv("AMENT_PREFIX_PATH", rclpy_env({}, 0)["AMENT_PREFIX_PATH"])
 

@@ -29,7 +29,7 @@ import numpy as np
 from proto.v1 import messages as m
 from services.launcher.pipeline import pipeline_running
 from services.launcher.processes import PipelineOptions
-from services.launcher.up import add_common_arguments, options_from_args
+from services.launcher.up_args import add_common_arguments, options_from_args
 from services.runtime.accounting import trail_latency
 from services.runtime.metrics import BUDGET_S, CAMERA_SOURCE_SECONDS, PROCESSING_SECONDS
 from services.runtime.plots import bar_chart

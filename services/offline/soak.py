@@ -21,7 +21,7 @@ import numpy as np
 from tqdm import tqdm
 
 from services.launcher.pipeline import pipeline_running
-from services.launcher.up import add_common_arguments, options_from_args
+from services.launcher.up_args import add_common_arguments, options_from_args
 from services.runtime.plots import line_panels
 
 

@@ -14,49 +14,14 @@ publishes, from the service loop's one thread.
 from __future__ import annotations
 
 import importlib
-import importlib.util
-import os
-import sys
-import sysconfig
-from pathlib import Path
 
 from services.ros2_bridge import keys as rk
 from services.ros2_bridge.convert import RosTypes
-
-INSTALL_HINT = (
-    "ROS 2's rclpy is not installed: pip install -e '.[ros2]' in Pomona's folder (the ros2 extra: ROS 2 "
-    "Kilted's wheels, rclpy and Fast DDS), then deploy/ros2/build_tf2_msgs.sh .venv for /tf"
-)
+from services.runtime.ros2_env import rclpy_missing
 
 
 class Ros2UnavailableError(ValueError):
     """rclpy or a message package is missing (a ValueError: the service says it and exits 2)."""
-
-
-def rclpy_missing() -> str | None:
-    """The one line saying what to install, or None when rclpy is importable."""
-    return None if importlib.util.find_spec("rclpy") is not None else INSTALL_HINT
-
-
-def rclpy_env(env: dict[str, str], domain_id: int) -> dict[str, str]:
-    """The environment of a child process that runs rclpy from PyPI's wheels.
-
-    The wheels keep their shared libraries in ``<venv>/lib`` and ``site-packages/ros_*.libs`` and need
-    them on ``LD_LIBRARY_PATH``; their ``ros_wheels_bootstrapper.pth`` sets it by re-executing every
-    interpreter of the venv once. Set here, the child starts once (the bootstrapper sees its guard).
-    rclpy itself needs nothing else; ``AMENT_PREFIX_PATH`` (the venv's prefix, for ament_index_python:
-    package share folders, type descriptions) is added. ``RMW_IMPLEMENTATION`` is left to the user
-    (unset: the distribution's default, Fast DDS)."""
-    site = Path(sysconfig.get_paths()["purelib"])
-    dirs = [str(Path(sys.prefix) / "lib"), *(str(p) for p in sorted(site.glob("ros_*.libs")))]
-    dirs += [p for p in env.get("LD_LIBRARY_PATH", "").split(os.pathsep) if p]
-    out = dict(env)
-    out["LD_LIBRARY_PATH"] = os.pathsep.join(dict.fromkeys(dirs))
-    out["_ROS_WHEELS_BOOTSTRAP_COMPLETE"] = "1"
-    prefixes = [sys.prefix, *(p for p in env.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p)]
-    out["AMENT_PREFIX_PATH"] = os.pathsep.join(dict.fromkeys(prefixes))
-    out["ROS_DOMAIN_ID"] = str(domain_id)
-    return out
 
 
 def message_class(msgtype: str):

@@ -6,7 +6,7 @@ orchard frames on realsense2_camera's topic names (``/camera/camera/color/image_
 ``.../aligned_depth_to_color/image_raw``, ``.../color/camera_info``; with ``--compressed`` the colour as
 ``sensor_msgs/CompressedImage`` jpeg on ``.../color/image_raw/compressed``), colour ``rgb8`` and ``bgr8``
 and depth ``16UC1`` (mm) and ``32FC1`` (m) in turn, a plumb_bob CameraInfo with distortion. One JSON line
-per frame sent: its stamp, seed and encodings. Runs until SIGTERM. Start it with ``dds.rclpy_env``.
+per frame sent: its stamp, seed and encodings. Runs until SIGTERM. Start it with ``ros2_env.rclpy_env``.
 """
 
 from __future__ import annotations

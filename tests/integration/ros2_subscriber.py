@@ -4,7 +4,7 @@
 topics (PoseArray, MarkerArray, /tf, /tf_static transient local) and writes one JSON line per message
 (rclpy's own deserialisation), plus ``{"ready": ...}`` once subscribed and ``{"publishers": ...}`` each
 time the graph's publisher counts or the /tf_static publisher's QoS change. Runs until SIGTERM. Start it
-with ``dds.rclpy_env`` (the domain) and ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``.
+with ``ros2_env.rclpy_env`` (the domain) and ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``.
 """
 
 from __future__ import annotations

@@ -59,7 +59,7 @@ def test_the_monitor_page_moves_and_matches_the_bus(tmp_path):
     )
     pytest.importorskip("aiohttp", reason="aiohttp is missing: pip install -e .")
     require_models()
-    from services.monitor.launch import start_monitor, stop_child
+    from services.launcher.observers import start_monitor, stop_child
 
     opts = PipelineOptions(
         router_port=free_port(),
@@ -130,7 +130,7 @@ def test_pomona_up_starts_the_monitor_prints_its_url_and_stops_it(tmp_path):
     import subprocess
     import sys
 
-    from services.monitor.launch import port_free
+    from services.launcher.observers import port_free
 
     pytest.importorskip("aiohttp", reason="aiohttp is missing: pip install -e .")
     require_models()

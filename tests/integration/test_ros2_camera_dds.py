@@ -20,7 +20,7 @@ import pytest
 from proto import codec
 from proto.v1 import keys
 from proto.v1 import messages as m
-from services.ros2_bridge.dds import rclpy_missing
+from services.runtime.ros2_env import rclpy_missing
 from tests.integration.conftest import REPO, free_metrics_offset, free_port, require_models, wait_port
 from tests.integration.test_ros2_dds import dds_env, test_domain
 

@@ -21,9 +21,9 @@ from proto import codec
 from proto.v1 import keys
 from proto.v1 import messages as m
 from services.ros2_bridge import convert
-from services.ros2_bridge.dds import rclpy_env, rclpy_missing
 from services.runtime.bus import open_bus
 from services.runtime.config import BusConfig
+from services.runtime.ros2_env import rclpy_env, rclpy_missing
 from tests.integration.conftest import REPO, child_env, free_port
 from tests.integration.test_ros2_bridge import grasp_poses
 
@@ -122,7 +122,7 @@ def check_pose_arrays(received: list[dict], sent: dict[int, m.GraspPoses]) -> in
 
 def test_the_rclpy_bridge_reaches_a_real_ros2_subscriber(router_endpoint, tmp_path):
     """The bridge process alone (``transport = "rclpy"``), fed GraspPoses and FruitClouds on a router."""
-    from services.ros2_bridge.launch import start_bridge
+    from services.launcher.observers import start_bridge
 
     domain = test_domain()
     sub = RosSubscriber(tmp_path, domain)
