@@ -9,9 +9,10 @@ import cv2
 import numpy as np
 import pytest
 
-from services.offline import hand_eye as he
+from services.offline import hand_eye_data as data
+from services.offline import hand_eye_solver as solver
 
-SPEC = he.BoardSpec()
+SPEC = solver.BoardSpec()
 
 
 def test_synthetic_command_meets_1_mm_and_0_1_degree(tmp_path):
@@ -32,7 +33,7 @@ def test_synthetic_command_meets_1_mm_and_0_1_degree(tmp_path):
 
     loaded = load_config(CameraIngestConfig, cfg)
     np.testing.assert_allclose(loaded.T_base_camera, rep["T_base_camera"], atol=1e-8)
-    err_mm, err_deg = he.transform_error(
+    err_mm, err_deg = solver.transform_error(
         np.array(loaded.T_base_camera), np.array(rep["truth"]["T_base_camera"])
     )
     assert err_mm < 1.0 and err_deg < 0.1
@@ -40,33 +41,33 @@ def test_synthetic_command_meets_1_mm_and_0_1_degree(tmp_path):
 
 @pytest.mark.parametrize(("mode", "method"), [("eye-in-hand", "daniilidis"), ("eye-to-hand", "shah")])
 def test_both_setups_and_both_opencv_solvers(mode, method):
-    intr = he.orchard_intrinsics()
-    s = he.synthetic_set(
+    intr = data.orchard_intrinsics()
+    s = data.synthetic_set(
         mode, 12, seed=5, spec=SPEC, intr=intr, noise_sigma=0.015, arm_noise_mm=0.05, arm_noise_deg=0.005
     )
-    res = he.solve(mode, s.T_base_gripper, s.images, SPEC, intr, method=method)
-    dt, dr = he.transform_error(res.X, s.X_true)
+    res = solver.solve(mode, s.T_base_gripper, s.images, SPEC, intr, method=method)
+    dt, dr = solver.transform_error(res.X, s.X_true)
     assert dt < 1.0 and dr < 0.1, (dt, dr)
-    dt0, dr0 = he.transform_error(res.X_closed_form, s.X_true)
+    dt0, dr0 = solver.transform_error(res.X_closed_form, s.X_true)
     assert dt0 < 2.0 and dr0 < 0.2, (dt0, dr0)  # OpenCV's closed form alone is near already
-    assert he.transform_error(res.Y, s.Y_true)[0] < 1.0
+    assert solver.transform_error(res.Y, s.Y_true)[0] < 1.0
 
 
 def test_a_wrong_arm_pose_shows_in_the_residuals():
-    intr = he.orchard_intrinsics()
-    s = he.synthetic_set("eye-to-hand", 10, seed=2, spec=SPEC, intr=intr, noise_sigma=0.015)
-    good = he.solve("eye-to-hand", s.T_base_gripper, s.images, SPEC, intr)
+    intr = data.orchard_intrinsics()
+    s = data.synthetic_set("eye-to-hand", 10, seed=2, spec=SPEC, intr=intr, noise_sigma=0.015)
+    good = solver.solve("eye-to-hand", s.T_base_gripper, s.images, SPEC, intr)
     poses = list(s.T_base_gripper)
-    poses[3] = he.make_T(np.eye(3), [0.01, 0, 0]) @ poses[3]  # a 1 cm error in one recorded pose
-    bad = he.solve("eye-to-hand", poses, s.images, SPEC, intr)
+    poses[3] = solver.make_T(np.eye(3), [0.01, 0, 0]) @ poses[3]  # a 1 cm error in one recorded pose
+    bad = solver.solve("eye-to-hand", poses, s.images, SPEC, intr)
     worst = int(np.argmax([v["pose_translation_mm"] for v in bad.residuals["per_view"]]))
     assert worst == 3
     assert bad.residuals["reprojection_rms_px"] > 5 * good.residuals["reprojection_rms_px"]
 
 
 def test_views_without_the_board_are_counted_and_too_few_is_a_clear_error():
-    intr = he.orchard_intrinsics()
-    s = he.synthetic_set("eye-to-hand", 4, seed=1, spec=SPEC, intr=intr, noise_sigma=0.015)
+    intr = data.orchard_intrinsics()
+    s = data.synthetic_set("eye-to-hand", 4, seed=1, spec=SPEC, intr=intr, noise_sigma=0.015)
     blank = np.full((intr.height, intr.width), 110, np.uint8)
     images = [s.images[0], blank, s.images[2], None, s.images[3]]
     poses = [
@@ -76,21 +77,21 @@ def test_views_without_the_board_are_counted_and_too_few_is_a_clear_error():
         s.T_base_gripper[1],
         s.T_base_gripper[3],
     ]
-    res = he.solve("eye-to-hand", poses, images, SPEC, intr)
+    res = solver.solve("eye-to-hand", poses, images, SPEC, intr)
     assert res.rejected_views == {"no_board": [1], "unreadable_image": [3]}
     assert res.used_views == [0, 2, 4]
     with pytest.raises(ValueError, match="found in 2 of 3 views"):
-        he.solve("eye-to-hand", poses[:3], images[:3], SPEC, intr)
+        solver.solve("eye-to-hand", poses[:3], images[:3], SPEC, intr)
 
 
 def test_sample_files_csv_and_json_and_the_cli_on_real_files(tmp_path):
-    intr = he.orchard_intrinsics()
-    s = he.synthetic_set("eye-to-hand", 8, seed=4, spec=SPEC, intr=intr, noise_sigma=0.015)
+    intr = data.orchard_intrinsics()
+    s = data.synthetic_set("eye-to-hand", 8, seed=4, spec=SPEC, intr=intr, noise_sigma=0.015)
     rows, samples = [], []
     for i, (T, img) in enumerate(zip(s.T_base_gripper, s.images)):
         cv2.imwrite(str(tmp_path / f"v{i}.png"), img)
-        pose = [*T[:3, 3], *he.rotvec_of(T)]
-        he.append_ur_sample(tmp_path / "poses.csv", f"v{i}.png", pose)
+        pose = [*T[:3, 3], *solver.rotvec_of(T)]
+        data.append_ur_sample(tmp_path / "poses.csv", f"v{i}.png", pose)
         samples.append(
             {"image": f"v{i}.png", "T_base_gripper": T.tolist()}
             if i % 2
@@ -111,7 +112,7 @@ def test_sample_files_csv_and_json_and_the_cli_on_real_files(tmp_path):
         )
     )
     for name in ("poses.csv", "poses.json"):
-        poses, paths = he.load_samples(tmp_path / name)
+        poses, paths = data.load_samples(tmp_path / name)
         assert [p.name for p in paths] == [f"v{i}.png" for i in range(8)]
         for a, b in zip(poses, s.T_base_gripper):
             np.testing.assert_allclose(a, b, atol=1e-7)
@@ -129,7 +130,7 @@ def test_sample_files_csv_and_json_and_the_cli_on_real_files(tmp_path):
     assert main([*argv, "--out", str(out)]) == 0
     rep = json.loads(out.read_text())
     assert "translation_error_mm" not in rep  # no truth for real files
-    dt, dr = he.transform_error(np.array(rep["T_base_camera"]), s.X_true)
+    dt, dr = solver.transform_error(np.array(rep["T_base_camera"]), s.X_true)
     assert dt < 1.0 and dr < 0.1
 
 
@@ -148,7 +149,7 @@ def test_bad_sample_files_say_what_is_wrong(tmp_path, capsys):
     js = tmp_path / "p.json"
     js.write_text(json.dumps({"samples": [{"image": "a.png", "T_base_gripper": (2 * np.eye(4)).tolist()}]}))
     with pytest.raises(ValueError, match="not a rotation"):
-        he.load_samples(js)
+        data.load_samples(js)
     assert main(["calibrate", "hand-eye"]) == 2  # neither --samples nor --synthetic
 
 
@@ -163,10 +164,10 @@ def test_ur_rtde_pose_is_read_and_appended(tmp_path):
         def disconnect(self):
             pass
 
-    pose = he.read_ur_tcp_pose("10.0.0.2", receive_factory=FakeReceive)
-    he.append_ur_sample(tmp_path / "s.csv", "img0.png", pose)
-    he.append_ur_sample(tmp_path / "s.csv", "img1.png", pose)
+    pose = data.read_ur_tcp_pose("10.0.0.2", receive_factory=FakeReceive)
+    data.append_ur_sample(tmp_path / "s.csv", "img0.png", pose)
+    data.append_ur_sample(tmp_path / "s.csv", "img1.png", pose)
     text = (tmp_path / "s.csv").read_text().splitlines()
     assert text[0] == "image,x,y,z,rx,ry,rz" and len(text) == 3
-    poses, _ = he.load_samples(tmp_path / "s.csv")
-    np.testing.assert_allclose(poses[1], he.T_from_ur_pose(pose))
+    poses, _ = data.load_samples(tmp_path / "s.csv")
+    np.testing.assert_allclose(poses[1], solver.T_from_ur_pose(pose))
