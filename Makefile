@@ -12,7 +12,7 @@ SUDO   := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 # wheels (deploy/ros2/build_tf2_msgs.sh; PyPI has no tf2_msgs wheel).
 APT_PACKAGES := libusb-1.0-0 prometheus chromium iproute2 iptables openssl cmake g++
 
-.PHONY: up test system lint clean
+.PHONY: up test system lint clean results results-rerun
 
 up: $(VENV)/.runtime system
 	$(BIN)/pomona up
@@ -22,6 +22,17 @@ test: $(VENV)/.dev system
 
 lint: $(VENV)/.dev
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .
+
+# docs/results.md's tables from the committed JSON (pomona results; tests/test_results_doc.py checks they
+# agree). results-rerun first runs again the evaluations that write that JSON: pomona eval sizing, then
+# the Dasnet figures (models/dasnet_figures.sh: six pomona eval recognition runs, the long part).
+results: $(VENV)/.runtime
+	$(BIN)/pomona results
+
+results-rerun: $(VENV)/.runtime
+	$(BIN)/pomona eval sizing --frames 40 --seed 300000 --out docs/bench/eval_sizing.json
+	models/dasnet_figures.sh models/dasnet_int8.onnx docs/recognition/leg6_int8
+	$(BIN)/pomona results
 
 system:
 	@missing=$$(for p in $(APT_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \

@@ -68,6 +68,11 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
         "services.offline.hand_eye",
         "hand-eye calibration: T_base_camera from a ChArUco board and the arm's poses",
     ),
+    (
+        ("results",),
+        "services.offline.results",
+        "rewrite docs/results.md's tables from the JSON the evaluations wrote (--check: compare only)",
+    ),
     (("arm", "rearm"), "services.arm_controller.rearm", "re-arm an arm stopped by its deadman (explicit)"),
     (
         ("soak",),
