@@ -10,6 +10,9 @@ PointNet regresses θ, φ directly (the paper); the baselines derive them from t
 visible centre. ``decode_pointnet`` is THE decoding of the network's unit-free outputs (scale S from the
 model metadata, ×π/4, the radius filter for the paper's failure mode), used by the service and by
 ``pomona eval grasp`` alike.
+
+Here: PointNet, the factory and the support check; the returned type in :mod:`.estimate`, the sphere
+baselines in :mod:`.spheres`.
 """
 
 from __future__ import annotations
@@ -19,93 +22,24 @@ from pathlib import Path
 
 import numpy as np
 
+from services.grasp_estimation.estimate import (
+    GraspEstimate,
+    angles_from_centres,
+    check_points,
+    make_grasp_estimate,
+)
+from services.grasp_estimation.spheres import (
+    HoughConfig,
+    HoughEstimator,
+    RansacConfig,
+    RansacEstimator,
+    fit_sphere_lsq,
+    input_rng,
+)
 from services.runtime import geometry
 
 GRASP_METHODS = ("pointnet", "ransac", "hough")
 POINTNET_MODEL_NAME = "pointnet_grasp"  # metadata field "model" of the shipped ONNX file
-
-
-@dataclass
-class GraspEstimate:
-    """Per fruit (N rows). Metres and radians in the optical frame O.
-
-    centre_m (N, 3) float32 sphere centre; radius_m (N,) float32; position_m (N, 3) float32 grasp position
-    (the visible-part centre, i.e. the cloud mean); theta_rad, phi_rad (N,) float32 within ±π/4;
-    T_camera_grasp (N, 4, 4) float64 (``geometry.T_camera_grasp``); valid (N,) bool; reason: None or why a
-    row is invalid ("radius_below_threshold", "radius_above_threshold", "non_finite", "fit_failed").
-    """
-
-    centre_m: np.ndarray
-    radius_m: np.ndarray
-    position_m: np.ndarray
-    theta_rad: np.ndarray
-    phi_rad: np.ndarray
-    T_camera_grasp: np.ndarray
-    valid: np.ndarray
-    reason: list[str | None]
-    method: str
-
-    def __len__(self) -> int:
-        return len(self.radius_m)
-
-
-def make_grasp_estimate(
-    centre_m: np.ndarray,
-    radius_m: np.ndarray,
-    position_m: np.ndarray,
-    theta_rad: np.ndarray,
-    phi_rad: np.ndarray,
-    method: str,
-    min_radius_m: float,
-    max_radius_m: float,
-    failed: np.ndarray | None = None,
-) -> GraspEstimate:
-    """Clip the angles to ±π/4, build the poses, apply the radius filter. Inputs as in GraspEstimate."""
-    centre = np.asarray(centre_m, np.float32).reshape(-1, 3)
-    radius = np.asarray(radius_m, np.float32).reshape(-1)
-    position = np.asarray(position_m, np.float32).reshape(-1, 3)
-    lim = geometry.ANGLE_LIMIT_RAD
-    theta = np.clip(np.asarray(theta_rad, np.float64).reshape(-1), -lim, lim)
-    phi = np.clip(np.asarray(phi_rad, np.float64).reshape(-1), -lim, lim)
-    n = len(radius)
-    failed = np.zeros(n, bool) if failed is None else np.asarray(failed, bool)
-    finite = (
-        np.isfinite(centre).all(axis=1)
-        & np.isfinite(radius)
-        & np.isfinite(position).all(axis=1)
-        & np.isfinite(theta)
-        & np.isfinite(phi)
-    )
-    T = np.tile(np.eye(4), (n, 1, 1))
-    reason: list[str | None] = []
-    for i in range(n):
-        if failed[i]:
-            reason.append("fit_failed")
-        elif not finite[i]:
-            reason.append("non_finite")
-        elif radius[i] < min_radius_m:
-            reason.append("radius_below_threshold")  # the paper's failure mode: defective depth
-        elif radius[i] > max_radius_m:
-            reason.append("radius_above_threshold")
-        else:
-            reason.append(None)
-        if finite[i]:
-            T[i] = geometry.T_camera_grasp(position[i], float(theta[i]), float(phi[i]))
-    valid = np.array([r is None for r in reason], dtype=bool)
-    return GraspEstimate(
-        centre, radius, position, theta.astype(np.float32), phi.astype(np.float32), T, valid, reason, method
-    )
-
-
-def _check_points(points: np.ndarray) -> np.ndarray:
-    pts = np.asarray(points, dtype=np.float32)
-    if pts.ndim != 3 or pts.shape[2] != 3:
-        raise ValueError(f"grasp estimator: points must be (N, P, 3) float32 metres, got shape {pts.shape}")
-    return pts
-
-
-def _angles_from_centres(position_m: np.ndarray, centre_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    return geometry.approach_angles(position_m, centre_m)
 
 
 # --------------------------------------------------------------------------------------------- PointNet
@@ -267,7 +201,7 @@ def decode_pointnet(
     centre = cloud_centre + offset
     radius = unit[:, 3] * scale_m
     if cfg.orientation == "centre":
-        theta, phi = _angles_from_centres(cloud_centre, centre)
+        theta, phi = angles_from_centres(cloud_centre, centre)
     elif cfg.orientation != "network":
         raise ValueError(f"PointNetConfig.orientation: 'network' or 'centre', got {cfg.orientation!r}")
     return make_grasp_estimate(
@@ -330,7 +264,7 @@ class PointNetEstimator:
 
     def run_unit(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """points (N, P, 3) absolute metres -> (unit outputs (N, 6) float32, cloud centres (N, 3) float32)."""
-        pts = _check_points(points)
+        pts = check_points(points)
         if pts.shape[1] != self.n_points:
             raise ValueError(f"{self.model_path}: expects {self.n_points} points a fruit, got {pts.shape[1]}")
         if len(pts) == 0:
@@ -353,166 +287,6 @@ class PointNetEstimator:
             c, r = refine_spheres(np.asarray(points)[ok], g.centre_m[ok], g.radius_m[ok], self.cfg)
             g.centre_m[ok], g.radius_m[ok] = c.astype(np.float32), r.astype(np.float32)
         return g
-
-
-# ---------------------------------------------------------------------------------------------- RANSAC
-
-
-@dataclass(frozen=True)
-class RansacConfig:
-    min_radius_m: float = 0.02  # hypotheses outside the radius bounds are discarded
-    max_radius_m: float = 0.07
-    inlier_threshold_m: float = 0.004  # | |p - c| - r | below this: inlier
-    iterations: int = 300
-    centre_behind: bool = True  # the camera sees the convex side: centre farther (z) than the cloud mean
-    seed: int = 0
-
-
-def fit_sphere_lsq(points: np.ndarray) -> tuple[np.ndarray, float]:
-    """Algebraic least-squares sphere through (M >= 4, 3) points: (centre (3,), radius). Float64."""
-    p = np.asarray(points, np.float64)
-    A = np.concatenate([2.0 * p, np.ones((len(p), 1))], axis=1)
-    b = np.sum(p * p, axis=1)
-    sol, *_ = np.linalg.lstsq(A, b, rcond=None)
-    c = sol[:3]
-    r2 = sol[3] + c @ c
-    return c, float(np.sqrt(max(r2, 0.0)))
-
-
-def ransac_sphere(
-    pts: np.ndarray, cfg: RansacConfig, rng: np.random.Generator
-) -> tuple[np.ndarray, float, bool]:
-    """One cloud (P, 3) metres -> (centre (3,), radius, ok). 4-point hypotheses, LSQ refit on inliers."""
-    mean = pts.mean(axis=0).astype(np.float64)
-    p = pts.astype(np.float64) - mean  # centred for conditioning
-    P = len(p)
-    idx = np.stack([rng.choice(P, 4, replace=False) for _ in range(cfg.iterations)])
-    s = p[idx]  # (K, 4, 3)
-    A = np.concatenate([2.0 * s, np.ones((cfg.iterations, 4, 1))], axis=2)
-    b = np.sum(s * s, axis=2)
-    det = np.linalg.det(A)
-    good = np.abs(det) > 1e-12
-    if not good.any():
-        return mean, float("nan"), False
-    sol = np.linalg.solve(A[good], b[good][..., None])[..., 0]
-    c = sol[:, :3]
-    r = np.sqrt(np.maximum(sol[:, 3] + np.sum(c * c, axis=1), 0.0))
-    ok = (r >= cfg.min_radius_m) & (r <= cfg.max_radius_m)
-    if cfg.centre_behind:
-        ok &= c[:, 2] > 0.0
-    if not ok.any():
-        return mean, float("nan"), False
-    c, r = c[ok], r[ok]
-    resid = np.abs(np.linalg.norm(p[None, :, :] - c[:, None, :], axis=2) - r[:, None])
-    counts = (resid < cfg.inlier_threshold_m).sum(axis=1)
-    best = int(np.argmax(counts))
-    inliers = resid[best] < cfg.inlier_threshold_m
-    centre, radius = c[best], float(r[best])
-    if inliers.sum() >= 4:
-        c2, r2 = fit_sphere_lsq(p[inliers])
-        if cfg.min_radius_m <= r2 <= cfg.max_radius_m and (not cfg.centre_behind or c2[2] > 0.0):
-            centre, radius = c2, r2
-    return centre + mean, radius, True
-
-
-def input_rng(seed: int, points: np.ndarray) -> np.random.Generator:
-    """The random draws of one call, seeded by its input: an estimator is a function of the clouds it is
-    given, whatever came before (frames a loaded worker dropped, another worker's share), so a replayed
-    frame is fitted exactly as it was live."""
-    import zlib
-
-    return np.random.default_rng([seed, zlib.crc32(np.ascontiguousarray(points).tobytes())])
-
-
-class RansacEstimator:
-    method = "ransac"
-
-    def __init__(self, cfg: RansacConfig = RansacConfig()):
-        self.cfg = cfg
-
-    def estimate(self, points: np.ndarray) -> GraspEstimate:
-        rng = input_rng(self.cfg.seed, points)
-        return _fit_each(points, lambda p: ransac_sphere(p, self.cfg, rng), self.method, self.cfg)
-
-
-# ----------------------------------------------------------------------------------------------- Hough
-
-
-@dataclass(frozen=True)
-class HoughConfig:
-    min_radius_m: float = 0.02
-    max_radius_m: float = 0.07
-    coarse_cell_m: float = 0.005  # centre grid and radius bin of the first vote
-    lateral_half_m: float = 0.05  # centre grid spans the cloud mean ± this in x and y
-    fine_cell_m: float = 0.001  # second vote, around the coarse peak
-    fine_half_cells: int = 4  # the fine grid spans ± this many fine cells (per axis) around the peak
-    front_margin_m: float = 0.01  # how far in front of the cloud mean (z) a centre may lie
-
-
-def _hough_vote(
-    p: np.ndarray, centres: np.ndarray, r_lo: float, r_bin: float, n_r: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Each point votes for every (centre, radius bin) at its distance. -> (votes (C, n_r), dist (C, P))."""
-    d2 = np.sum(centres * centres, axis=1)[:, None] + np.sum(p * p, axis=1)[None, :] - 2.0 * centres @ p.T
-    dist = np.sqrt(np.maximum(d2, 0.0))
-    rbin = np.floor((dist - r_lo) / r_bin).astype(np.int64)
-    inside = (rbin >= 0) & (rbin < n_r)
-    flat = (np.arange(len(centres))[:, None] * n_r + rbin)[inside]
-    votes = np.bincount(flat, minlength=len(centres) * n_r).reshape(len(centres), n_r)
-    return votes, dist
-
-
-def hough_sphere(pts: np.ndarray, cfg: HoughConfig) -> tuple[np.ndarray, float, bool]:
-    """One cloud (P, 3) metres -> (centre (3,), radius, ok): coarse then fine 4D (c, r) accumulator."""
-    mean = pts.mean(axis=0).astype(np.float64)
-    p = (pts.astype(np.float64) - mean).astype(np.float32)  # float32 halves the vote's memory traffic
-    h = cfg.coarse_cell_m
-    xy = np.arange(-cfg.lateral_half_m, cfg.lateral_half_m + 1e-9, h)
-    z = np.arange(-cfg.front_margin_m, cfg.max_radius_m + 1e-9, h)
-    gx, gy, gz = np.meshgrid(xy, xy, z, indexing="ij")
-    centres = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1).astype(np.float32)
-    n_r = int(np.ceil((cfg.max_radius_m - cfg.min_radius_m) / h))
-    votes, _ = _hough_vote(p, centres, cfg.min_radius_m, h, n_r)
-    if votes.max() == 0:
-        return mean, float("nan"), False
-    ci, ri = np.unravel_index(int(np.argmax(votes)), votes.shape)
-    c0, r0 = centres[ci], cfg.min_radius_m + (ri + 0.5) * h
-    # Fine vote around the coarse peak.
-    f = cfg.fine_cell_m
-    off = np.arange(-cfg.fine_half_cells, cfg.fine_half_cells + 1) * f
-    fx, fy, fz = np.meshgrid(off, off, off, indexing="ij")
-    fine = (c0 + np.stack([fx.ravel(), fy.ravel(), fz.ravel()], axis=1)).astype(np.float32)
-    r_lo = max(cfg.min_radius_m, r0 - 2 * h)
-    n_rf = int(np.ceil((min(cfg.max_radius_m, r0 + 2 * h) - r_lo) / f))
-    votes_f, _ = _hough_vote(p, fine, r_lo, f, max(n_rf, 1))
-    cj, rj = np.unravel_index(int(np.argmax(votes_f)), votes_f.shape)
-    return fine[cj].astype(np.float64) + mean, float(r_lo + (rj + 0.5) * f), True
-
-
-class HoughEstimator:
-    method = "hough"
-
-    def __init__(self, cfg: HoughConfig = HoughConfig()):
-        self.cfg = cfg
-
-    def estimate(self, points: np.ndarray) -> GraspEstimate:
-        return _fit_each(points, lambda p: hough_sphere(p, self.cfg), self.method, self.cfg)
-
-
-def _fit_each(points: np.ndarray, fit, method: str, cfg) -> GraspEstimate:
-    pts = _check_points(points)
-    n = len(pts)
-    centre = np.zeros((n, 3))
-    radius = np.zeros(n)
-    failed = np.zeros(n, bool)
-    position = pts.mean(axis=1).astype(np.float64) if n else np.zeros((0, 3))
-    for i in range(n):
-        c, r, ok = fit(pts[i])
-        centre[i], radius[i], failed[i] = c, r, not ok
-    theta, phi = _angles_from_centres(position, centre)
-    return make_grasp_estimate(
-        centre, radius, position, theta, phi, method, cfg.min_radius_m, cfg.max_radius_m, failed
-    )
 
 
 # --------------------------------------------------------------------------------------------- factory
@@ -667,7 +441,7 @@ def support_check(points: np.ndarray, g: GraspEstimate, cfg: SupportConfig, rng:
             continue
         position = P[inl].mean(axis=0)
         if new_centre or cfg.orientation == "centre":
-            theta, phi = _angles_from_centres(position[None], c[None])
+            theta, phi = angles_from_centres(position[None], c[None])
             lim = geometry.ANGLE_LIMIT_RAD
             g.theta_rad[i] = np.clip(theta[0], -lim, lim)
             g.phi_rad[i] = np.clip(phi[0], -lim, lim)

@@ -70,7 +70,7 @@ def rim_residuals(mask: np.ndarray, depth_mm: np.ndarray, cfg: KinectCheckConfig
     of its points outside that sphere (mm; positive = behind the surface, as a sensor's mixed pixels at a
     depth edge are). None when the interior is too small to fit."""
     from services.cloud_processing.preprocess import erode_mask, points_from_mask
-    from services.grasp_estimation.estimators import fit_sphere_lsq
+    from services.grasp_estimation.spheres import fit_sphere_lsq
 
     inner = erode_mask(mask, RIM_INNER_ERODE_PX)
     if inner.sum() < 200:
