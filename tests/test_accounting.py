@@ -5,7 +5,8 @@ import time
 import pytest
 
 from proto.v1 import messages as m
-from services.runtime.accounting import CameraLedgers, FrameLedger, Outcome, trail_latency
+from services.runtime.accounting import FrameLedger, Outcome, trail_latency
+from services.runtime.camera_ledgers import CameraLedgers
 
 
 def ids(outcomes: list[Outcome]) -> list[int]:

@@ -16,8 +16,8 @@ from services.recognition.config import RecognitionConfig
 from services.recognition.service import Recognition
 from services.runtime import bounds
 from services.runtime import metrics as mn
-from services.runtime.accounting import CameraLedgers
 from services.runtime.bus import FakeBus, FakeHub
+from services.runtime.camera_ledgers import CameraLedgers
 from services.runtime.service import Evicted, Inbox, Incoming
 from tests.test_services_fakebus import (
     CAMERA,

@@ -299,7 +299,7 @@ def test_camera_waits_for_a_first_worker_so_frame_0_is_not_dropped():
 
 def test_a_restarted_camera_says_its_skipped_ids_once_and_a_ledger_skips_them():
     from services.camera_ingest.config import SyntheticSourceConfig
-    from services.runtime.accounting import CameraLedgers
+    from services.runtime.camera_ledgers import CameraLedgers
 
     hub = FakeHub()
     said = []

@@ -366,7 +366,7 @@ def test_replay_loop_gives_every_later_pass_fresh_frame_identities(tmp_path):
     assert len({e for _, e, _ in second_ids}) == 1  # one recorded life: one new epoch for all of it
     assert {(t, f) for t, _, f in second_ids} == {(t, f) for t, _, f in first_ids}
     # A frame ledger listening to the drop notices counts both passes: 2 x 3 frames, none a duplicate.
-    from services.runtime.accounting import CameraLedgers
+    from services.runtime.camera_ledgers import CameraLedgers
 
     ledgers = CameraLedgers(confirm_lives=False)  # no camera in this recording to confirm its lives
     for _, k, p in got:

@@ -6,7 +6,7 @@ from collections import Counter, OrderedDict, deque
 from dataclasses import dataclass
 
 from proto.v1 import messages as m
-from services.runtime.accounting import CameraLedgers
+from services.runtime.camera_ledgers import CameraLedgers
 
 MAX_CAMERA_LIVES = 256  # camera lives remembered by an Observer (a run has a handful)
 

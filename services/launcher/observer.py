@@ -16,9 +16,10 @@ from proto.v1 import messages as m
 from services.launcher.camera_view import MAX_CAMERA_LIVES, CameraLife, CameraView
 from services.launcher.stages import box_of_instance
 from services.runtime import metrics as mn
-from services.runtime.accounting import CameraLedgers, trail_latency
+from services.runtime.accounting import trail_latency
 from services.runtime.bounds import MAX_LIVE_TOKENS, MAX_TRAIL_NAMES, bounded_key, header_fault
 from services.runtime.bus import open_bus
+from services.runtime.camera_ledgers import CameraLedgers
 from services.runtime.config import BusConfig
 from services.runtime.metrics import BUDGET_S
 

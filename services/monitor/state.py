@@ -17,9 +17,10 @@ from proto.errors import DecodeError
 from proto.v1 import keys
 from proto.v1 import messages as m
 from services.runtime import metrics as mn
-from services.runtime.accounting import CameraLedgers, trail_latency
+from services.runtime.accounting import trail_latency
 from services.runtime.bounds import MAX_LIVE_TOKENS, header_fault
 from services.runtime.bus import Bus
+from services.runtime.camera_ledgers import CameraLedgers
 from services.runtime.metrics import BUDGET_S
 
 WINDOW_S = 60.0  # the latency chart's span

@@ -13,9 +13,10 @@ from services.pose_consumer.config import PoseConsumerConfig
 from services.pose_consumer.core import TargetBook, check_grasp
 from services.pose_consumer.tracking import FruitTracker
 from services.runtime import metrics as mn
-from services.runtime.accounting import CameraLedgers, trail_latency
+from services.runtime.accounting import trail_latency
 from services.runtime.bounds import MAX_LIVE_TOKENS, valid_name
 from services.runtime.bus import Bus
+from services.runtime.camera_ledgers import CameraLedgers
 from services.runtime.metrics import BUDGET_S, pipeline_metrics
 from services.runtime.service import Service
 
