@@ -4,6 +4,8 @@
   (imports inside functions count: they run when a command does).
 - A stage package (one with ``__main__.py``) holds no evaluation, benchmark or dataset tool.
 - The box-side commands run with torch made unimportable.
+- No module under ``services/``, ``proto/``, ``exporters/`` is longer than 600 lines (a short, commented
+  list of files being split elsewhere aside).
 """
 
 from __future__ import annotations
@@ -150,3 +152,40 @@ def test_the_import_contracts_hold():
         pytest.skip("import-linter is not installed (pip install -e '.[dev]')")
     r = subprocess.run([str(lint), "--no-cache"], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-2000:]
+
+
+# Files a reader can hold: no module of the box or the torch side over this many lines (split one along
+# what it does, one concern a file, rather than raise this).
+MAX_MODULE_LINES = 600
+# Over the limit for now, each being split by another change; the coordinator removes an entry when that
+# change lands (so this list only shrinks).
+OVER_LIMIT_FOR_NOW = {
+    "services/offline/eval_harvest.py",  # issue 32's branch splits it (harvest_*.py)
+    "services/recognition/model.py",  # services/recognition is another change's: split it after that lands
+}
+
+
+def long_modules(root: Path, limit: int = MAX_MODULE_LINES) -> dict[str, int]:
+    """Modules under ``root``'s services/, proto/ and exporters/ longer than ``limit`` lines."""
+    out = {}
+    for top in ("services", "proto", "exporters"):
+        for path in sorted((root / top).rglob("*.py")):
+            n = len(path.read_text().splitlines())
+            if n > limit:
+                out[str(path.relative_to(root))] = n
+    return out
+
+
+def test_no_module_is_longer_than_a_reader_can_hold():
+    long = long_modules(REPO)
+    over = {p: n for p, n in long.items() if p not in OVER_LIMIT_FOR_NOW}
+    assert not over, f"modules over {MAX_MODULE_LINES} lines (split them along what they do): {over}"
+    done = sorted(OVER_LIMIT_FOR_NOW - set(long))
+    assert not done, f"no longer over {MAX_MODULE_LINES} lines: remove from OVER_LIMIT_FOR_NOW: {done}"
+
+
+def test_the_line_count_sees_a_long_module(tmp_path):
+    (tmp_path / "services" / "x").mkdir(parents=True)
+    (tmp_path / "services" / "x" / "long.py").write_text("pass\n" * (MAX_MODULE_LINES + 1))
+    (tmp_path / "services" / "x" / "short.py").write_text("pass\n" * MAX_MODULE_LINES)
+    assert long_modules(tmp_path) == {"services/x/long.py": MAX_MODULE_LINES + 1}
