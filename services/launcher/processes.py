@@ -22,9 +22,11 @@ REPO = Path(__file__).resolve().parents[2]
 ROUTER_PORT = 7447
 
 
-def port_free(port: int) -> bool:
+def port_free(port: int, host: str = "127.0.0.1") -> bool:
+    """Nothing accepts connections on ``host:port`` (a connect only: also how a start waits for the
+    child's listener; services.launcher.ports.port_free also checks that a bind would succeed)."""
     with socket.socket() as s:
-        return s.connect_ex(("127.0.0.1", port)) != 0
+        return s.connect_ex((host, port)) != 0
 
 
 @dataclass
