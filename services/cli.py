@@ -68,6 +68,11 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
         "services.offline.hand_eye",
         "hand-eye calibration: T_base_camera from a ChArUco board and the arm's poses",
     ),
+    (
+        ("hardened-acl",),
+        "services.launcher.hardened_acl",
+        "write the hardened router's per-camera access control and session configs",
+    ),
     (("arm", "rearm"), "services.arm_controller.rearm", "re-arm an arm stopped by its deadman (explicit)"),
     (
         ("soak",),

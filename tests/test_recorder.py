@@ -85,6 +85,15 @@ def test_messages_are_stored_raw_in_order_with_header_times(tmp_path):
             keys.FRAME.worker_key(ROBOT, CAMERA, "recognition-0"): 6,
         },
         "missed": 0,
+        "gaps": {
+            "lives_kept": 1,
+            "lives_kept_by_camera": {f"{ROBOT}/{CAMERA}": 1},
+            "lives_retired": 0,
+            "refused": {},
+            "cameras": {f"{ROBOT}/{CAMERA}": {"missed": 0, "recorded": 6, "lives": 1}},
+        },
+        "dropped_behind": 0,
+        "beyond_max_keys": 0,
     }
 
 
@@ -195,6 +204,10 @@ def test_frame_gaps_bound_lives_per_camera_and_absurd_jumps():
     assert ("h/cam0", 7) in gaps.lives  # the active life is never the one retired
     missed, recorded, lives = gaps.by_camera()["h/cam0"]
     assert (missed, lives) == (0, 10_001) and recorded == 100 + 100 + 10_000
+    b = gaps.bounds()  # what `pomona record --summary-json` writes
+    assert b["lives_kept_by_camera"]["h/cam0"] <= 16 and b["lives_kept"] == len(gaps.lives) <= 64
+    assert b["lives_retired"] == 10_001 + 10_000 - b["lives_kept"]
+    assert b["cameras"]["h/cam0"] == {"missed": 0, "recorded": recorded, "lives": 10_001}
 
     jumpy = FrameGaps()
     jumpy.add("h/cam0", 0, epoch=1)

@@ -80,7 +80,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "(grasps, fruits, tf), as pomona export-ros2 does; complete once the recorder stops",
     )
     p.add_argument(
-        "--summary-json", type=Path, default=None, help='write {"channels": {key: n}, "missed": n}'
+        "--summary-json",
+        type=Path,
+        default=None,
+        help='write {"channels": {key: n}, "missed": n, "gaps": {lives kept, retired, refused}, ...}',
     )
 
 
@@ -227,6 +230,18 @@ class FrameGaps:
             o[1] += life.n
             o[2] += 1
         return {cam: tuple(v) for cam, v in out.items()}
+
+    def bounds(self) -> dict:
+        """What the bounds did: lives kept (in all and per camera), retired, and frames refused by reason."""
+        return {
+            "lives_kept": len(self.lives),
+            "lives_kept_by_camera": dict(self._per_camera),
+            "lives_retired": sum(r[2] for r in self.retired.values()),
+            "refused": dict(self.refused),
+            "cameras": {
+                cam: {"missed": v[0], "recorded": v[1], "lives": v[2]} for cam, v in self.by_camera().items()
+            },
+        }
 
     def missed_by_camera(self) -> dict[str, int]:
         return {cam: v[0] for cam, v in self.by_camera().items()}
@@ -416,6 +431,8 @@ class Recorder:
 
     def summary(self) -> dict:
         out = {"channels": dict(sorted(self.channels.items())), "missed": self.gaps.missed()}
+        out["gaps"] = self.gaps.bounds()
+        out["dropped_behind"], out["beyond_max_keys"] = self.dropped_behind, self.beyond_max_keys
         if self.error is not None:
             out["not_written"] = self.not_written
         return out
@@ -442,6 +459,12 @@ class Recorder:
             lines.append(f"dropped by the recorder (writer behind): {self.dropped_behind}")
         if self.error is not None:
             lines.append(f"NOT written after a write error ({self.error}): {self.not_written}")
+        retired = self.gaps.bounds()["lives_retired"]
+        if retired:
+            lines.append(
+                f"camera lives retired from the missed count's store (at most {self.gaps.max_lives_per_camera} "
+                f"per camera, {self.gaps.max_lives} in all; their figures kept): {retired}"
+            )
         for reason, n in sorted(self.gaps.refused.items()):
             lines.append(f"frames left out of the missed count ({reason}): {n}")
         if self.beyond_max_keys:

@@ -11,6 +11,8 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"
+# The camera/arm pairs the test certificates are issued for (per-arm authority: test_zenoh_acl_per_arm.py).
+CAMERAS = ("cam0", "cam1")
 
 
 def free_port() -> int:
@@ -36,11 +38,12 @@ def need_tool(name: str) -> str:
 
 @pytest.fixture(scope="session")
 def tls_dir(tmp_path_factory) -> Path:
-    """Certificates issued by the shipped deploy/zenoh/hardened/make-certs.sh (test-only keys, in tmp)."""
+    """Certificates issued by the shipped deploy/zenoh/hardened/make-certs.sh for ``CAMERAS`` (test-only keys, in tmp)."""
     need_tool("openssl")
     out = tmp_path_factory.mktemp("tls")
     subprocess.run(
         ["sh", str(DEPLOY / "zenoh" / "hardened" / "make-certs.sh"), str(out)],
+        env={**os.environ, "CAMERAS": " ".join(CAMERAS)},
         check=True,
         capture_output=True,
         timeout=60,

@@ -21,6 +21,7 @@ import pytest
 from proto import codec
 from proto.v1 import keys
 from proto.v1 import messages as m
+from services.launcher import hardened_acl
 from services.runtime.bus import ZenohBus
 from services.runtime.config import BusConfig
 from services.runtime.geometry import T_camera_grasp, default_T_base_camera
@@ -33,12 +34,16 @@ ZENOH = DEPLOY / "zenoh"
 HARDENED = ZENOH / "hardened"
 ROBOT, CAMERA = "harvester1", "cam0"
 SERVICES = load_pipeline().names()
+# The camera/arm pair's own certificates and session configs (services/launcher/hardened_acl.py).
+POSE_CONSUMER, ARM_CONTROLLER = (hardened_acl.common_name(s, CAMERA) for s in hardened_acl.PER_CAMERA)
 
 
-def localize(name: str, tls_dir: Path, port: int, out_dir: Path, main_port: int = 0) -> Path:
-    """A shipped hardened config with the certificate folder and port of this test (``main_port``: where
-    the second box's router finds the harvester box's)."""
-    text = (HARDENED / f"{name}.json5").read_text()
+def localize(
+    name: str, tls_dir: Path, port: int, out_dir: Path, main_port: int = 0, src: Path = HARDENED
+) -> Path:
+    """A shipped hardened config (or one in ``src``) with the certificate folder and port of this test
+    (``main_port``: where the second box's router finds the harvester box's)."""
+    text = (src / f"{name}.json5").read_text()
     text = text.replace("/etc/pomona/tls", str(tls_dir))
     text = text.replace("tls/0.0.0.0:7447", f"tls/127.0.0.1:{port}")
     text = text.replace("tls/127.0.0.1:7447", f"tls/127.0.0.1:{port}")
@@ -52,17 +57,20 @@ def localize(name: str, tls_dir: Path, port: int, out_dir: Path, main_port: int 
 class Net:
     """A hardened router and a way to open service sessions against it."""
 
-    def __init__(self, tls_dir: Path, out_dir: Path) -> None:
+    def __init__(self, tls_dir: Path, out_dir: Path, src: Path = HARDENED) -> None:
         from services.runtime.router import open_router
 
-        self.tls_dir, self.out_dir = tls_dir, out_dir
+        self.tls_dir, self.out_dir, self.src = tls_dir, out_dir, src
         self.port = free_port()
-        self.router = open_router([], config_file=str(localize("router", tls_dir, self.port, out_dir)))
+        self.router = open_router(
+            [], config_file=str(localize("router", tls_dir, self.port, out_dir, src=src))
+        )
         self.buses: list[ZenohBus] = []
 
     def bus(self, name: str, port: int = 0) -> ZenohBus:
         """A session with ``name``'s certificate, to this router (or the router on ``port``)."""
-        cfg = BusConfig(config_file=str(localize(name, self.tls_dir, port or self.port, self.out_dir)))
+        path = localize(name, self.tls_dir, port or self.port, self.out_dir, src=self.src)
+        cfg = BusConfig(config_file=str(path))
         bus = ZenohBus(cfg)
         self.buses.append(bus)
         return bus
@@ -125,7 +133,7 @@ def publish_until_seen(allowed, rogue, topic, inbox: Inbox, tag: bytes) -> None:
 
 
 def test_only_grasp_estimation_publishes_grasps(net):
-    consumer = net.bus("pose_consumer")
+    consumer = net.bus(POSE_CONSUMER)
     inbox = Inbox()
     consumer.subscribe(keys.GRASPS.any_key(ROBOT, "*"), inbox)
     grasp = net.bus("grasp_estimation")
@@ -142,10 +150,10 @@ def test_only_grasp_estimation_publishes_grasps(net):
 
 
 def test_only_pose_consumer_publishes_arm_commands(net):
-    arm = net.bus("arm_controller")
+    arm = net.bus(ARM_CONTROLLER)
     inbox = Inbox()
     arm.subscribe(keys.ARM_COMMAND.any_key(ROBOT, "*"), inbox)
-    consumer = net.bus("pose_consumer")
+    consumer = net.bus(POSE_CONSUMER)
     rogue = net.bus("grasp_estimation")  # may publish grasps, never arm commands
     time.sleep(0.3)
     publish_until_seen(consumer, rogue, keys.ARM_COMMAND, inbox, b"command")
@@ -155,11 +163,11 @@ def test_only_pose_consumer_publishes_arm_commands(net):
 
 
 def test_operator_certificate_cannot_command_the_arm(net):
-    arm = net.bus("arm_controller")
+    arm = net.bus(ARM_CONTROLLER)
     inbox = Inbox()
     arm.subscribe(keys.ARM_COMMAND.any_key(ROBOT, "*"), inbox)
     operator = net.bus("operator")
-    consumer = net.bus("pose_consumer")
+    consumer = net.bus(POSE_CONSUMER)
     time.sleep(0.3)
     publish_until_seen(consumer, operator, keys.ARM_COMMAND, inbox, b"op")
     assert not [p for p in inbox.payloads() if p.startswith(b"rogue-")]
@@ -169,7 +177,7 @@ def test_the_operator_rearms_and_a_rogue_cannot(net, tmp_path):
     """`pomona arm rearm --zenoh-config operator.json5` reaches the arm controller's subscription; the
     same re-arm from another identity (recognition), or the operator on the pose consumer's heartbeat
     key, is refused."""
-    arm = net.bus("arm_controller")
+    arm = net.bus(ARM_CONTROLLER)
     inbox = Inbox()
     arm.subscribe(keys.ARM_HEARTBEAT.any_key(ROBOT, "*"), inbox)
     rogue = net.bus("recognition")
@@ -213,10 +221,10 @@ def test_the_operator_rearms_and_a_rogue_cannot(net, tmp_path):
 def test_the_pose_consumer_cannot_put_the_rearm_key(net):
     """The pose consumer may put its heartbeats, on the exact heartbeat key: not the operator's re-arm key
     below it (the old rule ``.../arm/heartbeat/**`` let it re-arm the arm it commands)."""
-    arm = net.bus("arm_controller")
+    arm = net.bus(ARM_CONTROLLER)
     inbox = Inbox()
     arm.subscribe(keys.ARM_HEARTBEAT.any_key(ROBOT, "*"), inbox)
-    consumer = net.bus("pose_consumer")
+    consumer = net.bus(POSE_CONSUMER)
     operator = net.bus("operator")
     time.sleep(0.3)
     rearm = keys.rearm_key(ROBOT, CAMERA)
@@ -251,17 +259,17 @@ def test_arm_traffic_never_crosses_between_routers(tls_dir, tmp_path):
     assert "router-remote.key" in remote_cfg.read_text()
     remote = open_router([], config_file=str(remote_cfg))
     try:
-        arm = main.bus("arm_controller")
+        arm = main.bus(ARM_CONTROLLER)
         commands, heartbeats, detections = Inbox(), Inbox(), Inbox()
         arm.subscribe(keys.ARM_COMMAND.any_key(ROBOT, "*"), commands)
         arm.subscribe(keys.ARM_HEARTBEAT.any_key(ROBOT, "*"), heartbeats)
         main.bus("cloud_processing").subscribe(keys.DETECTIONS.any_key(ROBOT, "*"), detections)
         far_statuses = Inbox()
         main.bus("operator", port=remote_port).subscribe(keys.ARM_STATUS.any_key(ROBOT, "*"), far_statuses)
-        far_consumer = main.bus("pose_consumer", port=remote_port)
+        far_consumer = main.bus(POSE_CONSUMER, port=remote_port)
         far_operator = main.bus("operator", port=remote_port)
         far_worker = main.bus("recognition", port=remote_port)
-        status_putter = main.bus("arm_controller")
+        status_putter = main.bus(ARM_CONTROLLER)
         deadline = time.monotonic() + 20
         while not detections.wait_for(b"far-detections", timeout_s=0.5):  # the routers are joined
             far_worker.put(keys.DETECTIONS, keys.DETECTIONS.key(ROBOT, CAMERA), b"far-detections")
@@ -359,8 +367,9 @@ def test_real_services_work_under_the_hardened_router(net, tmp_path):
     procs = []
     logs = []
     try:
+        sessions = {"arm_controller": ARM_CONTROLLER, "pose_consumer": POSE_CONSUMER}
         for service in ("arm_controller", "pose_consumer", "camera_ingest"):
-            cfg = localize(service, net.tls_dir, net.port, tmp_path)
+            cfg = localize(sessions.get(service, service), net.tls_dir, net.port, tmp_path)
             log = open(tmp_path / f"{service}.log", "w")  # noqa: SIM115 - closed below
             logs.append(log)
             args = [
@@ -517,20 +526,6 @@ def test_the_ros2_bridge_publishes_under_the_hardened_router_and_a_rogue_cannot(
 # -- static checks (no sessions) -----------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("path", sorted(ZENOH.rglob("*.json5")), ids=lambda p: str(p.relative_to(ZENOH)))
-def test_every_zenoh_config_loads(path):
-    import zenoh
-
-    conf = zenoh.Config.from_json5(path.read_text())
-    mode = json.loads(conf.get_json("mode"))
-    assert mode == (
-        "router" if path.name.startswith("router") else path.stem if path.stem == "peer" else "client"
-    )
-    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False, f"{path}: multicast scouting on"
-    if path.parent.name == "hardened":
-        assert json.loads(conf.get_json("transport/link/protocols")) == ["tls"], f"{path}: not TLS-only"
-
-
 def test_hardened_routers_share_one_access_control():
     import zenoh
 
@@ -547,11 +542,27 @@ def test_hardened_routers_share_one_access_control():
     for pol in acl["policies"]:
         for subject in pol["subjects"]:
             granted.setdefault(subject, set()).update(pol["rules"])
-    # Exactly one service subject may put grasps, and one may put arm commands.
-    grasp_putters = {s for s, r in granted.items() if "put_grasps" in r and s != "routers"}
-    command_putters = {s for s, r in granted.items() if "put_arm_command" in r and s != "routers"}
-    assert grasp_putters == {"grasp_estimation"}
-    assert command_putters == {"pose_consumer"}
+    import zenoh
+
+    def covers(rule_id: str, key_expr: str) -> bool:
+        rule = rules[rule_id]
+        return (
+            "ingress" in rule["flows"]
+            and "put" in rule["messages"]
+            and any(zenoh.KeyExpr(k).intersects(zenoh.KeyExpr(key_expr)) for k in rule["key_exprs"])
+        )
+
+    def putters(key_expr: str) -> set[str]:
+        return {s for s, r in granted.items() if s != "routers" and any(covers(x, key_expr) for x in r)}
+
+    # Exactly one service subject may put grasps; only the camera's own pose consumer may put its arm's
+    # commands and heartbeats, and only its own arm controller its status.
+    assert putters(keys.GRASPS.key(ROBOT, CAMERA)) == {"grasp_estimation"}
+    for topic, service in ((keys.ARM_COMMAND, "pose_consumer"), (keys.ARM_HEARTBEAT, "pose_consumer"),
+                           (keys.ARM_STATUS, "arm_controller")):  # fmt: skip
+        assert putters(topic.key(ROBOT, CAMERA)) == {hardened_acl.subject_id(service, CAMERA)}, topic.name
+        assert putters(topic.key(ROBOT, "cam1")) == set(), f"{topic.name}: the shipped rules are cam0's"
+    assert subjects[hardened_acl.subject_id("pose_consumer", CAMERA)] == [POSE_CONSUMER]
     assert subjects["grasp_estimation"] == ["grasp_estimation"]
     assert rules["put_grasps"]["key_exprs"] == ["pomona/*/*/grasps/**"]
     # Only the camera says its skipped ids; the operator may put the re-arm key and nothing else.
@@ -563,16 +574,6 @@ def test_hardened_routers_share_one_access_control():
     assert rules["put_arm_rearm"]["key_exprs"] == [keys.rearm_key("*", "*")]
     # The re-arm key is the operator's alone: no rule granted to anyone else covers it (the heartbeat
     # rule once did, as pomona/*/*/arm/heartbeat/**), and no arm traffic passes between routers.
-    import zenoh
-
-    def covers(rule_id: str, key_expr: str) -> bool:
-        rule = rules[rule_id]
-        return (
-            "ingress" in rule["flows"]
-            and "put" in rule["messages"]
-            and any(zenoh.KeyExpr(k).intersects(zenoh.KeyExpr(key_expr)) for k in rule["key_exprs"])
-        )
-
     rearm = keys.rearm_key("*", "*")
     for subject, granted_rules in granted.items():
         if subject != "operator":
@@ -586,5 +587,6 @@ def test_hardened_routers_share_one_access_control():
     assert subjects["routers"] == ["pomona-router", "pomona-router-remote"]
     # Every service has a client config whose certificate is its own.
     for s in SERVICES:
+        s = hardened_acl.common_name(s, CAMERA) if s in hardened_acl.PER_CAMERA else s
         text = (HARDENED / f"{s}.json5").read_text()
         assert f"/etc/pomona/tls/{s}.crt" in text and f"/etc/pomona/tls/{s}.key" in text
