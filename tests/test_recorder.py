@@ -232,6 +232,31 @@ def test_keys_beyond_the_cap_are_counted_not_recorded(tmp_path, monkeypatch):
     assert len(list(read_messages(tmp_path / "k.mcap"))) == 4
 
 
+def test_a_flood_of_small_messages_is_bounded_by_count_not_only_bytes(tmp_path, monkeypatch):
+    """The writer stalls; past MAX_QUEUED_MESSAGES queued, what arrives is dropped and counted (100,000
+    small frames once queued 55 MB of Python objects under the 512 MB byte bound)."""
+    import threading
+
+    from services.recorder import record as record_mod
+
+    monkeypatch.setattr(record_mod, "MAX_QUEUED_MESSAGES", 5)
+    bus = FakeBus()
+    rec = Recorder(bus, tmp_path / "q.mcap")
+    release = threading.Event()
+    write = rec._write
+    monkeypatch.setattr(rec, "_write", lambda *a: (release.wait(10), write(*a)))
+    rec.start()
+    for i in range(20):
+        bus.put(keys.DROPPED, keys.DROPPED.key(ROBOT, CAMERA), codec.encode(make_dropped(i)))
+    release.set()
+    rec.stop()
+    # The one the writer holds, and MAX_QUEUED_MESSAGES queued behind it (or the first 5, had it not yet
+    # taken one): never more.
+    assert sum(rec.channels.values()) in (5, 6) and rec.dropped_behind == 20 - sum(rec.channels.values())
+    assert rec.summary()["dropped_behind"] == rec.dropped_behind
+    assert f"dropped by the recorder (writer behind): {rec.dropped_behind}" in rec.report()
+
+
 def test_split_by_bytes_gives_complete_files(tmp_path):
     rec, sent = record(tmp_path / "s.mcap", range(6), max_bytes=3_000_000)  # ~2 frames a file
     assert len(rec.files) >= 3

@@ -9,7 +9,9 @@
 #
 # Keep ca.key off the box. The shipped client configs connect to tls/localhost:7447; in compose the
 # router is the `router` container, so the one-shot `zenoh-configs` service writes copies of them
-# that connect to tls/router:7447 (a shared volume), and each service uses its own.
+# that connect to tls/router:7447 (a shared volume), and each service uses its own. This file runs one
+# camera/arm pair, cam0: its pose consumer and arm controller use pose_consumer.cam0.json5 and
+# arm_controller.cam0.json5 (certificates pose_consumer.cam0, arm_controller.cam0; docs/arm-safety.md).
 # Needs Compose 2.24.4 or later (`!override`).
 name: pomona
 
@@ -90,7 +92,7 @@ services:
     command:
       - services.pose_consumer
       - --config=/etc/pomona/pose_consumer.toml
-      - --set=common.bus.config_file="/etc/pomona/zenoh/compose/pose_consumer.json5"
+      - --set=common.bus.config_file="/etc/pomona/zenoh/compose/pose_consumer.cam0.json5"
       - --set=common.metrics.host="0.0.0.0"
       - --set=common.metrics.port=9105
 
@@ -99,7 +101,7 @@ services:
     command:
       - services.arm_controller
       - --config=/etc/pomona/arm_controller.toml
-      - --set=common.bus.config_file="/etc/pomona/zenoh/compose/arm_controller.json5"
+      - --set=common.bus.config_file="/etc/pomona/zenoh/compose/arm_controller.cam0.json5"
       - --set=common.metrics.host="0.0.0.0"
       - --set=common.metrics.port=9106
 

@@ -11,6 +11,7 @@ import sys
 
 import pytest
 
+from services.launcher import hardened_acl
 from services.launcher.pipeline import SERVICES
 from tests.deploy.conftest import DEPLOY, REPO, child_env
 
@@ -61,6 +62,8 @@ def test_only_the_hardened_router_is_published_beyond_the_host():
 def test_every_hardened_container_connects_with_its_own_certificate(service):
     cmd = load("compose.hardened.yaml")["services"][service]["command"]
     own = "operator" if service == "monitor" else service
+    if service in hardened_acl.PER_CAMERA:  # compose runs one camera/arm pair: cam0's certificates
+        own = hardened_acl.common_name(service, "cam0")
     config = f"/etc/pomona/zenoh/compose/{own}.json5"
     assert not [a for a in cmd if "bus.connect" in a or a.startswith("--connect")], cmd
     if service == "monitor":
