@@ -73,6 +73,11 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
         "services.offline.results",
         "rewrite docs/results.md's tables from the JSON the evaluations wrote (--check: compare only)",
     ),
+    (
+        ("hardened-acl",),
+        "services.launcher.hardened_acl",
+        "write the hardened router's per-camera access control and session configs",
+    ),
     (("arm", "rearm"), "services.arm_controller.rearm", "re-arm an arm stopped by its deadman (explicit)"),
     (
         ("soak",),

@@ -85,6 +85,15 @@ def test_messages_are_stored_raw_in_order_with_header_times(tmp_path):
             keys.FRAME.worker_key(ROBOT, CAMERA, "recognition-0"): 6,
         },
         "missed": 0,
+        "gaps": {
+            "lives_kept": 1,
+            "lives_kept_by_camera": {f"{ROBOT}/{CAMERA}": 1},
+            "lives_retired": 0,
+            "refused": {},
+            "cameras": {f"{ROBOT}/{CAMERA}": {"missed": 0, "recorded": 6, "lives": 1}},
+        },
+        "dropped_behind": 0,
+        "beyond_max_keys": 0,
     }
 
 
@@ -195,6 +204,10 @@ def test_frame_gaps_bound_lives_per_camera_and_absurd_jumps():
     assert ("h/cam0", 7) in gaps.lives  # the active life is never the one retired
     missed, recorded, lives = gaps.by_camera()["h/cam0"]
     assert (missed, lives) == (0, 10_001) and recorded == 100 + 100 + 10_000
+    b = gaps.bounds()  # what `pomona record --summary-json` writes
+    assert b["lives_kept_by_camera"]["h/cam0"] <= 16 and b["lives_kept"] == len(gaps.lives) <= 64
+    assert b["lives_retired"] == 10_001 + 10_000 - b["lives_kept"]
+    assert b["cameras"]["h/cam0"] == {"missed": 0, "recorded": recorded, "lives": 10_001}
 
     jumpy = FrameGaps()
     jumpy.add("h/cam0", 0, epoch=1)
@@ -217,6 +230,31 @@ def test_keys_beyond_the_cap_are_counted_not_recorded(tmp_path, monkeypatch):
     assert sorted(rec.channels.values()) == [1, 1, 2] and rec.beyond_max_keys == 2
     assert "not recorded, on keys beyond the first 3: 2" in rec.report()
     assert len(list(read_messages(tmp_path / "k.mcap"))) == 4
+
+
+def test_a_flood_of_small_messages_is_bounded_by_count_not_only_bytes(tmp_path, monkeypatch):
+    """The writer stalls; past MAX_QUEUED_MESSAGES queued, what arrives is dropped and counted (100,000
+    small frames once queued 55 MB of Python objects under the 512 MB byte bound)."""
+    import threading
+
+    from services.recorder import record as record_mod
+
+    monkeypatch.setattr(record_mod, "MAX_QUEUED_MESSAGES", 5)
+    bus = FakeBus()
+    rec = Recorder(bus, tmp_path / "q.mcap")
+    release = threading.Event()
+    write = rec._write
+    monkeypatch.setattr(rec, "_write", lambda *a: (release.wait(10), write(*a)))
+    rec.start()
+    for i in range(20):
+        bus.put(keys.DROPPED, keys.DROPPED.key(ROBOT, CAMERA), codec.encode(make_dropped(i)))
+    release.set()
+    rec.stop()
+    # The one the writer holds, and MAX_QUEUED_MESSAGES queued behind it (or the first 5, had it not yet
+    # taken one): never more.
+    assert sum(rec.channels.values()) in (5, 6) and rec.dropped_behind == 20 - sum(rec.channels.values())
+    assert rec.summary()["dropped_behind"] == rec.dropped_behind
+    assert f"dropped by the recorder (writer behind): {rec.dropped_behind}" in rec.report()
 
 
 def test_split_by_bytes_gives_complete_files(tmp_path):
