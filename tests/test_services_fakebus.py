@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+import zlib
 
 import numpy as np
 import pytest
@@ -26,7 +27,7 @@ from services.runtime.bus import FakeBus, FakeHub, key_matches
 from services.runtime.config import CommonConfig, IdentityConfig
 from services.runtime.geometry import default_T_base_camera
 from services.runtime.gripper import ArmSpec
-from services.runtime.service import Dispatcher
+from services.runtime.service import Dispatcher, camera_offset
 from tests.clouds import sphere_cap
 
 ROBOT, CAMERA = "harvester1", "cam0"
@@ -165,6 +166,23 @@ def test_dispatcher_splits_frames_and_fails_over():
     assert chosen == ["w-a", "w-b"] * 3  # each frame to exactly one worker, alternating
     ta.close()  # worker a dies: its liveliness token goes
     assert {d.choose(i) for i in range(6)} == {"w-b"}
+
+
+def test_dispatcher_spreads_cameras_over_the_workers():
+    # Issue 34: two cameras at one rate both start at frame 0; frame k of each must not go to the same
+    # worker at the same moment while the other idles.
+    hub = FakeHub()
+    tokens = {w: FakeBus(hub).declare_token(keys.liveliness_key(ROBOT, "recognition", w)) for w in "ab"}
+    d = Dispatcher(FakeBus(hub), ROBOT, "recognition")
+    for k in range(6):
+        assert d.choose(k, "cam0") != d.choose(k, "cam1"), k
+        assert {d.choose(k, c) for c in ("cam0", "cam1")} == {"a", "b"}
+    # Any name: a stable offset (the same in every process), each camera still alternating.
+    assert camera_offset("front") == camera_offset("front") == zlib.crc32(b"front")
+    assert [d.choose(k, "front") for k in range(4)] == [d.choose(k, "front") for k in range(4)]
+    assert len({d.choose(k, "front") for k in range(2)}) == 2
+    tokens["a"].close()  # churn: what is left takes every camera's frames
+    assert {d.choose(k, c) for k in range(4) for c in ("cam0", "cam1")} == {"b"}
 
 
 def test_no_live_worker_is_a_counted_drop():

@@ -191,7 +191,7 @@ class CameraIngest(Service):
         self.frame_id += 1
         self.sent += 1
         payload = encode_stamped(frame)
-        worker = self.dispatcher.choose(frame.header.frame_id)
+        worker = self.dispatcher.choose(frame.header.frame_id, self.camera)
         if worker is None:
             self.bus.put(keys.FRAME, self.key(keys.FRAME), payload)
             self.report_drop(frame.header, "no_worker", "no live instance of the next stage")

@@ -23,6 +23,7 @@ import signal
 import socket
 import threading
 import time
+import zlib
 from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -171,11 +172,23 @@ class Inbox:
             self._cond.notify_all()
 
 
+def camera_offset(camera: str) -> int:
+    """Where a camera starts in the round robin over the live workers (issue 34): every camera starts at
+    frame 0 at the same rate, so with one start for all, frame k of every camera would go to the same
+    worker at the same moment while the others idle. A name ending in an index (``cam0``, ``cam1``, as
+    ``pomona up --cameras N`` names them) starts at that index, so N such cameras over N workers never
+    meet; any other name at a stable hash of it (crc32: the same in every process, unlike ``hash``)."""
+    digits = camera[len(camera.rstrip("0123456789")) :]
+    return int(digits[-6:]) if digits else zlib.crc32(camera.encode())
+
+
 class Dispatcher:
-    """Chooses which live worker of a downstream stage gets a frame: ``sorted(live)[frame_id % n]``.
+    """Chooses which live worker of a downstream stage gets a frame:
+    ``sorted(live)[(frame_id + camera_offset(camera)) % n]``.
 
     Workers are known from their liveliness tokens, so a dead worker drops out after the session lease
-    (``bus.lease_ms``, 1 s by default) and its share moves to the others.
+    (``bus.lease_ms``, 1 s by default) and its share moves to the others. Each camera's frames go round
+    the live workers from its own :func:`camera_offset`, so N cameras at one rate keep N workers busy.
     """
 
     def __init__(self, bus: Bus, robot: str, service: str) -> None:
@@ -194,9 +207,9 @@ class Dispatcher:
         with self._lock:
             return list(self._sorted)
 
-    def choose(self, frame_id: int) -> str | None:
+    def choose(self, frame_id: int, camera: str = "") -> str | None:
         live = self.live()
-        return live[frame_id % len(live)] if live else None
+        return live[(frame_id + camera_offset(camera)) % len(live)] if live else None
 
     def close(self) -> None:
         self._handle.close()
@@ -551,7 +564,7 @@ class Stage(Service):
         # input's header was checked against its key): publishers exist only for those.
         base = topic.key(self.robot, header.camera)
         if self._dispatcher is not None and topic is self.output_topic:
-            worker = self._dispatcher.choose(header.frame_id)
+            worker = self._dispatcher.choose(header.frame_id, header.camera)
             if worker is None:
                 self.bus.put(topic, base, payload)  # observers still see it
                 self.report_drop(header, "no_worker", f"no live {self.downstream} instance")
