@@ -13,6 +13,7 @@ Needs root (CAP_SYS_ADMIN and CAP_NET_ADMIN): :func:`why_not` says in one line w
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -65,8 +66,16 @@ class TwoBoxes:
 
     BOXES = ("sensor", "compute")
 
-    def __init__(self, tag: str | None = None, cores: tuple[int, int] = (0, 1)) -> None:
+    def __init__(
+        self, tag: str | None = None, cores: tuple[int, int] = (0, 1), private_shm: bool = True
+    ) -> None:
         tag = tag or str(os.getpid() % 100000)
+        # Each box's own /dev/shm (issue 34): ``ip netns exec`` gives a process a mount namespace, but
+        # with the host's /dev/shm in it, so two boxes' Zenoh sessions could hand each other shared-memory
+        # buffers and a frame "crossed" the link as a few bytes of reference. A box's processes see
+        # /dev/shm/pomona-rig-<tag>-<box> (a folder of the host's tmpfs) bind-mounted at /dev/shm instead.
+        self.private_shm = private_shm
+        self.shm_dir = {box: Path(f"/dev/shm/pomona-rig-{tag}-{box}") for box in self.BOXES}
         self.ns = {"sensor": f"pomona-sensor-{tag}", "compute": f"pomona-compute-{tag}"}
         self.dev = {"sensor": f"pmS{tag}"[:15], "compute": f"pmC{tag}"[:15]}
         self.addr = {"sensor": SENSOR_ADDR, "compute": COMPUTE_ADDR}
@@ -90,6 +99,8 @@ class TwoBoxes:
         self.made = True
         for box in self.BOXES:
             _run("ip", "netns", "add", self.ns[box])
+            if self.private_shm:
+                self.shm_dir[box].mkdir(mode=0o1777, exist_ok=True)
         _run("ip", "link", "add", self.dev["sensor"], "type", "veth", "peer", "name", self.dev["compute"])
         for box in self.BOXES:
             ns, dev = self.ns[box], self.dev[box]
@@ -186,8 +197,26 @@ class TwoBoxes:
         return _run("ip", "netns", "exec", self.ns[box], *args)
 
     def command(self, box: str, args: list[str]) -> list[str]:
-        """``args`` run inside ``box``'s namespace, pinned to its core (children inherit both)."""
-        return ["ip", "netns", "exec", self.ns[box], "taskset", "-c", str(self.cores[box]), *args]
+        """``args`` run inside ``box``'s namespace, pinned to its core (children inherit both), with the
+        box's own /dev/shm where ``private_shm`` (the bind mount stays in the mount namespace that
+        ``ip netns exec`` made for this command: the host's /dev/shm is untouched)."""
+        pinned = ["taskset", "-c", str(self.cores[box]), *args]
+        if not self.private_shm:
+            return ["ip", "netns", "exec", self.ns[box], *pinned]
+        mount = f'mount --bind {self.shm_dir[box]} /dev/shm && exec "$@"'
+        return ["ip", "netns", "exec", self.ns[box], "sh", "-c", mount, "sh", *pinned]
+
+    def shm_across_boxes(self) -> bool:
+        """Whether the boxes share one /dev/shm (Zenoh's shared memory could then skip the link)."""
+        return not self.private_shm
+
+    def tx_bytes(self) -> dict[str, int]:
+        """Bytes each box's end of the pair has sent (the kernel's counters): what crossed the link."""
+        out = {}
+        for box in self.BOXES:
+            r = _run("ip", "-n", self.ns[box], "-j", "-s", "link", "show", "dev", self.dev[box])
+            out[box] = int(json.loads(r.stdout)[0]["stats64"]["tx"]["bytes"])
+        return out
 
     def popen(self, box: str, args: list[str], log_path: Path, **kw) -> subprocess.Popen:
         log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -220,4 +249,5 @@ class TwoBoxes:
         if self.made:
             for box in self.BOXES:  # the veth pair goes with its namespaces
                 _run("ip", "netns", "del", self.ns[box], check=False)
+                shutil.rmtree(self.shm_dir[box], ignore_errors=True)
             self.made = False

@@ -60,6 +60,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--only", default="", help="comma-separated runs (one_box,two_boxes,one_box_e2e,across,poor,failover)"
     )
     p.add_argument("--log-dir", type=Path, default=None, help="logs (default: a temporary folder)")
+    p.add_argument(
+        "--shm-across-boxes",
+        action="store_true",
+        help="the boxes share the host's /dev/shm (the rig before issue 34, for comparison): Zenoh's "
+        "shared memory can then carry a frame between the boxes without the link",
+    )
+    p.add_argument(
+        "--set",
+        dest="sets",
+        action="append",
+        default=[],
+        metavar="SERVICE.KEY=VALUE",
+        help="pomona up --set for both boxes in every run (repeatable)",
+    )
 
 
 def up_command(box: str | Path, extra: list[str]) -> list[str]:
@@ -108,24 +122,30 @@ def run_boxes(
     expect: list[str],
     outage_s: float = 0.0,
     timeout_s: float = 600.0,
+    shm_across_boxes: bool = False,
+    sets: tuple[str, ...] = (),
 ) -> dict:
     """One run on a fresh pair of boxes: the compute box first (when asked), then the sensor box with
-    ``--frames``; its summary JSON, what the rig applied, and (with ``outage_s``) when the link was cut."""
+    ``--frames``; its summary JSON, what the rig applied, the bytes each end of the link sent while the
+    sensor box ran, and (with ``outage_s``) when the link was cut. ``sets``: ``pomona up --set`` for
+    both boxes."""
     run_logs = logs / name
     summary = run_logs / "summary.json"
-    with TwoBoxes() as rig:
+    extra = [a for x in sets for a in ("--set", x)]
+    with TwoBoxes(private_shm=not shm_across_boxes) as rig:
         shaped = rig.shape(link)
         if compute:
             cp = rig.popen(
                 "compute",
-                up_command("compute", ["--log-dir", str(run_logs / "compute")]),
+                up_command("compute", ["--log-dir", str(run_logs / "compute"), *extra]),
                 run_logs / "compute.out",
             )
             wait_for(run_logs / "compute.out", r"box compute: all its services up", 240, cp)
         args = ["--frames", str(frames), "--rate-hz", str(rate_hz), "--summary", str(summary)]
-        args += ["--log-dir", str(run_logs / "sensor")]
+        args += ["--log-dir", str(run_logs / "sensor"), *extra]
         for e in expect:
             args += ["--expect", e]
+        tx0 = rig.tx_bytes()
         sp = rig.popen("sensor", up_command(sensor_box, args), run_logs / "sensor.out")
         cut = {}
         if outage_s:
@@ -143,6 +163,8 @@ def run_boxes(
             out = (run_logs / "sensor.out").read_text(errors="replace")
             raise RuntimeError(f"{name}: the sensor box exited {sp.returncode}:\n{out[-3000:]}")
         s = json.loads(summary.read_text())
+        tx = {box: n - tx0[box] for box, n in rig.tx_bytes().items()}
+    shaped = {**shaped, "shm_across_boxes": rig.shm_across_boxes(), "tx_bytes": tx}
     return {"summary": s, "link": shaped, **cut}
 
 
@@ -196,7 +218,10 @@ def run(args: argparse.Namespace) -> int:
         if only and name not in only:
             continue
         print(f"bench boxes: {name} ({link.name} link, {frames} frames at {rate:g} Hz) ...", flush=True)
-        runs[name] = run_boxes(logs, name, link, box, compute, frames, rate, expect, outage)
+        runs[name] = run_boxes(
+            logs, name, link, box, compute, frames, rate, expect, outage,
+            shm_across_boxes=args.shm_across_boxes, sets=tuple(args.sets),
+        )  # fmt: skip
         runs[name]["rate_hz"] = rate
     report = summarise(runs)
     report["machine"] = {
@@ -222,6 +247,8 @@ def summarise(runs: dict[str, dict]) -> dict:
             "link": run["link"],
             "rate_hz": run["rate_hz"],
             "frames_sent": c["frames_sent"],
+            # What the sensor box's end sent (frames and the rest) per frame: the frames' cost on the link.
+            "link_bytes_per_frame": round(run["link"]["tx_bytes"]["sensor"] / max(c["frames_sent"], 1)),
             "frames_accounted": c["frames_accounted"],
             "processed": c["processed"],
             "dropped": c["dropped"],
