@@ -59,6 +59,16 @@ def samples() -> dict[str, object]:
             intrinsics=intr,
             T_base_camera=np.eye(4),
         ),
+        # The add-only shape of issue 34: compressed for a link. The wire contract only carries the bytes
+        # (services/runtime/image_transport decodes them), so fixed bytes, not an encoder's output.
+        "FrameCompressed": m.Frame(
+            header=header(m.Frame.SCHEMA),
+            color=np.empty((0, 0, 3), np.uint8),
+            depth=np.empty((0, 0), np.uint16),
+            intrinsics=intr,
+            color_jpeg=np.frombuffer(b"\xff\xd8" + bytes(range(200)) + b"\xff\xd9", np.uint8),
+            depth_zstd=np.frombuffer(b"\x28\xb5\x2f\xfd" + bytes(range(100)), np.uint8),
+        ),
         "Detections": m.Detections(
             header=header(m.Detections.SCHEMA),
             image_width=64,

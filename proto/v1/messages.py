@@ -104,8 +104,27 @@ class Frame:
     depth_scale_m: float = 0.001
     intrinsics: CameraIntrinsics | None = None
     T_base_camera: np.ndarray | None = array_field("<f8", (4, 4), default=None)
+    # A frame compressed for a link (issue 34, as ROS image_transport's "compressed"): the colour as JPEG
+    # and the depth as zstd of its raw little-endian uint16 (lossless); ``color`` and ``depth`` are then
+    # empty (0x0) and the size is the intrinsics'. Raw when None (same host: shared memory).
+    color_jpeg: np.ndarray | None = array_field("|u1", (None,), default=None)
+    depth_zstd: np.ndarray | None = array_field("|u1", (None,), default=None)
+
+    @property
+    def compressed(self) -> bool:
+        return self.color_jpeg is not None or self.depth_zstd is not None
 
     def check(self) -> None:
+        if self.compressed:
+            if self.color_jpeg is None or self.depth_zstd is None:
+                raise ValueError("a compressed frame needs both color_jpeg and depth_zstd")
+            if self.color.size or self.depth.size:
+                raise ValueError("a compressed frame's color and depth arrays must be empty")
+            if self.intrinsics is None:
+                raise ValueError("intrinsics are missing")
+            if not 0 < self.depth_scale_m < 1:
+                raise ValueError("depth_scale_m must be in (0, 1)")
+            return
         h, w = self.color.shape[:2]
         if self.depth.shape != (h, w):
             raise ValueError(f"depth shape {self.depth.shape} does not match colour {(h, w)}")

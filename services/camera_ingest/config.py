@@ -4,6 +4,7 @@ from dataclasses import dataclass, field
 
 from services.camera_ingest.ros2_source import Ros2SourceConfig
 from services.runtime.config import CommonConfig
+from services.runtime.image_transport import LinkCompression
 
 
 @dataclass
@@ -97,3 +98,5 @@ class CameraIngestConfig:
     realsense: RealSenseSourceConfig = field(default_factory=RealSenseSourceConfig)
     mcap: McapSourceConfig = field(default_factory=McapSourceConfig)
     ros2: Ros2SourceConfig = field(default_factory=Ros2SourceConfig)  # a ROS 2 camera on rmw_zenoh keys
+    # Frames to a worker on another box or host: JPEG colour, zstd depth (services/runtime/image_transport).
+    link: LinkCompression = field(default_factory=LinkCompression)

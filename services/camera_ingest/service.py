@@ -14,7 +14,8 @@ from services.camera_ingest.sources import MissedFrameError, RawFrame, Source, m
 from services.runtime.bus import Bus
 from services.runtime.geometry import default_T_base_camera
 from services.runtime.graph import PipelineFileError, load_pipeline
-from services.runtime.metrics import CAMERA_SOURCE_SECONDS, STAGE_BUCKETS_S
+from services.runtime.image_transport import FrameCodec, is_remote, place_of_instance
+from services.runtime.metrics import CAMERA_SOURCE_SECONDS, LINK_ENCODE_SECONDS, STAGE_BUCKETS_S
 from services.runtime.service import Dispatcher, Service
 
 log = logging.getLogger(__name__)
@@ -105,6 +106,15 @@ class CameraIngest(Service):
             raise PipelineFileError(f"{pipeline.path}: camera_ingest must send to a scalable stage")
         self.dispatcher = Dispatcher(self.bus, self.robot, target)
         self._handles.append(self.dispatcher)
+        self.place = place_of_instance(self.name, self.instance)
+        self.frame_codec = FrameCodec(self.cfg.link)
+        self.link_encode_seconds = Histogram(
+            LINK_ENCODE_SECONDS,
+            "Time the camera spent compressing a frame for a worker on another box (JPEG + zstd)",
+            ("service", "instance"),
+            buckets=STAGE_BUCKETS_S,
+            registry=self.metrics.registry,
+        ).labels(self.name, self.instance)
         deadline = time.monotonic() + self.cfg.first_worker_wait_s
         while not self.dispatcher.live() and time.monotonic() < deadline and not self.stop_event.is_set():
             time.sleep(0.02)
@@ -190,8 +200,8 @@ class CameraIngest(Service):
         )
         self.frame_id += 1
         self.sent += 1
-        payload = encode_stamped(frame)
         worker = self.dispatcher.choose(frame.header.frame_id, self.camera)
+        payload = encode_stamped(self._for_link(frame, worker))
         if worker is None:
             self.bus.put(keys.FRAME, self.key(keys.FRAME), payload)
             self.report_drop(frame.header, "no_worker", "no live instance of the next stage")
@@ -208,6 +218,18 @@ class CameraIngest(Service):
         if last or time.monotonic() - self._status_at >= STATUS_EVERY_S:
             self.say_status()  # at once after the last of max_frames: a launcher waits for that word
         return True
+
+    def _for_link(self, frame: m.Frame, worker: str | None) -> m.Frame:
+        """``frame`` compressed when it goes to a worker on another box or host (config ``link``)."""
+        how = self.cfg.link.compress
+        if how == "never" or worker is None:
+            return frame
+        if how == "remote" and not is_remote(self.place, self.dispatcher.service, worker):
+            return frame
+        t0 = time.perf_counter()
+        out = self.frame_codec.compress(frame)
+        self.link_encode_seconds.observe(time.perf_counter() - t0)
+        return out
 
     def say_status(self, final: bool = False) -> None:
         """This life's count on the bus (reliable): what a launcher or observer reports as frames sent."""

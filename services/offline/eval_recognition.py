@@ -74,6 +74,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--score-threshold", type=float, default=None, help="override the model's threshold")
     parser.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
     parser.add_argument("--limit", type=int, default=0, help="evaluate at most this many images (0 = all)")
+    parser.add_argument(
+        "--link-jpeg",
+        type=int,
+        default=0,
+        metavar="QUALITY",
+        help="send each image through the link's compression first (camera_ingest.link: JPEG at this "
+        "quality, depth zstd), as a frame to a worker on another box gets it (0: raw, default)",
+    )
     parser.add_argument("--sweep", action="store_true", help="also print F1 over score thresholds")
     parser.add_argument("--out", type=Path, default=None, help="write the metrics JSON here")
     parser.add_argument(
@@ -279,6 +287,27 @@ def write_pictures(args, ev: Evaluation, out: dict, name: str, source: str, thr:
         out["fp_gallery"] = str(args.fp_gallery)
 
 
+def over_the_link(images, jpeg_quality: int):
+    """Each image (and depth, where it has one) as recognition gets it from a camera on another box:
+    through image_transport's compress and decompress, the wire's own path."""
+    from proto.v1 import messages as m
+    from services.runtime.image_transport import FrameCodec, LinkCompression, decompress
+
+    codec = FrameCodec(LinkCompression(compress="always", jpeg_quality=jpeg_quality))
+    for img, gt, gt_masks, depth_fx, spheres, photo in images:
+        h, w = img.shape[:2]
+        depth = depth_fx[0] if depth_fx is not None else np.zeros((h, w), np.uint16)
+        frame = m.Frame(
+            header=m.make_header(m.Frame.SCHEMA, "eval", "cam0", 0, 0),
+            color=np.ascontiguousarray(img),
+            depth=np.asarray(depth, np.uint16),
+            intrinsics=m.CameraIntrinsics(fx=1.0, fy=1.0, cx=w / 2, cy=h / 2, width=w, height=h),
+        )
+        back = decompress(codec.compress(frame))
+        depth_fx = (back.depth, depth_fx[1]) if depth_fx is not None else None
+        yield back.color, gt, gt_masks, depth_fx, spheres, photo
+
+
 def run(args: argparse.Namespace) -> int:
     from services.offline.recognition_console import print_report
     from services.recognition.model import DasnetModel, default_model_path
@@ -291,6 +320,9 @@ def run(args: argparse.Namespace) -> int:
         if not (args.images and args.labels):
             raise SystemExit("give --images DIR --labels DIR, or --synthetic N")
         source, images, total = f"{args.images} ({args.split})", iter_yolo(args, model.metadata), None
+    if getattr(args, "link_jpeg", 0):
+        images = over_the_link(images, args.link_jpeg)
+        source += f", through the link's compression (JPEG quality {args.link_jpeg}, depth zstd)"
     if getattr(args, "mask_gallery", None) and not args.synthetic:
         raise SystemExit("--mask-gallery needs --synthetic (only synthetic frames have true masks)")
     # Detect once at a low threshold: the sweep re-scores these; the reported figures (and the masks) use

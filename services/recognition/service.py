@@ -5,11 +5,16 @@ import time
 from pathlib import Path
 
 import numpy as np
+from prometheus_client import Histogram
 
+from proto.errors import DecodeError
 from proto.v1 import keys
 from proto.v1 import messages as m
 from services.recognition.config import RecognitionConfig
+from services.runtime import metrics as mn
 from services.runtime.bus import Bus
+from services.runtime.image_transport import decompress
+from services.runtime.metrics import LINK_DECODE_SECONDS, STAGE_BUCKETS_S
 from services.runtime.service import Stage
 
 log = logging.getLogger(__name__)
@@ -69,6 +74,13 @@ class Recognition(Stage):
         self.model = model
 
     def load(self) -> None:
+        self.link_decode_seconds = Histogram(
+            LINK_DECODE_SECONDS,
+            "Time recognition spent decompressing a frame that crossed a link (JPEG + zstd)",
+            ("service", "instance"),
+            buckets=STAGE_BUCKETS_S,
+            registry=self.metrics.registry,
+        ).labels(self.name, self.instance)
         if self.model is None:
             from services.recognition.model import DasnetModel, default_model_path
 
@@ -94,6 +106,15 @@ class Recognition(Stage):
         if age_s > self.cfg.max_age_s:
             self.report_drop(frame.header, "stale", f"{age_s:.2f} s old on arrival")
             return
+        if frame.compressed:  # from a camera on another box (image_transport)
+            t0 = time.perf_counter()
+            try:
+                frame = decompress(frame)
+            except DecodeError as exc:
+                self.metrics.bad(exc.reason)
+                self.report_drop(frame.header, mn.BAD_IMAGE, str(exc))
+                return
+            self.link_decode_seconds.observe(time.perf_counter() - t0)
         # a model without a scale choice (a stand-in) runs at its own scale
         if self.cfg.scale.policy == "fixed" or not hasattr(self.model, "detect_scaled"):
             result = self.model.detect(frame.color)

@@ -58,6 +58,8 @@ FRUITS_COUNTED = "pomona_fruits_counted_total"
 BUDGET_GAUGE = "pomona_latency_budget_seconds"
 BUS_RECEIVED_BYTES = "pomona_bus_received_bytes_total"
 CAMERA_SOURCE_SECONDS = "pomona_camera_source_seconds"
+LINK_ENCODE_SECONDS = "pomona_link_encode_seconds"  # compressing a frame for another box (camera)
+LINK_DECODE_SECONDS = "pomona_link_decode_seconds"  # decompressing it (recognition)
 RESTARTS = "pomona_restarts_total"
 CLOCK_SKEW = "pomona_clock_skew_seconds"
 # The ROS 2 bridge (services/ros2_bridge): messages and CDR bytes it put on rmw_zenoh keys, by ROS topic,
@@ -89,7 +91,9 @@ def _stage_labels(spec) -> frozenset[str]:
 
 
 # FrameDropped.reason values the stages send (Service.report_drop callers; a test keeps this complete).
-DROP_REASONS = frozenset({"stale", "no_worker", "error", "no_fruit", "no_depth", "no_valid_cloud"})
+DROP_REASONS = frozenset(
+    {"stale", "no_worker", "error", "no_fruit", "no_depth", "no_valid_cloud", "bad_image"}
+)
 # ArmStatus.reason values become part of pomona_arm_picks_total{result}: the first few distinct valid
 # names are kept as they are, the rest are OTHER (arm drivers name their own failures).
 MAX_ARM_REASONS = 16
@@ -97,6 +101,8 @@ MAX_ARM_REASONS = 16
 # pomona_bad_messages_total reasons for what the bounds refuse (services/runtime/bounds.py).
 BAD_INPUT = "bad_input"  # header names not [A-Za-z0-9_-]{1,64}, or not the key's own
 TOO_MANY_CAMERAS = "too_many_cameras"  # a camera name past bounds.MAX_CAMERAS in use at once
+# A compressed frame whose JPEG or zstd is not what its intrinsics say (image_transport); also its drop.
+BAD_IMAGE = "bad_image"
 TOO_MANY_TOKENS = "too_many_tokens"  # a liveliness token past bounds.MAX_LIVE_TOKENS
 FRAME_ID_JUMP = "frame_id_jump"  # an id implausibly far above its camera life's (ledgers, recorder)
 UNCONFIRMED_LIFE = "unconfirmed_life"  # an outcome for a camera life its camera never confirmed, refused

@@ -192,6 +192,7 @@ class Dispatcher:
     """
 
     def __init__(self, bus: Bus, robot: str, service: str) -> None:
+        self.service = service
         self._live: set[str] = set()
         self._lock = threading.Lock()
         self._sorted: list[str] = []
