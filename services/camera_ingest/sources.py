@@ -383,13 +383,14 @@ class McapSource:
         from proto.errors import DecodeError
         from proto.v1 import keys
         from services.recorder.mcap_io import read_messages
+        from services.runtime.image_transport import decompress
 
         def frames():
             for msg in read_messages(self.path):
                 if keys.topic_for_key(msg.key) is not keys.FRAME:
                     continue
                 try:
-                    frame = codec.decode(msg.payload, m.Frame)
+                    frame = decompress(codec.decode(msg.payload, m.Frame))  # a link's compressed one too
                 except DecodeError as exc:
                     log.warning("mcap source: %s at log time %d skipped: %s", msg.key, msg.log_ns, exc)
                     continue

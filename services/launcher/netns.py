@@ -67,7 +67,7 @@ class TwoBoxes:
     BOXES = ("sensor", "compute")
 
     def __init__(
-        self, tag: str | None = None, cores: tuple[int, int] = (0, 1), private_shm: bool = True
+        self, tag: str | None = None, cores: tuple[int | str, int | str] = (0, 1), private_shm: bool = True
     ) -> None:
         tag = tag or str(os.getpid() % 100000)
         # Each box's own /dev/shm (issue 34): ``ip netns exec`` gives a process a mount namespace, but

@@ -20,6 +20,7 @@ from services.runtime import metrics as mn
 from services.runtime.accounting import CameraLedgers, trail_latency
 from services.runtime.bounds import MAX_LIVE_TOKENS, header_fault
 from services.runtime.bus import Bus
+from services.runtime.image_transport import decompress
 from services.runtime.metrics import BUDGET_S
 
 WINDOW_S = 60.0  # the latency chart's span
@@ -269,7 +270,7 @@ class MonitorState:
             det_b = self._detections.get(fid)
             poses = self._poses.get(fid)
         try:
-            frame = codec.decode(frame_b, m.Frame)
+            frame = decompress(codec.decode(frame_b, m.Frame))  # raw, or compressed for another box
             det = codec.decode(det_b, m.Detections) if det_b is not None else None
         except DecodeError as exc:
             with self._lock:

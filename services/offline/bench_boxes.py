@@ -12,10 +12,17 @@ and the JSON says what was not applied. Runs, each a fresh pair of boxes:
 2. ``two_boxes``: the same plus deploy/boxes/compute.toml's workers: ``fps_two_boxes``;
 3. ``one_box_e2e`` and ``across``: 3 Hz, all on the sensor box, then the workers only on the compute box
    (the frames cross the link): ``e2e_one_box_p50_s``, ``e2e_p50_s``, ``e2e_p99_s``;
-4. ``poor``: ``across`` on the poor link;
+4. ``poor``: ``across`` on the poor link, the frames compressed (camera_ingest.link: JPEG colour, zstd
+   depth), and ``poor_raw``: the same with the frames raw (``link.compress = "never"``);
 5. ``failover``: both boxes' workers, the link pulled for a few seconds, then plugged back:
    ``failover_s`` (from the first frame lost to the last one, in frame time) and ``lost`` (every lost
-   frame named; none outside that window).
+   frame named; none outside that window);
+6. ``cameras2``: ``pomona up --cameras 2 --rate-hz 3`` on one box of two cores (all stages, one
+   recognition worker), and ``cameras2_w2``: the same with two recognition workers.
+
+Each box has its own /dev/shm (``--shm-across-boxes``: the host's one, as the rig before issue 34, where
+Zenoh's shared memory carried the frames past the link); the JSON says which (``shm_across_boxes``) and
+the bytes each end of the link sent (``link_bytes_per_frame``: the sensor end's, per frame sent).
 
 Every run's frames are accounted (sent = processed + dropped + lost, from the sensor box's summary).
 Skips with one line (exit 0) where namespaces cannot be made (not root, no ``ip``).
@@ -37,7 +44,13 @@ from pathlib import Path
 from services.launcher.boxes import BOXES_DIR
 from services.launcher.netns import GIGABIT, POOR, Link, TwoBoxes, why_not
 
-GOALS = {"fps_ratio": 1.7, "e2e_added_s": 0.005, "failover_s": 2.0}
+# Issue 34's goals (the gigabit one was issue 21's 5 ms): a frame across 100 Mbit/s compressed, across
+# gigabit, two cameras at 3 Hz on one 2-core box, throughput with a second box, failover.
+GOALS = {"e2e_poor_added_s": 0.040, "e2e_added_s": 0.010, "cameras2_e2e_p99_s": 0.32, "fps_ratio": 1.7,
+         "failover_s": 2.0}  # fmt: skip
+CAMERA_KEYS = ("frames_sent", "frames_accounted", "processed", "dropped", "lost", "processed_by")
+RAW_LINK = ('camera_ingest.link.compress="never"',)  # frames cross the link raw (the comparison)
+
 SENSOR_LEAN = """name = "sensor"
 [router]
 listen = ["tcp/127.0.0.1:7447", "tcp/169.254.77.1:7447"]
@@ -57,7 +70,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--e2e-frames", type=int, default=30, help="frames per latency run (default 30, 3 Hz)")
     p.add_argument("--outage-s", type=float, default=4.0, help="how long the link is pulled (default 4)")
     p.add_argument(
-        "--only", default="", help="comma-separated runs (one_box,two_boxes,one_box_e2e,across,poor,failover)"
+        "--only",
+        default="",
+        help="comma-separated runs (one_box,two_boxes,one_box_e2e,across,poor,poor_raw,failover,cameras2,"
+        "cameras2_w2)",
     )
     p.add_argument("--log-dir", type=Path, default=None, help="logs (default: a temporary folder)")
     p.add_argument(
@@ -124,6 +140,8 @@ def run_boxes(
     timeout_s: float = 600.0,
     shm_across_boxes: bool = False,
     sets: tuple[str, ...] = (),
+    sensor_cores: str | None = None,
+    sensor_args: list[str] | None = None,
 ) -> dict:
     """One run on a fresh pair of boxes: the compute box first (when asked), then the sensor box with
     ``--frames``; its summary JSON, what the rig applied, the bytes each end of the link sent while the
@@ -132,7 +150,8 @@ def run_boxes(
     run_logs = logs / name
     summary = run_logs / "summary.json"
     extra = [a for x in sets for a in ("--set", x)]
-    with TwoBoxes(private_shm=not shm_across_boxes) as rig:
+    cores = (sensor_cores or "0", "1")  # a one-box run of two cores has the sensor box on both
+    with TwoBoxes(cores=cores, private_shm=not shm_across_boxes) as rig:
         shaped = rig.shape(link)
         if compute:
             cp = rig.popen(
@@ -142,7 +161,7 @@ def run_boxes(
             )
             wait_for(run_logs / "compute.out", r"box compute: all its services up", 240, cp)
         args = ["--frames", str(frames), "--rate-hz", str(rate_hz), "--summary", str(summary)]
-        args += ["--log-dir", str(run_logs / "sensor"), *extra]
+        args += ["--log-dir", str(run_logs / "sensor"), *extra, *(sensor_args or [])]
         for e in expect:
             args += ["--expect", e]
         tx0 = rig.tx_bytes()
@@ -202,28 +221,40 @@ def run(args: argparse.Namespace) -> int:
     lean.write_text(SENSOR_LEAN)
     sensor = BOXES_DIR / "sensor.toml"
     both = [f"{s}=2" for s in ALL_WORKERS]
-    plan = {
-        "one_box": (GIGABIT, sensor, False, args.frames, args.fast_hz, [], 0.0),
-        "two_boxes": (GIGABIT, sensor, True, args.frames, args.fast_hz, both, 0.0),
-        "one_box_e2e": (GIGABIT, sensor, False, args.e2e_frames, 3.0, [], 0.0),
-        "across": (GIGABIT, lean, True, args.e2e_frames, 3.0, [], 0.0),
-        "poor": (POOR, lean, True, args.e2e_frames, 3.0, [], 0.0),
-        "failover": (GIGABIT, sensor, True, max(args.frames, 60), 5.0, both, args.outage_s),
-    }
+    two_workers = logs / "one-box-2w.toml"
+    two_workers.write_text(sensor.read_text().replace("recognition = 1", "recognition = 2"))
+    e2e, two_cams = args.e2e_frames, ["--cameras", "2"]
+    plan = {  # link, sensor box file, compute box?, frames, Hz, --expect, outage, sets, sensor cores, args
+        "one_box": (GIGABIT, sensor, False, args.frames, args.fast_hz, [], 0.0, (), None, []),
+        "two_boxes": (GIGABIT, sensor, True, args.frames, args.fast_hz, both, 0.0, (), None, []),
+        "one_box_e2e": (GIGABIT, sensor, False, e2e, 3.0, [], 0.0, (), None, []),
+        "across": (GIGABIT, lean, True, e2e, 3.0, [], 0.0, (), None, []),
+        "poor": (POOR, lean, True, e2e, 3.0, [], 0.0, (), None, []),
+        "poor_raw": (POOR, lean, True, e2e, 3.0, [], 0.0, RAW_LINK, None, []),
+        "failover": (GIGABIT, sensor, True, max(args.frames, 60), 5.0, both, args.outage_s, (), None, []),
+        # `pomona up --cameras 2 --rate-hz 3` on one box of two cores (the recognition worker's default
+        # two threads), then with two recognition workers of one thread each.
+        "cameras2": (GIGABIT, sensor, False, e2e, 3.0, [], 0.0, ("recognition.intra_op_threads=2",), "0,1",
+                     two_cams),
+        "cameras2_w2": (GIGABIT, two_workers, False, e2e, 3.0, [], 0.0, (), "0,1", two_cams),
+    }  # fmt: skip
     only = [x for x in args.only.split(",") if x]
     runs: dict[str, dict] = {}
     load0 = os.getloadavg()
     t0 = time.monotonic()
-    for name, (link, box, compute, frames, rate, expect, outage) in plan.items():
+    for name, (link, box, compute, frames, rate, expect, outage, sets, cores, more) in plan.items():
         if only and name not in only:
             continue
         print(f"bench boxes: {name} ({link.name} link, {frames} frames at {rate:g} Hz) ...", flush=True)
         runs[name] = run_boxes(
             logs, name, link, box, compute, frames, rate, expect, outage,
-            shm_across_boxes=args.shm_across_boxes, sets=tuple(args.sets),
+            shm_across_boxes=args.shm_across_boxes, sets=(*args.sets, *sets), sensor_cores=cores,
+            sensor_args=more,
         )  # fmt: skip
         runs[name]["rate_hz"] = rate
+    codec_figures = link_codec_figures()
     report = summarise(runs)
+    report.update(codec_figures)
     report["machine"] = {
         "cpu": lscpu_line(),
         "loadavg_start": [round(x, 2) for x in load0],
@@ -237,6 +268,52 @@ def run(args: argparse.Namespace) -> int:
     print_table(report)
     print(f"wrote {args.out}")
     return 0
+
+
+def link_codec_figures(n: int = 20) -> dict:
+    """The link's compression on ``n`` synthetic 640x480 frames (camera_ingest.link's defaults): bytes
+    per frame on the wire, raw and compressed, and the camera's encode / recognition's decode time."""
+    import numpy as np
+
+    from proto import codec
+    from proto.v1 import messages as m
+    from services.orchard_sim import CameraConfig, SceneConfig, render_frame
+    from services.runtime.image_transport import FrameCodec, LinkCompression, decompress
+
+    cam = CameraConfig(width=640, height=480, fx=615.0, fy=615.0, cx=319.5, cy=239.5)
+    cfg = LinkCompression()
+    fc = FrameCodec(cfg)
+    raw_b, z_b, enc_s, dec_s = [], [], [], []
+    for k in range(n):
+        f = render_frame(SceneConfig(camera=cam), 1000 + k)
+        frame = m.Frame(
+            header=m.make_header(m.Frame.SCHEMA, "bench", "cam0", k, time.time_ns()),
+            color=f.color,
+            depth=f.depth_mm.astype(np.uint16),
+            intrinsics=m.CameraIntrinsics(fx=615.0, fy=615.0, cx=319.5, cy=239.5, width=640, height=480),
+        )
+        t0 = time.perf_counter()
+        z = codec.encode(fc.compress(frame))
+        t1 = time.perf_counter()
+        decompress(codec.decode(z, m.Frame))
+        dec_s.append(time.perf_counter() - t1)
+        enc_s.append(t1 - t0)
+        raw_b.append(len(codec.encode(frame)))
+        z_b.append(len(z))
+    med = lambda xs: float(np.median(xs))  # noqa: E731
+    return {
+        "link_codec": {
+            "frames": n,
+            "jpeg_quality": cfg.jpeg_quality,
+            "zstd_level": cfg.zstd_level,
+            "raw_bytes_per_frame": round(med(raw_b)),
+            "compressed_bytes_per_frame": round(med(z_b)),
+            "encode_ms_p50": round(med(enc_s) * 1e3, 2),
+            "decode_ms_p50": round(med(dec_s) * 1e3, 2),
+            "source": "synthetic 640x480 frames (services.orchard_sim, seeds 1000..), encode and decode "
+            "in this process, one thread",
+        }
+    }
 
 
 def summarise(runs: dict[str, dict]) -> dict:
@@ -261,6 +338,12 @@ def summarise(runs: dict[str, dict]) -> dict:
             "processed_by": c.get("processed_by", {}),
             "boxes": s.get("boxes", {}),
         }
+        if len(s["cameras"]) > 1:
+            r["runs"][name]["per_camera"] = {
+                camera: {k: x.get(k) for k in CAMERA_KEYS}
+                | {"e2e_s": x.get("e2e_after_warmup_s") or x["e2e_s"]}
+                for camera, x in s["cameras"].items()
+            }
     g = r["runs"]
     if "one_box" in g:
         r["fps_one_box"] = g["one_box"]["fps_processed"]
@@ -275,14 +358,33 @@ def summarise(runs: dict[str, dict]) -> dict:
         r["e2e_one_box_p50_s"] = g["one_box_e2e"]["e2e_s"]["p50"]
         if "e2e_p50_s" in r:
             r["e2e_added_s"] = round(r["e2e_p50_s"] - r["e2e_one_box_p50_s"], 4)
-    if "poor" in g and g["poor"]["e2e_s"]:
-        r["e2e_poor_p50_s"] = g["poor"]["e2e_s"]["p50"]
-        r["e2e_poor_p99_s"] = g["poor"]["e2e_s"]["p99"]
+    for run, key in (("poor", "e2e_poor"), ("poor_raw", "e2e_poor_raw")):
+        if run in g and g[run]["e2e_s"]:
+            r[f"{key}_p50_s"] = g[run]["e2e_s"]["p50"]
+            r[f"{key}_p99_s"] = g[run]["e2e_s"]["p99"]
+            if "e2e_one_box_p50_s" in r:
+                r[f"{key}_added_s"] = round(r[f"{key}_p50_s"] - r["e2e_one_box_p50_s"], 4)
+    # The frames' bytes on the link: compressed (across, the default) and raw (poor_raw).
+    for run, key in (("across", "link_bytes_per_frame"), ("poor", "link_bytes_per_frame"),
+                     ("poor_raw", "link_bytes_per_frame_raw")):  # fmt: skip
+        if run in g and key not in r:
+            r[key] = g[run]["link_bytes_per_frame"]
+    r["shm_across_boxes"] = any(x["link"].get("shm_across_boxes") for x in g.values())
+    for run, key in (("cameras2", "cameras2"), ("cameras2_w2", "cameras2_w2")):
+        per = g.get(run, {}).get("per_camera") or {}
+        e2e = [x["e2e_s"] for x in per.values() if x["e2e_s"]]
+        if e2e:  # the worse camera's
+            r[f"{key}_e2e_p50_s"] = max(x["p50"] for x in e2e)
+            r[f"{key}_e2e_p99_s"] = max(x["p99"] for x in e2e)
     if "failover" in g:
         f = g["failover"]
         r["failover_s"] = round(failover_window(f["lost_ids"], runs["failover"]["rate_hz"]), 3)
         r["lost"] = {"total": f["lost"], "ids": f["lost_ids"], "outage_s": runs["failover"].get("outage_s")}
-    r["all_accounted"] = all(x["frames_sent"] == x["frames_accounted"] for x in g.values())
+    r["all_accounted"] = all(
+        y["frames_sent"] == y["frames_accounted"]
+        for x in g.values()
+        for y in [x, *x.get("per_camera", {}).values()]
+    )
     r["goals"] = GOALS
     return r
 
@@ -298,7 +400,10 @@ def print_table(r: dict) -> None:
             f"{(x['fps_processed'] or 0):>6.2f} {e.get('p50', float('nan')):>7.3f} {e.get('p99', float('nan')):>7.3f}"
         )
     for k in ("fps_one_box", "fps_two_boxes", "fps_ratio", "e2e_one_box_p50_s", "e2e_p50_s", "e2e_p99_s",
-              "e2e_added_s", "e2e_poor_p50_s", "e2e_poor_p99_s", "failover_s", "lost", "all_accounted"):  # fmt: skip
+              "e2e_added_s", "e2e_poor_p50_s", "e2e_poor_p99_s", "e2e_poor_added_s", "e2e_poor_raw_p50_s",
+              "e2e_poor_raw_added_s", "link_bytes_per_frame", "link_bytes_per_frame_raw", "shm_across_boxes",
+              "cameras2_e2e_p50_s", "cameras2_e2e_p99_s", "cameras2_w2_e2e_p50_s", "cameras2_w2_e2e_p99_s",
+              "failover_s", "lost", "all_accounted", "link_codec"):  # fmt: skip
         if k in r:
             print(f"{k}: {r[k]}")
     not_applied = {n: x["link"]["not_applied"] for n, x in r["runs"].items() if x["link"]["not_applied"]}

@@ -84,6 +84,7 @@ class Ros2BagWriter:
         from proto.codec import DecodeError
         from proto.v1 import keys
         from services.ros2_bridge import convert
+        from services.runtime.image_transport import decompress
 
         topic = keys.topic_for_key(key)
         if topic is None or topic.name not in self.wanted:
@@ -93,6 +94,8 @@ class Ros2BagWriter:
             return
         try:
             msg = codec.decode(payload, topic.message)
+            if topic is keys.FRAME:
+                msg = decompress(msg)  # recorded as it crossed a link: compressed
         except DecodeError:
             self.undecodable += 1
             return

@@ -32,6 +32,7 @@ from proto.errors import DecodeError
 from proto.v1 import keys
 from proto.v1 import messages as m
 from services.recorder.foxglove_schemas import SCHEMAS
+from services.runtime.image_transport import decompress
 
 PREFIX = "/foxglove"
 ARROW_M = 0.08
@@ -238,6 +239,8 @@ class FoxgloveDeriver:
             return
         try:
             msg = codec.decode(payload, topic.message)
+            if topic is keys.FRAME:
+                msg = decompress(msg)  # a frame recorded as it crossed a link, compressed
         except DecodeError:
             self.bad += 1  # the raw channel keeps it; there is nothing to draw
             return

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 
+from proto.errors import DecodeError
 from proto.v1 import keys
 from services.ros2_bridge import convert
 from services.ros2_bridge import keys as rk
@@ -11,6 +12,7 @@ from services.ros2_bridge.config import Ros2BridgeConfig
 from services.ros2_bridge.rmw import RosNode, RosPublisher
 from services.runtime.bus import Bus
 from services.runtime.graph import topic_named
+from services.runtime.image_transport import decompress
 from services.runtime.metrics import ros2_bridge_counters
 from services.runtime.service import Service
 
@@ -91,6 +93,12 @@ class Ros2Bridge(Service):
 
     def _on_message(self, msg, key: str, recv_ns: int) -> None:
         topic = keys.topic_for_key(key)
+        if topic is keys.FRAME:
+            try:
+                msg = decompress(msg)  # a frame on its way to another box's worker is compressed
+            except DecodeError as exc:
+                self.skipped.labels(self.name, self.instance, exc.reason).inc()
+                return
         sends, skipped = self.translator.feed(topic.name if topic else "", msg)
         for reason, n in skipped.items():
             self.skipped.labels(self.name, self.instance, reason).inc(n)
