@@ -117,6 +117,8 @@ def test_where_a_worker_is_comes_from_its_instance_name():
     assert not is_remote("", "recognition", "recognition-compute-0")
     with pytest.raises(ValueError):
         LinkCompression(compress="sometimes")
+    with pytest.raises(ValueError):
+        LinkCompression(jpeg_subsampling="4:1:1")
 
 
 @pytest.mark.parametrize(

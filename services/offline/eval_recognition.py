@@ -82,6 +82,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="send each image through the link's compression first (camera_ingest.link: JPEG at this "
         "quality, depth zstd), as a frame to a worker on another box gets it (0: raw, default)",
     )
+    parser.add_argument(
+        "--link-subsampling",
+        default="4:2:0",
+        choices=("4:2:0", "4:2:2", "4:4:4"),
+        help="with --link-jpeg: the JPEG's chroma subsampling (camera_ingest.link.jpeg_subsampling)",
+    )
     parser.add_argument("--sweep", action="store_true", help="also print F1 over score thresholds")
     parser.add_argument("--out", type=Path, default=None, help="write the metrics JSON here")
     parser.add_argument(
@@ -287,13 +293,13 @@ def write_pictures(args, ev: Evaluation, out: dict, name: str, source: str, thr:
         out["fp_gallery"] = str(args.fp_gallery)
 
 
-def over_the_link(images, jpeg_quality: int):
+def over_the_link(images, jpeg_quality: int, subsampling: str = "4:2:0"):
     """Each image (and depth, where it has one) as recognition gets it from a camera on another box:
     through image_transport's compress and decompress, the wire's own path."""
     from proto.v1 import messages as m
     from services.runtime.image_transport import FrameCodec, LinkCompression, decompress
 
-    codec = FrameCodec(LinkCompression(compress="always", jpeg_quality=jpeg_quality))
+    codec = FrameCodec(LinkCompression("always", jpeg_quality, subsampling))
     for img, gt, gt_masks, depth_fx, spheres, photo in images:
         h, w = img.shape[:2]
         depth = depth_fx[0] if depth_fx is not None else np.zeros((h, w), np.uint16)
@@ -321,8 +327,9 @@ def run(args: argparse.Namespace) -> int:
             raise SystemExit("give --images DIR --labels DIR, or --synthetic N")
         source, images, total = f"{args.images} ({args.split})", iter_yolo(args, model.metadata), None
     if getattr(args, "link_jpeg", 0):
-        images = over_the_link(images, args.link_jpeg)
-        source += f", through the link's compression (JPEG quality {args.link_jpeg}, depth zstd)"
+        sub = getattr(args, "link_subsampling", "4:2:0")
+        images = over_the_link(images, args.link_jpeg, sub)
+        source += f", through the link's compression (JPEG quality {args.link_jpeg} {sub}, depth zstd)"
     if getattr(args, "mask_gallery", None) and not args.synthetic:
         raise SystemExit("--mask-gallery needs --synthetic (only synthetic frames have true masks)")
     # Detect once at a low threshold: the sweep re-scores these; the reported figures (and the masks) use

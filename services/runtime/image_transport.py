@@ -29,6 +29,8 @@ from proto.v1 import messages as m
 from services.runtime import metrics as mn
 
 LINK_COMPRESS = ("remote", "never", "always")
+# cv2.IMWRITE_JPEG_SAMPLING_FACTOR_* (written out: importing cv2 here would load it for every config)
+JPEG_SUBSAMPLING = {"4:2:0": 0x221111, "4:2:2": 0x211111, "4:4:4": 0x111111}
 
 
 @dataclass
@@ -39,6 +41,9 @@ class LinkCompression:
 
     compress: str = "remote"
     jpeg_quality: int = 90
+    # Chroma subsampling: "4:2:0" (libjpeg's default: colour at half resolution each way), "4:2:2", or
+    # "4:4:4" (full-resolution colour: red apples among leaves are a matter of colour).
+    jpeg_subsampling: str = "4:2:0"
     zstd_level: int = 1
 
     def __post_init__(self) -> None:
@@ -46,6 +51,10 @@ class LinkCompression:
             raise ValueError(f"link.compress {self.compress!r}: expected one of {LINK_COMPRESS}")
         if not 1 <= self.jpeg_quality <= 100:
             raise ValueError(f"link.jpeg_quality {self.jpeg_quality}: expected 1..100")
+        if self.jpeg_subsampling not in JPEG_SUBSAMPLING:
+            raise ValueError(
+                f"link.jpeg_subsampling {self.jpeg_subsampling!r}: expected one of {tuple(JPEG_SUBSAMPLING)}"
+            )
         if not 1 <= self.zstd_level <= 22:
             raise ValueError(f"link.zstd_level {self.zstd_level}: expected 1..22")
 
@@ -77,7 +86,9 @@ class FrameCodec:
         import cv2
 
         bgr = cv2.cvtColor(np.ascontiguousarray(frame.color), cv2.COLOR_RGB2BGR)
-        ok, jpeg = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, self.cfg.jpeg_quality])
+        params = [cv2.IMWRITE_JPEG_QUALITY, self.cfg.jpeg_quality, cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
+                  JPEG_SUBSAMPLING[self.cfg.jpeg_subsampling]]  # fmt: skip
+        ok, jpeg = cv2.imencode(".jpg", bgr, params)
         if not ok:
             raise RuntimeError("cv2.imencode(.jpg) failed")
         depth = np.ascontiguousarray(frame.depth, dtype="<u2")
