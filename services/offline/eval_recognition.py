@@ -84,7 +84,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--link-subsampling",
-        default="4:2:0",
+        default="4:4:4",
         choices=("4:2:0", "4:2:2", "4:4:4"),
         help="with --link-jpeg: the JPEG's chroma subsampling (camera_ingest.link.jpeg_subsampling)",
     )
@@ -293,7 +293,7 @@ def write_pictures(args, ev: Evaluation, out: dict, name: str, source: str, thr:
         out["fp_gallery"] = str(args.fp_gallery)
 
 
-def over_the_link(images, jpeg_quality: int, subsampling: str = "4:2:0"):
+def over_the_link(images, jpeg_quality: int, subsampling: str = "4:4:4"):
     """Each image (and depth, where it has one) as recognition gets it from a camera on another box:
     through image_transport's compress and decompress, the wire's own path."""
     from proto.v1 import messages as m
@@ -327,7 +327,7 @@ def run(args: argparse.Namespace) -> int:
             raise SystemExit("give --images DIR --labels DIR, or --synthetic N")
         source, images, total = f"{args.images} ({args.split})", iter_yolo(args, model.metadata), None
     if getattr(args, "link_jpeg", 0):
-        sub = getattr(args, "link_subsampling", "4:2:0")
+        sub = getattr(args, "link_subsampling", "4:4:4")
         images = over_the_link(images, args.link_jpeg, sub)
         source += f", through the link's compression (JPEG quality {args.link_jpeg} {sub}, depth zstd)"
     if getattr(args, "mask_gallery", None) and not args.synthetic:

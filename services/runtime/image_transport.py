@@ -36,14 +36,15 @@ JPEG_SUBSAMPLING = {"4:2:0": 0x221111, "4:2:2": 0x211111, "4:4:4": 0x111111}
 @dataclass
 class LinkCompression:
     """``compress``: "remote" (frames to a worker on another box or host), "never", or "always" (tests,
-    benchmarks). ``jpeg_quality``: 1-100 (90: recall within 0.005 of raw, docs/deploy.md). ``zstd_level``:
+    benchmarks). ``jpeg_quality``: 1-100 (90 with 4:4:4: recall within 0.005 of raw). ``zstd_level``:
     the depth's (1: fastest; higher gains a few per cent for several times the time)."""
 
     compress: str = "remote"
     jpeg_quality: int = 90
-    # Chroma subsampling: "4:2:0" (libjpeg's default: colour at half resolution each way), "4:2:2", or
-    # "4:4:4" (full-resolution colour: red apples among leaves are a matter of colour).
-    jpeg_subsampling: str = "4:2:0"
+    # Chroma subsampling: "4:4:4" (full-resolution colour), "4:2:2", or "4:2:0" (libjpeg's default, colour
+    # at half resolution each way: it cost recall 0.009 on AppleBBCH81 val even at quality 98; 4:4:4 at 90
+    # none, docs/deploy.md).
+    jpeg_subsampling: str = "4:4:4"
     zstd_level: int = 1
 
     def __post_init__(self) -> None:
