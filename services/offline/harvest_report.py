@@ -1,0 +1,79 @@
+"""``pomona eval harvest``'s printed tables and picture."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from services.offline.harvest_log import PAPER_SUCCESS
+
+
+def table(per_tree: list[dict], total: dict) -> str:
+    head = f"{'tree':>4} {'seed':>5} {'apples':>6} {'countable':>9} {'visible':>7} {'reach':>5} {'picked':>6} {'failed':>6} {'double':>6} {'counted':>7} {'idsw':>4} {'time s':>6}"
+    lines = [head, "-" * len(head)]
+    for t in per_tree:
+        lines.append(
+            f"{t['tree']:>4} {t['seed']:>5} {t['apples']:>6} {t['countable']:>9} {t['visible']:>7} {t['reachable']:>5} {t['picked']:>6} "
+            f"{sum(t['failed_by_reason'].values()):>6} {t['double_attempts']:>6} {t['counted']:>7} {t['id_switches']:>4} "
+            f"{t['elapsed_s']:>6.0f}"
+        )
+    lines.append("")
+    g = total["goals"]
+
+    def ok(key: str) -> str:
+        return "ok" if g.get(key) else "MISSED"
+
+    succ = next((k for k in g if k.startswith("pick_success_rate")), None)
+    lines += [
+        f"apples on the trees: {total['apples']}, reachable and visible: {total['reachable']}",
+        f"pick attempts: {total['attempts']}, succeeded per attempt {total['pick_success_rate']:.1%}"
+        + (f" (goal >= {succ.split('>=')[1]}) {ok(succ)}" if succ else ""),
+        f"share of reachable visible apples picked: {total['share_picked']:.1%} (lowest tree {total['min_share_picked_per_tree']:.1%}; goal >= 95 % each) {ok('share_picked_per_station>=0.95')}",
+        f"double attempts: {total['double_attempts']} (goal 0) {ok('double_attempts==0')}",
+        f"yield count error: {total['yield_count_error']:.1%} ({total['counted']} counted, {total['countable']} countable); "
+        f"worst tree {total['max_yield_count_error_per_tree']:.1%} (goal <= 3 %) {ok('yield_count_error_per_tree<=0.03')}; "
+        f"against every apple on the trees {total['yield_count_error_all_apples']:.1%}",
+        f"id switches per 100 tracks: {total['id_switches_per_100']:.2f} (goal <= 1) {ok('id_switches_per_100<=1')}",
+        f"tracking (motmetrics): IDF1 {total['idf1']:.3f} (goal >= 0.95) {ok('idf1>=0.95')}, MOTA {total['mota']:.3f}, "
+        f"id switches {total['id_switches']}",
+        f"frames in which one apple had two or more tracks (double detections): {total['duplicate_track_frames']}",
+        f"seconds per fruit (simulated arm time per apple picked): {total['seconds_per_fruit']:.1f} s "
+        f"({total['arm_seconds_per_attempt']:.1f} s per attempt; goal <= 6 s) {ok('seconds_per_fruit<=6')}",
+        f"picks per minute: {total['picks_per_minute']:.2f}",
+        f"failed picks by reason: {total['failed_by_reason'] or 'none'}",
+        f"missed reachable apples by stage: {total['missed_by_stage'] or 'none'}",
+        f"countable apples (yield truth) by stage: {total.get('countable_by_stage', {})}",
+        "attempts by the apple's visible fraction: "
+        + "; ".join(f"{band}: {c}" for band, c in total.get("attempts_by_visibility", {}).items()),
+    ]
+    return "\n".join(lines)
+
+
+def plot(per_tree: list[dict], path: Path) -> None:
+    from services.runtime.plots import bar_chart
+
+    bar_chart(
+        path,
+        "Closed-loop harvest per tree (apples)",
+        [f"tree {t['tree']} (seed {t['seed']})" for t in per_tree],
+        {
+            "visible": [float(t["visible"]) for t in per_tree],
+            "reachable": [float(t["reachable"]) for t in per_tree],
+            "picked": [float(t["picked"]) for t in per_tree],
+            "failed picks": [float(sum(t["failed_by_reason"].values())) for t in per_tree],
+            "countable (yield truth)": [float(t["countable"]) for t in per_tree],
+            "counted (yield)": [float(t["counted"]) for t in per_tree],
+        },
+        "apples",
+    )
+
+
+def table5(results: dict[str, dict]) -> str:
+    """The paper's Table 5 beside the closed loop's pick success per attempt, per condition."""
+    head = f"{'condition':<10} {'paper':>6} {'ours':>6} {'attempts':>8} {'picked':>6} {'reach':>5} {'s/fruit':>7}"
+    lines = ["pick success per attempt (paper: Table 5, UR5)", head, "-" * len(head)]
+    for c, t in results.items():
+        lines.append(
+            f"{c:<10} {PAPER_SUCCESS[c]:>6.3f} {t['pick_success_rate']:>6.3f} {t['attempts']:>8} "
+            f"{t['picked']:>6} {t['reachable']:>5} {t['seconds_per_fruit']:>7.1f}"
+        )
+    return "\n".join(lines)
