@@ -385,9 +385,10 @@ def test_clear_approach_tilts_past_a_neighbour_by_the_stand_off():
     assert T2[2, 0] > 0  # it comes in from below, away from the neighbour (its stand-off lies lower)
 
 
-def test_a_fruit_blocked_by_a_queued_one_holds_then_goes():
-    """B (too small a fit to pick yet: not steady) is in A's way: A waits for B up to blocked_hold_s
-    while nothing else is ready, then goes anyway."""
+def test_a_fruit_blocked_by_a_queued_one_waits_and_is_never_sent_through_it():
+    """B (too small a fit to pick yet: not steady) is in A's way: A waits for B and is never sent
+    through it (counted blocked once); with ``send_blocked`` (the earlier rule) it goes after
+    blocked_hold_s."""
     T_base_camera = default_T_base_camera()
 
     def grasp_of(c, r):
@@ -414,4 +415,10 @@ def test_a_fruit_blocked_by_a_queued_one_holds_then_goes():
     assert book.blocked_level(a) == 2
     assert book.next_target(1.0) is None  # holds for B
     assert book.next_target(1.0 + checks.blocked_hold_s - 0.1) is None
-    assert book.next_target(1.0 + checks.blocked_hold_s + 0.1) is a
+    assert book.next_target(1.0 + checks.blocked_hold_s + 0.1) is None
+    assert book.blocked_skips == 1 and a.blocked
+    old = TargetBook(PoseChecks(min_views=1, max_age_s=10.0, send_blocked=True), max_queue=4)
+    old.offer(1, Ta, 0.04, 0.0, 0, grasp=ga)
+    old.offer(2, Tb, 0.025, 0.0, 0, grasp=gb)
+    assert old.next_target(1.0) is None
+    assert old.next_target(1.0 + checks.blocked_hold_s + 0.1).target_id == 1

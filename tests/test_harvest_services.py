@@ -18,6 +18,7 @@ from services.camera_ingest.sources import TreeSource
 from services.pose_consumer.config import PoseConsumerConfig
 from services.pose_consumer.service import PoseConsumer
 from services.runtime.bus import FakeBus, FakeHub
+from services.runtime.geometry import default_T_base_camera
 from tests.test_services_fakebus import CAMERA, ROBOT, collect, common, grasp_poses, started
 
 
@@ -219,3 +220,36 @@ def test_tree_source_renders_an_orchard_tree_under_a_condition():
         TreeSource(SyntheticSourceConfig(mode="tree", scene="orchard", condition="fog"))
     with pytest.raises(SourceError, match="scene"):
         TreeSource(SyntheticSourceConfig(mode="tree", scene="forest"))
+
+
+def test_pose_consumer_sends_no_command_through_a_blocked_corridor():
+    """A fruit whose path the camera sees occupied (obstacle points that came with the grasps, a fruit no
+    detection holds) is never sent: counted ``blocked``, named in FruitTracks; without them it is sent."""
+    from tests.test_services_fakebus import camera_says, one_view_config
+
+    fruit = [0.0, 0.0, 0.6]  # camera frame; grasp_poses' approach is the camera's +z
+    zs, xs = np.meshgrid(np.linspace(0.50, 0.53, 4), np.linspace(-0.02, 0.02, 5))
+    hidden = np.stack([xs.ravel(), np.zeros(xs.size), zs.ravel()], axis=1).astype(np.float32)
+
+    def run(obstacles: np.ndarray) -> tuple[list, PoseConsumer, list]:
+        hub = FakeHub()
+        commands = collect(hub, keys.ARM_COMMAND.any_key())
+        tracks = collect(hub, keys.FRUIT_TRACKS.any_key())
+        pc = started(PoseConsumer(one_view_config(), FakeBus(hub)))
+        camera_says(hub, 3)
+        for fid in range(3):  # the map needs a voxel in 2 frames
+            msg = grasp_poses(fid, [fruit])
+            msg.obstacle_points_m = obstacles
+            msg.T_base_camera = default_T_base_camera()
+            hub.deliver(keys.GRASPS.key(ROBOT, CAMERA), codec.encode(msg))
+            pc.step()
+        return commands, pc, tracks
+
+    commands, pc, tracks = run(hidden)
+    assert commands == []
+    blocked = pc.metrics.registry.get_sample_value("pomona_poses_rejected_total", {"reason": "blocked"})
+    assert blocked == 1
+    last = codec.decode(tracks[-1][1], m.FruitTracks)
+    assert last.blocked_ids == [last.fruits[0].fruit_id]
+    commands, pc, _ = run(np.zeros((0, 3), np.float32))
+    assert len(commands) == 1

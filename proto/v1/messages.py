@@ -230,10 +230,17 @@ class Detections:
     T_base_camera: np.ndarray | None = array_field("<f8", (4, 4), default=None)  # the Frame's, passed on
     depth_scale_m: float = 0.001
     intrinsics: CameraIntrinsics | None = None
+    # The frame's whole depth, every ``scene_stride_px``-th pixel of every ``scene_stride_px``-th row
+    # (x0 = y0 = 0): what the camera saw around the boxes (leaves, branches, fruit no box holds), for the
+    # approach's occupancy check. None / 0: not sent (and Detections written before these fields).
+    scene_depth: DepthCrop | None = None
+    scene_stride_px: int = 0
 
     def check(self) -> None:
         if not 0 < self.depth_scale_m < 1:
             raise ValueError("depth_scale_m must be in (0, 1)")
+        if self.scene_stride_px < 0 or (self.scene_depth is not None and self.scene_stride_px == 0):
+            raise ValueError("scene_depth needs scene_stride_px >= 1")
         if self.intrinsics is not None and (self.intrinsics.width, self.intrinsics.height) != (
             self.image_width,
             self.image_height,
@@ -272,6 +279,11 @@ class FruitClouds:
     rejected: list[RejectedFruit] = field(default_factory=list)
     n_detections: int = 0
     T_base_camera: np.ndarray | None = array_field("<f8", (4, 4), default=None)  # the Frame's, passed on
+    # What the camera saw near the fruit (within reach of a gripper's approach), decimated to one point
+    # per voxel: camera optical frame, metres (empty: none sent, or clouds written before this field).
+    obstacle_points_m: np.ndarray = array_field(
+        "<f4", (None, 3), default_factory=lambda: np.zeros((0, 3), np.float32)
+    )
 
 
 @dataclass(kw_only=True)
@@ -310,6 +322,12 @@ class GraspPoses:
 
     header: Header
     grasps: list[Grasp] = field(default_factory=list)
+    # FruitClouds.obstacle_points_m passed on (camera optical frame) with the frame's camera mounting:
+    # the pose consumer's occupancy map of the canopy.
+    obstacle_points_m: np.ndarray = array_field(
+        "<f4", (None, 3), default_factory=lambda: np.zeros((0, 3), np.float32)
+    )
+    T_base_camera: np.ndarray | None = array_field("<f8", (4, 4), default=None)
 
 
 @dataclass(kw_only=True)
@@ -465,6 +483,9 @@ class FruitTracks:
     header: Header
     fruits: list[TrackedFruit] = field(default_factory=list)
     n_counted: int = 0
+    # Fruit ids the arm will not be sent to now: every approach the gripper may take runs into what
+    # the camera sees (a known fruit or the canopy's occupancy). Skipped, counted ``blocked``.
+    blocked_ids: list[int] = field(default_factory=list)
 
 
 @dataclass(kw_only=True)

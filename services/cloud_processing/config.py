@@ -18,3 +18,10 @@ class CloudProcessingConfig:
     # sphere; on the synthetic orchard 2 px costs 0.3 mm of bias and 5 % more rejected fruit (eval sizing).
     mask_erode_px: int = 0
     seed: int = 0
+    # What the camera saw near each fruit goes on with the clouds (FruitClouds.obstacle_points_m, see
+    # obstacles.py): within obstacle_near_m of a fruit's centre (its radius + the gripper's 8 cm
+    # stand-off + a tilted approach's sweep), one point per obstacle_voxel_m voxel, at most
+    # obstacle_max_points (12 bytes each). 0 near: none sent.
+    obstacle_near_m: float = 0.2
+    obstacle_voxel_m: float = 0.01
+    obstacle_max_points: int = 6000

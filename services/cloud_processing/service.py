@@ -8,6 +8,7 @@ from proto.v1 import keys
 from proto.v1 import messages as m
 from services.cloud_processing.config import CloudProcessingConfig
 from services.cloud_processing.core import fruit_clouds
+from services.cloud_processing.obstacles import obstacle_points
 from services.cloud_processing.preprocess import PreprocessConfig
 from services.runtime.bus import Bus
 from services.runtime.onnx_meta import pointnet_n_points
@@ -56,5 +57,12 @@ class CloudProcessing(Stage):
                 rejected=rejected,
                 n_detections=len(det.instances),
                 T_base_camera=det.T_base_camera,
+                obstacle_points_m=obstacle_points(
+                    det,
+                    np.stack([c.centre_m for c in clouds]),
+                    self.cfg.obstacle_near_m,
+                    self.cfg.obstacle_voxel_m,
+                    self.cfg.obstacle_max_points,
+                ),
             )
         )

@@ -69,4 +69,11 @@ class GraspEstimation(Stage):
                 for flag in g.flags:
                     self.metrics.reject_fruit(flag)
         # Always published, even empty: the pose consumer accounts for the frame by this message.
-        self.publish(m.GraspPoses(header=self.stamp(msg.header, recv_ns, m.GraspPoses.SCHEMA), grasps=grasps))
+        self.publish(
+            m.GraspPoses(
+                header=self.stamp(msg.header, recv_ns, m.GraspPoses.SCHEMA),
+                grasps=grasps,
+                obstacle_points_m=msg.obstacle_points_m,  # the pose consumer's occupancy map
+                T_base_camera=msg.T_base_camera,
+            )
+        )

@@ -2,6 +2,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from services.pose_consumer.occupancy import OccupancyConfig
 from services.runtime.config import CommonConfig
 from services.runtime.gripper import ArmSpec
 
@@ -62,6 +63,9 @@ class PoseChecks:
     # A fruit blocked by another queued fruit waits for that one at most this long with nothing else
     # ready (two fruits may block each other).
     blocked_hold_s: float = 2.0
+    # A blocked approach is never sent: the fruit waits (counted ``blocked``) for its way to clear. True:
+    # the earlier rule, which sent it once nothing clear was ready (and let the arm collide).
+    send_blocked: bool = False
     # Failures not worth a retry: the arm found nothing at the pose (the estimate is off the fruit).
     no_retry_reasons: list[str] = field(default_factory=lambda: ["no_fruit"])
 
@@ -88,6 +92,8 @@ class PoseConsumerConfig:
     checks: PoseChecks = field(default_factory=PoseChecks)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     max_queue: int = 32
+    # The canopy in front of the arm, from the obstacle points that come with the grasps (occupancy.py).
+    occupancy: OccupancyConfig = field(default_factory=OccupancyConfig)
     # The robot's arm and gripper (services.runtime.gripper.ArmSpec; the arm controller's ``spec`` is the
     # same description): the clearance check's gripper, the approach speed commands ask for.
     arm: ArmSpec = field(default_factory=ArmSpec)

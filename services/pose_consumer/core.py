@@ -10,6 +10,7 @@ import numpy as np
 
 from proto.v1 import messages as m
 from services.pose_consumer.config import PoseChecks, WorkspaceConfig
+from services.pose_consumer.occupancy import OccupancyMap, corridor_points_in
 from services.runtime.freshness import age_verdict
 from services.runtime.gripper import ArmSpec, gripper_intrusion_m
 
@@ -97,24 +98,34 @@ def clear_approach(
     radii_m: np.ndarray,
     checks: PoseChecks,
     spec: ArmSpec | None = None,
+    points_m: np.ndarray | None = None,
+    max_points_in: int = 0,
 ) -> tuple[np.ndarray, float]:
     """The approach to a fruit that clears its neighbours best -> (pose, deepest intrusion in m).
 
     The grasp position stays; the approach may tilt up to ``max_tilt_deg`` from the estimate (inside
     the arm's tolerance of the true approach), the smallest tilt that clears ``max_push_m`` winning,
-    else the one with the least intrusion (``gripper_intrusion_m`` of the robot's gripper, ``spec``)."""
+    else the one with the least intrusion (``gripper_intrusion_m`` of the robot's gripper, ``spec``).
+    ``points_m``: occupied voxels of the canopy (``occupancy.OccupancyMap.near``); an approach with
+    more than ``max_points_in`` of them inside its path is blocked too (reported as intrusion inf)."""
     spec = spec or ArmSpec()
     T0 = np.asarray(T_base_grasp, np.float64)
-    best, best_depth = T0, np.inf
+    best, best_key = T0, (np.inf, np.inf)
     for Rt in _tilts(checks.max_tilt_deg) if checks.max_tilt_deg > 0 else [np.eye(3)]:
         T = T0.copy()
         T[:3, :3] = T0[:3, :3] @ Rt
-        depth = float(gripper_intrusion_m(T, centre_m, radius_m, centres_m, radii_m, spec).max())
-        if depth <= checks.max_push_m:
+        depth = float(
+            gripper_intrusion_m(T, centre_m, radius_m, centres_m, radii_m, spec).max(initial=-np.inf)
+        )
+        n_in = 0
+        if points_m is not None and len(points_m):
+            n_in = corridor_points_in(T, centre_m, radius_m, points_m, spec, checks.max_push_m)
+        if depth <= checks.max_push_m and n_in <= max_points_in:
             return T, depth
-        if depth < best_depth:
-            best, best_depth = T, depth
-    return best, best_depth
+        key = (max(n_in - max_points_in, 0), depth)
+        if key < best_key:
+            best, best_key = T, key
+    return best, (np.inf if best_key[0] > 0 else best_key[1])
 
 
 @dataclass
@@ -127,6 +138,7 @@ class Target:
     state: str = "queued"  # queued | sent | done
     attempts: int = 0  # picks sent for this fruit
     picked: bool = False
+    blocked: bool = False  # every approach runs into something the camera sees (last time it was asked)
     views: list[tuple[np.ndarray, float]] = field(default_factory=list)  # recent (T_base_grasp, radius)
     spread_m: float = 0.0  # median distance of the views' positions to the pick position
     failed_at: list[np.ndarray] = field(default_factory=list)  # pick positions that failed
@@ -177,9 +189,16 @@ class TargetBook:
     ``max_attempts`` picks in all."""
 
     def __init__(
-        self, checks: PoseChecks, max_queue: int, max_attempts: int = 3, spec: ArmSpec | None = None
+        self,
+        checks: PoseChecks,
+        max_queue: int,
+        max_attempts: int = 3,
+        spec: ArmSpec | None = None,
+        occupancy: OccupancyMap | None = None,
     ) -> None:
         self.checks = checks
+        self.occupancy = occupancy  # the canopy as the camera saw it (None: tracked fruit only)
+        self.blocked_skips = 0  # fruit found blocked (counted once each time it becomes blocked)
         self.spec = spec or ArmSpec()  # the robot's gripper (services.runtime.gripper)
         self.max_queue = max_queue
         self.max_attempts = max_attempts
@@ -242,11 +261,13 @@ class TargetBook:
         self, now_s: float, obstacles: tuple[np.ndarray, np.ndarray] | None = None
     ) -> Target | None:
         """The nearest queued fruit to the base origin whose latest pose is still fresh and whose views
-        agree (``Target.steady``), among those the gripper can reach without hitting a neighbour
-        (``blocked``). A cluster is picked from the outside in: a fruit blocked by another queued fruit
-        waits for it (up to ``blocked_hold_s`` with nothing else ready, then goes anyway: two fruits may
-        block each other), one blocked by a fruit the book cannot pick goes when nothing clear is
-        ready. ``obstacles``: (centres (K, 3), radii (K,)) of other fruit known on the tree (the
+        agree (``Target.steady``), among those the gripper can reach without hitting a neighbour or the
+        canopy (``blocked_level``). A cluster is picked from the outside in: a fruit blocked by another
+        queued fruit waits for it. A blocked fruit is never sent (``checks.send_blocked`` False): it is
+        counted (``blocked_skips``, ``Target.blocked``) and waits for its way to clear (a neighbour
+        picked, a view that moves it). With ``send_blocked`` the old rule: one blocked by a queued fruit
+        goes after ``blocked_hold_s`` with nothing else ready, one blocked by anything else when nothing
+        clear is ready. ``obstacles``: (centres (K, 3), radii (K,)) of other fruit known on the tree (the
         tracker's), besides the book's own."""
         c = self.checks
         fresh = [
@@ -258,12 +279,15 @@ class TargetBook:
         ]
         if not fresh:
             return None
-        best = min(
-            (
-                (self.blocked_level(t, obstacles), float(np.linalg.norm(t.T_base_grasp[:3, 3])), i, t)
-                for i, t in enumerate(fresh)
-            ),
-        )
+        levels = []
+        for i, t in enumerate(fresh):
+            level = self.blocked_level(t, obstacles)
+            self.blocked_skips += level > 0 and not t.blocked
+            t.blocked = level > 0
+            levels.append((level, float(np.linalg.norm(t.T_base_grasp[:3, 3])), i, t))
+        best = min(levels)
+        if best[0] > 0 and not c.send_blocked:
+            return None
         if best[0] == 2:
             if self._hold_since is None:
                 self._hold_since = now_s
@@ -297,21 +321,31 @@ class TargetBook:
         return self.blocked_level(t, extra) > 0
 
     def blocked_level(self, t: Target, extra: tuple[np.ndarray, np.ndarray] | None = None) -> int:
-        """0: the gripper reaches ``t`` clear of its neighbours (``clear_approach``'s pose becomes
-        ``t.T_base_grasp``); 1: blocked by a fruit the book will not pick; 2: blocked by a queued one
-        (pick that first)."""
+        """0: the gripper reaches ``t`` clear of its neighbours and of the canopy's occupied voxels
+        (``clear_approach``'s pose becomes ``t.T_base_grasp``); 1: blocked by a fruit the book will not
+        pick, or by the canopy; 2: blocked by a queued fruit only (pick that first)."""
         c = self.checks
         if c.max_push_m <= 0 or t.centre_m is None:
             return 0
         C, R, Q = self.obstacles(extra)
         others = np.linalg.norm(C - t.centre_m, axis=1) > 0.5 * t.radius_m  # not the fruit itself
-        if not others.any():
+        pts = None
+        if self.occupancy is not None and self.occupancy.cfg.enabled:
+            reach = 2 * t.radius_m + self.spec.standoff_m + self.spec.finger_clearance_m
+            pts = self.occupancy.near(t.centre_m, t.radius_m, reach)
+        if not others.any() and (pts is None or not len(pts)):
             return 0
+        max_in = self.occupancy.cfg.max_voxels_in if self.occupancy is not None else 0
         T0 = t.T_estimate if t.T_estimate is not None else t.T_base_grasp
-        T, depth = clear_approach(T0, t.centre_m, t.radius_m, C[others], R[others], c, self.spec)
+        T, depth = clear_approach(T0, t.centre_m, t.radius_m, C[others], R[others], c, self.spec, pts, max_in)
         t.T_base_grasp = T
         if depth <= c.max_push_m:
             return 0
+        if (
+            pts is not None
+            and corridor_points_in(T, t.centre_m, t.radius_m, pts, self.spec, c.max_push_m) > max_in
+        ):
+            return 1
         hit = gripper_intrusion_m(T, t.centre_m, t.radius_m, C[others], R[others], self.spec) > c.max_push_m
         return 2 if Q[others][hit].any() else 1
 
@@ -349,6 +383,8 @@ class TargetBook:
                         ):
                             n.views, n.valid_after_ns = [], max(n.valid_after_ns, stamp_ns)
                 t.picked = picked
+                if picked and self.occupancy is not None and t.centre_m is not None:
+                    self.occupancy.clear_sphere(t.centre_m, t.radius_m)  # it left the tree
                 if picked or not retry or t.attempts >= self.max_attempts:
                     t.state, t.seen_s = "done", now_s
                 else:

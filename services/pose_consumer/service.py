@@ -11,6 +11,7 @@ from proto.v1 import keys
 from proto.v1 import messages as m
 from services.pose_consumer.config import PoseConsumerConfig
 from services.pose_consumer.core import TargetBook, check_grasp
+from services.pose_consumer.occupancy import OccupancyMap
 from services.pose_consumer.tracking import FruitTracker
 from services.runtime import metrics as mn
 from services.runtime.accounting import CameraLedgers, trail_latency
@@ -34,7 +35,9 @@ class PoseConsumer(Service):
         self.ledgers = CameraLedgers(
             lost_after_s=cfg.lost_after_s, cameras=(self.camera,), on_count=self._counted
         )
-        self.book = TargetBook(cfg.checks, cfg.max_queue, cfg.checks.max_attempts, cfg.arm)
+        self.occupancy = OccupancyMap(cfg.occupancy)
+        self.book = TargetBook(cfg.checks, cfg.max_queue, cfg.checks.max_attempts, cfg.arm, self.occupancy)
+        self._blocked_counted = 0
         tc = cfg.tracking
         self.tracker = FruitTracker(tc.gate_m, tc.max_missed, tc.confirm_hits)
         self.pipeline.arm_picks.labels("succeeded")  # exported from the start: picks per minute reads 0
@@ -170,10 +173,20 @@ class PoseConsumer(Service):
         )
         return fruit_ids, poses, tracks
 
+    def _observe_canopy(self, msg: m.GraspPoses) -> None:
+        """The frame's obstacle points into the occupancy map, in the base frame (its camera mounting)."""
+        T = msg.T_base_camera
+        if not self.cfg.occupancy.enabled or T is None or not np.isfinite(T).all():
+            return
+        pts = msg.obstacle_points_m.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+        self.occupancy.add(pts, T[:3, 3])
+
     def _take_poses(self, msg: m.GraspPoses, age_s: float) -> None:
         now = time.monotonic()
         with self._lock:
+            self._observe_canopy(msg)
             fruit_ids, poses, tracks = self._track(msg)
+            tracks.blocked_ids = [t.target_id for t in self.book.targets if t.blocked and t.state == "queued"]
             for g, T, fruit_id in zip(msg.grasps, poses, fruit_ids):
                 if T is None:  # no camera mounting came with the frame: no base-frame pose
                     reason = "no_mounting"
@@ -242,6 +255,11 @@ class PoseConsumer(Service):
                 self.book.finish(self._in_flight[1], now, picked=False)
                 self._in_flight = None
             target = self.book.next_target(now, self._obstacles())
+            if self.book.blocked_skips > self._blocked_counted:  # never sent: counted by reason
+                self.pipeline.poses_rejected.labels("blocked").inc(
+                    self.book.blocked_skips - self._blocked_counted
+                )
+                self._blocked_counted = self.book.blocked_skips
             if target is None:
                 return
             self.book.send(target)

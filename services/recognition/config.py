@@ -67,3 +67,7 @@ class RecognitionConfig:
     # Inference scale (network px per frame px): "fixed" (the model's), "depth" (from the frame's depth and
     # intrinsics; "multi" without depth) or "multi" (two scales, one NMS). See ScalePolicy.
     scale: ScalePolicy = field(default_factory=ScalePolicy)
+    # The frame's depth decimated to every n-th pixel goes with the detections (Detections.scene_depth):
+    # the canopy around the boxes for the pose consumer's occupancy check. 4 on 640x480: 160x120 samples,
+    # 38 kB, a sample per 6-7 mm at 1 m. 0: not sent (the approach is checked against tracked fruit only).
+    scene_stride_px: int = 4

@@ -15,11 +15,13 @@ from services.runtime.service import Stage
 log = logging.getLogger(__name__)
 
 
-def detections_message(frame: m.Frame, result, header: m.Header, model_name: str) -> m.Detections:
+def detections_message(
+    frame: m.Frame, result, header: m.Header, model_name: str, scene_stride_px: int = 0
+) -> m.Detections:
     """RecognitionResult on ``frame`` -> the wire Detections: per instance the box, the score clamped to
     [0, 1], the mask (a ``BoxMask``, packed from its crop to its extent) and the frame's depth under box and
-    mask; the frame's camera facts (depth scale, intrinsics, mounting) copied along. ``header`` is the
-    outgoing header."""
+    mask; the frame's camera facts (depth scale, intrinsics, mounting) copied along; with
+    ``scene_stride_px`` the whole depth decimated by it. ``header`` is the outgoing header."""
     h, w = frame.color.shape[:2]
     instances = []
     for i in range(len(result.scores)):
@@ -55,6 +57,14 @@ def detections_message(frame: m.Frame, result, header: m.Header, model_name: str
         depth_scale_m=frame.depth_scale_m,
         intrinsics=frame.intrinsics,
         T_base_camera=frame.T_base_camera,
+        scene_depth=(
+            m.DepthCrop(
+                x0=0, y0=0, depth=np.ascontiguousarray(frame.depth[::scene_stride_px, ::scene_stride_px])
+            )
+            if scene_stride_px > 0
+            else None
+        ),
+        scene_stride_px=max(scene_stride_px, 0),
     )
 
 
@@ -105,7 +115,9 @@ class Recognition(Stage):
         if len(result.scores) == 0:
             self.report_drop(frame.header, "no_fruit")
             return
-        msg = detections_message(frame, result, frame.header, str(self.model.path.name))
+        msg = detections_message(
+            frame, result, frame.header, str(self.model.path.name), self.cfg.scene_stride_px
+        )
         # Stamped once the message is built: packing masks and cutting depth crops is recognition's time,
         # not the bus's.
         msg.header = self.stamp(frame.header, recv_ns, m.Detections.SCHEMA)
