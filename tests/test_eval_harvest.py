@@ -80,6 +80,31 @@ def test_score_tree():
     assert row["id_switches"] == 1 and row["tracks"] == 3
     assert row["missed_by_stage"] == {"timing": 1, "not_detected": 1}  # 2 in flight, 3 never tracked
     assert row["unresolved_commands"] == 1
+    # Left when the station moved on: 2 with its pick in flight (time), 3 never tracked.
+    assert row["left_by_reason"] == {
+        "time": 1,
+        "blocked": 0,
+        "not_detected": 1,
+        "failed_3x": 0,
+        "not_sent": 0,
+    }
+    # The same station ended idle, apple 2's retry resolved as a third failure, apple 3 tracked and
+    # named blocked by the pose consumer: failed_3x and blocked.
+    log.statuses.append((7.0, _status(4, "failed", "position_off")))
+    log.commands.append((8.0, _cmd(5, 2)))
+    log.statuses.append((9.0, _status(5, "failed", "position_off")))
+    log.tracks[3] = _tracks(3, [(2, 12), (3, 13)], 4)
+    log.tracks[3].blocked_ids = [13]
+    again = score_tree(log, LO, HI, elapsed_s=60.0, ended_by="idle")
+    assert again["left_by_reason"] == {
+        "time": 0,
+        "blocked": 1,
+        "not_detected": 0,
+        "failed_3x": 1,
+        "not_sent": 0,
+    }
+    del log.statuses[-1], log.commands[-1], log.statuses[-1]
+    log.tracks[3] = _tracks(3, [(2, 12)], 3)
     assert row["attempts"] == 3 and row["pick_success_rate"] == 1 / 3
     # motmetrics: 18 apple-frames (apple 5 at 0.2 visible is in the truth set), 6 hits, 1 switch.
     assert row["mota"] == pytest.approx(1 - (12 + 0 + 1) / 18)

@@ -381,13 +381,16 @@ def add_camera(sup: Supervisor, pipe: Pipeline, obs: Observer, cam, rate_hz: flo
 
 # What ``pomona up --scene`` gives the synthetic camera. "row" is the harvester's job: the pick rule needs
 # several agreeing views of one fruit (pose_consumer.min_views), which a new scene every frame never gives,
-# so with "random" the arm has nothing to pick. A tree of 5-7 apples takes the simulated UR5 about 45 s;
-# then the platform drives 2 m (4 s) to the next tree.
+# so with "random" the arm has nothing to pick. The row's trees are the eval's orchard trees (60-120
+# apples in clusters behind leaves: `pomona eval harvest`), so every frame holds fruit; the platform
+# stays 180 s at each (some 15 picks at the shipped UR timing), then drives 2 m (4 s) to the next.
 SCENE_SETS: dict[str, list[str]] = {
     "row": [
         'synthetic.mode="tree"',
+        'synthetic.scene="orchard"',
+        "synthetic.n_apples=[60, 120]",
         "synthetic.platform_speed_m_s=0.5",
-        "synthetic.station_dwell_s=45.0",
+        "synthetic.station_dwell_s=180.0",
         "synthetic.n_stations=100",
     ],
     "random": ['synthetic.mode="random"'],

@@ -12,8 +12,13 @@ each pick against it). ``--scene orchard`` (the default) is a fruiting-wall tree
 front of most); ``--scene frame`` the benchmark frame's 5-7 apples. ``--condition`` renders the paper's
 Table 5 conditions (depth noise, outliers, dense clutter, all combined); ``all`` runs each in turn.
 It listens on the bus like an operator (sim/truth, fruit/tracks, arm/command, arm/status, and the
-frame ledger) and stops a tree after S seconds, or earlier once no reachable, visible apple is left
-and the arm is idle, or when no pick was sent for ``--idle-s`` seconds (the robot would move on).
+frame ledger) and ends a station once no reachable, visible apple is left and the arm is idle, or when
+no pick was sent for ``--idle-s`` seconds (the robot would move on); S (default 600) is a cap that
+should not bind. The simulated arm sleeps ``--time-scale`` (default 0.25) of each pick; the durations
+it reports stay the shipped UR timing (services.runtime.gripper.ArmSpec). Each station prints how many
+reachable apples it left when it moved on and why (``left_by_reason``: ``time``, ``blocked``,
+``not_detected``, ``failed_3x``, ``not_sent``; see ``harvest_scoring.left_by_reason``) and what each
+frame cost on the bus after recognition (``bytes_per_message``: detections, clouds, grasps).
 
 Definitions (base frame; see ``score_tree``):
 - visible: the apple's visible fraction reached ``VISIBLE_FRACTION`` in some frame at the station;
@@ -59,7 +64,7 @@ from pathlib import Path
 
 from services.offline.harvest_log import CONDITIONS, COUNTABLE_FRACTION, VISIBLE_FRACTION, TreeLog
 from services.offline.harvest_mot import mot_accumulator, mot_scores
-from services.offline.harvest_report import plot, table, table5
+from services.offline.harvest_report import plot, station_line, table, table5
 from services.offline.harvest_scoring import score_tree, summarise
 from services.offline.harvest_station import run_tree
 
@@ -92,8 +97,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--seconds",
         type=float,
-        default=150.0,
-        help="most seconds per tree; a tree ends earlier when done (default 150)",
+        default=600.0,
+        help="most seconds per station, a cap that should not bind: a station ends once the arm is done "
+        "(no reachable visible apple left, or no pick sent for --idle-s) (default 600)",
     )
     p.add_argument("--out", type=Path, required=True, help="results JSON")
     p.add_argument(
@@ -127,8 +133,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--time-scale",
         type=float,
-        default=1.0,
-        help="simulated arm speed-up: 0.5 picks twice as fast (default 1: real time)",
+        default=0.25,
+        help="simulated arm speed-up: it sleeps this share of each pick; the durations it reports, and "
+        "seconds per fruit, stay the shipped UR timing (default 0.25: a station's picks in a quarter of "
+        "the robot's time)",
     )
     p.add_argument(
         "--max-age-s",
@@ -139,8 +147,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--idle-s",
         type=float,
-        default=30.0,
-        help="a tree also ends when no pick was sent for this long and none is in flight (default 30)",
+        default=20.0,
+        help="a station also ends when no pick was sent for this long and none is in flight (default 20)",
     )
     p.add_argument(
         "--set",
@@ -267,10 +275,7 @@ def run_condition(args: argparse.Namespace, workspace) -> dict | None:
         per_tree.append(row)
         frames.append(fr)
         accs[f"tree{k}"] = mot_accumulator(log)
-        print(
-            f"tree {k}: {row['picked']}/{row['reachable']} reachable picked in {row['elapsed_s']:.0f} s, "
-            f"{row['attempts']} attempts, frames {fr}"
-        )
+        print(station_line(row, fr))
     total = summarise(per_tree, mot_scores(accs, overall=True)["OVERALL"], args.condition)
     total["condition"] = args.condition
     total["per_tree"] = per_tree

@@ -35,6 +35,7 @@ class TreeLog:
     commands: list[tuple[float, object]] = field(default_factory=list)  # (monotonic s, ArmCommand)
     statuses: list[tuple[float, object]] = field(default_factory=list)  # (monotonic s, terminal ArmStatus)
     n_counted: int = 0
+    payload_bytes: dict[str, list[int]] = field(default_factory=dict)  # topic -> each message's size
     lock: threading.Lock = field(default_factory=threading.Lock)
 
 
@@ -86,6 +87,14 @@ class Listener:
             ),
             bus.subscribe(keys.ARM_STATUS.any_key(robot, "*"), on(m.ArmStatus, status)),
         ]
+        # What each frame costs on the bus after recognition (sizes only: nothing decoded).
+        for topic in (keys.DETECTIONS, keys.CLOUDS, keys.GRASPS):
+
+            def size(key: str, payload: bytes, name: str = topic.name) -> None:
+                with log.lock:
+                    log.payload_bytes.setdefault(name, []).append(len(payload))
+
+            self.handles.append(bus.subscribe(topic.any_key(robot, "*"), size))
 
     def close(self) -> None:
         for h in self.handles:

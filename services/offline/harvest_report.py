@@ -7,14 +7,25 @@ from pathlib import Path
 from services.offline.harvest_log import PAPER_SUCCESS
 
 
+def station_line(row: dict, frames: dict) -> str:
+    """One station as it moved on: picked of reachable, how many reachable apples it left and why."""
+    left = row.get("left_by_reason", {})
+    why = ", ".join(f"{k} {v}" for k, v in left.items())
+    return (
+        f"tree {row['tree']}: {row['picked']}/{row['reachable']} reachable picked, {row['attempts']} attempts, "
+        f"ended by {row.get('ended_by', '?')} after {row['elapsed_s']:.0f} s; left {sum(left.values())} "
+        f"reachable ({why}); frames processed {frames.get('processed', 0)}, dropped {frames.get('dropped', 0)}"
+    )
+
+
 def table(per_tree: list[dict], total: dict) -> str:
-    head = f"{'tree':>4} {'seed':>5} {'apples':>6} {'countable':>9} {'visible':>7} {'reach':>5} {'picked':>6} {'failed':>6} {'double':>6} {'counted':>7} {'idsw':>4} {'time s':>6}"
+    head = f"{'tree':>4} {'seed':>5} {'apples':>6} {'countable':>9} {'visible':>7} {'reach':>5} {'picked':>6} {'failed':>6} {'double':>6} {'counted':>7} {'idsw':>4} {'time s':>6} {'ended':>5} {'left':>4}"
     lines = [head, "-" * len(head)]
     for t in per_tree:
         lines.append(
             f"{t['tree']:>4} {t['seed']:>5} {t['apples']:>6} {t['countable']:>9} {t['visible']:>7} {t['reachable']:>5} {t['picked']:>6} "
             f"{sum(t['failed_by_reason'].values()):>6} {t['double_attempts']:>6} {t['counted']:>7} {t['id_switches']:>4} "
-            f"{t['elapsed_s']:>6.0f}"
+            f"{t['elapsed_s']:>6.0f} {t.get('ended_by', '?'):>5} {sum(t.get('left_by_reason', {}).values()):>4}"
         )
     lines.append("")
     g = total["goals"]
@@ -41,6 +52,7 @@ def table(per_tree: list[dict], total: dict) -> str:
         f"picks per minute: {total['picks_per_minute']:.2f}",
         f"failed picks by reason: {total['failed_by_reason'] or 'none'}",
         f"missed reachable apples by stage: {total['missed_by_stage'] or 'none'}",
+        f"reachable apples left when a station moved on, by why: {total.get('left_by_reason') or 'none'}",
         f"countable apples (yield truth) by stage: {total.get('countable_by_stage', {})}",
         "attempts by the apple's visible fraction: "
         + "; ".join(f"{band}: {c}" for band, c in total.get("attempts_by_visibility", {}).items()),

@@ -165,6 +165,7 @@ def _pick_events(log: TreeLog, apples: dict) -> dict:
     double = 0
     failed: Counter = Counter()
     last_failure: dict[int, str] = {}
+    failures: Counter = Counter()  # apple id -> failed picks
     commanded: set[int] = set()
     events = sorted(
         [(t, 0, c) for t, c in log.commands] + [(t, 1, s) for t, s in log.statuses],
@@ -210,7 +211,9 @@ def _pick_events(log: TreeLog, apples: dict) -> dict:
                 failed[reason] += 1
                 if apple_id is not None:
                     last_failure[apple_id] = reason
+                    failures[apple_id] += 1
     return {
+        "failures": failures,
         "picked": picked,
         "in_flight": in_flight,
         "double": double,
@@ -246,7 +249,37 @@ def _missed_by_stage(reachable: set, ids_of: dict, ev: dict) -> Counter:
     return missed
 
 
-def score_tree(log: TreeLog, workspace_min_m, workspace_max_m, elapsed_s: float) -> dict:
+LEFT_REASONS = ("time", "blocked", "not_detected", "failed_3x", "not_sent")
+GIVE_UP_REASONS = ("no_fruit",)  # the pose consumer's no_retry_reasons: one such failure and it gives up
+
+
+def left_by_reason(reachable: set, ids_of: dict, ev: dict, log: TreeLog, ended_by: str) -> dict[str, int]:
+    """Reachable apples still on the tree when the station ended, by why: ``not_detected`` (no fruit id
+    ever matched it), ``failed_3x`` (given up after its failed picks: 3, or one the arm found nothing
+    at), ``blocked`` (the pose consumer's latest tracks name it blocked: every approach runs into what
+    the camera sees), ``time`` (the station's time ran out, or its pick was in flight), ``not_sent``
+    (the station ended idle with it tracked but never steady or fresh enough to send)."""
+    blocked_ids: set[int] = set()
+    for fid in sorted(log.tracks)[-5:]:
+        blocked_ids.update(getattr(log.tracks[fid], "blocked_ids", []) or [])
+    out = dict.fromkeys(LEFT_REASONS, 0)
+    for apple_id in reachable - ev["picked"]:
+        if apple_id in ev["in_flight"]:
+            out["time"] += 1
+        elif apple_id not in ids_of:
+            out["not_detected"] += 1
+        elif ev["failures"][apple_id] >= 3 or ev["last_failure"].get(apple_id) in GIVE_UP_REASONS:
+            out["failed_3x"] += 1
+        elif blocked_ids & set(ids_of[apple_id]):
+            out["blocked"] += 1
+        else:
+            out["time" if ended_by == "time" else "not_sent"] += 1
+    return out
+
+
+def score_tree(
+    log: TreeLog, workspace_min_m, workspace_max_m, elapsed_s: float, ended_by: str = "time"
+) -> dict:
     """The figures of one tree from its log (pure; unit-tested without the bus)."""
     apples, visible, countable, reachable = _truth_sets(log, workspace_min_m, workspace_max_m)
     tm = _track_matches(log, apples)
@@ -287,6 +320,8 @@ def score_tree(log: TreeLog, workspace_min_m, workspace_max_m, elapsed_s: float)
         "mot": mot,
         "duplicate_track_frames": duplicate_frames,
         "missed_by_stage": dict(missed),
+        "ended_by": ended_by,
+        "left_by_reason": left_by_reason(reachable, ids_of, ev, log, ended_by),
         # Countable apples by what became of them: why the count misses (recognition or the tracker).
         "countable_by_stage": {
             "counted": len(countable & set(ids_of)),
@@ -296,6 +331,9 @@ def score_tree(log: TreeLog, workspace_min_m, workspace_max_m, elapsed_s: float)
         "elapsed_s": elapsed_s,
         "attempts_by_visibility": attempts_by_visibility(attempt_detail),
         "attempt_detail": attempt_detail,
+        # Mean and largest message per frame on each topic after recognition (bytes on the bus).
+        "bytes_per_message": {k: float(np.mean(v)) for k, v in log.payload_bytes.items() if v},
+        "bytes_per_message_max": {k: int(max(v)) for k, v in log.payload_bytes.items() if v},
     }
 
 
@@ -312,7 +350,9 @@ def summarise(per_tree: list[dict], mot_overall: dict | None = None, condition: 
     failed: Counter = Counter()
     missed: Counter = Counter()
     countable_stage: Counter = Counter()
+    left: Counter = Counter()
     for t in per_tree:
+        left.update(t.get("left_by_reason", {}))
         failed.update(t["failed_by_reason"])
         missed.update(t["missed_by_stage"])
         countable_stage.update(t.get("countable_by_stage", {}))
@@ -346,6 +386,7 @@ def summarise(per_tree: list[dict], mot_overall: dict | None = None, condition: 
         "id_switches_per_100": 100.0 * sum(t["id_switches"] for t in per_tree) / tracks if tracks else 0.0,
         "duplicate_track_frames": sum(t.get("duplicate_track_frames", 0) for t in per_tree),
         "missed_by_stage": dict(missed),
+        "left_by_reason": dict(left),
         "countable_by_stage": dict(countable_stage),
         "min_share_picked_per_tree": min(
             (t["picked"] / t["reachable"] for t in per_tree if t["reachable"]), default=0.0

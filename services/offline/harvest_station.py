@@ -156,8 +156,7 @@ def run_tree(k: int, args, workspace) -> tuple[dict, dict, TreeLog]:
         elapsed_s, why = _watch(pipe, log, args, lo, hi, f"tree {k} (seed {seed})")
         frames = _drain(pipe, obs, log)
         listener.close()
-    row = score_tree(log, lo, hi, elapsed_s)
+    row = score_tree(log, lo, hi, elapsed_s, why)
     row["tree"] = k
     row["seed"] = seed
-    row["ended_by"] = why
     return row, frames, log
