@@ -26,6 +26,13 @@ class SyntheticSourceConfig:
     station_spacing_m: float = 2.0  # along the row (base +y), one tree per station
     station_dwell_s: float = 60.0
     n_stations: int = 1
+    # A parked platform (platform_speed_m_s 0) stands at this station (the eval's row restarts the
+    # camera at each station in turn).
+    station: int = 0
+    # Stations overlap (orchard_sim.row): each station's tree keeps its own slice of the row
+    # (station_spacing_m wide) and a frame shows the neighbouring slices too.
+    row_slices: bool = False
+    removed_ids: list[int] = field(default_factory=list)  # apples picked before this camera started
     pick_match_m: float = 0.03  # a succeeded pick removes the apple whose surface is this near its position
     # "frame": the benchmark frame (n_apples, dense_clutter as set); "orchard": a fruiting-wall tree
     # (orchard_sim.orchard_tree: n_apples apples in clusters, leaves in front of most) under

@@ -120,20 +120,40 @@ class TreeSource:
         if k not in self.trees:
             tree = make_tree(self.scene, self.cfg.seed + k, self._station_pose(k))
             tree.apple_ids += 1000 * k  # unique over the row
+            if self.cfg.row_slices:
+                from services.orchard_sim.row import crop_tree
+
+                y = self._station_pose(k)[1, 3]
+                half = self.platform.spacing_m / 2
+                tree = crop_tree(tree, y - half, y + half)
+            for apple_id in self.cfg.removed_ids:
+                tree.remove(apple_id)
             self.trees[k] = tree
         return self.trees[k]
+
+    def view_tree(self, k: int):
+        """What the camera at station ``k`` sees: its tree, and with ``row_slices`` its neighbours'."""
+        if not self.cfg.row_slices:
+            return self.tree(k)
+        from services.orchard_sim.row import merge_trees
+
+        ks = [j for j in (k - 1, k, k + 1) if 0 <= j < max(self.platform.n_stations, 1)]
+        return merge_trees([self.tree(j) for j in ks], self.tree(k))
 
     def read(self) -> RawFrame:
         from services.orchard_sim.tree import jitter_pose, render_tree
 
         t0 = time.perf_counter()
         y_m, station = self.platform.at(self.clock())
+        if self.platform.speed_m_s <= 0:  # parked at the configured station
+            station = self.cfg.station
+            y_m = station * self.platform.spacing_m
         nearest = min(max(round(y_m / self.platform.spacing_m), 0), max(self.platform.n_stations - 1, 0))
         T = self.mount.copy()
         T[1, 3] += y_m
         T = jitter_pose(T, self.rng, self.cfg.jitter_rot_rad, self.cfg.jitter_shift_m)
         with self._lock:
-            tree = self.tree(nearest)
+            tree = self.view_tree(nearest)
             ids = tree.apple_ids.copy()
             f = render_tree(tree, T, self.scene, self.rng)
         stamp_ns = time.time_ns()  # the image exists when rendering ends

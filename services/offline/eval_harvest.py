@@ -95,6 +95,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--trees", type=int, default=3, help="trees (stations) to harvest, one pipeline run each (default 3)"
     )
     p.add_argument(
+        "--row",
+        type=int,
+        default=0,
+        metavar="K",
+        help="one pipeline driven through K overlapping stations of a row (tracker, occupancy map and "
+        "yield carried across; per-station and per-row figures); replaces --trees (default 0: --trees)",
+    )
+    p.add_argument(
+        "--row-spacing-m",
+        type=float,
+        default=0.7,
+        help="--row: metres between stations; a station sees about 1 m of the row, so 0.7 shows each "
+        "station's neighbours' edges (default 0.7)",
+    )
+    p.add_argument(
         "--seconds",
         type=float,
         default=600.0,
@@ -170,8 +185,8 @@ def _bad_args(args: argparse.Namespace) -> str | None:
     from services.launcher.pipeline import SERVICES
     from services.runtime.paths import models_dir
 
-    if args.trees < 1 or args.seconds <= 0:
-        return "--trees must be >= 1 and --seconds > 0"
+    if args.trees < 1 or args.seconds <= 0 or args.row < 0 or args.row_spacing_m <= 0:
+        return "--trees must be >= 1, --seconds and --row-spacing-m > 0, --row >= 0"
     try:
         import motmetrics  # noqa: F401  (the MOT scores; a dev dependency)
     except ImportError:
@@ -225,6 +240,8 @@ def run(args: argparse.Namespace) -> int:
 def _config(args: argparse.Namespace) -> dict:
     return {
         "trees": args.trees,
+        "row": args.row,
+        "row_spacing_m": args.row_spacing_m,
         "seconds": args.seconds,
         "seed": args.seed,
         "scene": args.scene,
@@ -264,7 +281,9 @@ def _write(args: argparse.Namespace, total: dict, results: dict) -> Path:
 
 
 def run_condition(args: argparse.Namespace, workspace) -> dict | None:
-    """Every tree under one condition -> its summary (None when a service failed)."""
+    """Every tree (or the row's stations) under one condition -> its summary (None when a service failed)."""
+    if getattr(args, "row", 0):
+        return _run_row_condition(args, workspace)
     per_tree, frames, accs = [], [], {}
     for k in range(args.trees):
         try:
@@ -280,6 +299,25 @@ def run_condition(args: argparse.Namespace, workspace) -> dict | None:
     total["condition"] = args.condition
     total["per_tree"] = per_tree
     total["frames"] = frames
+    return total
+
+
+def _run_row_condition(args: argparse.Namespace, workspace) -> dict | None:
+    from services.offline.harvest_row import run_row, summarise_row
+
+    try:
+        rows, frames, row_fig = run_row(args, workspace)
+    except RuntimeError as exc:
+        print(f"eval harvest: row: {exc}", file=sys.stderr)
+        return None
+    for row, fr in zip(rows, frames):
+        print(station_line(row, fr))
+    total = summarise_row(rows, frames, row_fig, args.condition)
+    total.update(condition=args.condition, per_tree=rows, frames=frames)
+    print(
+        f"row of {row_fig['stations']} stations: {row_fig['picked']}/{row_fig['reachable']} reachable picked, "
+        f"{row_fig['counted']} counted of {row_fig['countable']} countable (each once)"
+    )
     return total
 
 

@@ -35,6 +35,16 @@ def table(per_tree: list[dict], total: dict) -> str:
 
     succ = next((k for k in g if k.startswith("pick_success_rate")), None)
     lines += [
+        *(
+            [
+                f"row of {total['per_row']['stations']} overlapping stations, each apple once: "
+                f"{total['per_row']['picked']}/{total['reachable']} reachable picked; yield "
+                f"{total['counted']} counted of {total['countable']} countable, error "
+                f"{total['yield_count_error']:.1%} (goal <= 2 % per row)"
+            ]
+            if "per_row" in total
+            else []
+        ),
         f"apples on the trees: {total['apples']}, reachable and visible: {total['reachable']}",
         f"pick attempts: {total['attempts']}, succeeded per attempt {total['pick_success_rate']:.1%}"
         + (f" (goal >= {succ.split('>=')[1]}) {ok(succ)}" if succ else ""),

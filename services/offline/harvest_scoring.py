@@ -101,7 +101,7 @@ def attempts_by_visibility(detail: list[dict]) -> dict[str, dict[str, int]]:
     return out
 
 
-def _truth_sets(log: TreeLog, workspace_min_m, workspace_max_m):
+def truth_sets(log: TreeLog, workspace_min_m, workspace_max_m):
     """-> (apples: id -> (centre, radius), visible, countable, reachable) over every frame's truth."""
     lo, hi = np.asarray(workspace_min_m, float), np.asarray(workspace_max_m, float)
     apples: dict[int, tuple[np.ndarray, float]] = {}  # every apple seen: id -> (centre, radius); static
@@ -281,7 +281,7 @@ def score_tree(
     log: TreeLog, workspace_min_m, workspace_max_m, elapsed_s: float, ended_by: str = "time"
 ) -> dict:
     """The figures of one tree from its log (pure; unit-tested without the bus)."""
-    apples, visible, countable, reachable = _truth_sets(log, workspace_min_m, workspace_max_m)
+    apples, visible, countable, reachable = truth_sets(log, workspace_min_m, workspace_max_m)
     tm = _track_matches(log, apples)
     ids_of, detected, matched_ids, all_ids = tm["ids_of"], tm["detected"], tm["matched_ids"], tm["all_ids"]
     duplicate_frames, n_tracks = tm["duplicate_frames"], len(matched_ids)
