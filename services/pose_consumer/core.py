@@ -100,6 +100,7 @@ def clear_approach(
     spec: ArmSpec | None = None,
     points_m: np.ndarray | None = None,
     max_points_in: int = 0,
+    points_push_m: float | None = None,
 ) -> tuple[np.ndarray, float]:
     """The approach to a fruit that clears its neighbours best -> (pose, deepest intrusion in m).
 
@@ -107,7 +108,8 @@ def clear_approach(
     the arm's tolerance of the true approach), the smallest tilt that clears ``max_push_m`` winning,
     else the one with the least intrusion (``gripper_intrusion_m`` of the robot's gripper, ``spec``).
     ``points_m``: occupied voxels of the canopy (``occupancy.OccupancyMap.near``); an approach with
-    more than ``max_points_in`` of them inside its path is blocked too (reported as intrusion inf)."""
+    more than ``max_points_in`` of them deeper than ``points_push_m`` (default ``max_push_m``) inside
+    its path is blocked too (reported as intrusion inf)."""
     spec = spec or ArmSpec()
     T0 = np.asarray(T_base_grasp, np.float64)
     best, best_key = T0, (np.inf, np.inf)
@@ -119,7 +121,8 @@ def clear_approach(
         )
         n_in = 0
         if points_m is not None and len(points_m):
-            n_in = corridor_points_in(T, centre_m, radius_m, points_m, spec, checks.max_push_m)
+            push = checks.max_push_m if points_push_m is None else points_push_m
+            n_in = corridor_points_in(T, centre_m, radius_m, points_m, spec, push)
         if depth <= checks.max_push_m and n_in <= max_points_in:
             return T, depth
         key = (max(n_in - max_points_in, 0), depth)
@@ -335,16 +338,18 @@ class TargetBook:
             pts = self.occupancy.near(t.centre_m, t.radius_m, reach)
         if not others.any() and (pts is None or not len(pts)):
             return 0
-        max_in = self.occupancy.cfg.max_voxels_in if self.occupancy is not None else 0
+        occ = self.occupancy.cfg if self.occupancy is not None else None
+        max_in = occ.max_voxels_in if occ is not None else 0
+        # A voxel's centre is up to half a voxel from the surface it stands for: that much more push.
+        push = c.max_push_m + (occ.voxel_m / 2 if occ is not None else 0.0)
         T0 = t.T_estimate if t.T_estimate is not None else t.T_base_grasp
-        T, depth = clear_approach(T0, t.centre_m, t.radius_m, C[others], R[others], c, self.spec, pts, max_in)
+        T, depth = clear_approach(
+            T0, t.centre_m, t.radius_m, C[others], R[others], c, self.spec, pts, max_in, push
+        )
         t.T_base_grasp = T
         if depth <= c.max_push_m:
             return 0
-        if (
-            pts is not None
-            and corridor_points_in(T, t.centre_m, t.radius_m, pts, self.spec, c.max_push_m) > max_in
-        ):
+        if pts is not None and corridor_points_in(T, t.centre_m, t.radius_m, pts, self.spec, push) > max_in:
             return 1
         hit = gripper_intrusion_m(T, t.centre_m, t.radius_m, C[others], R[others], self.spec) > c.max_push_m
         return 2 if Q[others][hit].any() else 1

@@ -38,7 +38,7 @@ class OccupancyConfig:
     carve_margin_m: float = 0.015
     # A corridor is blocked when more than this many occupied voxels lie in it (deeper than the check's
     # max_push_m inside the open gripper's cylinder).
-    max_voxels_in: int = 1
+    max_voxels_in: int = 6
 
 
 def _codes(keys: np.ndarray) -> np.ndarray:
