@@ -12,13 +12,13 @@ from services.pose_consumer.config import PoseChecks
 from services.pose_consumer.core import TargetBook
 from services.pose_consumer.occupancy import OccupancyConfig, OccupancyMap, corridor_points_in
 from services.runtime.geometry import default_T_base_camera
-from services.runtime.gripper import ArmSpec
+from services.runtime.gripper import ArmSpec, gripper_intrusion_m
 
 W, H, F = 320, 240, 300.0
 INTR = m.CameraIntrinsics(fx=F, fy=F, cx=W / 2, cy=H / 2, width=W, height=H)
 A = (np.array([0.0, 0.0, 0.6]), 0.04)  # the target, camera optical frame
-HIDDEN = (np.array([0.045, 0.0, 0.5]), 0.035)  # in A's path, its middle behind the leaf
-LEAF = (np.array([0.045, 0.0, 0.455]), 0.022)  # a disc facing the camera
+HIDDEN = (np.array([0.04, 0.0, 0.52]), 0.04)  # in A's path, its middle behind the leaf
+LEAF = (np.array([0.04, 0.0, 0.475]), 0.02)  # a disc facing the camera
 
 
 def _render(spheres, discs, wall_z_m=1.5) -> np.ndarray:
@@ -87,6 +87,15 @@ def test_a_fruit_hidden_behind_a_leaf_blocks_the_approach_to_its_neighbour():
     # The hidden fruit is behind the leaf where the detector would look: its middle is leaf.
     centre_px = (int(INTR.cx + F * HIDDEN[0][0] / HIDDEN[0][2]), int(INTR.cy))
     assert depth[centre_px[1], centre_px[0]] == round(1000 * LEAF[0][2])
+    # The simulated arm would call going straight in a collision (it reaches 4 cm into the gripper).
+    T_bc = default_T_base_camera()
+    book = _book(None)
+    t = book.targets[0]
+    h_base = T_bc[:3, :3] @ HIDDEN[0] + T_bc[:3, 3]
+    depth_m = gripper_intrusion_m(
+        t.T_base_grasp, t.centre_m, t.radius_m, h_base[None], [HIDDEN[1]], ArmSpec()
+    )
+    assert depth_m[0] > 0.015
     # Against the tracked fruit alone (the tracker never saw the hidden one) A goes ...
     assert _book(None).next_target(0.1).target_id == 7
     # ... against what the camera saw it is blocked, counted, never chosen.
