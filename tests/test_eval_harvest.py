@@ -120,6 +120,45 @@ def test_score_tree():
     text = table([{**row, "tree": 0, "seed": 100}], total)
     assert "succeeded per attempt 33.3%" in text and "IDF1" in text
     assert "combined" in table5({"combined": total}) and "0.837" in table5({"combined": total})
+    outcomes = {a[0]: a[4] for a in row["apple_outcomes"]}
+    assert outcomes == {1: "picked", 2: "time", 3: "not_detected", 4: "unreachable", 5: "not_visible"}
+
+
+def test_the_picture_draws_every_station_and_the_summary(tmp_path):
+    import cv2
+
+    from services.offline.harvest_picture import PANEL_W, harvest_picture
+
+    rows = [
+        {
+            "tree": k,
+            "reachable": 2,
+            "ended_by": "idle",
+            "apple_outcomes": [
+                [1, 0.0 + 0.7 * k, 1.0, 0.04, "picked"],
+                [2, 0.1 + 0.7 * k, 1.2, 0.04, "failed_3x:collision"],
+            ],
+        }
+        for k in range(2)
+    ]
+    total = {
+        "picked": 2,
+        "reachable": 4,
+        "share_picked": 0.5,
+        "pick_success_rate": 0.5,
+        "attempts": 4,
+        "counted": 4,
+        "countable": 4,
+        "seconds_per_fruit": 12.0,
+        "failed_by_reason": {"collision": 2},
+    }
+    path = tmp_path / "h.png"
+    harvest_picture(rows, total, path, spacing_m=0.7)
+    img = cv2.imread(str(path))
+    assert img.shape[1] == 2 * PANEL_W + 360
+    # The picked apple of station 1 is drawn green at its place (y = 0.7 is that panel's middle).
+    green = np.all(np.abs(img[:, PANEL_W : 2 * PANEL_W].astype(int) - (60, 170, 60)) < 10, axis=2)
+    assert green.sum() > 100
 
 
 def test_two_tracks_on_one_apple_are_duplicates_not_id_switches():

@@ -64,7 +64,7 @@ from pathlib import Path
 
 from services.offline.harvest_log import CONDITIONS, COUNTABLE_FRACTION, VISIBLE_FRACTION, TreeLog
 from services.offline.harvest_mot import mot_accumulator, mot_scores
-from services.offline.harvest_report import plot, station_line, table, table5
+from services.offline.harvest_report import station_line, table, table5
 from services.offline.harvest_scoring import score_tree, summarise
 from services.offline.harvest_station import run_tree
 
@@ -259,6 +259,10 @@ def _config(args: argparse.Namespace) -> dict:
 
 def _write(args: argparse.Namespace, total: dict, results: dict) -> Path:
     """FILE.json, the picture, and the per-attempt detail in the log folder -> the picture's path."""
+    from services.offline.harvest_picture import harvest_picture
+
+    plot_path = args.plot or args.out.with_suffix(".png")
+    harvest_picture(total["per_tree"], total, plot_path, args.row_spacing_m if args.row else 0.0)
     # The per-attempt detail (hundreds of rows a tree) to the log folder; FILE.json keeps the summaries.
     detail = {
         c: [
@@ -266,6 +270,7 @@ def _write(args: argparse.Namespace, total: dict, results: dict) -> Path:
                 "tree": t["tree"],
                 "attempt_detail": t.pop("attempt_detail"),
                 "double_detail": t.pop("double_detail"),
+                "apple_outcomes": t.pop("apple_outcomes", []),
             }
             for t in r["per_tree"]
         ]
@@ -275,8 +280,6 @@ def _write(args: argparse.Namespace, total: dict, results: dict) -> Path:
     (args.log_dir / "attempt_detail.json").write_text(json.dumps(detail))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(total, indent=2))
-    plot_path = args.plot or args.out.with_suffix(".png")
-    plot(total["per_tree"], plot_path)
     return plot_path
 
 

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from services.offline.harvest_log import PAPER_SUCCESS
 
 
@@ -68,25 +66,6 @@ def table(per_tree: list[dict], total: dict) -> str:
         + "; ".join(f"{band}: {c}" for band, c in total.get("attempts_by_visibility", {}).items()),
     ]
     return "\n".join(lines)
-
-
-def plot(per_tree: list[dict], path: Path) -> None:
-    from services.runtime.plots import bar_chart
-
-    bar_chart(
-        path,
-        "Closed-loop harvest per tree (apples)",
-        [f"tree {t['tree']} (seed {t['seed']})" for t in per_tree],
-        {
-            "visible": [float(t["visible"]) for t in per_tree],
-            "reachable": [float(t["reachable"]) for t in per_tree],
-            "picked": [float(t["picked"]) for t in per_tree],
-            "failed picks": [float(sum(t["failed_by_reason"].values())) for t in per_tree],
-            "countable (yield truth)": [float(t["countable"]) for t in per_tree],
-            "counted (yield)": [float(t["counted"]) for t in per_tree],
-        },
-        "apples",
-    )
 
 
 def table5(results: dict[str, dict]) -> str:

@@ -253,27 +253,57 @@ LEFT_REASONS = ("time", "blocked", "not_detected", "failed_3x", "not_sent")
 GIVE_UP_REASONS = ("no_fruit",)  # the pose consumer's no_retry_reasons: one such failure and it gives up
 
 
+def _blocked_ids(log: TreeLog) -> set[int]:
+    """Fruit ids the pose consumer's latest tracks name blocked."""
+    out: set[int] = set()
+    for fid in sorted(log.tracks)[-5:]:
+        out.update(getattr(log.tracks[fid], "blocked_ids", []) or [])
+    return out
+
+
+def left_reason(apple_id: int, ids_of: dict, ev: dict, blocked_ids: set[int], ended_by: str) -> str:
+    """Why a reachable apple was still on the tree when the station ended (see ``left_by_reason``)."""
+    if apple_id in ev["in_flight"]:
+        return "time"
+    if apple_id not in ids_of:
+        return "not_detected"
+    if ev["failures"][apple_id] >= 3 or ev["last_failure"].get(apple_id) in GIVE_UP_REASONS:
+        return "failed_3x"
+    if blocked_ids & set(ids_of[apple_id]):
+        return "blocked"
+    return "time" if ended_by == "time" else "not_sent"
+
+
 def left_by_reason(reachable: set, ids_of: dict, ev: dict, log: TreeLog, ended_by: str) -> dict[str, int]:
     """Reachable apples still on the tree when the station ended, by why: ``not_detected`` (no fruit id
     ever matched it), ``failed_3x`` (given up after its failed picks: 3, or one the arm found nothing
     at), ``blocked`` (the pose consumer's latest tracks name it blocked: every approach runs into what
     the camera sees), ``time`` (the station's time ran out, or its pick was in flight), ``not_sent``
     (the station ended idle with it tracked but never steady or fresh enough to send)."""
-    blocked_ids: set[int] = set()
-    for fid in sorted(log.tracks)[-5:]:
-        blocked_ids.update(getattr(log.tracks[fid], "blocked_ids", []) or [])
+    blocked = _blocked_ids(log)
     out = dict.fromkeys(LEFT_REASONS, 0)
     for apple_id in reachable - ev["picked"]:
-        if apple_id in ev["in_flight"]:
-            out["time"] += 1
-        elif apple_id not in ids_of:
-            out["not_detected"] += 1
-        elif ev["failures"][apple_id] >= 3 or ev["last_failure"].get(apple_id) in GIVE_UP_REASONS:
-            out["failed_3x"] += 1
-        elif blocked_ids & set(ids_of[apple_id]):
-            out["blocked"] += 1
+        out[left_reason(apple_id, ids_of, ev, blocked, ended_by)] += 1
+    return out
+
+
+def apple_outcomes(
+    apples: dict, visible: set, reachable: set, ids_of: dict, ev: dict, log: TreeLog, ended_by: str
+) -> list[list]:
+    """[apple id, y, z, radius (m, base frame), outcome] of every apple seen at the station; outcome
+    ``picked``, a ``left_reason`` (``failed_3x:<last reason>``), ``unreachable`` or ``not_visible``."""
+    blocked = _blocked_ids(log)
+    out = []
+    for apple_id, (c, r) in sorted(apples.items()):
+        if apple_id in ev["picked"]:
+            o = "picked"
+        elif apple_id in reachable:
+            o = left_reason(apple_id, ids_of, ev, blocked, ended_by)
+            if o == "failed_3x":
+                o += ":" + ev["last_failure"].get(apple_id, "")
         else:
-            out["time" if ended_by == "time" else "not_sent"] += 1
+            o = "unreachable" if apple_id in visible else "not_visible"
+        out.append([int(apple_id), round(float(c[1]), 4), round(float(c[2]), 4), round(r, 4), o])
     return out
 
 
@@ -322,6 +352,7 @@ def score_tree(
         "missed_by_stage": dict(missed),
         "ended_by": ended_by,
         "left_by_reason": left_by_reason(reachable, ids_of, ev, log, ended_by),
+        "apple_outcomes": apple_outcomes(apples, visible, reachable, ids_of, ev, log, ended_by),
         # Countable apples by what became of them: why the count misses (recognition or the tracker).
         "countable_by_stage": {
             "counted": len(countable & set(ids_of)),
