@@ -69,12 +69,18 @@ def table(per_tree: list[dict], total: dict) -> str:
 
 
 def table5(results: dict[str, dict]) -> str:
-    """The paper's Table 5 beside the closed loop's pick success per attempt, per condition."""
-    head = f"{'condition':<10} {'paper':>6} {'ours':>6} {'attempts':>8} {'picked':>6} {'reach':>5} {'s/fruit':>7}"
+    """The paper's Table 5 beside the closed loop's pick success per attempt, per condition, each row
+    with its failed picks by reason and the reachable apples left blocked."""
+    head = (
+        f"{'condition':<10} {'paper':>6} {'ours':>6} {'attempts':>8} {'picked':>6} {'reach':>5} "
+        f"{'s/fruit':>7} {'blocked':>7}  failed picks by reason"
+    )
     lines = ["pick success per attempt (paper: Table 5, UR5)", head, "-" * len(head)]
     for c, t in results.items():
+        reasons = ", ".join(f"{k} {v}" for k, v in sorted(t["failed_by_reason"].items())) or "none"
         lines.append(
             f"{c:<10} {PAPER_SUCCESS[c]:>6.3f} {t['pick_success_rate']:>6.3f} {t['attempts']:>8} "
-            f"{t['picked']:>6} {t['reachable']:>5} {t['seconds_per_fruit']:>7.1f}"
+            f"{t['picked']:>6} {t['reachable']:>5} {t['seconds_per_fruit']:>7.1f} "
+            f"{t.get('left_by_reason', {}).get('blocked', 0):>7}  {reasons}"
         )
     return "\n".join(lines)
