@@ -1,7 +1,10 @@
 """The closed loop on K simulated trees: how many reachable apples the robot picks, how fast, how cleanly.
 
-``pomona eval harvest --trees K --seconds S --out FILE.json [--condition C|all] [--scene orchard|frame]
-[--apples LO,HI] [--seed N] [--time-scale X] [--plot FILE.png]``
+``pomona eval harvest [--trees K | --row K] --out FILE.json [--seconds S] [--condition C|all]
+[--scene orchard|frame] [--apples LO,HI] [--seed N] [--time-scale X] [--plot FILE.png]``
+
+``--row K`` drives one pipeline through K overlapping stations of a row (services/offline/harvest_row.py);
+without it each tree is its own pipeline run. docs/harvest.md says what the planner checks and why.
 
 For each tree k (scene seed ``seed + k``, one platform station) it starts the real pipeline (router and
 every service as its own process, the shipped models, the simulated UR5-class arm) with the synthetic
@@ -118,7 +121,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--out", type=Path, required=True, help="results JSON")
     p.add_argument(
-        "--plot", type=Path, default=None, help="per-tree bar chart (default: next to --out, .png)"
+        "--plot",
+        type=Path,
+        default=None,
+        help="the picture: each station from the front, every apple by outcome, the summary (default: next to --out, .png)",
     )
     p.add_argument(
         "--seed", type=int, default=100, help="scene seed of tree 0; tree k uses seed + k (default 100)"
