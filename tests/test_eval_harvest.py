@@ -80,6 +80,31 @@ def test_score_tree():
     assert row["id_switches"] == 1 and row["tracks"] == 3
     assert row["missed_by_stage"] == {"timing": 1, "not_detected": 1}  # 2 in flight, 3 never tracked
     assert row["unresolved_commands"] == 1
+    # Left when the station moved on: 2 with its pick in flight (time), 3 never tracked.
+    assert row["left_by_reason"] == {
+        "time": 1,
+        "blocked": 0,
+        "not_detected": 1,
+        "failed_3x": 0,
+        "not_sent": 0,
+    }
+    # The same station ended idle, apple 2's retry resolved as a third failure, apple 3 tracked and
+    # named blocked by the pose consumer: failed_3x and blocked.
+    log.statuses.append((7.0, _status(4, "failed", "position_off")))
+    log.commands.append((8.0, _cmd(5, 2)))
+    log.statuses.append((9.0, _status(5, "failed", "position_off")))
+    log.tracks[3] = _tracks(3, [(2, 12), (3, 13)], 4)
+    log.tracks[3].blocked_ids = [13]
+    again = score_tree(log, LO, HI, elapsed_s=60.0, ended_by="idle")
+    assert again["left_by_reason"] == {
+        "time": 0,
+        "blocked": 1,
+        "not_detected": 0,
+        "failed_3x": 1,
+        "not_sent": 0,
+    }
+    del log.statuses[-1], log.commands[-1], log.statuses[-1]
+    log.tracks[3] = _tracks(3, [(2, 12)], 3)
     assert row["attempts"] == 3 and row["pick_success_rate"] == 1 / 3
     # motmetrics: 18 apple-frames (apple 5 at 0.2 visible is in the truth set), 6 hits, 1 switch.
     assert row["mota"] == pytest.approx(1 - (12 + 0 + 1) / 18)
@@ -95,6 +120,45 @@ def test_score_tree():
     text = table([{**row, "tree": 0, "seed": 100}], total)
     assert "succeeded per attempt 33.3%" in text and "IDF1" in text
     assert "combined" in table5({"combined": total}) and "0.837" in table5({"combined": total})
+    outcomes = {a[0]: a[4] for a in row["apple_outcomes"]}
+    assert outcomes == {1: "picked", 2: "time", 3: "not_detected", 4: "unreachable", 5: "not_visible"}
+
+
+def test_the_picture_draws_every_station_and_the_summary(tmp_path):
+    import cv2
+
+    from services.offline.harvest_picture import PANEL_W, harvest_picture
+
+    rows = [
+        {
+            "tree": k,
+            "reachable": 2,
+            "ended_by": "idle",
+            "apple_outcomes": [
+                [1, 0.0 + 0.7 * k, 1.0, 0.04, "picked"],
+                [2, 0.1 + 0.7 * k, 1.2, 0.04, "failed_3x:collision"],
+            ],
+        }
+        for k in range(2)
+    ]
+    total = {
+        "picked": 2,
+        "reachable": 4,
+        "share_picked": 0.5,
+        "pick_success_rate": 0.5,
+        "attempts": 4,
+        "counted": 4,
+        "countable": 4,
+        "seconds_per_fruit": 12.0,
+        "failed_by_reason": {"collision": 2},
+    }
+    path = tmp_path / "h.png"
+    harvest_picture(rows, total, path, spacing_m=0.7)
+    img = cv2.imread(str(path))
+    assert img.shape[1] == 2 * PANEL_W + 360
+    # The picked apple of station 1 is drawn green at its place (y = 0.7 is that panel's middle).
+    green = np.all(np.abs(img[:, PANEL_W : 2 * PANEL_W].astype(int) - (60, 170, 60)) < 10, axis=2)
+    assert green.sum() > 100
 
 
 def test_two_tracks_on_one_apple_are_duplicates_not_id_switches():
