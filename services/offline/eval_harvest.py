@@ -188,7 +188,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _bad_args(args: argparse.Namespace) -> str | None:
     """Why the run cannot start (printed, exit 2), or None."""
-    from services.launcher.pipeline import SERVICES
+    from services.launcher.stages import services
     from services.runtime.paths import models_dir
 
     if args.trees < 1 or args.seconds <= 0 or args.row < 0 or args.row_spacing_m <= 0:
@@ -199,8 +199,8 @@ def _bad_args(args: argparse.Namespace) -> str | None:
         return "needs motmetrics (pip install -e '.[dev]')"
     for item in args.set:
         service, dot, assignment = item.partition(".")
-        if service not in SERVICES or not dot or "=" not in assignment:
-            return f"--set {item!r} is not SERVICE.KEY=VALUE with SERVICE in {SERVICES}"
+        if service not in services() or not dot or "=" not in assignment:
+            return f"--set {item!r} is not SERVICE.KEY=VALUE with SERVICE in {services()}"
     missing = [n for n in ("dasnet.onnx", "pointnet.onnx") if not (models_dir() / n).is_file()]
     if missing:
         return f"the shipped models are not in {models_dir()}: {missing}"

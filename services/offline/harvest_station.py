@@ -15,12 +15,13 @@ from services.offline.harvest_scoring import score_tree
 def _free_metrics_offset() -> int:
     """An offset whose /metrics ports are free and below the kernel's ephemeral range, where a service's
     own Zenoh client socket could take one before its bind."""
-    from services.launcher.pipeline import METRICS_PORTS, metrics_port, port_free
     from services.launcher.ports import ephemeral_range
+    from services.launcher.processes import port_free
+    from services.launcher.stages import metrics_port, metrics_ports
 
     lo_eph, _ = ephemeral_range()
     for offset in range(23000, 0, -1000):
-        ports = [metrics_port(s, 0, offset) for s in METRICS_PORTS]
+        ports = [metrics_port(s, 0, offset) for s in metrics_ports()]
         if max(ports) < lo_eph and all(port_free(p) for p in ports):
             return offset
     raise RuntimeError(f"no free block of /metrics ports below the ephemeral range ({lo_eph})")
@@ -60,8 +61,8 @@ def _idle_s(log: TreeLog, t0: float) -> float:
 
 def station_options(k: int, args):
     """The pipeline of station ``k``: every service as its own process, the camera in tree mode."""
-    from services.launcher.pipeline import PipelineOptions
     from services.launcher.ports import free_port
+    from services.launcher.processes import PipelineOptions
 
     seed = args.seed + k
     opts = PipelineOptions(
