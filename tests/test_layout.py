@@ -160,7 +160,6 @@ MAX_MODULE_LINES = 600
 # Over the limit for now, each being split by another change; the coordinator removes an entry when that
 # change lands (so this list only shrinks).
 OVER_LIMIT_FOR_NOW = {
-    "services/offline/eval_harvest.py",  # issue 32's branch splits it (harvest_*.py)
     "services/recognition/model.py",  # services/recognition is another change's: split it after that lands
 }
 
