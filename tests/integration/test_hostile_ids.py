@@ -336,8 +336,8 @@ def test_hostile_ids_stamps_and_replies_leave_pomona_up_bounded_and_stoppable(tm
         # The processes the hostile messages reach (subscribers of dropped/ and arm/status, and the
         # router): the stages upstream never see them, and their own warm-up (onnxruntime arenas grow
         # in steps over a loaded box's first minute) is not what this test is about.
-        reached = [p for p in pids if p == up.pid or any(s in _cmdline(p) for s in REACHED)]
-        assert len(reached) >= 4, [_cmdline(p) for p in pids]
+        reached = [p for p in pids if p in (up.pid, recorder.pid) or any(s in _cmdline(p) for s in REACHED)]
+        assert len(reached) >= 5, [_cmdline(p) for p in pids]
         # Growth beyond what the same process grew in the quiet window before (glibc's heap grows in
         # steps of ~16 MB now and then, hostile input or not).
         growth = {
@@ -350,7 +350,8 @@ def test_hostile_ids_stamps_and_replies_leave_pomona_up_bounded_and_stoppable(tm
         worst = max(growth, key=growth.get)
         print(
             f"processed {rate_before_hz:.2f} frames/s before the injection, {rate_hz:.2f} after; "
-            f"worst RSS growth {growth[worst]:.1f} MB ({_cmdline(worst)[:60]})"
+            f"worst RSS growth {growth[worst]:.1f} MB ({_cmdline(worst)[:60]}); the recorder's "
+            f"{growth[recorder.pid]:.1f} MB"
         )
         assert growth[worst] <= RSS_GROWTH_LIMIT_MB, (
             f"{_cmdline(worst)} grew {growth[worst]:.1f} MB: {growth}"
@@ -402,12 +403,14 @@ def _check_the_recorders_bounds(summary: Path, recorder: subprocess.Popen, repor
         f"recorder: {got} of {RECORDER_EPOCHS + STEADY_FRAMES + 3} frames recorded, {behind} dropped behind "
         f"its writer; gaps {gaps}"
     )
-    # The flood reached it (frames are latest-value: congestion may drop some; a writer behind by
-    # MAX_QUEUED_MESSAGES drops and counts the rest).
-    assert got >= RECORDER_EPOCHS // 4, (got, report[-2000:])
+    # The flood reached it (frames are latest-value: congestion may drop some), and what its writer could
+    # not keep up with was dropped and counted, past MAX_QUEUED_MESSAGES (on a loaded 2-core box it writes
+    # a few thousand small messages a second): the gap counter still saw far more lives than its bound.
+    assert got + behind >= 0.8 * RECORDER_EPOCHS, (got, behind, report[-2000:])
+    assert got >= 5_000, (got, report[-2000:])  # 300 times the lives it keeps per camera
     assert gaps["lives_kept_by_camera"][camera] <= MAX_GAP_LIVES_PER_CAMERA, gaps
     lives = gaps["cameras"][camera]["lives"]
-    assert lives >= RECORDER_EPOCHS // 4 and gaps["lives_retired"] == lives - gaps["lives_kept"], gaps
+    assert lives >= got - STEADY_FRAMES - 3 and gaps["lives_retired"] == lives - gaps["lives_kept"], gaps
     assert gaps["refused"].get("frame_id_jump", 0) >= 1, gaps  # ids 0 then 2**62 in one life
     assert gaps["cameras"][camera]["missed"] <= STEADY_FRAMES, gaps  # at most the steady life's drops
     assert "camera lives retired" in report, report[-2000:]
