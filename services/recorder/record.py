@@ -33,9 +33,8 @@ FLUSH_EVERY_S = 1.0
 MAX_QUEUED_BYTES = 512 * 1024 * 1024  # the writer fell this far behind: drop (counted) rather than swell
 # ... or this many messages behind: a flood of small messages costs ~500 B of Python objects each, twice
 # its bytes, so the byte bound alone let 100,000 invented 250 B frames grow the recorder by 55 MB. A
-# frame-sized queue is ~340 messages; a real box puts a few hundred small messages a second. Also what
-# SIGINT waits for: the writer drains the queue, at about 1,000 small messages a second on a 2-core
-# box at load 17.
+# frame-sized queue is ~340 messages. Also what a stop waits for (the writer drains the queue): 3.3 s
+# for 2,000 small messages on a 2-core box at a load of about 15 (docs/deploy.md, the bounds).
 MAX_QUEUED_MESSAGES = 2_000
 # Distinct keys recorded at most (one MCAP channel and a few counters each). A real box has a few dozen;
 # a publisher inventing keys (a bug, or anyone on a plain router) must not grow the recorder all season.
