@@ -159,12 +159,19 @@ def test_hardened_acl_lets_each_stage_publish_its_output(router):
     conf = zenoh.Config.from_json5((DEPLOY / "zenoh" / "hardened" / f"{router}.json5").read_text())
     acl = json.loads(conf.get_json("access_control"))
     rules = {r["id"]: r for r in acl["rules"]}
+    from services.launcher import hardened_acl
+
     for spec in GRAPH.stages:
-        granted = {r for p in acl["policies"] if spec.name in p["subjects"] for r in p["rules"]}
-        put = f"put_{spec.output.replace('/', '_')}"
-        assert put in granted and f"pomona/*/*/{spec.output}/**" in rules[put]["key_exprs"], spec.name
+        # A camera/arm pair's services have a subject, rules and a session config per camera (cam0 shipped).
+        per_camera = spec.name in hardened_acl.PER_CAMERA
+        subject = hardened_acl.subject_id(spec.name, "cam0") if per_camera else spec.name
+        granted = {r for p in acl["policies"] if subject in p["subjects"] for r in p["rules"]}
+        put = f"put_{spec.output.replace('/', '_')}" + ("_cam0" if per_camera else "")
+        key_expr = f"pomona/*/cam0/{spec.output}/v1/**" if per_camera else f"pomona/*/*/{spec.output}/**"
+        assert put in granted and key_expr in rules[put]["key_exprs"], spec.name
         assert f"alive_{spec.name}" in granted, spec.name
-        assert (DEPLOY / "zenoh" / "hardened" / f"{spec.name}.json5").is_file()
+        config = hardened_acl.common_name(spec.name, "cam0") if per_camera else spec.name
+        assert (DEPLOY / "zenoh" / "hardened" / f"{config}.json5").is_file()
 
 
 def test_cli_names_a_missing_description_in_one_line(tmp_path):
