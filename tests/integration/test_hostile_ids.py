@@ -404,8 +404,8 @@ def _check_the_recorders_bounds(summary: Path, recorder: subprocess.Popen, repor
         f"its writer; gaps {gaps}"
     )
     # The flood reached it (frames are latest-value: congestion may drop some), and what its writer could
-    # not keep up with was dropped and counted, past MAX_QUEUED_MESSAGES (on a loaded 2-core box it writes
-    # a few thousand small messages a second): the gap counter still saw far more lives than its bound.
+    # not keep up with was dropped and counted, past MAX_QUEUED_MESSAGES (on a loaded 2-core box, most of
+    # the flood): the gap counter still saw far more lives than its bound.
     assert got + behind >= 0.8 * RECORDER_EPOCHS, (got, behind, report[-2000:])
     assert got >= 5_000, (got, report[-2000:])  # 300 times the lives it keeps per camera
     assert gaps["lives_kept_by_camera"][camera] <= MAX_GAP_LIVES_PER_CAMERA, gaps
