@@ -57,6 +57,14 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_common_arguments(p)
+    _run_arguments(p)
+    _observer_arguments(p)
+    _restart_arguments(p)
+    _deployment_arguments(p)
+
+
+def _run_arguments(p: argparse.ArgumentParser) -> None:
+    """How long, from which camera, in which world."""
     p.add_argument(
         "--frames", type=int, default=0, help="run this many frames, print a summary, exit (0: until Ctrl-C)"
     )
@@ -74,6 +82,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="the synthetic camera's world: row (default: persistent trees along a row, the platform stops "
         "at each and the arm picks; the closed loop) or random (a new scene every frame: throughput)",
     )
+
+
+def _observer_arguments(p: argparse.ArgumentParser) -> None:
+    """The monitor page and the ROS 2 bridge."""
     p.add_argument("--no-monitor", action="store_true", help="do not start the monitor web page")
     p.add_argument(
         "--ros2",
@@ -90,6 +102,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--monitor-port", type=int, default=8080, help="port of the monitor page on 127.0.0.1 (default 8080)"
     )
+
+
+def _restart_arguments(p: argparse.ArgumentParser) -> None:
+    """What a failed service gets, and the launcher's own restart counter."""
     p.add_argument(
         "--restart",
         choices=("on-failure", "never"),
@@ -113,6 +129,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         f"({RestartPolicy.start_limit_interval_s:g} s), as systemd's StartLimitBurst "
         f"(default {RestartPolicy.start_limit_burst})",
     )
+    p.add_argument(
+        "--metrics-port",
+        type=int,
+        default=9100,
+        help="the launcher's own /metrics (pomona_restarts_total), plus --metrics-offset; 0: off",
+    )
+
+
+def _deployment_arguments(p: argparse.ArgumentParser) -> None:
+    """Cameras on this box, and one box of several."""
     p.add_argument(
         "--cameras",
         type=int,
@@ -139,12 +165,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=[],
         metavar="STAGE=N",
         help="wait for N live instances of STAGE, on any box, before the camera starts (repeatable)",
-    )
-    p.add_argument(
-        "--metrics-port",
-        type=int,
-        default=9100,
-        help="the launcher's own /metrics (pomona_restarts_total), plus --metrics-offset; 0: off",
     )
 
 

@@ -55,6 +55,14 @@ from services.offline.hand_eye_solver import METHODS, MODES, BoardSpec, solve
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    _input_arguments(parser)
+    _synthetic_arguments(parser)
+    _solver_arguments(parser)
+    _output_arguments(parser)
+
+
+def _input_arguments(parser: argparse.ArgumentParser) -> None:
+    """The set-up, and the files of a real session."""
     parser.add_argument(
         "--mode", choices=MODES, default="eye-to-hand", help="camera fixed (default) or on the arm"
     )
@@ -64,6 +72,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--intrinsics", type=Path, help="camera intrinsics JSON (fx, fy, cx, cy, width, height[, distortion])"
     )
+
+
+def _synthetic_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--synthetic``: the rendered views and their errors."""
     parser.add_argument(
         "--synthetic",
         action="store_true",
@@ -89,6 +101,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=0.0,
         help="--synthetic: error of the reported arm rotations (default 0)",
     )
+
+
+def _solver_arguments(parser: argparse.ArgumentParser) -> None:
+    """The closed form, the refinement and the board."""
     parser.add_argument(
         "--method", choices=METHODS, default="park", help="OpenCV's closed-form solver (default park)"
     )
@@ -104,6 +120,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--min-corners", type=int, default=8, help="a view needs this many board corners (default 8)"
     )
+
+
+def _output_arguments(parser: argparse.ArgumentParser) -> None:
+    """What is written, and one sample read from a UR arm."""
     parser.add_argument(
         "--observe-pose",
         default=None,
