@@ -94,6 +94,26 @@ def test_the_failover_window_is_the_lost_frames_span():
     assert failover_window([16, 18, 20], 5.0) == 1.0
 
 
+def test_the_hop_from_camera_to_recognition_is_read_from_the_trails(tmp_path):
+    import json
+
+    from services.offline.trail_tap import hop_figures
+
+    lines = []
+    for k in range(8):  # hop 0.1 s + k ms, recognition 0.2 s; the first 5 frames are the warm-up
+        cam_pub = 1_000_000_000 * k
+        rec_recv = cam_pub + 100_000_000 + k * 1_000_000
+        trail = [{"stage": "camera_ingest", "recv_ns": cam_pub, "pub_ns": cam_pub},
+                 {"stage": "recognition", "recv_ns": rec_recv, "pub_ns": rec_recv + 200_000_000}]  # fmt: skip
+        lines.append(json.dumps({"frame_id": 7 - k, "camera": "cam0", "trail": trail}))
+    (tmp_path / "t.jsonl").write_text("\n".join(lines))
+    f = hop_figures(tmp_path / "t.jsonl")
+    # ids 5..7 are kept: k = 2, 1, 0
+    assert f["frames"] == 3 and f["camera_to_recognition_s"]["p50"] == 0.101
+    assert f["recognition_s"]["p50"] == 0.2
+    assert hop_figures(tmp_path / "none.jsonl")["camera_to_recognition_s"] is None
+
+
 def test_each_box_maps_onto_the_shipped_systemd_units():
     import re
 

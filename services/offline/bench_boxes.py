@@ -43,6 +43,7 @@ from pathlib import Path
 
 from services.launcher.boxes import BOXES_DIR
 from services.launcher.netns import GIGABIT, POOR, Link, TwoBoxes, why_not
+from services.offline.trail_tap import hop_figures
 
 # Issue 34's goals (the gigabit one was issue 21's 5 ms): a frame across 100 Mbit/s compressed, across
 # gigabit, two cameras at 3 Hz on one 2-core box, throughput with a second box, failover.
@@ -166,6 +167,8 @@ def run_boxes(
             args += ["--expect", e]
         tx0 = rig.tx_bytes()
         sp = rig.popen("sensor", up_command(sensor_box, args), run_logs / "sensor.out")
+        tap = [sys.executable, "-m", "services.offline.trail_tap", "--connect", "tcp/127.0.0.1:7447"]
+        rig.popen("sensor", [*tap, "--out", str(run_logs / "trails.jsonl")], run_logs / "tap.out")
         cut = {}
         if outage_s:
             wait_for(run_logs / "sensor.out", r"frames (1[5-9]|[2-9]\d|\d{3,}) processed", 300, sp)
@@ -184,7 +187,7 @@ def run_boxes(
         s = json.loads(summary.read_text())
         tx = {box: n - tx0[box] for box, n in rig.tx_bytes().items()}
     shaped = {**shaped, "shm_across_boxes": rig.shm_across_boxes(), "tx_bytes": tx}
-    return {"summary": s, "link": shaped, **cut}
+    return {"summary": s, "link": shaped, "hops": hop_figures(run_logs / "trails.jsonl"), **cut}
 
 
 def cam(s: dict) -> dict:
@@ -337,6 +340,9 @@ def summarise(runs: dict[str, dict]) -> dict:
             "e2e_all_frames_s": c["e2e_s"],
             "processed_by": c.get("processed_by", {}),
             "boxes": s.get("boxes", {}),
+            # From the Detections' trails: the camera -> recognition hop (bus, routers, link) and
+            # recognition's own time (decompressing included), apart from the rest of the pipeline.
+            "hops": run.get("hops"),
         }
         if len(s["cameras"]) > 1:
             r["runs"][name]["per_camera"] = {
@@ -369,6 +375,15 @@ def summarise(runs: dict[str, dict]) -> dict:
                      ("poor_raw", "link_bytes_per_frame_raw")):  # fmt: skip
         if run in g and key not in r:
             r[key] = g[run]["link_bytes_per_frame"]
+    hop = {n: (x.get("hops") or {}).get("camera_to_recognition_s") for n, x in g.items()}
+    if hop.get("one_box_e2e"):  # the hop's own added time: the link's cost apart from the cores' load
+        for run, key in (
+            ("across", "hop_added_s"),
+            ("poor", "hop_poor_added_s"),
+            ("poor_raw", "hop_poor_raw_added_s"),
+        ):
+            if hop.get(run):
+                r[key] = round(hop[run]["p50"] - hop["one_box_e2e"]["p50"], 4)
     r["shm_across_boxes"] = any(x["link"].get("shm_across_boxes") for x in g.values())
     for run, key in (("cameras2", "cameras2"), ("cameras2_w2", "cameras2_w2")):
         per = g.get(run, {}).get("per_camera") or {}
@@ -391,19 +406,22 @@ def summarise(runs: dict[str, dict]) -> dict:
 
 def print_table(r: dict) -> None:
     print(f"\n{'run':<12} {'link':<8} {'Hz':>5} {'sent':>5} {'acct':>5} {'proc':>5} {'drop':>5} {'lost':>5} "
-          f"{'fps':>6} {'p50 s':>7} {'p99 s':>7}")  # fmt: skip
+          f"{'fps':>6} {'p50 s':>7} {'p99 s':>7} {'hop p50':>8} {'link B/frame':>12}")  # fmt: skip
     for name, x in r["runs"].items():
         e = x["e2e_s"] or {}
+        hop = ((x.get("hops") or {}).get("camera_to_recognition_s") or {}).get("p50", float("nan"))
         print(
             f"{name:<12} {x['link']['link']:<8} {x['rate_hz']:>5g} {x['frames_sent']:>5} "
             f"{x['frames_accounted']:>5} {x['processed']:>5} {x['dropped']:>5} {x['lost']:>5} "
             f"{(x['fps_processed'] or 0):>6.2f} {e.get('p50', float('nan')):>7.3f} {e.get('p99', float('nan')):>7.3f}"
+            f" {hop:>8.4f} {x['link_bytes_per_frame']:>12}"
         )
     for k in ("fps_one_box", "fps_two_boxes", "fps_ratio", "e2e_one_box_p50_s", "e2e_p50_s", "e2e_p99_s",
               "e2e_added_s", "e2e_poor_p50_s", "e2e_poor_p99_s", "e2e_poor_added_s", "e2e_poor_raw_p50_s",
               "e2e_poor_raw_added_s", "link_bytes_per_frame", "link_bytes_per_frame_raw", "shm_across_boxes",
               "cameras2_e2e_p50_s", "cameras2_e2e_p99_s", "cameras2_w2_e2e_p50_s", "cameras2_w2_e2e_p99_s",
-              "failover_s", "lost", "all_accounted", "link_codec"):  # fmt: skip
+              "hop_added_s", "hop_poor_added_s", "hop_poor_raw_added_s", "failover_s", "lost", "all_accounted",
+              "link_codec"):  # fmt: skip
         if k in r:
             print(f"{k}: {r[k]}")
     not_applied = {n: x["link"]["not_applied"] for n, x in r["runs"].items() if x["link"]["not_applied"]}
