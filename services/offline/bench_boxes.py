@@ -313,6 +313,9 @@ def link_codec_figures(n: int = 20) -> dict:
             "compressed_bytes_per_frame": round(med(z_b)),
             "encode_ms_p50": round(med(enc_s) * 1e3, 2),
             "decode_ms_p50": round(med(dec_s) * 1e3, 2),
+            # The fastest of the n: nearest what the codec costs on a core of its own (the box is shared).
+            "encode_ms_min": round(min(enc_s) * 1e3, 2),
+            "decode_ms_min": round(min(dec_s) * 1e3, 2),
             "source": "synthetic 640x480 frames (services.orchard_sim, seeds 1000..), encode and decode "
             "in this process, one thread",
         }
