@@ -3,8 +3,8 @@
 On one host a frame travels raw, in Zenoh's shared memory (a reference, no copy on the wire). To a worker
 on another box a 640x480 RGB-D frame is 1.5 MB, 123 ms on a 100 Mbit/s link; compressed it is the colour
 as JPEG (OpenCV's ``cv2.imencode``, libjpeg-turbo; the quality is the camera's ``link.jpeg_quality``) and
-the depth lossless, zstd of its raw uint16 (``zstandard``, already the recorder's: on the synthetic and
-the Redwood depth it is as small as PNG at a fifth of PNG's encode time).
+the depth lossless, zstd of its raw uint16 (``zstandard``, already the recorder's; on the synthetic and
+the Redwood depth about as small as PNG through cv2, and several times faster to encode).
 
 Where a worker is: its instance name, ``<service>-<box>-<k>`` as ``pomona up --box`` names it and
 ``<service>-<host>-<k>`` as the systemd units do (:func:`place_of_instance`), carried by its liveliness
