@@ -11,7 +11,8 @@ and the JSON says what was not applied. Runs, each a fresh pair of boxes:
    recognition-bound throughput of one core (``fps_one_box``);
 2. ``two_boxes``: the same plus deploy/boxes/compute.toml's workers: ``fps_two_boxes``;
 3. ``one_box_e2e`` and ``across``: 3 Hz, all on the sensor box, then the workers only on the compute box
-   (the frames cross the link): ``e2e_one_box_p50_s``, ``e2e_p50_s``, ``e2e_p99_s``;
+   (the frames cross the link, compressed; ``across_raw``: raw): ``e2e_one_box_p50_s``, ``e2e_p50_s``,
+   ``e2e_p99_s``;
 4. ``poor``: ``across`` on the poor link, the frames compressed (camera_ingest.link: JPEG colour, zstd
    depth), and ``poor_raw``: the same with the frames raw (``link.compress = "never"``);
 5. ``failover``: both boxes' workers, the link pulled for a few seconds, then plugged back:
@@ -73,8 +74,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--only",
         default="",
-        help="comma-separated runs (one_box,two_boxes,one_box_e2e,across,poor,poor_raw,failover,cameras2,"
-        "cameras2_w2)",
+        help="comma-separated runs (one_box,two_boxes,one_box_e2e,across,across_raw,poor,poor_raw,failover,"
+        "cameras2,cameras2_w2)",
     )
     p.add_argument("--log-dir", type=Path, default=None, help="logs (default: a temporary folder)")
     p.add_argument(
@@ -232,6 +233,7 @@ def run(args: argparse.Namespace) -> int:
         "two_boxes": (GIGABIT, sensor, True, args.frames, args.fast_hz, both, 0.0, (), None, []),
         "one_box_e2e": (GIGABIT, sensor, False, e2e, 3.0, [], 0.0, (), None, []),
         "across": (GIGABIT, lean, True, e2e, 3.0, [], 0.0, (), None, []),
+        "across_raw": (GIGABIT, lean, True, e2e, 3.0, [], 0.0, RAW_LINK, None, []),
         "poor": (POOR, lean, True, e2e, 3.0, [], 0.0, (), None, []),
         "poor_raw": (POOR, lean, True, e2e, 3.0, [], 0.0, RAW_LINK, None, []),
         "failover": (GIGABIT, sensor, True, max(args.frames, 60), 5.0, both, args.outage_s, (), None, []),
@@ -367,7 +369,7 @@ def summarise(runs: dict[str, dict]) -> dict:
         r["e2e_one_box_p50_s"] = g["one_box_e2e"]["e2e_s"]["p50"]
         if "e2e_p50_s" in r:
             r["e2e_added_s"] = round(r["e2e_p50_s"] - r["e2e_one_box_p50_s"], 4)
-    for run, key in (("poor", "e2e_poor"), ("poor_raw", "e2e_poor_raw")):
+    for run, key in (("across_raw", "e2e_raw"), ("poor", "e2e_poor"), ("poor_raw", "e2e_poor_raw")):
         if run in g and g[run]["e2e_s"]:
             r[f"{key}_p50_s"] = g[run]["e2e_s"]["p50"]
             r[f"{key}_p99_s"] = g[run]["e2e_s"]["p99"]
@@ -382,6 +384,7 @@ def summarise(runs: dict[str, dict]) -> dict:
     if hop.get("one_box_e2e"):  # the hop's own added time: the link's cost apart from the cores' load
         for run, key in (
             ("across", "hop_added_s"),
+            ("across_raw", "hop_raw_added_s"),
             ("poor", "hop_poor_added_s"),
             ("poor_raw", "hop_poor_raw_added_s"),
         ):
@@ -423,7 +426,7 @@ def print_table(r: dict) -> None:
               "e2e_added_s", "e2e_poor_p50_s", "e2e_poor_p99_s", "e2e_poor_added_s", "e2e_poor_raw_p50_s",
               "e2e_poor_raw_added_s", "link_bytes_per_frame", "link_bytes_per_frame_raw", "shm_across_boxes",
               "cameras2_e2e_p50_s", "cameras2_e2e_p99_s", "cameras2_w2_e2e_p50_s", "cameras2_w2_e2e_p99_s",
-              "hop_added_s", "hop_poor_added_s", "hop_poor_raw_added_s", "failover_s", "lost", "all_accounted",
+              "e2e_raw_p50_s", "e2e_raw_added_s", "hop_added_s", "hop_raw_added_s", "hop_poor_added_s", "hop_poor_raw_added_s", "failover_s", "lost", "all_accounted",
               "link_codec"):  # fmt: skip
         if k in r:
             print(f"{k}: {r[k]}")
