@@ -260,6 +260,7 @@ def run(args: argparse.Namespace) -> int:
     codec_figures = link_codec_figures()
     report = summarise(runs)
     report.update(codec_figures)
+    link_shares(report)
     report["machine"] = {
         "cpu": lscpu_line(),
         "loadavg_start": [round(x, 2) for x in load0],
@@ -273,6 +274,19 @@ def run(args: argparse.Namespace) -> int:
     print_table(report)
     print(f"wrote {args.out}")
     return 0
+
+
+def link_shares(r: dict) -> None:
+    """What the link adds to a frame's e2e, apart from the load on the cores (which moves a run's e2e
+    by tenths of a second on a shared box): the hop's added p50 plus, compressed, the camera's encode and
+    recognition's decode (``link_codec`` p50s)."""
+    c = r.get("link_codec") or {}
+    codec_s = (c.get("encode_ms_p50", 0.0) + c.get("decode_ms_p50", 0.0)) / 1e3
+    for hop, key, compressed in (("hop_added_s", "link_added_s", True), ("hop_raw_added_s", "link_raw_added_s", False),
+                                 ("hop_poor_added_s", "link_poor_added_s", True),
+                                 ("hop_poor_raw_added_s", "link_poor_raw_added_s", False)):  # fmt: skip
+        if hop in r:
+            r[key] = round(r[hop] + (codec_s if compressed else 0.0), 4)
 
 
 def link_codec_figures(n: int = 20) -> dict:
@@ -426,7 +440,8 @@ def print_table(r: dict) -> None:
               "e2e_added_s", "e2e_poor_p50_s", "e2e_poor_p99_s", "e2e_poor_added_s", "e2e_poor_raw_p50_s",
               "e2e_poor_raw_added_s", "link_bytes_per_frame", "link_bytes_per_frame_raw", "shm_across_boxes",
               "cameras2_e2e_p50_s", "cameras2_e2e_p99_s", "cameras2_w2_e2e_p50_s", "cameras2_w2_e2e_p99_s",
-              "e2e_raw_p50_s", "e2e_raw_added_s", "hop_added_s", "hop_raw_added_s", "hop_poor_added_s", "hop_poor_raw_added_s", "failover_s", "lost", "all_accounted",
+              "e2e_raw_p50_s", "e2e_raw_added_s", "link_added_s", "link_raw_added_s", "link_poor_added_s",
+              "link_poor_raw_added_s", "hop_added_s", "hop_raw_added_s", "hop_poor_added_s", "hop_poor_raw_added_s", "failover_s", "lost", "all_accounted",
               "link_codec"):  # fmt: skip
         if k in r:
             print(f"{k}: {r[k]}")
