@@ -11,7 +11,8 @@ and the JSON says what was not applied. Runs, each a fresh pair of boxes:
    recognition-bound throughput of one core (``fps_one_box``);
 2. ``two_boxes``: the same plus deploy/boxes/compute.toml's workers: ``fps_two_boxes``;
 3. ``one_box_e2e`` and ``across``: 3 Hz, all on the sensor box, then the workers only on the compute box
-   (the frames cross the link): ``e2e_one_box_p50_s``, ``e2e_p50_s``, ``e2e_p99_s``;
+   (the frames cross the link, compressed; ``across_raw``: raw): ``e2e_one_box_p50_s``, ``e2e_p50_s``,
+   ``e2e_p99_s``;
 4. ``poor``: ``across`` on the poor link, the frames compressed (camera_ingest.link: JPEG colour, zstd
    depth), and ``poor_raw``: the same with the frames raw (``link.compress = "never"``);
 5. ``failover``: both boxes' workers, the link pulled for a few seconds, then plugged back:
@@ -43,6 +44,7 @@ from pathlib import Path
 
 from services.launcher.boxes import BOXES_DIR
 from services.launcher.netns import GIGABIT, POOR, Link, TwoBoxes, why_not
+from services.offline.trail_tap import hop_figures
 
 # Issue 34's goals (the gigabit one was issue 21's 5 ms): a frame across 100 Mbit/s compressed, across
 # gigabit, two cameras at 3 Hz on one 2-core box, throughput with a second box, failover.
@@ -72,8 +74,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--only",
         default="",
-        help="comma-separated runs (one_box,two_boxes,one_box_e2e,across,poor,poor_raw,failover,cameras2,"
-        "cameras2_w2)",
+        help="comma-separated runs (one_box,two_boxes,one_box_e2e,across,across_raw,poor,poor_raw,failover,"
+        "cameras2,cameras2_w2)",
     )
     p.add_argument("--log-dir", type=Path, default=None, help="logs (default: a temporary folder)")
     p.add_argument(
@@ -166,6 +168,8 @@ def run_boxes(
             args += ["--expect", e]
         tx0 = rig.tx_bytes()
         sp = rig.popen("sensor", up_command(sensor_box, args), run_logs / "sensor.out")
+        tap = [sys.executable, "-m", "services.offline.trail_tap", "--connect", "tcp/127.0.0.1:7447"]
+        rig.popen("sensor", [*tap, "--out", str(run_logs / "trails.jsonl")], run_logs / "tap.out")
         cut = {}
         if outage_s:
             wait_for(run_logs / "sensor.out", r"frames (1[5-9]|[2-9]\d|\d{3,}) processed", 300, sp)
@@ -184,7 +188,7 @@ def run_boxes(
         s = json.loads(summary.read_text())
         tx = {box: n - tx0[box] for box, n in rig.tx_bytes().items()}
     shaped = {**shaped, "shm_across_boxes": rig.shm_across_boxes(), "tx_bytes": tx}
-    return {"summary": s, "link": shaped, **cut}
+    return {"summary": s, "link": shaped, "hops": hop_figures(run_logs / "trails.jsonl"), **cut}
 
 
 def cam(s: dict) -> dict:
@@ -229,6 +233,7 @@ def run(args: argparse.Namespace) -> int:
         "two_boxes": (GIGABIT, sensor, True, args.frames, args.fast_hz, both, 0.0, (), None, []),
         "one_box_e2e": (GIGABIT, sensor, False, e2e, 3.0, [], 0.0, (), None, []),
         "across": (GIGABIT, lean, True, e2e, 3.0, [], 0.0, (), None, []),
+        "across_raw": (GIGABIT, lean, True, e2e, 3.0, [], 0.0, RAW_LINK, None, []),
         "poor": (POOR, lean, True, e2e, 3.0, [], 0.0, (), None, []),
         "poor_raw": (POOR, lean, True, e2e, 3.0, [], 0.0, RAW_LINK, None, []),
         "failover": (GIGABIT, sensor, True, max(args.frames, 60), 5.0, both, args.outage_s, (), None, []),
@@ -255,6 +260,7 @@ def run(args: argparse.Namespace) -> int:
     codec_figures = link_codec_figures()
     report = summarise(runs)
     report.update(codec_figures)
+    link_shares(report)
     report["machine"] = {
         "cpu": lscpu_line(),
         "loadavg_start": [round(x, 2) for x in load0],
@@ -268,6 +274,19 @@ def run(args: argparse.Namespace) -> int:
     print_table(report)
     print(f"wrote {args.out}")
     return 0
+
+
+def link_shares(r: dict) -> None:
+    """What the link adds to a frame's e2e, apart from the load on the cores (which moves a run's e2e
+    by tenths of a second on a shared box): the hop's added p50 plus, compressed, the camera's encode and
+    recognition's decode (``link_codec`` p50s)."""
+    c = r.get("link_codec") or {}
+    codec_s = (c.get("encode_ms_p50", 0.0) + c.get("decode_ms_p50", 0.0)) / 1e3
+    for hop, key, compressed in (("hop_added_s", "link_added_s", True), ("hop_raw_added_s", "link_raw_added_s", False),
+                                 ("hop_poor_added_s", "link_poor_added_s", True),
+                                 ("hop_poor_raw_added_s", "link_poor_raw_added_s", False)):  # fmt: skip
+        if hop in r:
+            r[key] = round(r[hop] + (codec_s if compressed else 0.0), 4)
 
 
 def link_codec_figures(n: int = 20) -> dict:
@@ -310,6 +329,9 @@ def link_codec_figures(n: int = 20) -> dict:
             "compressed_bytes_per_frame": round(med(z_b)),
             "encode_ms_p50": round(med(enc_s) * 1e3, 2),
             "decode_ms_p50": round(med(dec_s) * 1e3, 2),
+            # The fastest of the n: nearest what the codec costs on a core of its own (the box is shared).
+            "encode_ms_min": round(min(enc_s) * 1e3, 2),
+            "decode_ms_min": round(min(dec_s) * 1e3, 2),
             "source": "synthetic 640x480 frames (services.orchard_sim, seeds 1000..), encode and decode "
             "in this process, one thread",
         }
@@ -337,6 +359,9 @@ def summarise(runs: dict[str, dict]) -> dict:
             "e2e_all_frames_s": c["e2e_s"],
             "processed_by": c.get("processed_by", {}),
             "boxes": s.get("boxes", {}),
+            # From the Detections' trails: the camera -> recognition hop (bus, routers, link) and
+            # recognition's own time (decompressing included), apart from the rest of the pipeline.
+            "hops": run.get("hops"),
         }
         if len(s["cameras"]) > 1:
             r["runs"][name]["per_camera"] = {
@@ -358,7 +383,7 @@ def summarise(runs: dict[str, dict]) -> dict:
         r["e2e_one_box_p50_s"] = g["one_box_e2e"]["e2e_s"]["p50"]
         if "e2e_p50_s" in r:
             r["e2e_added_s"] = round(r["e2e_p50_s"] - r["e2e_one_box_p50_s"], 4)
-    for run, key in (("poor", "e2e_poor"), ("poor_raw", "e2e_poor_raw")):
+    for run, key in (("across_raw", "e2e_raw"), ("poor", "e2e_poor"), ("poor_raw", "e2e_poor_raw")):
         if run in g and g[run]["e2e_s"]:
             r[f"{key}_p50_s"] = g[run]["e2e_s"]["p50"]
             r[f"{key}_p99_s"] = g[run]["e2e_s"]["p99"]
@@ -369,6 +394,16 @@ def summarise(runs: dict[str, dict]) -> dict:
                      ("poor_raw", "link_bytes_per_frame_raw")):  # fmt: skip
         if run in g and key not in r:
             r[key] = g[run]["link_bytes_per_frame"]
+    hop = {n: (x.get("hops") or {}).get("camera_to_recognition_s") for n, x in g.items()}
+    if hop.get("one_box_e2e"):  # the hop's own added time: the link's cost apart from the cores' load
+        for run, key in (
+            ("across", "hop_added_s"),
+            ("across_raw", "hop_raw_added_s"),
+            ("poor", "hop_poor_added_s"),
+            ("poor_raw", "hop_poor_raw_added_s"),
+        ):
+            if hop.get(run):
+                r[key] = round(hop[run]["p50"] - hop["one_box_e2e"]["p50"], 4)
     r["shm_across_boxes"] = any(x["link"].get("shm_across_boxes") for x in g.values())
     for run, key in (("cameras2", "cameras2"), ("cameras2_w2", "cameras2_w2")):
         per = g.get(run, {}).get("per_camera") or {}
@@ -391,19 +426,23 @@ def summarise(runs: dict[str, dict]) -> dict:
 
 def print_table(r: dict) -> None:
     print(f"\n{'run':<12} {'link':<8} {'Hz':>5} {'sent':>5} {'acct':>5} {'proc':>5} {'drop':>5} {'lost':>5} "
-          f"{'fps':>6} {'p50 s':>7} {'p99 s':>7}")  # fmt: skip
+          f"{'fps':>6} {'p50 s':>7} {'p99 s':>7} {'hop p50':>8} {'link B/frame':>12}")  # fmt: skip
     for name, x in r["runs"].items():
         e = x["e2e_s"] or {}
+        hop = ((x.get("hops") or {}).get("camera_to_recognition_s") or {}).get("p50", float("nan"))
         print(
             f"{name:<12} {x['link']['link']:<8} {x['rate_hz']:>5g} {x['frames_sent']:>5} "
             f"{x['frames_accounted']:>5} {x['processed']:>5} {x['dropped']:>5} {x['lost']:>5} "
             f"{(x['fps_processed'] or 0):>6.2f} {e.get('p50', float('nan')):>7.3f} {e.get('p99', float('nan')):>7.3f}"
+            f" {hop:>8.4f} {x['link_bytes_per_frame']:>12}"
         )
     for k in ("fps_one_box", "fps_two_boxes", "fps_ratio", "e2e_one_box_p50_s", "e2e_p50_s", "e2e_p99_s",
               "e2e_added_s", "e2e_poor_p50_s", "e2e_poor_p99_s", "e2e_poor_added_s", "e2e_poor_raw_p50_s",
               "e2e_poor_raw_added_s", "link_bytes_per_frame", "link_bytes_per_frame_raw", "shm_across_boxes",
               "cameras2_e2e_p50_s", "cameras2_e2e_p99_s", "cameras2_w2_e2e_p50_s", "cameras2_w2_e2e_p99_s",
-              "failover_s", "lost", "all_accounted", "link_codec"):  # fmt: skip
+              "e2e_raw_p50_s", "e2e_raw_added_s", "link_added_s", "link_raw_added_s", "link_poor_added_s",
+              "link_poor_raw_added_s", "hop_added_s", "hop_raw_added_s", "hop_poor_added_s", "hop_poor_raw_added_s", "failover_s", "lost", "all_accounted",
+              "link_codec"):  # fmt: skip
         if k in r:
             print(f"{k}: {r[k]}")
     not_applied = {n: x["link"]["not_applied"] for n, x in r["runs"].items() if x["link"]["not_applied"]}
