@@ -44,3 +44,36 @@ def test_short_closed_loop(tmp_path):
     assert len(last.apples) == row["apples"] - row["picked_any"], row
     assert row["double_attempts"] == 0, row
     assert row["unresolved_commands"] == 0, row
+
+
+def test_a_short_row_carries_the_tracker_across_stations(tmp_path):
+    """Two overlapping stations in one pipeline: the camera restarted at station 1 continues the frame
+    ids, every frame of both is accounted for, the picked apples stay off, the count goes on."""
+    from services.offline.harvest_row import run_row
+
+    require_models()
+    args = argparse.Namespace(
+        seed=100,
+        rate_hz=3.0,
+        time_scale=0.1,
+        max_age_s=3.0,
+        seconds=25.0,
+        idle_s=60.0,
+        log_dir=tmp_path / "logs",
+        scene="orchard",
+        apples=(20, 30),
+        condition="normal",
+        row=2,
+        row_spacing_m=0.7,
+        set=[],
+    )
+    rows, frames, row_fig = run_row(args, WorkspaceConfig())
+    assert [r["station"] for r in rows] == [0, 1]
+    for fr in frames:
+        assert fr.get("processed", 0) + fr.get("dropped", 0) == fr["published"], frames
+        assert fr.get("lost", 0) == 0, frames
+    assert frames[1]["published"] >= 20
+    assert rows[1]["seen_from_an_earlier_station"] > 0  # the stations overlap
+    assert (
+        row_fig["counted"] >= rows[0]["counted"] and row_fig["apples"] < rows[0]["apples"] + rows[1]["apples"]
+    )
