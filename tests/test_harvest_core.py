@@ -422,3 +422,26 @@ def test_a_fruit_blocked_by_a_queued_one_waits_and_is_never_sent_through_it():
     old.offer(2, Tb, 0.025, 0.0, 0, grasp=gb)
     assert old.next_target(1.0) is None
     assert old.next_target(1.0 + checks.blocked_hold_s + 0.1).target_id == 1
+
+
+def test_a_neighbour_margin_blocks_a_shallow_push_the_fits_would_hide():
+    """A tracked neighbour 8 mm into the gripper's path passes the 12 mm allowance; counted 5 mm larger
+    (``neighbour_margin_m``: its fit may be that far off) it blocks."""
+    T_base_camera = default_T_base_camera()
+    ca, r = np.array([1.0, 0.0, 1.0]), 0.04
+    T = np.eye(4)
+    T[:3, 3] = ca - [0.7 * r, 0.0, 0.0]
+    T_cg = np.linalg.inv(T_base_camera) @ T
+    c_cam = np.linalg.inv(T_base_camera)[:3, :3] @ ca + np.linalg.inv(T_base_camera)[:3, 3]
+    g = m.Grasp(
+        detection_index=0,
+        centre_m=c_cam.astype(np.float32),
+        radius_m=r,
+        position_m=T_cg[:3, 3].astype(np.float32),
+        T_camera_grasp=T_cg,
+    )
+    neighbour = (np.array([[0.92, 0.0, 1.082]]), np.array([0.04]))  # 0.09 - 0.082 = 8 mm in
+    for margin, blocked in ((0.0, False), (0.005, True)):
+        book = TargetBook(PoseChecks(min_views=1, max_tilt_deg=0.0, neighbour_margin_m=margin), max_queue=4)
+        book.offer(1, T, r, 0.0, 0, grasp=g)
+        assert book.blocked(book.targets[0], neighbour) is blocked

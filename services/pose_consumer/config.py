@@ -60,6 +60,9 @@ class PoseChecks:
     # A blocked approach may tilt this far (degrees) about the grasp position to clear the neighbour: the
     # arm tolerates 20 degrees from the true approach, the estimate is a few off.
     max_tilt_deg: float = 12.0
+    # Known neighbours count this much larger in the clearance check: their fitted centres and radii are
+    # a few mm off, and the arm's collisions on a row are 15-35 mm pushes into tracked fruit (docs/harvest.md).
+    neighbour_margin_m: float = 0.0
     # A fruit blocked by another queued fruit waits for that one at most this long with nothing else
     # ready (two fruits may block each other).
     blocked_hold_s: float = 2.0

@@ -343,6 +343,7 @@ class TargetBook:
         # A voxel's centre is up to half a voxel from the surface it stands for: that much more push.
         push = c.max_push_m + (occ.voxel_m / 2 if occ is not None else 0.0)
         T0 = t.T_estimate if t.T_estimate is not None else t.T_base_grasp
+        R = R + c.neighbour_margin_m  # the neighbours' fits are a few mm off
         T, depth = clear_approach(
             T0, t.centre_m, t.radius_m, C[others], R[others], c, self.spec, pts, max_in, push
         )
