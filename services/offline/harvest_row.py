@@ -20,7 +20,7 @@ import numpy as np
 from services.offline.harvest_log import Listener, TreeLog
 from services.offline.harvest_mot import mot_accumulator, mot_scores
 from services.offline.harvest_scoring import score_tree, summarise, truth_sets
-from services.offline.harvest_station import _drain, _watch, station_options
+from services.offline.harvest_station import drain_frames, watch_station, station_options
 
 
 def row_sets(args, workspace) -> dict[str, list[str]]:
@@ -85,8 +85,8 @@ def run_row(args, workspace) -> tuple[list[dict], list[dict], dict]:
                 )
                 obs.ledger.expect_from(next_id)
             lo, hi = _station_box(workspace, k, args.row_spacing_m)
-            elapsed_s, why = _watch(pipe, log, args, lo, hi, f"station {k}")
-            fr = _drain(pipe, obs, log)
+            elapsed_s, why = watch_station(pipe, log, args, lo, hi, f"station {k}")
+            fr = drain_frames(pipe, obs, log)
             listener.close()
             next_id = max(next_id, fr["published"])
             seen = {a.apple_id for t in log.truths.values() for a in t.apples}

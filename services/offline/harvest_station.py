@@ -92,7 +92,7 @@ def station_options(k: int, args):
     return opts
 
 
-def _watch(pipe, log: TreeLog, args, lo, hi, desc: str) -> tuple[float, str]:
+def watch_station(pipe, log: TreeLog, args, lo, hi, desc: str) -> tuple[float, str]:
     """Wait until the station is done -> (seconds it ran, why it ended: ``done``, ``idle`` or ``time``)."""
     from tqdm import tqdm
 
@@ -120,7 +120,7 @@ def _watch(pipe, log: TreeLog, args, lo, hi, desc: str) -> tuple[float, str]:
     return time.monotonic() - t0, why
 
 
-def _drain(pipe, obs, log: TreeLog) -> dict:
+def drain_frames(pipe, obs, log: TreeLog) -> dict:
     """Stop the camera, then let the frames in flight resolve: every frame must be accounted for."""
     cam = next(p for p in pipe.procs if p.service == "camera_ingest")
     cam.proc.terminate()
@@ -153,8 +153,8 @@ def run_tree(k: int, args, workspace) -> tuple[dict, dict, TreeLog]:
     with pipeline_running(opts) as (pipe, obs):
         listener = Listener(obs.bus, opts.robot, log)
         pipe.start_camera()
-        elapsed_s, why = _watch(pipe, log, args, lo, hi, f"tree {k} (seed {seed})")
-        frames = _drain(pipe, obs, log)
+        elapsed_s, why = watch_station(pipe, log, args, lo, hi, f"tree {k} (seed {seed})")
+        frames = drain_frames(pipe, obs, log)
         listener.close()
     row = score_tree(log, lo, hi, elapsed_s, why)
     row["tree"] = k
