@@ -20,7 +20,7 @@ import numpy as np
 from services.offline.harvest_log import Listener, TreeLog
 from services.offline.harvest_mot import mot_accumulator, mot_scores
 from services.offline.harvest_scoring import score_tree, summarise, truth_sets
-from services.offline.harvest_station import drain_frames, watch_station, station_options
+from services.offline.harvest_station import drain_frames, station_options, watch_station
 
 
 def row_sets(args, workspace) -> dict[str, list[str]]:
