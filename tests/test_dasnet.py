@@ -18,7 +18,7 @@ from exporters.dasnet.data import (
     split_by_photo,
 )
 from services.offline.recognition_scoring import Tally, box_iou, match
-from services.recognition.model import letterbox, nms, paste_mask, postprocess
+from services.recognition.postprocess import letterbox, nms, paste_mask, postprocess
 from services.runtime.paths import data_dir
 
 STRIDES = (8, 16, 32)
@@ -166,7 +166,7 @@ def test_match_and_tally_count_tp_fp_fn():
 
 def test_mask_iou_and_its_box_ellipse_baseline():
     from services.offline.recognition_scoring import box_ellipse
-    from services.recognition.model import BoxMask
+    from services.recognition.postprocess import BoxMask
 
     H = W = 100
     yy, xx = np.mgrid[:H, :W]
@@ -230,7 +230,7 @@ def test_mask_gallery_draws_one_row_per_kept_true_positive(tmp_path):
     import cv2
 
     from services.offline.recognition_pictures import GALLERY_TILE_PX, MaskGallery
-    from services.recognition.model import BoxMask
+    from services.recognition.postprocess import BoxMask
 
     H = W = 100
     yy, xx = np.mgrid[:H, :W]

@@ -13,7 +13,8 @@ pytest.importorskip("onnx")
 
 from exporters.dasnet.config import DasnetConfig, NetConfig  # noqa: E402
 from exporters.dasnet.data import assign  # noqa: E402
-from services.recognition.model import DasnetModel, RecognitionResult  # noqa: E402
+from services.recognition.model import DasnetModel  # noqa: E402
+from services.recognition.postprocess import RecognitionResult  # noqa: E402
 from services.runtime.onnx_meta import ModelMetadataError  # noqa: E402
 from services.runtime.paths import models_dir  # noqa: E402
 
@@ -251,7 +252,7 @@ def test_prototype_masks_are_sampled_alike_in_training_and_at_runtime():
     """The loss's torch sampler and the runtime's numpy one give the same M x M logits (a box partly
     outside the prototype map included), so what training fits is what the service pastes."""
     from exporters.dasnet.model import proto_grid_logits
-    from services.recognition.model import grid_logits_from_protos
+    from services.recognition.postprocess import grid_logits_from_protos
 
     rng = np.random.default_rng(0)
     K, Hp, Wp, M = 5, 24, 32, 16

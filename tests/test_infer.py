@@ -71,7 +71,7 @@ def test_infer_uses_the_services_conversion_and_clamps_scores():
     from services.grasp_estimation.estimators import make_estimator
     from services.infer import infer_frame
     from services.orchard_sim import SceneConfig, render_frame
-    from services.recognition.model import BoxMask, RecognitionResult
+    from services.recognition.postprocess import BoxMask, RecognitionResult
 
     frame = render_frame(SceneConfig(n_apples=(6, 6)), seed=3)
     k = int(np.argmax([(frame.instance_ids == i + 1).sum() for i in range(len(frame.apples))]))

@@ -157,11 +157,6 @@ def test_the_import_contracts_hold():
 # Files a reader can hold: no module of the box or the torch side over this many lines (split one along
 # what it does, one concern a file, rather than raise this).
 MAX_MODULE_LINES = 600
-# Over the limit for now, each being split by another change; the coordinator removes an entry when that
-# change lands (so this list only shrinks).
-OVER_LIMIT_FOR_NOW = {
-    "services/recognition/model.py",  # services/recognition is another change's: split it after that lands
-}
 
 
 def long_modules(root: Path, limit: int = MAX_MODULE_LINES) -> dict[str, int]:
@@ -177,10 +172,7 @@ def long_modules(root: Path, limit: int = MAX_MODULE_LINES) -> dict[str, int]:
 
 def test_no_module_is_longer_than_a_reader_can_hold():
     long = long_modules(REPO)
-    over = {p: n for p, n in long.items() if p not in OVER_LIMIT_FOR_NOW}
-    assert not over, f"modules over {MAX_MODULE_LINES} lines (split them along what they do): {over}"
-    done = sorted(OVER_LIMIT_FOR_NOW - set(long))
-    assert not done, f"no longer over {MAX_MODULE_LINES} lines: remove from OVER_LIMIT_FOR_NOW: {done}"
+    assert not long, f"modules over {MAX_MODULE_LINES} lines (split them along what they do): {long}"
 
 
 def test_the_line_count_sees_a_long_module(tmp_path):

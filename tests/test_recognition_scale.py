@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from services.recognition.config import RecognitionConfig, ScalePolicy
-from services.recognition.model import DasnetModel, canopy_depth_m, choose_scales
+from services.recognition.model import DasnetModel
+from services.recognition.scales import canopy_depth_m, choose_scales
 from services.runtime.config import ConfigError, from_dict
 from tests.test_recognition_tiles import META, RedDiskSession, _frame
 
@@ -136,7 +137,7 @@ def test_near_evaluation_upscales_into_the_frame_and_fills_the_large_size_classe
 
 
 def test_multi_scale_drops_full_scale_parts_of_an_apple_found_whole_at_the_lower_scale():
-    from services.recognition.model import _drop_parts
+    from services.recognition.scales import drop_parts
 
     whole = np.array([[100, 100, 300, 300]], np.float32)  # a near apple, found at the lower scale
     top = (
@@ -148,8 +149,8 @@ def test_multi_scale_drops_full_scale_parts_of_an_apple_found_whole_at_the_lower
         np.zeros((3, 4), np.float32),
     )
     lower = [(whole, np.array([0.9], np.float32), np.zeros(1), np.zeros((1, 4)))]
-    b, _sc, _c, _m = _drop_parts(top, lower, 0.5)
+    b, _sc, _c, _m = drop_parts(top, lower, 0.5)
     assert b.tolist() == [[400, 400, 440, 440], [90, 90, 310, 310]]
     # a weak lower-scale box suppresses nothing
     lower_weak = [(whole, np.array([0.3], np.float32), np.zeros(1), np.zeros((1, 4)))]
-    assert len(_drop_parts(top, lower_weak, 0.5)[0]) == 3
+    assert len(drop_parts(top, lower_weak, 0.5)[0]) == 3

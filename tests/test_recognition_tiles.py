@@ -15,14 +15,10 @@ import numpy as np
 import pytest
 
 from proto.v1.messages import PackedMask
-from services.recognition.model import (
-    BoxMask,
-    DasnetModel,
-    frame_scale_from_metadata,
-    merge_tiles,
-    paste_mask,
-    tile_origins,
-)
+from services.recognition.model import DasnetModel
+from services.recognition.postprocess import BoxMask, paste_mask
+from services.recognition.scales import frame_scale_from_metadata
+from services.recognition.tiles import merge_tiles, tile_origins
 from services.runtime.paths import models_dir
 
 META = {

@@ -21,7 +21,7 @@ from services.grasp_estimation.service import GraspEstimation
 from services.pose_consumer.config import PoseChecks, PoseConsumerConfig, TrackingConfig
 from services.pose_consumer.service import PoseConsumer
 from services.recognition.config import RecognitionConfig
-from services.recognition.model import BoxMask, RecognitionResult
+from services.recognition.postprocess import BoxMask, RecognitionResult
 from services.recognition.service import Recognition, detections_message
 from services.runtime.bus import FakeBus, FakeHub, key_matches
 from services.runtime.config import CommonConfig, IdentityConfig

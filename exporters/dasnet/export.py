@@ -258,7 +258,7 @@ def quantize_int8(
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
     from services.offline.datasets import list_yolo_pairs, photo_id, read_rgb
-    from services.recognition.model import letterbox, resize_to_scale
+    from services.recognition.postprocess import letterbox, resize_to_scale
 
     pairs = []
     for set_name, photos in _set_photos(train_photos, "train").items():

@@ -179,7 +179,7 @@ def validate(model_eval, val_samples, cfg, max_images: int = 0):
 
     from exporters.dasnet.model import DasnetExport
     from services.offline.recognition_scoring import Tally
-    from services.recognition.model import letterbox, postprocess, resize_to_scale
+    from services.recognition.postprocess import letterbox, postprocess, resize_to_scale
 
     wrap = DasnetExport(model_eval).eval()
     tally = Tally()

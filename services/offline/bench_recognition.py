@@ -185,7 +185,8 @@ def time_model(
 ) -> dict[str, object]:
     from services.offline.recognition_data import FX_BY_WIDTH_PX
     from services.recognition.config import ScalePolicy
-    from services.recognition.model import DasnetModel, resize_to_scale
+    from services.recognition.model import DasnetModel
+    from services.recognition.postprocess import resize_to_scale
 
     model = DasnetModel.load(path, intra_op_threads=threads, inference=inference)
     H, W = frame.shape[:2]
