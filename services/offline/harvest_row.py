@@ -83,7 +83,7 @@ def run_row(args, workspace) -> tuple[list[dict], list[dict], dict]:
                         f"synthetic.removed_ids={sorted(removed)}",
                     ],
                 )
-                obs.ledger.expect_from(next_id)
+                obs.first.ledger.expect_from(next_id)
             lo, hi = _station_box(workspace, k, args.row_spacing_m)
             elapsed_s, why = watch_station(pipe, log, args, lo, hi, f"station {k}")
             fr = drain_frames(pipe, obs, log)

@@ -129,17 +129,17 @@ def drain_frames(pipe, obs, log: TreeLog) -> dict:
     with log.lock:
         last = max(log.truths, default=-1)
     if last >= 0:
-        obs.ledger.mark_expected(last)
+        obs.first.ledger.mark_expected(last)
     deadline = time.monotonic() + 20
     lost_ids: list[int] = []
-    while obs.ledger.pending() and time.monotonic() < deadline:
+    while obs.first.ledger.pending() and time.monotonic() < deadline:
         lost_ids += [k for o in obs.ledgers.expire() for k in o.last_ids(1000)]
         time.sleep(0.2)
     lost_ids += [k for o in obs.ledgers.expire(final=True) for k in o.last_ids(1000)]
-    frames = dict(obs.ledger.totals())
+    frames = dict(obs.first.ledger.totals())
     frames["lost_frame_ids"] = sorted(lost_ids)
     frames["published"] = last + 1
-    frames["drops_by_reason"] = obs.ledger.drops_by_reason()
+    frames["drops_by_reason"] = obs.first.ledger.drops_by_reason()
     return frames
 
 
