@@ -47,9 +47,10 @@ from services.launcher.netns import GIGABIT, POOR, Link, TwoBoxes, why_not
 from services.offline.trail_tap import hop_figures
 
 # Issue 34's goals (the gigabit one was issue 21's 5 ms): a frame across 100 Mbit/s compressed, across
-# gigabit, two cameras at 3 Hz on one 2-core box, throughput with a second box, failover.
-GOALS = {"e2e_poor_added_s": 0.040, "e2e_added_s": 0.010, "cameras2_e2e_p99_s": 0.32, "fps_ratio": 1.7,
-         "failover_s": 2.0}  # fmt: skip
+# gigabit, two cameras at 3 Hz on one 2-core box, throughput with a second box, failover. The link's
+# added time is judged by e2e and by the link's own share (link_*_added_s: hop + codec).
+GOALS = {"e2e_poor_added_s": 0.040, "link_poor_added_s": 0.040, "e2e_added_s": 0.010, "link_added_s": 0.010,
+         "cameras2_e2e_p99_s": 0.32, "fps_ratio": 1.7, "failover_s": 2.0}  # fmt: skip
 CAMERA_KEYS = ("frames_sent", "frames_accounted", "processed", "dropped", "lost", "processed_by")
 RAW_LINK = ('camera_ingest.link.compress="never"',)  # frames cross the link raw (the comparison)
 
