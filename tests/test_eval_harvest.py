@@ -133,6 +133,7 @@ def test_the_picture_draws_every_station_and_the_summary(tmp_path):
         {
             "tree": k,
             "reachable": 2,
+            "picked": 1,
             "ended_by": "idle",
             "apple_outcomes": [
                 [1, 0.0 + 0.7 * k, 1.0, 0.04, "picked"],

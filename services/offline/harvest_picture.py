@@ -51,8 +51,11 @@ def _panel(row: dict, y0_m: float) -> np.ndarray:
         _text(img, f"{z:.1f}", (8, yy + 4), 0.36)
     _text(img, "along the row, y (m)", (PANEL_W / 2 - 60, PANEL_H - 8), 0.38)
     _text(img, "z (m)", (4, MARGIN - 10), 0.38)
-    n_picked = sum(1 for a in row.get("apple_outcomes", []) if a[4] == "picked")
-    title = f"station {row['tree']}: {n_picked}/{row['reachable']} reachable picked, ended by {row.get('ended_by', '?')}"
+    n_picked = sum(1 for a in row.get("apple_outcomes", []) if a[4] == "picked")  # reachable or not
+    title = (
+        f"station {row['tree']}: {row.get('picked', 0)}/{row['reachable']} reachable picked "
+        f"({n_picked} in all), ended by {row.get('ended_by', '?')}"
+    )
     _text(img, title, (MARGIN, 22), 0.42, thick=1)
     for _, y, z, r, outcome in sorted(row.get("apple_outcomes", []), key=lambda a: a[4] != "not_visible"):
         base = outcome.split(":")[0]
