@@ -58,6 +58,8 @@ def _panel(row: dict, y0_m: float) -> np.ndarray:
     )
     _text(img, title, (MARGIN, 22), 0.42, thick=1)
     for _, y, z, r, outcome in sorted(row.get("apple_outcomes", []), key=lambda a: a[4] != "not_visible"):
+        if abs(y - y0_m) > WINDOW_Y_M - r or not Z_LO_M + r <= z <= Z_HI_M - r:
+            continue  # outside the panel (a neighbouring station's slice): drawn there, never cut
         base = outcome.split(":")[0]
         c = tuple(int(v) for v in at(y, z))
         rad = max(int(r * px_per_m), 2)
