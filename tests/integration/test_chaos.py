@@ -91,7 +91,9 @@ def test_random_start_orders(tmp_path):
                 time.sleep(rng.uniform(0.0, 0.3))
             wait_for(lambda o=opts: not port_free(o.router_port), 30, "the router listening")
             obs = Observer(pipe.endpoint, opts.robot, opts.camera)
-            wait_for(lambda ob=obs: ob.n_processed >= 2, 90, f"frames processed with start order {order}")
+            wait_for(
+                lambda ob=obs: ob.first.n_processed >= 2, 90, f"frames processed with start order {order}"
+            )
             assert not pipe.dead(), (order, [p.instance for p in pipe.dead()])
         finally:
             if obs is not None:
