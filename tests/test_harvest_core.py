@@ -109,6 +109,24 @@ def test_book_retries_a_failed_fruit_after_a_new_pose_up_to_max_attempts():
     assert book.offer(3, _T([1.0, 0.0, 1.0]), 0.04, 2.1, 0) == "duplicate"  # given up
 
 
+def test_a_refusal_by_an_arm_that_did_not_move_is_not_an_attempt():
+    """Disarmed (or busy), the arm refused the command: the fruit is ready again at once, with its views
+    and its pose, and its attempts are what they were; a failed pick, by contrast, waits for new views at
+    a new pose."""
+    book = TargetBook(PoseChecks(min_views=1), max_queue=8, max_attempts=1)
+    book.offer(3, _T([1.0, 0.0, 1.0]), 0.04, 0.0, 0)
+    for _ in range(5):  # refused five times: still the same fruit, still its first attempt
+        t = book.next_target(0.1)
+        assert t is not None and t.target_id == 3
+        book.send(t)
+        assert t.attempts == 1
+        book.refused(3)
+        assert t.state == "queued" and t.attempts == 0 and not t.failed_at
+    book.send(book.next_target(0.1))
+    book.finish(3, 0.2, picked=False)  # the one attempt it had: given up
+    assert book.next_target(0.3) is None
+
+
 def test_book_takes_the_nearest_fresh_fruit():
     book = TargetBook(PoseChecks(min_views=1), max_queue=8)
     book.offer(1, _T([1.5, 0.0, 1.0]), 0.04, 0.0, 0)

@@ -253,3 +253,35 @@ def test_pose_consumer_sends_no_command_through_a_blocked_corridor():
     assert last.blocked_ids == [last.fruits[0].fruit_id]
     commands, pc, _ = run(np.zeros((0, 3), np.float32))
     assert len(commands) == 1
+
+
+def test_a_disarmed_arm_is_not_handed_every_fruit_in_turn():
+    """The arm refuses ``disarmed``: the fruit is not given up and the next is not sent at once. No command
+    goes out for ``refused_backoff_s``; then the same fruit is sent again, still its first attempt."""
+    from tests.test_services_fakebus import camera_says, one_view_config
+
+    hub = FakeHub()
+    commands = collect(hub, keys.ARM_COMMAND.any_key())
+    cfg = one_view_config()
+    cfg.checks.refused_backoff_s = 0.3
+    pc = started(PoseConsumer(cfg, FakeBus(hub)))
+    camera_says(hub, 1)
+    hub.deliver(
+        keys.GRASPS.key(ROBOT, CAMERA), codec.encode(grasp_poses(0, [[0.0, 0.0, 0.6], [0.15, 0.0, 0.7]]))
+    )
+    pc.step()
+    first = codec.decode(commands[0][1], m.ArmCommand)
+    hub.deliver(
+        keys.ARM_STATUS.key(ROBOT, CAMERA), _status(first.command_id, "rejected", "disarmed", pc.epoch)
+    )
+    pc.step()
+    t_refused = time.monotonic()
+    while time.monotonic() - t_refused < 0.2:
+        pc.step()
+    assert len(commands) == 1, "a command sent during the back-off after a refusal"
+    while len(commands) == 1 and time.monotonic() - t_refused < 3.0:
+        pc.step()
+        time.sleep(0.02)
+    again = codec.decode(commands[1][1], m.ArmCommand)
+    assert again.target_id == first.target_id and again.command_id == first.command_id + 1
+    assert pc.book.targets[0].attempts == 1

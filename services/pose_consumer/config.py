@@ -71,6 +71,11 @@ class PoseChecks:
     send_blocked: bool = False
     # Failures not worth a retry: the arm found nothing at the pose (the estimate is off the fruit).
     no_retry_reasons: list[str] = field(default_factory=lambda: ["no_fruit"])
+    # Refusals of an arm that did not move (disarmed until the operator re-arms, busy with a pick): not an
+    # attempt. The fruit is queued again as it was, and no command is sent for refused_backoff_s: a
+    # disarmed arm would otherwise be handed, and refuse, every ready fruit in turn.
+    refusals_not_attempts: list[str] = field(default_factory=lambda: ["disarmed", "busy"])
+    refused_backoff_s: float = 2.0
 
 
 @dataclass

@@ -368,6 +368,13 @@ class TargetBook:
             np.round(target.T_base_grasp[:3, 3], 3).tolist(),
         )
 
+    def refused(self, target_id: int) -> None:
+        """The arm refused a fruit's command without moving (``PoseChecks.refusals_not_attempts``): not an
+        attempt, and nothing learned about its pose. It is queued again with its views."""
+        for t in self.targets:
+            if t.target_id == target_id and t.state == "sent":
+                t.state, t.attempts = "queued", max(t.attempts - 1, 0)
+
     def finish(
         self, target_id: int, now_s: float, picked: bool = True, retry: bool = True, stamp_ns: int = 0
     ) -> None:

@@ -46,6 +46,7 @@ class PoseConsumer(Service):
         # (command_id, target_id, give-up monotonic s): accept_timeout_s after sending, then the arm's own
         # estimate of the pick plus command_margin_s once it accepted.
         self._in_flight: tuple[int, int, float] | None = None
+        self._send_after_s = 0.0  # monotonic: no command before this (after an arm's refusal)
         self._next_command = 1
         # Command ids start at 1 in every life: statuses are matched on (this life's epoch, id), so an
         # earlier life's "succeeded" can never close a new command.
@@ -222,7 +223,16 @@ class PoseConsumer(Service):
                         self._in_flight = (*self._in_flight[:2], time.monotonic() + wait_s)
             return
         with self._lock:
-            if self._in_flight and self._in_flight[0] == msg.command_id:
+            if (
+                self._in_flight
+                and self._in_flight[0] == msg.command_id
+                and msg.state == "rejected"
+                and msg.reason in self.cfg.checks.refusals_not_attempts
+            ):
+                self.book.refused(self._in_flight[1])
+                self._in_flight = None
+                self._send_after_s = time.monotonic() + self.cfg.checks.refused_backoff_s
+            elif self._in_flight and self._in_flight[0] == msg.command_id:
                 self.book.finish(
                     self._in_flight[1],
                     time.monotonic(),
@@ -255,6 +265,8 @@ class PoseConsumer(Service):
                 self.pipeline.arm_picks.labels("timeout").inc()
                 self.book.finish(self._in_flight[1], now, picked=False)
                 self._in_flight = None
+            if now < self._send_after_s:
+                return
             target = self.book.next_target(now, self._obstacles())
             if self.book.blocked_skips > self._blocked_counted:  # never sent: counted by reason
                 self.pipeline.poses_rejected.labels("blocked").inc(
