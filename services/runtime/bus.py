@@ -52,12 +52,11 @@ def zenoh_config(cfg: BusConfig):
     conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
     conf.insert_json5("transport/link/tx/lease", json.dumps(int(cfg.lease_ms)))
-    if cfg.mode != "router":
-        drop = {
-            "wait_before_drop": int(cfg.drop_wait_ms * 1000),
-            "max_wait_before_drop_fragments": int(cfg.drop_wait_fragments_ms * 1000),
-        }
-        conf.insert_json5("transport/link/tx/queue/congestion_control/drop", json.dumps(drop))
+    drop = {
+        "wait_before_drop": int(cfg.drop_wait_ms * 1000),
+        "max_wait_before_drop_fragments": int(cfg.drop_wait_fragments_ms * 1000),
+    }
+    conf.insert_json5("transport/link/tx/queue/congestion_control/drop", json.dumps(drop))
     return conf
 
 

@@ -34,7 +34,11 @@ class BusConfig:
     # silently: first fragment, then all fragments of a large message. Zenoh's defaults (1 ms, 50 ms)
     # dropped a fresh session's first 1.3 MB frame in ~6 % of trials on a loaded 2-core box (frame 0 of
     # the camera, never seen by any stage); with these, none in 50 (docs/deploy.md, "Frame accounting").
-    # Not applied to the router, so a stuck subscriber never holds up its forwarding.
+    # Routers too: a frame to a worker on another box crosses two routers whole (0.5-1.5 MB). With Zenoh's
+    # 1 ms at the routers, the first frame across a fresh link was lost once in the suite runs here
+    # (tests/integration/test_boxes.py: frame 0, never seen by any stage). The cost: a subscriber that stops
+    # reading holds up its router's forwarding of a large message by up to these waits, for at most the
+    # session lease (then its link is closed).
     drop_wait_ms: float = 20.0
     drop_wait_fragments_ms: float = 500.0
     config_file: str = ""  # a full zenoh JSON5 config; when set, it wins over the fields above
