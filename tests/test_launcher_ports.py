@@ -37,3 +37,15 @@ def test_a_taken_port_is_not_handed_out(monkeypatch):
             assert str(port) in str(exc)
         else:
             raise AssertionError("a listening port was handed out")
+
+
+def test_listening_sees_a_listener_and_a_bound_port_is_not_free():
+    with socket.socket() as bound:
+        bound.bind(("127.0.0.1", 0))
+        port = bound.getsockname()[1]
+        # bound, not listening: nothing accepts, yet a router could not bind it
+        assert not ports.listening(port)
+        assert not ports.port_free(port)
+        bound.listen()
+        assert ports.listening(port)
+    assert not ports.listening(port)

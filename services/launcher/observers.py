@@ -13,7 +13,8 @@ import sys
 import time
 from pathlib import Path
 
-from services.launcher.processes import REPO, Pipeline, port_free
+from services.launcher.ports import listening
+from services.launcher.processes import REPO, Pipeline
 from services.launcher.stages import graph
 from services.runtime.ros2_env import default_domain, rclpy_env
 
@@ -37,14 +38,14 @@ def start_monitor(
     cameras: tuple[str, ...] | list[str] = (),
 ) -> tuple[subprocess.Popen | None, str]:
     """(process, message): the process is None (and the message says why) when the port is taken."""
-    if not port_free(port, host):
+    if listening(port, host):
         return None, f"monitor not started: {host}:{port} is in use (pass --monitor-port or --no-monitor)"
     args = ["monitor", "--connect", endpoint, "--host", host, "--port", str(port)]
     for c in cameras:  # several cameras: one panel each, behind the page's selector
         args += ["--camera", c]
     proc = _spawn([sys.executable, "-m", "services.cli", "--log-level", "WARNING", *args], log_path, cwd, env)
     deadline = time.monotonic() + timeout_s
-    while port_free(port, host):
+    while not listening(port, host):
         if proc.poll() is not None or time.monotonic() > deadline:
             stop_child(proc)
             return None, f"monitor did not start; see {log_path}"

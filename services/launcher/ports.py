@@ -27,11 +27,16 @@ def ephemeral_range() -> tuple[int, int]:
         return 49152, 65535
 
 
+def listening(port: int, host: str = "127.0.0.1") -> bool:
+    """Something accepts connections on ``host:port`` (how a start waits for a child's listener)."""
+    with socket.socket() as s:
+        return s.connect_ex((host, port)) == 0
+
+
 def port_free(port: int, host: str = "127.0.0.1") -> bool:
     """Nothing accepts connections on ``host:port`` and it can be bound now."""
-    with socket.socket() as s:
-        if s.connect_ex((host, port)) == 0:
-            return False
+    if listening(port, host):
+        return False
     with socket.socket() as s:
         try:
             s.bind((host, port))

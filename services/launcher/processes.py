@@ -8,25 +8,18 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from services.launcher.ports import listening
 from services.launcher.stages import graph, metrics_port, per_camera, services, source
 
 REPO = Path(__file__).resolve().parents[2]
 
 ROUTER_PORT = 7447
-
-
-def port_free(port: int, host: str = "127.0.0.1") -> bool:
-    """Nothing accepts connections on ``host:port`` (a connect only: also how a start waits for the
-    child's listener; services.launcher.ports.port_free also checks that a bind would succeed)."""
-    with socket.socket() as s:
-        return s.connect_ex((host, port)) != 0
 
 
 @dataclass
@@ -87,7 +80,7 @@ class Pipeline:
             )
 
     def start_router(self, wait: bool = True) -> subprocess.Popen:
-        if wait and not port_free(self.opts.router_port):
+        if wait and listening(self.opts.router_port):
             raise RuntimeError(
                 f"127.0.0.1:{self.opts.router_port} is in use: another pipeline or router is running "
                 "(stop it, or pass --port)"
@@ -108,7 +101,7 @@ class Pipeline:
             self.opts.log_dir / "router.log",
         )
         deadline = time.monotonic() + 15
-        while wait and port_free(self.opts.router_port):
+        while wait and not listening(self.opts.router_port):
             if self.router.poll() is not None or time.monotonic() > deadline:
                 raise RuntimeError(f"the zenoh router did not start; see {self.opts.log_dir / 'router.log'}")
             time.sleep(0.05)

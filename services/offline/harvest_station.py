@@ -15,8 +15,7 @@ from services.offline.harvest_scoring import score_tree
 def _free_metrics_offset() -> int:
     """An offset whose /metrics ports are free and below the kernel's ephemeral range, where a service's
     own Zenoh client socket could take one before its bind."""
-    from services.launcher.ports import ephemeral_range
-    from services.launcher.processes import port_free
+    from services.launcher.ports import ephemeral_range, port_free
     from services.launcher.stages import metrics_port, metrics_ports
 
     lo_eph, _ = ephemeral_range()

@@ -38,6 +38,22 @@ def _rel(path: Path) -> str:
     return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
 
 
+def markdown_table(header: tuple[str, ...], rows: list[tuple[str, ...]]) -> list[str]:
+    return [
+        "| " + " | ".join(header) + " |",
+        "|" + "---|" * len(header),
+        *("| " + " | ".join(r) + " |" for r in rows),
+    ]
+
+
+def _row(path: Path, what: str, make: Callable[..., tuple[str, ...]], *args) -> tuple[str, ...]:
+    """``make(*args)``'s cells; a missing or malformed field names the file and what it should have been."""
+    try:
+        return make(*args)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ResultsError(f"{path}: not {what} ({exc!r})") from None
+
+
 # (file stem, row label) in table order: the photo sets and splits of models/dasnet_figures.sh.
 RECOGNITION_ROWS = (
     ("red_val", "red, validation"),
@@ -47,26 +63,28 @@ RECOGNITION_ROWS = (
 )
 
 
+def _recognition_row(label: str, d: dict) -> tuple[str, ...]:
+    by_photo = d["by_photo"]
+    lo, hi = by_photo["f1_interval_90_by_photo"]
+    small = d["breakdown_at_threshold"]["recall_by_size_px"]["30-45"]["recall"]
+    return (
+        f"{label} ({by_photo['photos']} photos, {d['images']} crops)",
+        f"{d['instances']:,}",
+        *(f"{d[k]:.3f}" for k in ("precision", "recall", "f1")),
+        f"{lo:.3f}-{hi:.3f}",
+        f"{small:.3f}",
+    )
+
+
 def recognition_table(folder: Path = RECOGNITION_DIR) -> list[str]:
     """One row per photo set and split of ``pomona eval recognition``'s JSON."""
-    lines = [
-        "| photos | apples | P | R | F1 | F1, 90 % interval by photo | recall 30-45 px |",
-        "|---|---|---|---|---|---|---|",
-    ]
+    rows = []
     for stem, label in RECOGNITION_ROWS:
         path = folder / f"{stem}.json"
         d = _read(path)
-        try:
-            by_photo = d["by_photo"]
-            lo, hi = by_photo["f1_interval_90_by_photo"]
-            small = d["breakdown_at_threshold"]["recall_by_size_px"]["30-45"]["recall"]
-            lines.append(
-                f"| {label} ({by_photo['photos']} photos, {d['images']} crops) | {d['instances']:,} | "
-                f"{d['precision']:.3f} | {d['recall']:.3f} | {d['f1']:.3f} | {lo:.3f}-{hi:.3f} | {small:.3f} |"
-            )
-        except (KeyError, TypeError, ValueError) as exc:
-            raise ResultsError(f"{path}: not an eval recognition result with by_photo ({exc!r})") from None
-    return lines
+        rows.append(_row(path, "an eval recognition result with by_photo", _recognition_row, label, d))
+    header = ("photos", "apples", "P", "R", "F1", "F1, 90 % interval by photo", "recall 30-45 px")
+    return markdown_table(header, rows)
 
 
 # ``pomona eval sizing``'s visibility bands, as the table names them.
@@ -78,23 +96,19 @@ SIZING_BANDS = (
 )
 
 
+def _sizing_row(label: str, d: dict, band: str) -> tuple[str, ...]:
+    b = d["by_visibility"][band]
+    mm = (b["median_abs_mm"], b["bias_median_mm"], b["bias_mean_mm"])
+    return (label, str(b["n"]), *(f"{v:.2f} mm" for v in mm))
+
+
 def sizing_table(path: Path = SIZING_JSON) -> list[str]:
     """One row per visibility band of ``pomona eval sizing``'s JSON."""
     d = _read(path)
-    lines = [
-        "| visible share of the apple | apples | median abs error | bias (median) | bias (mean) |",
-        "|---|---|---|---|---|",
-    ]
-    try:
-        for band, label in SIZING_BANDS:
-            b = d["by_visibility"][band]
-            lines.append(
-                f"| {label} | {b['n']} | {b['median_abs_mm']:.2f} mm | {b['bias_median_mm']:.2f} mm | "
-                f"{b['bias_mean_mm']:.2f} mm |"
-            )
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ResultsError(f"{path}: not an eval sizing result by visibility ({exc!r})") from None
-    return lines
+    what = "an eval sizing result by visibility"
+    rows = [_row(path, what, _sizing_row, label, d, band) for band, label in SIZING_BANDS]
+    header = ("visible share of the apple", "apples", "median abs error", "bias (median)", "bias (mean)")
+    return markdown_table(header, rows)
 
 
 TABLES: dict[str, Callable[[], list[str]]] = {

@@ -12,7 +12,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -22,6 +21,7 @@ from pathlib import Path
 
 import pytest
 
+from services.launcher.ports import port_free
 from services.launcher.stages import metrics_port, metrics_ports
 from services.runtime.paths import models_dir
 from tests.deploy.conftest import DEPLOY, REPO, child_env, free_port, need_tool
@@ -31,11 +31,6 @@ pytestmark = [pytest.mark.integration, pytest.mark.slow]
 DASHBOARD = DEPLOY / "grafana" / "dashboards" / "pomona.json"
 RATE_WINDOW = "10s"  # stands in for Grafana's $__rate_interval (>= 4 scrapes of 1 s)
 WAIT_S = 150.0  # pipeline start (model loading on a busy machine) plus enough scrapes
-
-
-def port_free(port: int) -> bool:
-    with socket.socket() as s:
-        return s.connect_ex(("127.0.0.1", port)) != 0
 
 
 def pick_metrics_offset() -> int:

@@ -76,7 +76,7 @@ def free_metrics_offset(start: int) -> int:
     The ports stay below the ephemeral range: there, a Zenoh client connection of the pipeline's own
     services could take one of them between this check and the service's bind ("Address already in use",
     about one run in a few dozen)."""
-    from services.launcher.processes import port_free
+    from services.launcher.ports import port_free
 
     offsets = range(start, ephemeral_port_floor() - 9140, 500)
     for o in offsets:

@@ -22,7 +22,7 @@ from pathlib import Path
 import pytest
 
 from services.launcher.observer import Observer
-from services.launcher.processes import port_free
+from services.launcher.ports import listening
 from tests.integration.conftest import REPO, child_env, free_metrics_offset, free_port, require_models
 
 pytestmark = pytest.mark.integration
@@ -89,7 +89,7 @@ def test_random_start_orders(tmp_path):
                 else:
                     pipe.start_service(name)
                 time.sleep(rng.uniform(0.0, 0.3))
-            wait_for(lambda o=opts: not port_free(o.router_port), 30, "the router listening")
+            wait_for(lambda o=opts: listening(o.router_port), 30, "the router listening")
             obs = Observer(pipe.endpoint, opts.robot, opts.camera)
             wait_for(
                 lambda ob=obs: ob.first.n_processed >= 2, 90, f"frames processed with start order {order}"
@@ -157,7 +157,7 @@ def up(request):
     u = Up(Path(tmp.name), request.param)
     obs = None
     try:
-        wait_for(lambda: not port_free(u.port), 30, "the router listening")
+        wait_for(lambda: listening(u.port), 30, "the router listening")
         obs = Observer(f"tcp/127.0.0.1:{u.port}", "harvester1", "cam0")
         wait_for(lambda: obs.first.n_processed >= 5, 120, "the pipeline processing frames")
         yield u, obs

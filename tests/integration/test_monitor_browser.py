@@ -130,7 +130,7 @@ def test_pomona_up_starts_the_monitor_prints_its_url_and_stops_it(tmp_path):
     import subprocess
     import sys
 
-    from services.launcher.processes import port_free
+    from services.launcher.ports import listening
 
     pytest.importorskip("aiohttp", reason="aiohttp is missing: pip install -e .")
     require_models()
@@ -155,4 +155,4 @@ def test_pomona_up_starts_the_monitor_prints_its_url_and_stops_it(tmp_path):
     )
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     assert f"monitor on http://127.0.0.1:{web_port}" in r.stdout
-    assert port_free(web_port)  # stopped with the pipeline
+    assert not listening(web_port)  # stopped with the pipeline
