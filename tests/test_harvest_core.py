@@ -283,6 +283,22 @@ def test_book_retries_only_from_a_pose_that_moved_away_from_the_failed_one():
     assert t is not None and t.T_base_grasp[1, 3] == pytest.approx(0.02)
 
 
+def test_a_grasp_that_did_not_detach_is_retried_from_the_same_pose():
+    """``detach_failed``: the pose was right (the stem held); the same estimate goes again. Before, the
+    retry waited for the pose to move 1 cm, which a well-estimated fruit's never does (``not_sent``)."""
+    book = TargetBook(PoseChecks(min_views=1, retry_shift_m=0.01), max_queue=8, max_attempts=3)
+    book.offer(3, _T([1.0, 0.0, 1.0]), 0.04, 0.0, 0)
+    book.send(book.next_target(0.0))
+    book.finish(3, 1.0, picked=False, reason="detach_failed")
+    book.offer(3, _T([1.0, 0.001, 1.0]), 0.04, 1.1, 0)  # the same estimate
+    t = book.next_target(1.1)
+    assert t is not None and t.target_id == 3 and t.attempts == 1
+    book.send(t)
+    book.finish(3, 2.0, picked=False, reason="position_off")  # a pose that was off must move
+    book.offer(3, _T([1.0, 0.002, 1.0]), 0.04, 2.1, 0)
+    assert book.next_target(2.1) is None
+
+
 def test_book_does_not_retry_a_pick_that_found_no_fruit():
     book = TargetBook(PoseChecks(min_views=1), max_queue=8, max_attempts=3)
     book.offer(3, _T([1.0, 0.0, 1.0]), 0.04, 0.0, 0)

@@ -255,6 +255,53 @@ def test_pose_consumer_sends_no_command_through_a_blocked_corridor():
     assert len(commands) == 1
 
 
+def test_a_neighbour_the_tracker_gives_no_id_still_bounds_the_approach():
+    """A smaller apple touching a larger one, a little in front of it: its fit falls in the larger
+    one's gate and the tracker gives it no fruit id. Its sphere still counts in the clearance check: the
+    command that goes out clears it (tilted), where before the straight approach pushed it 15 mm."""
+    from services.pose_consumer.config import PoseChecks
+    from services.runtime.gripper import ArmSpec, gripper_intrusion_m
+    from tests.test_services_fakebus import camera_says, one_view_config
+
+    target, r_t = np.array([0.0, 0.0, 0.6]), 0.044  # camera frame; the approach is the camera's +z
+    neighbour, r_n = np.array([0.07, 0.0, 0.57]), 0.0315
+
+    def frame(fid: int, with_neighbour: bool) -> m.GraspPoses:
+        msg = grasp_poses(fid, [target, neighbour] if with_neighbour else [target], radius=r_t)
+        if with_neighbour:
+            msg.grasps[1].radius_m = r_n
+        return msg
+
+    def run(untracked_fit_frames: int) -> tuple[list, list]:
+        hub = FakeHub()
+        commands = collect(hub, keys.ARM_COMMAND.any_key())
+        tracks = collect(hub, keys.FRUIT_TRACKS.any_key())
+        cfg = one_view_config()
+        cfg.checks = PoseChecks(min_views=3, pose_window=3, untracked_fit_frames=untracked_fit_frames)
+        cfg.occupancy.enabled = False  # fruit spheres only
+        pc = started(PoseConsumer(cfg, FakeBus(hub)))
+        camera_says(hub, 4)
+        for fid in range(4):  # the larger apple alone first (the smaller one hidden), then both
+            hub.deliver(keys.GRASPS.key(ROBOT, CAMERA), codec.encode(frame(fid, fid >= 1)))
+            pc.step()
+        return commands, tracks
+
+    T_bc = default_T_base_camera()
+    c_t, c_n = (T_bc[:3, :3] @ c + T_bc[:3, 3] for c in (target, neighbour))
+
+    def push_m(cmd: m.ArmCommand) -> float:
+        return float(
+            gripper_intrusion_m(cmd.T_base_grasp, c_t, r_t, c_n[None], np.array([r_n]), ArmSpec())[0]
+        )
+
+    commands, tracks = run(0)  # the rule before: tracked fruit only
+    last = codec.decode(tracks[-1][1], m.FruitTracks)
+    assert [f.fruit_id for f in last.fruits if f.fruit_id] == [last.fruits[0].fruit_id]  # no id for it
+    assert push_m(codec.decode(commands[0][1], m.ArmCommand)) > 0.015  # the arm's collision
+    commands, _ = run(PoseChecks().untracked_fit_frames)
+    assert commands and push_m(codec.decode(commands[0][1], m.ArmCommand)) <= PoseChecks().max_push_m
+
+
 def test_a_disarmed_arm_is_not_handed_every_fruit_in_turn():
     """The arm refuses ``disarmed``: the fruit is not given up and the next is not sent at once. No command
     goes out for ``refused_backoff_s``; then the same fruit is sent again, still its first attempt."""

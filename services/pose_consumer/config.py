@@ -33,6 +33,10 @@ class PoseChecks:
     # A retry goes out only once the fruit's pick pose has moved this far from every pose that failed
     # (the same estimate misses the same way; a neighbour picked, a new view may change it).
     retry_shift_m: float = 0.01
+    # ... except after these: a grasp placed right that did not detach (the stem held) is retried from
+    # the same pose. A well-estimated fruit's pose never moves 1 cm, so it would wait on the tree for
+    # good (the eval's ``not_sent``).
+    retry_same_pose_reasons: list[str] = field(default_factory=lambda: ["detach_failed"])
     # A picked fruit's neighbours within this (grasp positions; touching apples of up to 5 cm radius)
     # need views captured after the pick: the cluster changed.
     neighbour_m: float = 0.15
@@ -63,6 +67,9 @@ class PoseChecks:
     # Known neighbours count this much larger in the clearance check: their fitted centres and radii are
     # a few mm off, and the arm's collisions on a row are 15-35 mm pushes into tracked fruit (docs/harvest.md).
     neighbour_margin_m: float = 0.0
+    # Besides the tracker's fruit, the clearance check counts every fitted sphere of this many recent
+    # frames that the tracker gave no fruit id (3 s at 3 Hz; 0: tracked fruit only, as before).
+    untracked_fit_frames: int = 9
     # A fruit blocked by another queued fruit waits for that one at most this long with nothing else
     # ready (two fruits may block each other).
     blocked_hold_s: float = 2.0

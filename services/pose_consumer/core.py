@@ -376,10 +376,17 @@ class TargetBook:
                 t.state, t.attempts = "queued", max(t.attempts - 1, 0)
 
     def finish(
-        self, target_id: int, now_s: float, picked: bool = True, retry: bool = True, stamp_ns: int = 0
+        self,
+        target_id: int,
+        now_s: float,
+        picked: bool = True,
+        retry: bool = True,
+        stamp_ns: int = 0,
+        reason: str = "",
     ) -> None:
         """The arm is done with a fruit's pick: picked, or failed (queued again while attempts remain
-        and ``retry``; it waits for a pose newer than the failure).
+        and ``retry``; it waits for a pose newer than the failure, one that moved ``retry_shift_m`` unless
+        the arm's ``reason`` is one of ``checks.retry_same_pose_reasons``).
 
         A picked fruit leaves a gap: its neighbours (within ``neighbour_m``) were seen with it in their
         clouds, or behind it. Their views are dropped, and only views captured after ``stamp_ns`` (the
@@ -403,5 +410,6 @@ class TargetBook:
                 else:
                     # Retried from new views only: the ones that led to this failure are forgotten, and
                     # the new pick pose must differ from every failed one (the same estimate fails again).
-                    t.failed_at.append(t.T_base_grasp[:3, 3].copy())
+                    if reason not in self.checks.retry_same_pose_reasons:
+                        t.failed_at.append(t.T_base_grasp[:3, 3].copy())
                     t.state, t.seen_s, t.views = "queued", now_s - self.checks.max_age_s - 1.0, []

@@ -3,6 +3,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 
 import numpy as np
 
@@ -41,6 +42,11 @@ class PoseConsumer(Service):
         self._blocked_counted = 0
         tc = cfg.tracking
         self.tracker = FruitTracker(tc.gate_m, tc.max_missed, tc.confirm_hits)
+        # The recent frames' fitted spheres the tracker gave no fruit id (centres (K, 3), radii (K,)): a
+        # neighbour the camera sees is something the gripper can hit, known to the tracker or not.
+        self._untracked_fits: deque[tuple[np.ndarray, np.ndarray]] = deque(
+            maxlen=max(cfg.checks.untracked_fit_frames, 1)
+        )
         self.pipeline.arm_picks.labels("succeeded")  # exported from the start: picks per minute reads 0
         self._lock = threading.Lock()
         # (command_id, target_id, give-up monotonic s): accept_timeout_s after sending, then the arm's own
@@ -159,6 +165,11 @@ class PoseConsumer(Service):
         ids = self.tracker.update(np.reshape(centres, (-1, 3)), np.asarray(radii, np.float64))
         if self.tracker.n_counted > before:
             self.pipeline.fruits_counted.inc(self.tracker.n_counted - before)
+        if self.cfg.checks.untracked_fit_frames > 0:
+            loose = np.asarray(ids) == 0
+            self._untracked_fits.append(
+                (np.reshape(centres, (-1, 3))[loose], np.asarray(radii, np.float64)[loose])
+            )
         fruit_ids = [0] * len(poses)
         for row, fid in zip(rows, ids):
             fruit_ids[row] = int(fid)
@@ -239,6 +250,7 @@ class PoseConsumer(Service):
                     picked=msg.state == "succeeded",
                     retry=msg.reason not in self.cfg.checks.no_retry_reasons,
                     stamp_ns=msg.header.stamp_ns,
+                    reason=msg.reason,
                 )
                 self._in_flight = None
         self.pipeline.arm_picks.labels(
@@ -294,9 +306,15 @@ class PoseConsumer(Service):
         self.metrics.count_out()
 
     def _obstacles(self) -> tuple[np.ndarray, np.ndarray]:
-        """The tracker's fruit seen in its last few frames (centres, radii): what the gripper may hit."""
+        """What the gripper may hit (centres (K, 3), radii (K,)): the tracker's fruit seen in its last few
+        frames, and every sphere of the last ``untracked_fit_frames`` frames it gave no fruit id. The
+        tracker leaves a neighbour's fit without an id when it falls in a known fruit's gate (a smaller
+        apple touching a larger one), or while it is tentative: the collisions on a row were shallow
+        hits on such neighbours, fully visible and fitted to a few mm, which the check never saw."""
         live = [tr for tr in self.tracker.tracks if tr.confirmed and tr.missed <= 3]
-        return np.reshape([tr.x for tr in live], (-1, 3)), np.array([tr.radius_m for tr in live])
+        C = [np.reshape([tr.x for tr in live], (-1, 3))] + [c for c, _ in self._untracked_fits]
+        R = [np.array([tr.radius_m for tr in live], np.float64)] + [r for _, r in self._untracked_fits]
+        return np.concatenate(C), np.concatenate(R)
 
     def _heartbeat(self) -> None:
         now = time.monotonic()
