@@ -463,3 +463,31 @@ def test_a_neighbour_margin_blocks_a_shallow_push_the_fits_would_hide():
         book = TargetBook(PoseChecks(min_views=1, max_tilt_deg=0.0, neighbour_margin_m=margin), max_queue=4)
         book.offer(1, T, r, 0.0, 0, grasp=g)
         assert book.blocked(book.targets[0], neighbour) is blocked
+
+
+def test_the_count_is_scored_over_and_under_apart():
+    """A fruit counted twice and an apple never counted cancel in the net error: both are reported."""
+    from types import SimpleNamespace
+
+    from services.offline.harvest_count import count_errors, count_ids_by_apple
+    from services.offline.harvest_log import TreeLog
+
+    apples = {1: (np.array([1.0, 0.0, 1.0]), 0.04), 2: (np.array([1.0, 0.2, 1.0]), 0.04)}
+    log = TreeLog()
+    truth = SimpleNamespace(apples=[SimpleNamespace(apple_id=1), SimpleNamespace(apple_id=2)])
+
+    def fruit(cid, p):
+        return SimpleNamespace(count_id=cid, position_m=np.asarray(p, float))
+
+    # Apple 1 counted by ids 1 and 2 (a drifted track), id 3 on nothing, id 4 merged into id 1.
+    frames = [
+        [fruit(1, [1.0, 0.0, 1.0]), fruit(3, [1.0, -0.4, 1.0])],
+        [fruit(2, [1.01, 0.0, 1.0]), fruit(4, [1.0, 0.0, 1.02])],
+    ]
+    for fid, fruits in enumerate(frames):
+        log.truths[fid] = truth
+        log.tracks[fid] = SimpleNamespace(fruits=fruits, merged_count_ids=[4] if fid == 1 else [])
+    apple_of, first = count_ids_by_apple(log, apples)
+    assert apple_of == {1: 1, 2: 1, 3: None} and first == {1: 0, 3: 0, 2: 1, 4: 1}
+    err = count_errors(apple_of, {1, 2})
+    assert err["under"] == 1 and err["over_double"] == 1 and err["over_no_apple"] == 1 and err["over"] == 2

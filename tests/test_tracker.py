@@ -147,11 +147,60 @@ def test_two_tracks_seen_together_inside_one_apple_are_merged_touching_ones_not(
     for gap_m, want in ((0.01, 1), (0.08, 2)):
         tr = FruitTracker()
         for key, x in ((1, 0.0), (2, gap_m)):
-            t = Track(key, np.array([x, 0.0, 1.0]), 1e-5 * np.eye(3), 0.04, fruit_id=key, hits=5)
+            t = Track(
+                key, np.array([x, 0.0, 1.0]), 1e-5 * np.eye(3), 0.04, fruit_id=key, count_id=key, hits=5
+            )
             t.frames = {0, 1}
             t.radii.append(0.04)
             tr.tracks.append(t)
-        tr.n_counted, tr._next_id, tr._next_key, tr.frame_index = 2, 3, 3, 2
+        tr.n_counted, tr._next_id, tr._next_key, tr.frame_index, tr._next_count = 2, 3, 3, 2, 3
         ids = tr.update(np.array([[0.0, 0.0, 1.0], [gap_m, 0.0, 1.0]]), np.array([0.04, 0.04]))
         assert len(tr.tracks) == want and tr.n_counted == want
         assert len(set(ids.tolist()) - {0}) == want
+
+
+# -- the yield count from every view -----------------------------------------------------------------
+
+
+def test_a_fruit_seen_in_two_frames_and_lost_is_counted_once():
+    tr = FruitTracker(confirm_hits=3, count_hits=2)  # never confirmed: still a fruit for the count
+    c = np.array([[1.0, 0.0, 1.0]])
+    tr.update(c, [0.04])
+    tr.update(c + 0.002, [0.04])
+    assert tr.last_count_ids[0] != 0 and tr.n_counted == 1
+    for _ in range(5):  # lost: the tentative track ends
+        tr.update(np.zeros((0, 3)), np.zeros(0))
+    assert not tr.tracks and tr.n_counted == 1
+    # A one-frame detection elsewhere is no fruit: not counted.
+    tr.update(np.array([[1.3, 0.2, 1.0]]), [0.04])
+    assert tr.n_counted == 1
+
+
+def test_two_tracks_of_one_fruit_merged_count_once():
+    # Counted from the first view, picked only once confirmed: both tracks count before they merge.
+    tr = FruitTracker(confirm_hits=5, count_hits=1)
+    a = np.array([[1.0, 0.0, 1.0]])
+    tr.update(a, [0.04])
+    tr.update(np.zeros((0, 3)), np.zeros(0))
+    # Its fit re-found 3 cm off (outside the gate: a new track, counted), folded into the first.
+    tr.update(a + np.array([0.0, 0.0, 0.03]), [0.04])
+    assert tr.merged_count_ids == [2] and tr.n_counted == 1 and len(tr.tracks) == 1
+    assert tr.last_count_ids[0] == 1
+    tr.update(a, [0.04])
+    assert tr.merged_count_ids == [] and tr.n_counted == 1
+
+
+def test_a_fruit_seen_from_two_stations_counts_once_its_neighbour_apart():
+    tr = FruitTracker(max_missed=5)
+    fruit, neighbour = np.array([1.0, 0.35, 1.0]), np.array([1.0, 0.43, 1.0])  # touching apples
+    for _ in range(4):  # station 0 sees the fruit at its edge
+        tr.update(fruit[None], [0.04])
+    for _ in range(8):  # the platform moves on: the track ends
+        tr.update(np.zeros((0, 3)), np.zeros(0))
+    assert not tr.tracks and tr.n_counted == 1
+    # Station 1 sees it again from the other side (its fit 1.5 cm off) and its neighbour for the first time.
+    again = fruit + np.array([0.0, 0.015, 0.0])
+    for _ in range(3):
+        tr.update(np.stack([again, neighbour]), [0.04, 0.04])
+    assert tr.n_counted == 2
+    assert sorted(tr.last_count_ids.tolist()) == [1, 2]

@@ -488,13 +488,17 @@ class TrackedFruit:
     detection_index: int
     fruit_id: int
     position_m: np.ndarray = array_field("<f8", (3,))
+    # The yield count's fruit (pose_consumer.tracking): given once a track is seen in ``count_hits``
+    # frames, confirmed or not, kept across gaps and stations; 0: not counted (yet), or a double box.
+    count_id: int = 0
 
 
 @dataclass(kw_only=True)
 class FruitTracks:
     """The pose consumer's fruit tracking for one processed frame (same header frame id).
 
-    ``n_counted`` is the number of distinct fruits counted so far (the yield estimate).
+    ``n_counted`` is the number of distinct fruits counted so far (the yield estimate): the count ids
+    given, less ``merged_count_ids`` retired so far.
     """
 
     SCHEMA = "pomona.FruitTracks"
@@ -505,6 +509,8 @@ class FruitTracks:
     # Fruit ids the arm will not be sent to now: every approach the gripper may take runs into what
     # the camera sees (a known fruit or the canopy's occupancy). Skipped, counted ``blocked``.
     blocked_ids: list[int] = field(default_factory=list)
+    # Count ids folded into another this frame (two tracks that were one fruit): counted once.
+    merged_count_ids: list[int] = field(default_factory=list)
 
 
 @dataclass(kw_only=True)

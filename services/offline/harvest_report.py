@@ -2,7 +2,22 @@
 
 from __future__ import annotations
 
+from services.offline.harvest_count import PUBLISHED_YIELD_ERROR
 from services.offline.harvest_log import PAPER_SUCCESS
+
+
+def count_line(counted: int, countable: int, err: dict) -> str:
+    """The yield count against the truth: the net error, and over- and under-count apart."""
+    net = abs(counted - countable) / countable if countable else 0.0
+    return (
+        f"counted {counted} of {countable} countable (error {net:.1%}; over {err.get('over', 0)}: "
+        f"double {err.get('over_double', 0)}, no apple {err.get('over_no_apple', 0)}, not countable "
+        f"{err.get('over_not_countable', 0)}; under {err.get('under', 0)})"
+    )
+
+
+def published_yield() -> str:
+    return "; ".join(f"{k} {v:.1%}" for k, v in PUBLISHED_YIELD_ERROR.items())
 
 
 def station_line(row: dict, frames: dict) -> str:
@@ -12,7 +27,8 @@ def station_line(row: dict, frames: dict) -> str:
     return (
         f"tree {row['tree']}: {row['picked']}/{row['reachable']} reachable picked, {row['attempts']} attempts, "
         f"ended by {row.get('ended_by', '?')} after {row['elapsed_s']:.0f} s; left {sum(left.values())} "
-        f"reachable ({why}); frames processed {frames.get('processed', 0)}, dropped {frames.get('dropped', 0)}"
+        f"reachable ({why}); frames processed {frames.get('processed', 0)}, dropped {frames.get('dropped', 0)}; "
+        f"yield {count_line(row['counted'], row['countable'], row.get('count_errors', {}))}"
     )
 
 
@@ -51,6 +67,8 @@ def table(per_tree: list[dict], total: dict) -> str:
         f"yield count error: {total['yield_count_error']:.1%} ({total['counted']} counted, {total['countable']} countable); "
         f"worst tree {total['max_yield_count_error_per_tree']:.1%} (goal <= 3 %) {ok('yield_count_error_per_tree<=0.03')}; "
         f"against every apple on the trees {total['yield_count_error_all_apples']:.1%}",
+        f"yield {count_line(total['counted'], total['countable'], total.get('count_errors', {}))}; "
+        f"published: {published_yield()}",
         f"id switches per 100 tracks: {total['id_switches_per_100']:.2f} (goal <= 1) {ok('id_switches_per_100<=1')}",
         f"tracking (motmetrics): IDF1 {total['idf1']:.3f} (goal >= 0.95) {ok('idf1>=0.95')}, MOTA {total['mota']:.3f}, "
         f"id switches {total['id_switches']}",

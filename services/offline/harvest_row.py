@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from services.offline.harvest_count import count_errors, count_ids_by_apple
 from services.offline.harvest_log import Listener, TreeLog
 from services.offline.harvest_mot import mot_accumulator, mot_scores
 from services.offline.harvest_scoring import score_tree, summarise, truth_sets
@@ -111,15 +112,27 @@ def _row_figures(rows: list[dict], logs: list) -> dict:
     countable_seen: set[int] = set()
     reach: set[int] = set()
     apples: set[int] = set()
+    new_countable: list[set[int]] = []
+    every_apple: dict = {}
     for row, (log, lo, hi) in zip(rows, logs):
         a, _, countable, reachable = truth_sets(log, lo, hi)
+        every_apple.update(a)
         row["countable_at_station"] = row["countable"]
-        row["countable"] = len(countable - countable_seen)  # new to the row here
+        new_countable.append(countable - countable_seen)
+        row["countable"] = len(new_countable[-1])  # new to the row here
         countable_seen |= countable
         reach |= reachable
         row["seen_from_an_earlier_station"] = len(set(a) & apples)
         apples |= set(a)
     merged = _merge([lg for lg, _, _ in logs])
+    # The count against the truth over the whole row (a fruit seen from two stations is one count id),
+    # and per station the count ids first heard there against the apples first countable there.
+    apple_of, first_frame = count_ids_by_apple(merged, every_apple)
+    for row, (log, _, _), countable in zip(rows, logs, new_countable):
+        frames = set(log.tracks)
+        row["count_errors"] = count_errors(
+            {cid: a for cid, a in apple_of.items() if first_frame[cid] in frames}, countable
+        )
     mot = mot_scores({"row": mot_accumulator(merged)})["row"]
     counted = merged.n_counted
     picked = sum(r["picked"] for r in rows)
@@ -128,6 +141,7 @@ def _row_figures(rows: list[dict], logs: list) -> dict:
         "apples": len(apples),
         "countable": len(countable_seen),
         "counted": counted,
+        "count_errors": count_errors(apple_of, countable_seen),
         "yield_count_error": abs(counted - len(countable_seen)) / len(countable_seen)
         if countable_seen
         else 0.0,
@@ -145,7 +159,15 @@ def summarise_row(rows: list[dict], frames: list[dict], row_fig: dict, condition
     total = summarise(rows, None, condition)
     total["per_row"] = row_fig
     # Counted once per row: these replace the per-station sums.
-    for key in ("apples", "countable", "counted", "yield_count_error", "reachable", "share_picked"):
+    for key in (
+        "apples",
+        "countable",
+        "counted",
+        "count_errors",
+        "yield_count_error",
+        "reachable",
+        "share_picked",
+    ):
         total[key] = row_fig[key]
     total["idf1"], total["id_switches"], total["mota"] = (
         row_fig["idf1"],

@@ -6,6 +6,7 @@ from collections import Counter
 
 import numpy as np
 
+from services.offline.harvest_count import count_errors, count_ids_by_apple
 from services.offline.harvest_log import (
     COUNTABLE_FRACTION,
     GOAL_SUCCESS,
@@ -342,6 +343,8 @@ def score_tree(
         "double_attempts": double,
         "double_detail": doubles,
         "counted": int(log.n_counted),
+        # The count against the truth: over- and under-count apart (harvest_count).
+        "count_errors": count_errors(count_ids_by_apple(log, apples)[0], countable),
         "tracks": n_tracks,
         "unmatched_tracks": len(all_ids - matched_ids),
         "id_switches": mot["id_switches"],
@@ -382,7 +385,9 @@ def summarise(per_tree: list[dict], mot_overall: dict | None = None, condition: 
     missed: Counter = Counter()
     countable_stage: Counter = Counter()
     left: Counter = Counter()
+    count_err: Counter = Counter()
     for t in per_tree:
+        count_err.update(t.get("count_errors", {}))
         left.update(t.get("left_by_reason", {}))
         failed.update(t["failed_by_reason"])
         missed.update(t["missed_by_stage"])
@@ -419,6 +424,7 @@ def summarise(per_tree: list[dict], mot_overall: dict | None = None, condition: 
         "missed_by_stage": dict(missed),
         "left_by_reason": dict(left),
         "countable_by_stage": dict(countable_stage),
+        "count_errors": dict(count_err),
         "min_share_picked_per_tree": min(
             (t["picked"] / t["reachable"] for t in per_tree if t["reachable"]), default=0.0
         ),

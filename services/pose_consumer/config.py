@@ -88,7 +88,9 @@ class TrackingConfig:
     # Processed frames a fruit may go unseen (occlusion, a missed detection) before its track ends: the
     # base frame is fixed and fruit do not move, so a long memory costs nothing and avoids new ids.
     max_missed: int = 60
-    confirm_hits: int = 2  # frames a fruit must be seen in to get a fruit id and be counted
+    confirm_hits: int = 2  # frames a fruit must be seen in to get a fruit id (to be picked)
+    # Frames a fruit must be seen in to be counted (the yield, from every view: tracking.py).
+    count_hits: int = 2
     min_radius_m: float = 0.015  # spheres outside these bounds are not fruit (not tracked, not counted)
     max_radius_m: float = 0.08
 

@@ -40,7 +40,7 @@ class PoseConsumer(Service):
         self.book = TargetBook(cfg.checks, cfg.max_queue, cfg.checks.max_attempts, cfg.arm, self.occupancy)
         self._blocked_counted = 0
         tc = cfg.tracking
-        self.tracker = FruitTracker(tc.gate_m, tc.max_missed, tc.confirm_hits)
+        self.tracker = FruitTracker(tc.gate_m, tc.max_missed, tc.confirm_hits, count_hits=tc.count_hits)
         self.pipeline.arm_picks.labels("succeeded")  # exported from the start: picks per minute reads 0
         self._lock = threading.Lock()
         # (command_id, target_id, give-up monotonic s): accept_timeout_s after sending, then the arm's own
@@ -166,12 +166,18 @@ class PoseConsumer(Service):
             header=m.reply_header(msg.header, m.FruitTracks.SCHEMA, trail=[]),
             fruits=[
                 m.TrackedFruit(
-                    detection_index=msg.grasps[row].detection_index, fruit_id=int(fid), position_m=c
+                    detection_index=msg.grasps[row].detection_index,
+                    fruit_id=int(fid),
+                    position_m=c,
+                    count_id=int(cid),
                 )
                 # the fruit's filtered centre (its track's state), not this frame's fit
-                for row, fid, c in zip(rows, ids, self.tracker.last_positions_m)
+                for row, fid, c, cid in zip(
+                    rows, ids, self.tracker.last_positions_m, self.tracker.last_count_ids
+                )
             ],
             n_counted=self.tracker.n_counted,
+            merged_count_ids=list(self.tracker.merged_count_ids),
         )
         return fruit_ids, poses, tracks
 

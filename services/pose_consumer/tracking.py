@@ -24,9 +24,18 @@ Per frame:
    ``tentative_max_missed``.
 
 A track is confirmed once seen in ``confirm_hits`` frames: only then does it get its fruit id (ids
-are 1, 2, ... in order of confirmation) and count towards ``n_counted``, the yield estimate. A
-tentative track's detections get id 0 (not a fruit yet). ``n_counted`` is confirmed fruit, ended ones
-included, less those merged into another confirmed fruit.
+are 1, 2, ... in order of confirmation), the id the arm is sent to. A tentative track's detections get
+fruit id 0 (not a fruit to pick yet).
+
+The yield count is made from every view, confirmed or not: a track counts once seen in
+``count_hits`` frames and gets a count id (``last_count_ids``), whether or not it is ever confirmed
+(a fruit seen in a frame or two and lost is a fruit). A fruit counts once:
+- two tracks the merge step folds into one keep the survivor's count id; the other's is retired
+  (``merged_count_ids``, this frame's) and ``n_counted`` goes down by one;
+- a counted track that ends is remembered (``ended``); a track that comes to count near one (the
+  merge rule above) is that fruit re-found, after a gap or from the next station: it takes its count
+  id and is not counted again.
+A double detection (id 0 above) never counts. ``n_counted`` is the count ids given, less the retired.
 """
 
 from __future__ import annotations
@@ -50,6 +59,7 @@ class Track:
     P: np.ndarray  # (3, 3) covariance
     radius_m: float
     fruit_id: int = 0  # 0 while tentative
+    count_id: int = 0  # the yield count's fruit: 0 until seen in count_hits frames
     hits: int = 1
     missed: int = 0
     frames: set[int] = field(default_factory=set)  # frame indices it was seen in
@@ -70,7 +80,8 @@ class FruitTracker:
     # it: about 2.5 cm for a good fit, wider for a fit whose radius is off).
     gate_m: float = 0.08
     max_missed: int = 60  # frames a confirmed fruit may go unseen before its track ends
-    confirm_hits: int = 2  # frames a fruit must be seen in to get an id and be counted
+    confirm_hits: int = 2  # frames a fruit must be seen in to get an id (to be picked)
+    count_hits: int = 2  # frames a fruit must be seen in to be counted (the yield; a one-off is no fruit)
     gate_chi2: float = CHI2_3DOF_99
     meas_sigma_m: float = 0.006  # a good fit's centre error (per axis)
     radius_error_gain: float = 1.5  # extra centre sigma per metre of fitted-radius error
@@ -88,10 +99,14 @@ class FruitTracker:
     tracks: list[Track] = field(default_factory=list)
     n_counted: int = 0
     merged: int = 0  # merges done (diagnostics)
+    ended: list[Track] = field(default_factory=list)  # counted tracks that ended: re-found, not recounted
+    merged_count_ids: list[int] = field(default_factory=list)  # retired by this update's merges
+    _next_count: int = 1
     frame_index: int = 0
     _next_key: int = 1
     _next_id: int = 1
     last_positions_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    last_count_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
     # -- the measurement model -----------------------------------------------------------------------
     def _sigma(self, r_fit: float, r_ref: float) -> float:
@@ -101,7 +116,31 @@ class FruitTracker:
         if not tr.confirmed and tr.hits >= self.confirm_hits:
             tr.fruit_id = self._next_id
             self._next_id += 1
-            self.n_counted += 1
+        if not tr.count_id and tr.hits >= self.count_hits:
+            self._count(tr)
+
+    def _same_fruit(self, a: Track, b: Track) -> bool:
+        """The merge rule for two tracks never seen together: centres closer than ``merge_fraction`` of
+        the radii summed, or inside each other's gate."""
+        diff = a.x - b.x
+        if np.linalg.norm(diff) < self.merge_fraction * (a.radius_m + b.radius_m):
+            return True
+        return (
+            np.linalg.norm(diff) <= self.gate_m
+            and float(diff @ np.linalg.solve(a.P + b.P, diff)) <= self.gate_chi2
+        )
+
+    def _count(self, tr: Track) -> None:
+        """``tr`` is seen often enough to count: a fruit counted before and ended (re-found), else new."""
+        near = [e for e in self.ended if self._same_fruit(tr, e)]
+        if near:
+            old = min(near, key=lambda e: float(np.linalg.norm(e.x - tr.x)))
+            self.ended.remove(old)
+            tr.count_id = old.count_id
+            return
+        tr.count_id = self._next_count
+        self._next_count += 1
+        self.n_counted += 1
 
     def update(self, positions_m: np.ndarray, radii_m: np.ndarray | None = None) -> np.ndarray:
         """Fruit ids (N,) int64 of this frame's sphere centres (N, 3) float64 base frame and radii (N,)
@@ -116,6 +155,7 @@ class FruitTracker:
         )
         frame = self.frame_index
         self.frame_index += 1
+        self.merged_count_ids = []
         Q = self.process_sigma_m**2 * np.eye(3)
         for tr in self.tracks:
             tr.P = tr.P + Q
@@ -180,20 +220,26 @@ class FruitTracker:
 
         survivor = self._merge()
         out_tracks = [survivor.get(id(self.tracks[i]), self.tracks[i]) if i >= 0 else None for i in track_of]
-        self.tracks = [
-            tr
-            for tr in self.tracks
-            if id(tr) not in survivor
-            and tr.missed <= (self.max_missed if tr.confirmed else self.tentative_max_missed)
-        ]
+        live = []
+        for tr in self.tracks:
+            if id(tr) in survivor:
+                continue
+            if tr.missed <= (self.max_missed if tr.confirmed else self.tentative_max_missed):
+                live.append(tr)
+            elif tr.count_id:
+                self.ended.append(tr)  # counted: a later track here is this fruit again
+        self.tracks = live
         ids = np.zeros(n, np.int64)
+        count_ids = np.zeros(n, np.int64)
         pos = p.copy()
         for j, tr in enumerate(out_tracks):
             if tr is not None and not duplicate[j]:
                 ids[j] = tr.fruit_id
+                count_ids[j] = tr.count_id
                 if tr.confirmed:
                     pos[j] = tr.x
         self.last_positions_m = pos
+        self.last_count_ids = count_ids
         return ids
 
     def _merge(self) -> dict[int, Track]:
@@ -244,8 +290,11 @@ class FruitTracker:
         keep.frames |= gone.frames
         keep.radii.extend(gone.radii)
         keep.radius_m = float(np.median(keep.radii))
-        if gone.confirmed:
+        if gone.count_id and keep.count_id:
             self.n_counted -= 1  # the same fruit was counted twice
+            self.merged_count_ids.append(gone.count_id)
+        elif gone.count_id:
+            keep.count_id = gone.count_id
         self.merged += 1
         self._confirm(keep)
 
