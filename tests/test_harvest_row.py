@@ -65,3 +65,31 @@ def test_row_settings_cover_the_row_with_the_workspace():
     assert (
         any(f"{hi}" in s for s in sets["pose_consumer"]) and sets["pose_consumer"] == sets["arm_controller"]
     )
+
+
+def test_the_arms_home_moves_with_the_platform_so_a_pick_costs_the_same_at_every_station():
+    """The arm's base rides on the platform: at station k its home is shifted k spacings along the row,
+    and the same pick relative to the platform takes the same time as at station 0."""
+    from argparse import Namespace
+
+    from services.arm_controller.config import ArmControllerConfig
+    from services.offline.harvest_row import station_arm_sets
+    from services.runtime.config import load_config, parse_set_options
+    from services.runtime.gripper import pick_duration_s
+
+    args = Namespace(row=4, row_spacing_m=0.7, seed=100)
+    T = np.eye(4)
+    T[:3, 3] = [0.9, 0.1, 1.2]
+    base = pick_duration_s(T, 0.04, ArmControllerConfig().spec)
+    for k in range(4):
+        sets = station_arm_sets(k, args)
+        cfg = load_config(ArmControllerConfig, None, parse_set_options(sets))  # as the service parses them
+        assert abs(cfg.spec.home_xyz_m[1] - ArmControllerConfig().spec.home_xyz_m[1] - k * 0.7) < 1e-9
+        assert cfg.sim.seed == 100 + k
+        Tk = T.copy()
+        Tk[1, 3] += k * 0.7
+        assert abs(pick_duration_s(Tk, 0.04, cfg.spec) - base) < 1e-9
+    # Without the shift, station 3's pick pays the free move back along the row.
+    T3 = T.copy()
+    T3[1, 3] += 2.1
+    assert pick_duration_s(T3, 0.04, ArmControllerConfig().spec) > base + 10

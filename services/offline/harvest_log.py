@@ -35,6 +35,8 @@ class TreeLog:
     commands: list[tuple[float, object]] = field(default_factory=list)  # (monotonic s, ArmCommand)
     statuses: list[tuple[float, object]] = field(default_factory=list)  # (monotonic s, terminal ArmStatus)
     n_counted: int = 0
+    t_start: float = 0.0  # monotonic s the station started watching, and when it moved on
+    t_end: float = 0.0
     payload_bytes: dict[str, list[int]] = field(default_factory=dict)  # topic -> each message's size
     lock: threading.Lock = field(default_factory=threading.Lock)
 

@@ -28,7 +28,8 @@ def station_line(row: dict, frames: dict) -> str:
         f"tree {row['tree']}: {row['picked']}/{row['reachable']} reachable picked, {row['attempts']} attempts, "
         f"ended by {row.get('ended_by', '?')} after {row['elapsed_s']:.0f} s; left {sum(left.values())} "
         f"reachable ({why}); frames processed {frames.get('processed', 0)}, dropped {frames.get('dropped', 0)}; "
-        f"yield {count_line(row['counted'], row['countable'], row.get('count_errors', {}))}"
+        f"yield {count_line(row['counted'], row['countable'], row.get('count_errors', {}))}; "
+        f"wall s by use {row.get('wall_by_use', {})}"
     )
 
 

@@ -6,7 +6,9 @@ y = k * spacing along the row; each station's tree keeps its own slice of the ro
 neighbouring slices too (orchard_sim.row), so fruit near an edge is seen from two stations and must be
 counted once. The base frame is the row's (the simulated platform's odometry is exact): the pose
 consumer's and the arm's workspace boxes cover the row, and an apple is reachable at station k when its
-grasp lies in the box shifted to that station.
+grasp lies in the box shifted to that station. The arm's base rides on the platform: between stations
+the arm controller is restarted with its home shifted along the row (``station_arm_sets``), so a pick
+at station k costs what the same pick costs at station 0.
 
 Per station: the figures of ``score_tree`` (``counted``: fruits the tracker added while there;
 ``countable``: apples countable there that no earlier station could count). Per row: apples counted
@@ -14,6 +16,8 @@ once (unions of the stations' truth), the tracker's final count, one tracking sc
 """
 
 from __future__ import annotations
+
+import time
 
 import numpy as np
 
@@ -39,6 +43,34 @@ def row_sets(args, workspace) -> dict[str, list[str]]:
         "pose_consumer": [f"workspace.max_xyz_m={hi}"],
         "arm_controller": [f"workspace.max_xyz_m={hi}"],
     }
+
+
+def station_arm_sets(k: int, args, spec=None) -> list[str]:
+    """The arm controller's settings at station ``k``: its base rides on the platform, so its home (where
+    each pick starts and ends, ``ArmSpec.home_xyz_m``) moves along the row with the camera; the detach
+    draws are station k's, as ``run_tree``'s."""
+    from services.runtime.gripper import ArmSpec
+
+    home = list((spec or ArmSpec()).home_xyz_m)
+    home[1] += k * args.row_spacing_m
+    return [f"spec.home_xyz_m={[round(float(v), 6) for v in home]}", f"sim.seed={args.seed + k}"]
+
+
+def _move_arm(pipe, obs, log: TreeLog, k: int, args) -> None:
+    """The platform moved to station ``k``: restart the arm controller with its home there, once no
+    pick is in flight (the pose consumer, its tracker and map, runs through)."""
+    from services.launcher.pipeline import wait_live
+    from services.offline.harvest_station import wait_arm_idle
+
+    wait_arm_idle(log, timeout_s=60.0)
+    arm = next(p for p in pipe.procs if p.service == "arm_controller")
+    arm.proc.terminate()
+    arm.proc.wait(10)
+    deadline = time.monotonic() + 10
+    while obs.live.get("arm_controller", 0) > 0 and time.monotonic() < deadline:
+        time.sleep(0.1)  # its liveliness token gone: the new life's is the one waited for
+    pipe.respawn(arm, station_arm_sets(k, args))
+    wait_live(pipe, obs, {"arm_controller": 1}, timeout_s=60.0)
 
 
 def _station_box(workspace, k: int, spacing_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -88,6 +120,8 @@ def run_row(args, workspace) -> tuple[list[dict], list[dict], dict]:
             lo, hi = _station_box(workspace, k, args.row_spacing_m)
             elapsed_s, why = watch_station(pipe, log, args, lo, hi, f"station {k}")
             fr = drain_frames(pipe, obs, log)
+            if k + 1 < args.row:
+                _move_arm(pipe, obs, log, k + 1, args)
             listener.close()
             next_id = max(next_id, fr["published"])
             seen = {a.apple_id for t in log.truths.values() for a in t.apples}

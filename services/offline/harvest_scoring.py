@@ -308,6 +308,29 @@ def apple_outcomes(
     return out
 
 
+def wall_by_use(log: TreeLog) -> dict[str, float]:
+    """Where a station's wall time went: the arm moving (a command out to its status), waiting for the
+    first pick, waiting between picks (the pose consumer had none ready), and the idle tail after the
+    last pick until the station moved on (``--idle-s``); and the longest wait that a pick still ended."""
+    if not log.t_end:
+        return {}
+    with log.lock:
+        status_t = {s.command_id: t for t, s in log.statuses}
+        spans = sorted((t, status_t.get(c.command_id, log.t_end)) for t, c in log.commands)
+    busy = sum(min(b, log.t_end) - a for a, b in spans)
+    first = spans[0][0] - log.t_start if spans else log.t_end - log.t_start
+    tail = log.t_end - max((b for _, b in spans), default=log.t_start) if spans else 0.0
+    gaps = [spans[i + 1][0] - spans[i][1] for i in range(len(spans) - 1)]
+    return {
+        "wall_s": round(log.t_end - log.t_start, 1),
+        "arm_busy_s": round(busy, 1),
+        "before_first_pick_s": round(first, 1),
+        "between_picks_s": round(sum(g for g in gaps if g > 0), 1),
+        "idle_tail_s": round(max(tail, 0.0), 1),
+        "longest_wait_before_a_pick_s": round(max(gaps, default=0.0), 1),
+    }
+
+
 def score_tree(
     log: TreeLog, workspace_min_m, workspace_max_m, elapsed_s: float, ended_by: str = "time"
 ) -> dict:
@@ -363,6 +386,7 @@ def score_tree(
             "detected_not_confirmed": len((countable & detected) - set(ids_of)),
         },
         "elapsed_s": elapsed_s,
+        "wall_by_use": wall_by_use(log),
         "attempts_by_visibility": attempts_by_visibility(attempt_detail),
         "attempt_detail": attempt_detail,
         # Mean and largest message per frame on each topic after recognition (bytes on the bus).

@@ -59,6 +59,18 @@ def _idle_s(log: TreeLog, t0: float) -> float:
     return time.monotonic() - last
 
 
+def wait_arm_idle(log: TreeLog, timeout_s: float) -> bool:
+    """Wait until no pick command of ``log`` is unresolved -> True, False after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with log.lock:
+            resolved = {s.command_id for _, s in log.statuses}
+            if all(c.command_id in resolved for _, c in log.commands):
+                return True
+        time.sleep(0.2)
+    return False
+
+
 def station_options(k: int, args):
     """The pipeline of station ``k``: every service as its own process, the camera in tree mode."""
     from services.launcher.ports import free_port
@@ -98,6 +110,7 @@ def watch_station(pipe, log: TreeLog, args, lo, hi, desc: str) -> tuple[float, s
     from tqdm import tqdm
 
     t0 = time.monotonic()
+    log.t_start = t0
     bar = tqdm(total=int(args.seconds), desc=desc, unit="s", leave=False, disable=not sys.stderr.isatty())
     why = "time"
     while time.monotonic() - t0 < args.seconds:
@@ -118,7 +131,8 @@ def watch_station(pipe, log: TreeLog, args, lo, hi, desc: str) -> tuple[float, s
             why = "idle"  # nothing sent for a while and nothing in flight: the robot is done with this tree
             break
     bar.close()
-    return time.monotonic() - t0, why
+    log.t_end = time.monotonic()
+    return log.t_end - t0, why
 
 
 def drain_frames(pipe, obs, log: TreeLog) -> dict:
