@@ -127,8 +127,11 @@ def test_score_tree():
 def test_the_picture_draws_every_station_and_the_summary(tmp_path):
     import cv2
 
-    from services.offline.harvest_picture import PANEL_W, harvest_picture
+    from services.offline.harvest_picture import PANEL_H, PANEL_W, harvest_picture, round_ticks
 
+    # Ticks at round multiples of 0.2 m whatever the station's offset (station 1 of a 0.7 m row).
+    assert round_ticks(0.1, 1.3) == [0.2, 0.4, 0.6, 0.8, 1.0, 1.2]
+    assert round_ticks(-0.6, 0.6) == [-0.6, -0.4, -0.2, 0.0, 0.2, 0.4, 0.6]
     rows = [
         {
             "tree": k,
@@ -150,13 +153,22 @@ def test_the_picture_draws_every_station_and_the_summary(tmp_path):
         "attempts": 4,
         "counted": 4,
         "countable": 4,
+        "yield_count_error": 0.0,
+        "count_errors": {"over": 1, "under": 1},
         "seconds_per_fruit": 12.0,
-        "failed_by_reason": {"collision": 2},
+        # Many reasons: the summary grows the picture, never runs off its bottom.
+        "failed_by_reason": {f"reason_{i}": 1 for i in range(12)},
+        "left_by_reason": {"not_sent": 2, "blocked": 1},
     }
     path = tmp_path / "h.png"
     harvest_picture(rows, total, path, spacing_m=0.7)
     img = cv2.imread(str(path))
-    assert img.shape[1] == 2 * PANEL_W + 360
+    assert img.shape[1] >= 2 * PANEL_W + 360 and img.shape[0] > PANEL_H
+    side = img[:, 2 * PANEL_W :]
+    ink_rows = np.flatnonzero((side < 128).all(axis=2).any(axis=1))
+    assert ink_rows.max() < img.shape[0] - 5  # the last line is drawn whole
+    ink_cols = np.flatnonzero((side < 128).all(axis=2).any(axis=0))
+    assert ink_cols.max() < side.shape[1] - 5  # and nothing runs off the right
     # The picked apple of station 1 is drawn green at its place (y = 0.7 is that panel's middle).
     green = np.all(np.abs(img[:, PANEL_W : 2 * PANEL_W].astype(int) - (60, 170, 60)) < 10, axis=2)
     assert green.sum() > 100

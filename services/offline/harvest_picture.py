@@ -29,6 +29,12 @@ def _text(img, s: str, xy, scale=0.42, bgr=(0, 0, 0), thick=1) -> None:
     cv2.putText(img, s, (int(xy[0]), int(xy[1])), FONT, scale, bgr, thick, cv2.LINE_AA)
 
 
+def round_ticks(lo: float, hi: float, step: float = 0.2) -> list[float]:
+    """The multiples of ``step`` in [lo, hi] (0.2, 0.4, ...: never 0.3 / 1.1 from a station's offset)."""
+    k0, k1 = int(np.ceil(lo / step - 1e-9)), int(np.floor(hi / step + 1e-9))
+    return [round(k * step, 6) + 0.0 for k in range(k0, k1 + 1)]
+
+
 def _panel(row: dict, y0_m: float) -> np.ndarray:
     """One station as seen from the robot (base +y to the left), apples to scale."""
     import cv2
@@ -41,10 +47,10 @@ def _panel(row: dict, y0_m: float) -> np.ndarray:
         return (MARGIN + (y0_m + WINDOW_Y_M - y) * px_per_m, PANEL_H - MARGIN - (z - Z_LO_M) * px_per_m)
 
     cv2.rectangle(img, (MARGIN, MARGIN), (PANEL_W - MARGIN, PANEL_H - MARGIN), (0, 0, 0), 1)
-    for k in range(-3, 4):  # round ticks: every 0.2 m
-        x, _ = at(y0_m + 0.2 * k, Z_LO_M)
+    for y in round_ticks(y0_m - WINDOW_Y_M, y0_m + WINDOW_Y_M):
+        x, _ = at(y, Z_LO_M)
         cv2.line(img, (int(x), PANEL_H - MARGIN), (int(x), PANEL_H - MARGIN + 5), (0, 0, 0), 1)
-        _text(img, f"{y0_m + 0.2 * k:.1f}", (x - 12, PANEL_H - MARGIN + 18), 0.36)
+        _text(img, f"{y:.1f}", (x - 12, PANEL_H - MARGIN + 18), 0.36)
     for z in np.arange(0.6, Z_HI_M + 1e-9, 0.2):
         _, yy = at(y0_m, z)
         cv2.line(img, (MARGIN - 5, int(yy)), (MARGIN, int(yy)), (0, 0, 0), 1)
@@ -70,11 +76,33 @@ def _panel(row: dict, y0_m: float) -> np.ndarray:
     return img
 
 
+def summary_lines(total: dict) -> list[str]:
+    """The run's summary beside the panels (per row on a row run: each apple once)."""
+    err = total.get("count_errors", {})
+    left = total.get("left_by_reason", {})
+    return [
+        f"reachable apples picked: {total['picked']}/{total['reachable']} ({total['share_picked']:.0%})",
+        f"success per attempt: {total['pick_success_rate']:.0%} of {total['attempts']}",
+        f"yield: {total['counted']} counted, {total['countable']} countable",
+        f"  error {total['yield_count_error']:.1%} (over {err.get('over', 0)}, under {err.get('under', 0)})",
+        "  Stein et al. 1.4 %, MangoYOLO+Kalman 2.6 %",
+        f"seconds per fruit (UR timing): {total['seconds_per_fruit']:.1f}",
+        f"reachable left: {sum(left.values())}",
+        *[f"  {k.replace('_', ' ')}: {v}" for k, v in sorted(left.items()) if v],
+        f"failed picks: {sum(total['failed_by_reason'].values())}",
+        *[f"  {k}: {v}" for k, v in sorted(total["failed_by_reason"].items())],
+    ]
+
+
 def _legend_and_summary(total: dict, height: int) -> np.ndarray:
-    width = 360
-    img = np.full((height, width, 3), 255, np.uint8)
+    """The legend and the summary, as tall as they need (never cut)."""
     import cv2
 
+    lines = summary_lines(total)
+    longest = max(cv2.getTextSize(t, FONT, 0.42, 1)[0][0] for t in lines)
+    width = max(360, 10 + longest + 20)  # never cut on the right either
+    height = max(height, 30 + 24 * len(OUTCOME_BGR) + 36 + 22 * len(lines) + 10)
+    img = np.full((height, width, 3), 255, np.uint8)
     y = 30
     _text(img, "every apple, by what became of it", (10, y), 0.45, thick=1)
     for name, bgr in OUTCOME_BGR.items():
@@ -83,13 +111,6 @@ def _legend_and_summary(total: dict, height: int) -> np.ndarray:
         cv2.circle(img, (22, y - 5), 8, (90, 90, 90), 1, cv2.LINE_AA)
         _text(img, name.replace("_", " "), (40, y), 0.42)
     y += 36
-    lines = [
-        f"reachable apples picked: {total['picked']}/{total['reachable']} ({total['share_picked']:.0%})",
-        f"success per attempt: {total['pick_success_rate']:.0%} of {total['attempts']}",
-        f"yield: {total['counted']} counted, {total['countable']} countable",
-        f"seconds per fruit (UR timing): {total['seconds_per_fruit']:.1f}",
-        f"failed picks: {sum(total['failed_by_reason'].values())}",
-    ] + [f"  {k}: {v}" for k, v in sorted(total["failed_by_reason"].items())]
     for s in lines:
         _text(img, s, (10, y), 0.42)
         y += 22
