@@ -491,3 +491,36 @@ def test_the_count_is_scored_over_and_under_apart():
     assert apple_of == {1: 1, 2: 1, 3: None} and first == {1: 0, 3: 0, 2: 1, 4: 1}
     err = count_errors(apple_of, {1, 2})
     assert err["under"] == 1 and err["over_double"] == 1 and err["over_no_apple"] == 1 and err["over"] == 2
+
+
+def test_a_station_whose_arm_has_nothing_left_need_not_wait_the_idle_time():
+    """Every tracked fruit in the box picked, given up or blocked: nothing left; a fruit tracked and
+    neither tried nor blocked (it may still become steady) keeps the station waiting."""
+    from types import SimpleNamespace
+
+    from services.offline.harvest_log import TreeLog
+    from services.offline.harvest_station import arm_has_nothing_left
+
+    lo, hi = np.array([0.2, -0.9, 0.1]), np.array([1.8, 0.9, 2.0])
+
+    def log_with(statuses, blocked=()):
+        log = TreeLog()
+        fruits = [
+            SimpleNamespace(fruit_id=1, position_m=np.array([1.0, 0.0, 1.0])),
+            SimpleNamespace(fruit_id=2, position_m=np.array([1.0, 0.2, 1.0])),
+            SimpleNamespace(fruit_id=3, position_m=np.array([1.0, 1.5, 1.0])),  # the next station's
+        ]
+        for fid in range(8):
+            log.tracks[fid] = SimpleNamespace(fruits=fruits, blocked_ids=list(blocked))
+        for k, (target, state, reason) in enumerate(statuses):
+            log.commands.append((0.0, SimpleNamespace(command_id=k, target_id=target)))
+            log.statuses.append((0.0, SimpleNamespace(command_id=k, state=state, reason=reason)))
+        return log
+
+    picked_1 = [(1, "succeeded", "")]
+    assert not arm_has_nothing_left(log_with(picked_1), lo, hi)
+    assert arm_has_nothing_left(log_with(picked_1, blocked=[2]), lo, hi)
+    assert arm_has_nothing_left(log_with([*picked_1, (2, "failed", "no_fruit")]), lo, hi)
+    assert not arm_has_nothing_left(log_with([*picked_1, (2, "failed", "collision")]), lo, hi)
+    failed_3x = [*picked_1, *[(2, "failed", "collision")] * 3]
+    assert arm_has_nothing_left(log_with(failed_3x), lo, hi)

@@ -16,7 +16,8 @@ front of most); ``--scene frame`` the benchmark frame's 5-7 apples. ``--conditio
 Table 5 conditions (depth noise, outliers, dense clutter, all combined); ``all`` runs each in turn.
 It listens on the bus like an operator (sim/truth, fruit/tracks, arm/command, arm/status, and the
 frame ledger) and ends a station once no reachable, visible apple is left and the arm is idle, or when
-no pick was sent for ``--idle-s`` seconds (the robot would move on); S (default 600) is a cap that
+no pick was sent for ``--idle-s`` seconds (the robot would move on), or for ``--idle-grace-s`` when no
+fruit the pose consumer tracks there is left to send (each picked, given up or blocked); S (default 600) is a cap that
 should not bind. The simulated arm sleeps ``--time-scale`` (default 0.25) of each pick; the durations
 it reports stay the shipped UR timing (services.runtime.gripper.ArmSpec). Each station prints how many
 reachable apples it left when it moved on and why (``left_by_reason``: ``time``, ``blocked``,
@@ -172,6 +173,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="a station also ends when no pick was sent for this long and none is in flight (default 20)",
     )
     p.add_argument(
+        "--idle-grace-s",
+        type=float,
+        default=4.0,
+        help="... or for this long when no fruit the pose consumer tracks there is left to send: every one "
+        "picked, given up or blocked (default 4)",
+    )
+    p.add_argument(
         "--set",
         action="append",
         default=[],
@@ -257,6 +265,7 @@ def _config(args: argparse.Namespace) -> dict:
         "time_scale": args.time_scale,
         "max_age_s": args.max_age_s,
         "idle_s": args.idle_s,
+        "idle_grace_s": args.idle_grace_s,
         "sets": args.set,
         "visible_fraction": VISIBLE_FRACTION,
         "countable_fraction": COUNTABLE_FRACTION,

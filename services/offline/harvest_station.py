@@ -59,6 +59,38 @@ def _idle_s(log: TreeLog, t0: float) -> float:
     return time.monotonic() - last
 
 
+def arm_has_nothing_left(
+    log: TreeLog, lo, hi, recent_frames: int = 8, max_attempts: int = 3, no_retry=("no_fruit",)
+) -> bool:
+    """No fruit the pose consumer could still send: every fruit id of its last frames' tracks inside the
+    station's box is picked, given up (``max_attempts`` picks, or one failed by a ``no_retry`` reason, as
+    ``pose_consumer.checks``) or named blocked. A fruit tracked but not yet steady keeps it waiting."""
+    with log.lock:
+        fids = sorted(log.tracks)[-recent_frames:]
+        if len(fids) < recent_frames:
+            return False
+        target_of = {c.command_id: c.target_id for _, c in log.commands}
+        outcomes: dict[int, list] = {}
+        for _, st in log.statuses:
+            if st.command_id in target_of and st.state in ("succeeded", "failed"):
+                outcomes.setdefault(target_of[st.command_id], []).append(st)
+        blocked = set(log.tracks[fids[-1]].blocked_ids)
+        live = {
+            f.fruit_id
+            for fid in fids
+            for f in log.tracks[fid].fruits
+            if f.fruit_id
+            and np.all(np.asarray(f.position_m) >= lo)
+            and np.all(np.asarray(f.position_m) <= hi)
+        }
+    for fruit_id in live - blocked:
+        sts = outcomes.get(fruit_id, [])
+        done = any(s.state == "succeeded" for s in sts) or len(sts) >= max_attempts
+        if not done and not any(s.reason in no_retry for s in sts):
+            return False
+    return True
+
+
 def wait_arm_idle(log: TreeLog, timeout_s: float) -> bool:
     """Wait until no pick command of ``log`` is unresolved -> True, False after ``timeout_s``."""
     deadline = time.monotonic() + timeout_s
@@ -127,8 +159,13 @@ def watch_station(pipe, log: TreeLog, args, lo, hi, desc: str) -> tuple[float, s
         if time.monotonic() - t0 > 10 and _done(log, lo, hi):
             why = "done"
             break
-        if _idle_s(log, t0) > args.idle_s:
+        idle_s = _idle_s(log, t0)
+        if idle_s > args.idle_s:
             why = "idle"  # nothing sent for a while and nothing in flight: the robot is done with this tree
+            break
+        # Nothing left the arm could be sent: waiting the full --idle-s is waste.
+        if idle_s > getattr(args, "idle_grace_s", args.idle_s) and arm_has_nothing_left(log, lo, hi):
+            why = "idle"
             break
     bar.close()
     log.t_end = time.monotonic()
