@@ -60,16 +60,27 @@ def count_ids_by_apple(log, apples: dict) -> tuple[dict[int, int | None], dict[i
     return live, first
 
 
-def count_errors(apple_of: dict[int, int | None], countable: set[int]) -> dict[str, int]:
-    """Over- and under-count of the count ids ``apple_of`` against the ``countable`` apples."""
+def count_errors(
+    apple_of: dict[int, int | None],
+    countable: set[int],
+    covered: set[int] | None = None,
+    countable_any: set[int] | None = None,
+) -> dict[str, int]:
+    """Over- and under-count of the count ids ``apple_of`` against the ``countable`` apples. One station
+    of a row: ``apple_of`` its new count ids, ``countable`` its new countable apples, ``covered`` the
+    apples any count id of the row landed on (one counted from the station before is not under here),
+    ``countable_any`` the row's countable apples (one countable before is not over here).
+    """
     per_apple = Counter(a for a in apple_of.values() if a is not None)
+    covered = set(per_apple) if covered is None else covered
+    countable_any = countable if countable_any is None else countable_any
     out = {
         "count_ids": len(apple_of),
         "counted_right": len(set(per_apple) & countable),
-        "under": len(countable - set(per_apple)),
-        "over_double": sum(n - 1 for a, n in per_apple.items() if a in countable),
+        "under": len(countable - covered),
+        "over_double": sum(n - 1 for a, n in per_apple.items() if a in countable_any),
         "over_no_apple": sum(1 for a in apple_of.values() if a is None),
-        "over_not_countable": sum(n for a, n in per_apple.items() if a not in countable),
+        "over_not_countable": sum(n for a, n in per_apple.items() if a not in countable_any),
     }
     out["over"] = out["over_double"] + out["over_no_apple"] + out["over_not_countable"]
     return out

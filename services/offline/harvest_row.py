@@ -59,7 +59,6 @@ def station_arm_sets(k: int, args, spec=None) -> list[str]:
 def _move_arm(pipe, obs, log: TreeLog, k: int, args) -> None:
     """The platform moved to station ``k``: restart the arm controller with its home there, once no
     pick is in flight (the pose consumer, its tracker and map, runs through)."""
-    from services.launcher.pipeline import wait_live
     from services.offline.harvest_station import wait_arm_idle
 
     wait_arm_idle(log, timeout_s=60.0)
@@ -69,8 +68,13 @@ def _move_arm(pipe, obs, log: TreeLog, k: int, args) -> None:
     deadline = time.monotonic() + 10
     while obs.live.get("arm_controller", 0) > 0 and time.monotonic() < deadline:
         time.sleep(0.1)  # its liveliness token gone: the new life's is the one waited for
-    pipe.respawn(arm, station_arm_sets(k, args))
-    wait_live(pipe, obs, {"arm_controller": 1}, timeout_s=60.0)
+    proc = pipe.respawn(arm, station_arm_sets(k, args))
+    # Not pipeline.wait_live: the camera is down between stations, and it counts as dead there.
+    deadline = time.monotonic() + 60
+    while obs.live.get("arm_controller", 0) < 1:
+        if proc.poll() is not None or time.monotonic() > deadline:
+            raise RuntimeError(f"the arm controller did not come back at station {k}; see {arm.log_path}")
+        time.sleep(0.1)
 
 
 def _station_box(workspace, k: int, spacing_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -162,11 +166,17 @@ def _row_figures(rows: list[dict], logs: list) -> dict:
     # The count against the truth over the whole row (a fruit seen from two stations is one count id),
     # and per station the count ids first heard there against the apples first countable there.
     apple_of, first_frame = count_ids_by_apple(merged, every_apple)
+    covered = {a for a in apple_of.values() if a is not None}
+    earlier: set[int] = set()  # apples counted by an earlier station's count ids
     for row, (log, _, _), countable in zip(rows, logs, new_countable):
         frames = set(log.tracks)
-        row["count_errors"] = count_errors(
-            {cid: a for cid, a in apple_of.items() if first_frame[cid] in frames}, countable
-        )
+        new_ids = {cid: a for cid, a in apple_of.items() if first_frame[cid] in frames}
+        err = count_errors(new_ids, countable, covered, countable_seen)
+        again = sum(1 for a in new_ids.values() if a in earlier and a in countable_seen)  # counted twice
+        err["over_double"] += again
+        err["over"] += again
+        row["count_errors"] = err
+        earlier |= {a for a in new_ids.values() if a is not None}
     mot = mot_scores({"row": mot_accumulator(merged)})["row"]
     counted = merged.n_counted
     picked = sum(r["picked"] for r in rows)

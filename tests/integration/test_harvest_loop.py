@@ -77,3 +77,7 @@ def test_a_short_row_carries_the_tracker_across_stations(tmp_path):
     assert (
         row_fig["counted"] >= rows[0]["counted"] and row_fig["apples"] < rows[0]["apples"] + rows[1]["apples"]
     )
+    # The arm's base rode on the platform: its second life started with its home at station 1.
+    arm_logs = "".join(p.read_text() for p in (tmp_path / "logs").rglob("arm_controller*"))
+    assert "spec.home_xyz_m=[0.3, 0.7, 1.0]" in arm_logs
+    assert row_fig["count_errors"]["count_ids"] >= row_fig["counted"]
