@@ -77,7 +77,8 @@ def test_a_short_row_carries_the_tracker_across_stations(tmp_path):
     assert (
         row_fig["counted"] >= rows[0]["counted"] and row_fig["apples"] < rows[0]["apples"] + rows[1]["apples"]
     )
-    # The arm's base rode on the platform: its second life started with its home at station 1.
+    # The arm's base rode on the platform: a second life for station 1 (its home there:
+    # tests/test_harvest_row.py).
     arm_logs = "".join(p.read_text() for p in (tmp_path / "logs").rglob("arm_controller*"))
-    assert "spec.home_xyz_m=[0.3, 0.7, 1.0]" in arm_logs
+    assert arm_logs.count("starting: services.arm_controller") == 2
     assert row_fig["count_errors"]["count_ids"] >= row_fig["counted"]
