@@ -479,3 +479,64 @@ def test_a_neighbour_margin_blocks_a_shallow_push_the_fits_would_hide():
         book = TargetBook(PoseChecks(min_views=1, max_tilt_deg=0.0, neighbour_margin_m=margin), max_queue=4)
         book.offer(1, T, r, 0.0, 0, grasp=g)
         assert book.blocked(book.targets[0], neighbour) is blocked
+
+
+def test_the_count_is_scored_over_and_under_apart():
+    """A fruit counted twice and an apple never counted cancel in the net error: both are reported."""
+    from types import SimpleNamespace
+
+    from services.offline.harvest_count import count_errors, count_ids_by_apple
+    from services.offline.harvest_log import TreeLog
+
+    apples = {1: (np.array([1.0, 0.0, 1.0]), 0.04), 2: (np.array([1.0, 0.2, 1.0]), 0.04)}
+    log = TreeLog()
+    truth = SimpleNamespace(apples=[SimpleNamespace(apple_id=1), SimpleNamespace(apple_id=2)])
+
+    def fruit(cid, p):
+        return SimpleNamespace(count_id=cid, position_m=np.asarray(p, float))
+
+    # Apple 1 counted by ids 1 and 2 (a drifted track), id 3 on nothing, id 4 merged into id 1.
+    frames = [
+        [fruit(1, [1.0, 0.0, 1.0]), fruit(3, [1.0, -0.4, 1.0])],
+        [fruit(2, [1.01, 0.0, 1.0]), fruit(4, [1.0, 0.0, 1.02])],
+    ]
+    for fid, fruits in enumerate(frames):
+        log.truths[fid] = truth
+        log.tracks[fid] = SimpleNamespace(fruits=fruits, merged_count_ids=[4] if fid == 1 else [])
+    apple_of, first = count_ids_by_apple(log, apples)
+    assert apple_of == {1: 1, 2: 1, 3: None} and first == {1: 0, 3: 0, 2: 1, 4: 1}
+    err = count_errors(apple_of, {1, 2})
+    assert err["under"] == 1 and err["over_double"] == 1 and err["over_no_apple"] == 1 and err["over"] == 2
+
+
+def test_a_station_whose_arm_has_nothing_left_need_not_wait_the_idle_time():
+    """Every tracked fruit in the box picked, given up or blocked: nothing left; a fruit tracked and
+    neither tried nor blocked (it may still become steady) keeps the station waiting."""
+    from types import SimpleNamespace
+
+    from services.offline.harvest_log import TreeLog
+    from services.offline.harvest_station import arm_has_nothing_left
+
+    lo, hi = np.array([0.2, -0.9, 0.1]), np.array([1.8, 0.9, 2.0])
+
+    def log_with(statuses, blocked=()):
+        log = TreeLog()
+        fruits = [
+            SimpleNamespace(fruit_id=1, position_m=np.array([1.0, 0.0, 1.0])),
+            SimpleNamespace(fruit_id=2, position_m=np.array([1.0, 0.2, 1.0])),
+            SimpleNamespace(fruit_id=3, position_m=np.array([1.0, 1.5, 1.0])),  # the next station's
+        ]
+        for fid in range(8):
+            log.tracks[fid] = SimpleNamespace(fruits=fruits, blocked_ids=list(blocked))
+        for k, (target, state, reason) in enumerate(statuses):
+            log.commands.append((0.0, SimpleNamespace(command_id=k, target_id=target)))
+            log.statuses.append((0.0, SimpleNamespace(command_id=k, state=state, reason=reason)))
+        return log
+
+    picked_1 = [(1, "succeeded", "")]
+    assert not arm_has_nothing_left(log_with(picked_1), lo, hi)
+    assert arm_has_nothing_left(log_with(picked_1, blocked=[2]), lo, hi)
+    assert arm_has_nothing_left(log_with([*picked_1, (2, "failed", "no_fruit")]), lo, hi)
+    assert not arm_has_nothing_left(log_with([*picked_1, (2, "failed", "collision")]), lo, hi)
+    failed_3x = [*picked_1, *[(2, "failed", "collision")] * 3]
+    assert arm_has_nothing_left(log_with(failed_3x), lo, hi)

@@ -6,7 +6,9 @@ y = k * spacing along the row; each station's tree keeps its own slice of the ro
 neighbouring slices too (orchard_sim.row), so fruit near an edge is seen from two stations and must be
 counted once. The base frame is the row's (the simulated platform's odometry is exact): the pose
 consumer's and the arm's workspace boxes cover the row, and an apple is reachable at station k when its
-grasp lies in the box shifted to that station.
+grasp lies in the box shifted to that station. The arm's base rides on the platform: between stations
+the arm controller is restarted with its home shifted along the row (``station_arm_sets``), so a pick
+at station k costs what the same pick costs at station 0.
 
 Per station: the figures of ``score_tree`` (``counted``: fruits the tracker added while there;
 ``countable``: apples countable there that no earlier station could count). Per row: apples counted
@@ -15,8 +17,11 @@ once (unions of the stations' truth), the tracker's final count, one tracking sc
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
+from services.offline.harvest_count import count_errors, count_ids_by_apple
 from services.offline.harvest_log import Listener, TreeLog
 from services.offline.harvest_mot import mot_accumulator, mot_scores
 from services.offline.harvest_scoring import score_tree, summarise, truth_sets
@@ -38,6 +43,38 @@ def row_sets(args, workspace) -> dict[str, list[str]]:
         "pose_consumer": [f"workspace.max_xyz_m={hi}"],
         "arm_controller": [f"workspace.max_xyz_m={hi}"],
     }
+
+
+def station_arm_sets(k: int, args, spec=None) -> list[str]:
+    """The arm controller's settings at station ``k``: its base rides on the platform, so its home (where
+    each pick starts and ends, ``ArmSpec.home_xyz_m``) moves along the row with the camera; the detach
+    draws are station k's, as ``run_tree``'s."""
+    from services.runtime.gripper import ArmSpec
+
+    home = list((spec or ArmSpec()).home_xyz_m)
+    home[1] += k * args.row_spacing_m
+    return [f"spec.home_xyz_m={[round(float(v), 6) for v in home]}", f"sim.seed={args.seed + k}"]
+
+
+def _move_arm(pipe, obs, log: TreeLog, k: int, args) -> None:
+    """The platform moved to station ``k``: restart the arm controller with its home there, once no
+    pick is in flight (the pose consumer, its tracker and map, runs through)."""
+    from services.offline.harvest_station import wait_arm_idle
+
+    wait_arm_idle(log, timeout_s=60.0)
+    arm = next(p for p in pipe.procs if p.service == "arm_controller")
+    arm.proc.terminate()
+    arm.proc.wait(10)
+    deadline = time.monotonic() + 10
+    while obs.live.get("arm_controller", 0) > 0 and time.monotonic() < deadline:
+        time.sleep(0.1)  # its liveliness token gone: the new life's is the one waited for
+    proc = pipe.respawn(arm, station_arm_sets(k, args))
+    # Not pipeline.wait_live: the camera is down between stations, and it counts as dead there.
+    deadline = time.monotonic() + 60
+    while obs.live.get("arm_controller", 0) < 1:
+        if proc.poll() is not None or time.monotonic() > deadline:
+            raise RuntimeError(f"the arm controller did not come back at station {k}; see {arm.log_path}")
+        time.sleep(0.1)
 
 
 def _station_box(workspace, k: int, spacing_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -87,6 +124,8 @@ def run_row(args, workspace) -> tuple[list[dict], list[dict], dict]:
             lo, hi = _station_box(workspace, k, args.row_spacing_m)
             elapsed_s, why = watch_station(pipe, log, args, lo, hi, f"station {k}")
             fr = drain_frames(pipe, obs, log)
+            if k + 1 < args.row:
+                _move_arm(pipe, obs, log, k + 1, args)
             listener.close()
             next_id = max(next_id, fr["published"])
             seen = {a.apple_id for t in log.truths.values() for a in t.apples}
@@ -111,15 +150,33 @@ def _row_figures(rows: list[dict], logs: list) -> dict:
     countable_seen: set[int] = set()
     reach: set[int] = set()
     apples: set[int] = set()
+    new_countable: list[set[int]] = []
+    every_apple: dict = {}
     for row, (log, lo, hi) in zip(rows, logs):
         a, _, countable, reachable = truth_sets(log, lo, hi)
+        every_apple.update(a)
         row["countable_at_station"] = row["countable"]
-        row["countable"] = len(countable - countable_seen)  # new to the row here
+        new_countable.append(countable - countable_seen)
+        row["countable"] = len(new_countable[-1])  # new to the row here
         countable_seen |= countable
         reach |= reachable
         row["seen_from_an_earlier_station"] = len(set(a) & apples)
         apples |= set(a)
     merged = _merge([lg for lg, _, _ in logs])
+    # The count against the truth over the whole row (a fruit seen from two stations is one count id),
+    # and per station the count ids first heard there against the apples first countable there.
+    apple_of, first_frame = count_ids_by_apple(merged, every_apple)
+    covered = {a for a in apple_of.values() if a is not None}
+    earlier: set[int] = set()  # apples counted by an earlier station's count ids
+    for row, (log, _, _), countable in zip(rows, logs, new_countable):
+        frames = set(log.tracks)
+        new_ids = {cid: a for cid, a in apple_of.items() if first_frame[cid] in frames}
+        err = count_errors(new_ids, countable, covered, countable_seen)
+        again = sum(1 for a in new_ids.values() if a in earlier and a in countable_seen)  # counted twice
+        err["over_double"] += again
+        err["over"] += again
+        row["count_errors"] = err
+        earlier |= {a for a in new_ids.values() if a is not None}
     mot = mot_scores({"row": mot_accumulator(merged)})["row"]
     counted = merged.n_counted
     picked = sum(r["picked"] for r in rows)
@@ -128,6 +185,7 @@ def _row_figures(rows: list[dict], logs: list) -> dict:
         "apples": len(apples),
         "countable": len(countable_seen),
         "counted": counted,
+        "count_errors": count_errors(apple_of, countable_seen),
         "yield_count_error": abs(counted - len(countable_seen)) / len(countable_seen)
         if countable_seen
         else 0.0,
@@ -145,7 +203,15 @@ def summarise_row(rows: list[dict], frames: list[dict], row_fig: dict, condition
     total = summarise(rows, None, condition)
     total["per_row"] = row_fig
     # Counted once per row: these replace the per-station sums.
-    for key in ("apples", "countable", "counted", "yield_count_error", "reachable", "share_picked"):
+    for key in (
+        "apples",
+        "countable",
+        "counted",
+        "count_errors",
+        "yield_count_error",
+        "reachable",
+        "share_picked",
+    ):
         total[key] = row_fig[key]
     total["idf1"], total["id_switches"], total["mota"] = (
         row_fig["idf1"],

@@ -58,6 +58,50 @@ def _idle_s(log: TreeLog, t0: float) -> float:
     return time.monotonic() - last
 
 
+def arm_has_nothing_left(
+    log: TreeLog, lo, hi, recent_frames: int = 8, max_attempts: int = 3, no_retry=("no_fruit",)
+) -> bool:
+    """No fruit the pose consumer could still send: every fruit id of its last frames' tracks inside the
+    station's box is picked, given up (``max_attempts`` picks, or one failed by a ``no_retry`` reason, as
+    ``pose_consumer.checks``) or named blocked. A fruit tracked but not yet steady keeps it waiting."""
+    with log.lock:
+        fids = sorted(log.tracks)[-recent_frames:]
+        if len(fids) < recent_frames:
+            return False
+        target_of = {c.command_id: c.target_id for _, c in log.commands}
+        outcomes: dict[int, list] = {}
+        for _, st in log.statuses:
+            if st.command_id in target_of and st.state in ("succeeded", "failed"):
+                outcomes.setdefault(target_of[st.command_id], []).append(st)
+        blocked = set(log.tracks[fids[-1]].blocked_ids)
+        live = {
+            f.fruit_id
+            for fid in fids
+            for f in log.tracks[fid].fruits
+            if f.fruit_id
+            and np.all(np.asarray(f.position_m) >= lo)
+            and np.all(np.asarray(f.position_m) <= hi)
+        }
+    for fruit_id in live - blocked:
+        sts = outcomes.get(fruit_id, [])
+        done = any(s.state == "succeeded" for s in sts) or len(sts) >= max_attempts
+        if not done and not any(s.reason in no_retry for s in sts):
+            return False
+    return True
+
+
+def wait_arm_idle(log: TreeLog, timeout_s: float) -> bool:
+    """Wait until no pick command of ``log`` is unresolved -> True, False after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with log.lock:
+            resolved = {s.command_id for _, s in log.statuses}
+            if all(c.command_id in resolved for _, c in log.commands):
+                return True
+        time.sleep(0.2)
+    return False
+
+
 def station_options(k: int, args):
     """The pipeline of station ``k``: every service as its own process, the camera in tree mode."""
     from services.launcher.ports import free_port
@@ -97,6 +141,7 @@ def watch_station(pipe, log: TreeLog, args, lo, hi, desc: str) -> tuple[float, s
     from tqdm import tqdm
 
     t0 = time.monotonic()
+    log.t_start = t0
     bar = tqdm(total=int(args.seconds), desc=desc, unit="s", leave=False, disable=not sys.stderr.isatty())
     why = "time"
     while time.monotonic() - t0 < args.seconds:
@@ -113,11 +158,17 @@ def watch_station(pipe, log: TreeLog, args, lo, hi, desc: str) -> tuple[float, s
         if time.monotonic() - t0 > 10 and _done(log, lo, hi):
             why = "done"
             break
-        if _idle_s(log, t0) > args.idle_s:
+        idle_s = _idle_s(log, t0)
+        if idle_s > args.idle_s:
             why = "idle"  # nothing sent for a while and nothing in flight: the robot is done with this tree
             break
+        # Nothing left the arm could be sent: waiting the full --idle-s is waste.
+        if idle_s > getattr(args, "idle_grace_s", args.idle_s) and arm_has_nothing_left(log, lo, hi):
+            why = "idle"
+            break
     bar.close()
-    return time.monotonic() - t0, why
+    log.t_end = time.monotonic()
+    return log.t_end - t0, why
 
 
 def drain_frames(pipe, obs, log: TreeLog) -> dict:
