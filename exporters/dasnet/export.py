@@ -9,6 +9,7 @@ training photos. A model without a checkpoint (random weights, for timing) is ``
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from pathlib import Path
 
@@ -50,6 +51,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--data-dir", type=Path, default=None, help="default: services.runtime.paths.data_dir()"
     )
+    parser.add_argument(
+        "--keep-metadata",
+        type=Path,
+        default=None,
+        help="folder of the files this export re-makes from the same weights (e.g. models/): each written "
+        "file keeps the metadata of the file of its name there (threshold, metrics, split, training data), "
+        "with only the input format, the parity and the git revision new; use with --no-val",
+    )
 
 
 def build(
@@ -80,7 +89,9 @@ def build(
 
 def to_onnx(wrap, input_size: int, path: Path, dynamic: bool = False) -> None:
     """``dynamic``: height and width of ``image_u8`` are free (multiples of 32), so the runtime can run a
-    whole frame at the model's frame scale; else the input is fixed (1, S, S, 3)."""
+    whole frame at the model's frame scale; else the input is fixed (B, S, S, 3). A batched ``wrap`` (the
+    default) has a free batch axis on the input and on every output (one session call for the frames of
+    several cameras); an unbatched one is the older (1, ...) format."""
     import torch
 
     from exporters.onnx_common import ONNX_OPSET
@@ -90,12 +101,17 @@ def to_onnx(wrap, input_size: int, path: Path, dynamic: bool = False) -> None:
     names = ["boxes", "scores", "class_ids", "mask_logits"]
     if wrap.net.protos is not None:
         names.append("mask_protos")
-    axes = None
+    batched = getattr(wrap, "batched", False)
+    lead = 1 if batched else 0  # the candidates axis of the per-candidate outputs
+    axes: dict = {}
+    if batched:
+        axes = {k: {0: "batch"} for k in ["image_u8", *names]}
     if dynamic:
-        axes = {"image_u8": {1: "height", 2: "width"}}
-        axes.update({k: {0: "candidates"} for k in ("boxes", "scores", "class_ids", "mask_logits")})
+        axes.setdefault("image_u8", {}).update({1: "height", 2: "width"})
+        for k in ("boxes", "scores", "class_ids", "mask_logits"):
+            axes.setdefault(k, {})[lead] = "candidates"
         if wrap.net.protos is not None:
-            axes["mask_protos"] = {1: "proto_height", 2: "proto_width"}
+            axes.setdefault("mask_protos", {}).update({lead + 1: "proto_height", lead + 2: "proto_width"})
     with torch.no_grad():
         torch.onnx.export(
             wrap,
@@ -105,23 +121,30 @@ def to_onnx(wrap, input_size: int, path: Path, dynamic: bool = False) -> None:
             dynamo=False,
             input_names=["image_u8"],
             output_names=names,
-            dynamic_axes=axes,
+            dynamic_axes=axes or None,
         )
 
 
 def parity(wrap, onnx_path: Path, input_size: int, n: int = 3, seed: int = 0) -> dict[str, float]:
     """Max abs difference torch vs onnxruntime over ``n`` random uint8 images, per output (dynamic-shape
-    models also at a non-square size)."""
+    models also at a non-square size; a batched model also on the first two images as one batch of 2)."""
     import onnxruntime as ort
     import torch
 
     sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
-    dynamic = not all(isinstance(d, int) for d in sess.get_inputs()[0].shape[1:3])
+    shape = sess.get_inputs()[0].shape
+    dynamic = not all(isinstance(d, int) for d in shape[1:3])
     rng = np.random.default_rng(seed)
     worst = {o.name: 0.0 for o in sess.get_outputs()}
+    feeds = []
     for i in range(n):
         h, w = (input_size, input_size) if not (dynamic and i % 2) else (input_size - 64, input_size + 96)
-        x = rng.integers(0, 256, (1, h, w, 3), dtype=np.uint8)
+        feeds.append(rng.integers(0, 256, (1, h, w, 3), dtype=np.uint8))
+    if not isinstance(shape[0], int) and n >= 2:
+        same = [x for x in feeds if x.shape == feeds[0].shape][:2]
+        if len(same) == 2:
+            feeds.append(np.concatenate(same))
+    for x in feeds:
         with torch.no_grad():
             ref = [t.numpy() for t in wrap(torch.from_numpy(x))]
         got = sess.run(None, {"image_u8": x})
@@ -140,8 +163,8 @@ def metadata(cfg, ck, score_threshold: float, metrics: dict | None, extra: dict 
         "format_version": FORMAT_VERSION,
         "variant": cfg.name,
         "input_size": cfg.net.input_size,
-        "input": "image_u8 (1, h, w, 3) uint8 RGB: the frame resized by image_scale, padded (fill 114) to a "
-        "multiple of 32 px (dynamic models) or cut into S x S tiles",
+        "input": "image_u8 (batch, h, w, 3) uint8 RGB: each frame resized by image_scale, padded (fill 114) "
+        "to a multiple of 32 px (dynamic models) or cut into S x S tiles; outputs keep the batch axis first",
         "image_scale": round(cfg.net.frame_scale(), 6),
         "image_scale_note": "network px per camera-frame px the model was trained at",
         "classes": CLASSES,
@@ -394,11 +417,31 @@ def run(args: argparse.Namespace) -> int:
             print(f"int8 validation at threshold {thr:.3f}: {m8}  (fp32 F1 {metrics['f1']})")
         write_metadata(args.int8, metadata(cfg, ck, thr, m8, extra8))
         print(f"wrote {args.int8} ({args.int8.stat().st_size / 1e6:.1f} MB)")
+    if args.keep_metadata is not None:
+        for path in (args.out, args.int8):
+            if path is not None:
+                keep_metadata(path, args.keep_metadata / path.name)
     if args.fp16:
         if ck is None:
             raise SystemExit("--fp16 needs --checkpoint (random weights are not worth keeping)")
         write_fp16_weights(wrap.net, ck, cfg, args.fp16, {"onnx": str(args.out), "metrics": metrics})
     return 0
+
+
+# What a re-export of the same weights writes anew; every other field is the earlier file's.
+REEXPORT_FIELDS = ("input", "parity_max_abs_diff", "git_revision", "format_version")
+
+
+def keep_metadata(path: Path, earlier: Path) -> None:
+    """``path``'s metadata := ``earlier``'s (the same weights exported before), but ``REEXPORT_FIELDS``."""
+    from exporters.onnx_common import write_metadata
+    from services.runtime.onnx_meta import read_metadata
+
+    new, old = read_metadata(path), read_metadata(earlier)
+    meta = dict(old, **{k: new[k] for k in REEXPORT_FIELDS if k in new})
+    meta["reexported_from"] = {"file": str(earlier), "git_revision": old.get("git_revision")}
+    write_metadata(path, meta)
+    print(f"{path}: metadata of {earlier} kept (new: {', '.join(REEXPORT_FIELDS)})")
 
 
 def write_fp16_weights(net, ck: dict, cfg, path: Path, exported: dict) -> None:
@@ -426,3 +469,47 @@ def write_fp16_weights(net, ck: dict, cfg, path: Path, exported: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     torch.save(out, path)
     print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
+
+
+def compare_files(new: Path, old: Path, frames: list[np.ndarray]) -> dict[str, float]:
+    """Max abs difference per output of two Dasnet files on the same uint8 images (h, w, 3), one image
+    per call (a batched file against one without the batch axis: the batch axis dropped)."""
+    import onnxruntime as ort
+
+    sa = ort.InferenceSession(str(new), providers=["CPUExecutionProvider"])
+    sb = ort.InferenceSession(str(old), providers=["CPUExecutionProvider"])
+    worst = {o.name: 0.0 for o in sa.get_outputs()}
+    for x in frames:
+        got_a = sa.run(None, {"image_u8": x[None]})
+        got_b = sb.run(None, {"image_u8": x[None]})
+        for k, a, b in zip(worst, got_a, got_b):
+            d = a.astype(np.float64).reshape(-1) - b.astype(np.float64).reshape(-1)
+            worst[k] = max(worst[k], float(np.max(np.abs(d))))
+    return worst
+
+
+def compare_main(argv: list[str] | None = None) -> int:
+    """``python -m exporters.dasnet.export NEW.onnx OLD.onnx``: max abs difference per output at batch 1
+    on real training photos resized as the runtime resizes them (and one random image)."""
+    p = argparse.ArgumentParser(description=compare_main.__doc__)
+    p.add_argument("new", type=Path)
+    p.add_argument("old", type=Path)
+    p.add_argument("--images", type=int, default=4, help="real photos (applebbch81, sorted, evenly spaced)")
+    args = p.parse_args(argv)
+    from services.offline.datasets import read_rgb
+    from services.recognition.model import DasnetModel
+    from services.recognition.postprocess import resize_to_scale
+    from services.runtime.paths import data_dir
+
+    scale = DasnetModel.load(args.old, intra_op_threads=1).frame_scale
+    photos = sorted((data_dir() / "applebbch81" / "images").glob("*.jpg"))
+    step = max(1, len(photos) // max(args.images, 1))
+    frames = [resize_to_scale(read_rgb(q), scale)[0] for q in photos[::step][: args.images]]
+    frames.append(np.random.default_rng(0).integers(0, 256, (384, 512, 3), dtype=np.uint8))
+    print(json.dumps({"new": str(args.new), "old": str(args.old), "images": len(frames),
+                      "max_abs_diff": compare_files(args.new, args.old, frames)}))  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(compare_main())

@@ -271,17 +271,22 @@ def decode_all(outs, anchors):
 
 
 class DasnetExport(nn.Module):
-    """What goes into the ONNX file: uint8 RGB (1, S, S, 3) letterboxed image in, decoded candidates out.
+    """What goes into the ONNX file: uint8 RGB (B, h, w, 3) images in, decoded candidates out.
 
-    Outputs (N = sum over levels of H_l * W_l candidates, before threshold/NMS):
-      boxes (N, 4) float32 xyxy in network-input pixels; scores (N,) float32 in [0, 1];
-      class_ids (N,) int64; mask_logits (N, M*M) float32 (M x M grid over the box, row-major), or with
-      prototypes (net.mask_head = "protos") (N, K) coefficients and a fifth output mask_protos (K, h/4, w/4).
+    Outputs (N = sum over levels of H_l * W_l candidates per image, before threshold/NMS), each with the
+    batch axis first:
+      boxes (B, N, 4) float32 xyxy in network-input pixels; scores (B, N) float32 in [0, 1];
+      class_ids (B, N) int64; mask_logits (B, N, M*M) float32 (M x M grid over the box, row-major), or with
+      prototypes (net.mask_head = "protos") (B, N, K) coefficients and a fifth output mask_protos
+      (B, K, h/4, w/4).
+    ``batched=False`` is the format of the files shipped before the batch axis (models/dasnet.md,
+    "Batch axis"): input (1, h, w, 3) and the same outputs without their batch axis; the runtime reads both.
     """
 
-    def __init__(self, net: Dasnet):
+    def __init__(self, net: Dasnet, batched: bool = True):
         super().__init__()
         self.net = net
+        self.batched = batched
         mean, std = pixel_stats(net.cfg)
         self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1))
         self.register_buffer("inv_std", 1.0 / torch.tensor(std).view(1, 3, 1, 1))
@@ -290,10 +295,10 @@ class DasnetExport(nn.Module):
         x = image_u8.permute(0, 3, 1, 2).to(torch.float32)
         x = (x - self.mean) * self.inv_std
         levels, protos = self.net(x, with_protos=True)
-        boxes, scores, cls_id, masks = decode_all(levels, self.net.anchors)
-        if protos is None:
-            return boxes[0], scores[0], cls_id[0], masks[0]
-        return boxes[0], scores[0], cls_id[0], masks[0], protos[0]
+        outs = decode_all(levels, self.net.anchors)
+        if protos is not None:
+            outs = (*outs, protos)
+        return outs if self.batched else tuple(o[0] for o in outs)
 
 
 def normalise(images_u8_nhwc: torch.Tensor, cfg: NetConfig | None = None) -> torch.Tensor:

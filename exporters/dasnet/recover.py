@@ -112,7 +112,8 @@ def calibrate_bn(wrap, images_u8: list[np.ndarray]) -> None:
     hs = [c.register_forward_hook(hook) for c, _ in pairs]
     with torch.no_grad():
         for img in images_u8:
-            wrap.net(normalise(torch.from_numpy(img[None]), wrap.net.cfg))
+            # with_protos: a prototype-mask net's ProtoNet convolutions need their statistics too
+            wrap.net(normalise(torch.from_numpy(img[None]), wrap.net.cfg), with_protos=True)
     for h in hs:
         h.remove()
     with torch.no_grad():
@@ -138,7 +139,9 @@ def max_abs_diff(wrap, onnx_path: Path, images_u8: list[np.ndarray]) -> dict[str
             ref = [t.numpy() for t in wrap(torch.from_numpy(x[None]))]
             got = sess.run(None, {sess.get_inputs()[0].name: x[None]})
             for k, a, b in zip(worst, ref, got):
-                worst[k] = max(worst[k], float(np.max(np.abs(a.astype(np.float64) - b.astype(np.float64)))))
+                # a batched wrap against a file of either format: compare one image's values
+                diff = a.astype(np.float64).reshape(-1) - b.astype(np.float64).reshape(-1)
+                worst[k] = max(worst[k], float(np.max(np.abs(diff))))
     return worst
 
 

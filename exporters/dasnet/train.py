@@ -190,7 +190,7 @@ def validate(model_eval, val_samples, cfg, max_images: int = 0):
                 img, scale = resize_to_scale(s.image_full, cfg.net.image_scale)
             else:
                 img, scale = letterbox(s.image_full, cfg.net.input_size)
-            outs = [o.numpy() for o in wrap(torch.from_numpy(img[None]))][:4]  # boxes only: no prototypes
+            outs = [o.numpy()[0] for o in wrap(torch.from_numpy(img[None]))][:4]  # image 0; no prototypes
             r = postprocess(
                 *outs,
                 scale=scale,

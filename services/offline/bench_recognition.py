@@ -73,6 +73,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "as on a real canopy), kinect (the shared Azure Kinect RGB-D frame, resized to each frame size)",
     )
     parser.add_argument(
+        "--batch",
+        type=int,
+        default=1,
+        help="also time N frames per session call (DasnetModel.detect_batch, the recognition service's "
+        "max_batch) against N single calls, ms per frame, interleaved; --scale fixed rows only",
+    )
+    parser.add_argument(
         "--paper-sizes",
         default="416,320",
         help="network input sizes of the ResNet-50 configuration to time (comma separated)",
@@ -182,6 +189,7 @@ def time_model(
     policy: str = "fixed",
     canopy_m: float = 0.6,
     depth_fx: tuple[np.ndarray, float] | None = None,
+    batch: int = 1,
 ) -> dict[str, object]:
     from services.offline.recognition_data import FX_BY_WIDTH_PX
     from services.recognition.config import ScalePolicy
@@ -231,7 +239,9 @@ def time_model(
             model.session.run(None, feed)
             graph.append((time.perf_counter() - t) * 1e3)
         n = len(res)
+    batched = time_batch(model, frame, batch, runs, warmup) if batch > 1 and policy == "fixed" else {}
     return {
+        **batched,
         "model": str(path),
         "scale_policy": policy,
         "scales": [round(float(v), 4) for v in scales],
@@ -252,6 +262,32 @@ def time_model(
         "runs": runs,
         "threads": threads,
         "frame": f"{W}x{H}",
+    }
+
+
+def time_batch(model, frame: np.ndarray, batch: int, runs: int, warmup: int) -> dict[str, object]:
+    """ms per frame of ``batch`` frames in one ``detect_batch`` call against ``batch`` ``detect`` calls,
+    the two interleaved run by run (the load of a shared box falls on both alike). The frames are the
+    frame and its mirror images (distinct pixels, the same size: one call)."""
+    frames = [frame if k % 2 == 0 else np.ascontiguousarray(frame[:, ::-1]) for k in range(batch)]
+    for _ in range(warmup):
+        model.detect_batch(frames)
+    one, many = [], []
+    for _ in range(runs):
+        t = time.perf_counter()
+        for f in frames:
+            model.detect(f)
+        one.append((time.perf_counter() - t) * 1e3 / batch)
+        t = time.perf_counter()
+        model.detect_batch(frames)
+        many.append((time.perf_counter() - t) * 1e3 / batch)
+    return {
+        "batch": batch,
+        "batched_model": model.batched,
+        "singles_per_frame_p50_ms": float(np.percentile(one, 50)),
+        "singles_per_frame_p99_ms": float(np.percentile(one, 99)),
+        "batched_per_frame_p50_ms": float(np.percentile(many, 50)),
+        "batched_per_frame_p99_ms": float(np.percentile(many, 99)),
     }
 
 
@@ -312,6 +348,7 @@ def run(args: argparse.Namespace) -> int:
             pol,
             args.canopy_m,
             depth_of.get(key),
+            args.batch,
         )
         for p, key, pol in tqdm(jobs, desc="bench", unit="row")
     ]
@@ -337,6 +374,14 @@ def run(args: argparse.Namespace) -> int:
             f"{name:<30}{r['frame']:>11}{sc:>14}{r['mode']:>8}{r['windows']:>5}{r['size_mb']:>6.1f}"
             f"{r['detect_p50_ms']:>12.1f}{r['detect_p99_ms']:>8.1f}{g:>11}{t:>11}"
         )
+    for r in rows:
+        if "batch" in r:
+            print(
+                f"{Path(r['model']).name} {r['frame']}: {r['batch']} frames per call "
+                f"{r['batched_per_frame_p50_ms']:.1f} ms/frame p50 ({r['batched_per_frame_p99_ms']:.1f} p99) vs "
+                f"{r['batch']} calls {r['singles_per_frame_p50_ms']:.1f} ({r['singles_per_frame_p99_ms']:.1f})"
+                + ("" if r["batched_model"] else "  (file without a batch axis: one call per frame)")
+            )
     targets = {"int8_detect_p50_ms": TARGETS_P50_MS}
     print("targets: int8 detect p50 <= " + ", ".join(f"{v:.0f} ms at {k}" for k, v in TARGETS_P50_MS.items()))
     args.out.parent.mkdir(parents=True, exist_ok=True)

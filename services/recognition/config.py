@@ -71,3 +71,11 @@ class RecognitionConfig:
     # the canopy around the boxes for the pose consumer's occupancy check. 4 on 640x480: 160x120 samples,
     # 38 kB, a sample per 6-7 mm at 1 m. 0: not sent (the approach is checked against tracked fruit only).
     scene_stride_px: int = 4
+    # Frames waiting from other cameras when one is taken (each camera has its own latest slot) run with
+    # it in one model call, up to max_batch frames (those of the same network size; a batched model
+    # file). 1: one frame per call. docs/deploy.md ("Several cameras") has the measurement behind it.
+    max_batch: int = 1
+
+    def __post_init__(self) -> None:
+        if self.max_batch < 1:
+            raise ValueError(f"max_batch={self.max_batch}: need >= 1")

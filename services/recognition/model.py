@@ -1,8 +1,10 @@
 """Dasnet runtime on onnxruntime: load the shipped model and THE pre/post-processing used by the service,
 ``pomona infer`` and ``pomona eval recognition`` alike (what is evaluated is what is served).
 
-The ONNX graph takes a uint8 RGB image (1, h, w, 3) (fixed S x S, or any size for dynamic-shape exports)
-and returns decoded candidates (boxes in network pixels, scores, class ids, SPRNet mask logits). The frame
+The ONNX graph takes uint8 RGB images (batch, h, w, 3) (fixed S x S, or any size for dynamic-shape exports)
+and returns decoded candidates per image (boxes in network pixels, scores, class ids, mask logits), the
+batch axis first; files exported before the batch axis take (1, h, w, 3) and return one image's
+candidates without it (both are read). ``detect_batch`` runs frames of the same network size in one call. The frame
 is resized by the scale the model was trained at (``scales.frame_scale_from_metadata``) and run whole or
 in overlapping tiles (``DasnetModel``); ``postprocess.postprocess`` / ``tiles.merge_tiles`` do the rest:
 score threshold, NMS, mapping back to the frame and mask pasting at full resolution.
@@ -84,6 +86,9 @@ class DasnetModel:
         inp = session.get_inputs()[0]
         self._input_name = inp.name
         self.dynamic = not all(isinstance(d, int) for d in inp.shape[1:3])
+        # a free batch axis on the input and outputs that keep it (boxes (B, N, 4)); else the older
+        # (1, h, w, 3) -> (N, 4) format, one image per call
+        self.batched = not isinstance(inp.shape[0], int) and len(session.get_outputs()[0].shape) == 3
         if inference not in INFERENCE_MODES:
             raise ValueError(f"inference mode {inference!r}: expected one of {INFERENCE_MODES}")
         if inference == "native" and not self.dynamic:
@@ -148,15 +153,57 @@ class DasnetModel:
             pad = np.full((S, S, 3), LETTERBOX_FILL, np.uint8)
             pad[: min(S, img.shape[0]), : min(S, img.shape[1])] = img[:S, :S]
             img = pad
-        outs = self.session.run(None, {self._input_name: img[None]})
-        if self.proto_stride:
-            boxes, scores, class_ids, coeffs, protos = outs
-            keep = np.nonzero(scores >= self.score_threshold)[0]  # postprocess sees no others
-            grid = grid_logits_from_protos(
-                boxes[keep], coeffs[keep], protos, self.proto_stride, self.mask_size
-            )
-            outs = [boxes[keep], scores[keep], class_ids[keep], grid]
-        return outs, scale
+        return self._candidates(self._run(img[None])[0]), scale
+
+    def _run(self, images: np.ndarray) -> list[list[np.ndarray]]:
+        """One session call on (B, h, w, 3) -> per image its outputs (boxes, scores, class_ids, mask
+        logits[, protos]) without a batch axis, whichever format the file has."""
+        outs = self.session.run(None, {self._input_name: images})
+        if not self.batched:
+            return [outs]
+        return [[o[i] for o in outs] for i in range(images.shape[0])]
+
+    def _candidates(self, outs: list[np.ndarray]) -> list[np.ndarray]:
+        """One image's outputs -> [boxes, scores, class_ids, mask_logits]. A model with prototype masks
+        gives only the candidates at or above the score threshold, with their grid logits."""
+        if not self.proto_stride:
+            return outs
+        boxes, scores, class_ids, coeffs, protos = outs
+        keep = np.nonzero(scores >= self.score_threshold)[0]  # postprocess sees no others
+        grid = grid_logits_from_protos(boxes[keep], coeffs[keep], protos, self.proto_stride, self.mask_size)
+        return [boxes[keep], scores[keep], class_ids[keep], grid]
+
+    def detect_batch(
+        self, frames: list[np.ndarray], with_masks: bool = True, scales: list[float | None] | None = None
+    ) -> list[RecognitionResult]:
+        """``detect`` on each frame (``scales[i]``: its network px per frame px, default the model's), the
+        frames whose network input comes out the same size in one session call (a batched file in native
+        mode); the others, and every frame of an unbatched or tiled model, one call each. Results in the
+        order of ``frames``, each what ``detect`` gives for it."""
+        scales = list(scales) if scales is not None else [None] * len(frames)
+        if len(scales) != len(frames):
+            raise ValueError(f"detect_batch: {len(frames)} frames but {len(scales)} scales")
+        out: list[RecognitionResult | None] = [None] * len(frames)
+        groups: dict[tuple[int, ...], list[tuple[int, np.ndarray, float]]] = {}
+        for i, (frame, s) in enumerate(zip(frames, scales)):
+            if not self.batched or self.mode != "native":
+                out[i] = self.detect(frame, with_masks, s)
+                continue
+            img, used = resize_to_scale(frame, self.frame_scale if s is None else s)
+            groups.setdefault(img.shape, []).append((i, img, used))
+        for members in groups.values():
+            per_image = self._run(np.stack([img for _, img, _ in members]))
+            for (i, _, used), outs in zip(members, per_image):
+                out[i] = postprocess(
+                    *self._candidates(outs),
+                    scale=used,
+                    image_hw=frames[i].shape[:2],
+                    score_threshold=self.score_threshold,
+                    nms_iou=self.nms_iou,
+                    max_detections=self.max_detections,
+                    with_masks=with_masks,
+                )
+        return out  # type: ignore[return-value]
 
     def detect(
         self, color_rgb: np.ndarray, with_masks: bool = True, scale: float | None = None
@@ -193,6 +240,29 @@ class DasnetModel:
         if len(choice.scales) == 1:
             return self.detect(color_rgb, with_masks, choice.scales[0]), choice
         return self._detect_multi(color_rgb, choice.scales, policy.multi_min_net_px, with_masks), choice
+
+    def detect_scaled_batch(
+        self,
+        frames: list[tuple[np.ndarray, np.ndarray | None, float, float | None]],
+        policy: ScalePolicy,
+        with_masks: bool = True,
+    ) -> list[tuple[RecognitionResult, ScaleChoice]]:
+        """``detect_scaled`` on each (color, depth, depth_scale_m, fx_px): the frames given one scale go
+        through ``detect_batch`` together, a frame given two scales on its own."""
+        choices = [choose_scales(policy, self.frame_scale, c.shape[:2], d, ds, fx) for c, d, ds, fx in frames]
+        single = [i for i, ch in enumerate(choices) if len(ch.scales) == 1]
+        results: dict[int, RecognitionResult] = dict(
+            zip(
+                single,
+                self.detect_batch(
+                    [frames[i][0] for i in single], with_masks, [choices[i].scales[0] for i in single]
+                ),
+            )
+        )
+        for i, ch in enumerate(choices):
+            if i not in results:
+                results[i] = self._detect_multi(frames[i][0], ch.scales, policy.multi_min_net_px, with_masks)
+        return [(results[i], choices[i]) for i in range(len(frames))]
 
     def _detect_multi(
         self, color_rgb: np.ndarray, scales: tuple[float, ...], min_net_px: float, with_masks: bool
@@ -253,7 +323,7 @@ class DasnetModel:
             tile = np.full((S, S, 3), LETTERBOX_FILL, np.uint8)
             crop = img[y0 : min(y1, h), x0 : min(x1, w)]
             tile[: crop.shape[0], : crop.shape[1]] = crop
-            b, sc, c, ml = self.session.run(None, {self._input_name: tile[None]})
+            b, sc, c, ml = self._run(tile[None])[0][:4]
             sel = np.nonzero(sc >= self.score_threshold)[0]
             if len(sel) > 1000:
                 sel = sel[np.argsort(-sc[sel])[:1000]]

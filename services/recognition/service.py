@@ -111,11 +111,40 @@ class Recognition(Stage):
                 self.model.mode,
             )
 
+    def _process_incoming(self, message, key: str, recv_ns: int) -> None:
+        """The frame taken, and with ``max_batch`` > 1 the frames already waiting from other cameras:
+        one model call for them all (``process_batch``). Alone, the Stage's one-frame path."""
+        extra = self.inbox.take(self.input_channel, self.cfg.max_batch - 1) if self.cfg.max_batch > 1 else []
+        if not extra:
+            super()._process_incoming(message, key, recv_ns)
+            return
+        batch = [(message, recv_ns), *((it.message, it.recv_ns) for it in extra)]
+        gauge = self.metrics.in_progress.labels(self.name, self.instance)
+        gauge.inc(len(batch))
+        t0 = time.perf_counter()
+        done: set[int] = set()
+        try:
+            self.process_batch(batch, done)
+        except Exception as exc:  # as the Stage does per frame: every frame of the batch is accounted
+            log.exception("%s: processing a batch of %d frames failed", self.name, len(batch))
+            for i, (frame, _) in enumerate(batch):
+                if i not in done:
+                    self.report_drop(frame.header, "error", f"{type(exc).__name__}: {exc}")
+        finally:
+            gauge.dec(len(batch))
+            elapsed_s = time.perf_counter() - t0  # each frame of the batch waited for all of it
+            for _ in batch:
+                self.metrics.observe_processing(elapsed_s)
+
     def process(self, frame: m.Frame, recv_ns: int) -> None:
+        self.process_batch([(frame, recv_ns)], set())
+
+    def _admit_frame(self, frame: m.Frame) -> m.Frame | None:
+        """The frame ready for the model (decompressed), or None when it was dropped (stale, bad image)."""
         age_s = (time.time_ns() - frame.header.stamp_ns) / 1e9
         if age_s > self.cfg.max_age_s:
             self.report_drop(frame.header, "stale", f"{age_s:.2f} s old on arrival")
-            return
+            return None
         if frame.compressed:  # from a camera on another box (image_transport)
             t0 = time.perf_counter()
             try:
@@ -123,23 +152,51 @@ class Recognition(Stage):
             except DecodeError as exc:
                 self.metrics.bad(exc.reason)
                 self.report_drop(frame.header, mn.BAD_IMAGE, str(exc))
-                return
+                return None
             self.link_decode_seconds.observe(time.perf_counter() - t0)
+        return frame
+
+    def _detect(self, frames: list[m.Frame]) -> list:
+        """One RecognitionResult per frame: one model call for the frames of the same network size when
+        the model can batch (``detect_scaled_batch``), else one call each."""
         # a model without a scale choice (a stand-in) runs at its own scale
-        if self.cfg.scale.policy == "fixed" or not hasattr(self.model, "detect_scaled"):
-            result = self.model.detect(frame.color)
-        else:
-            fx = frame.intrinsics.fx if frame.intrinsics is not None else None
-            result, _ = self.model.detect_scaled(
-                frame.color, self.cfg.scale, frame.depth, frame.depth_scale_m, fx
-            )
-        if len(result.scores) == 0:
-            self.report_drop(frame.header, "no_fruit")
-            return
-        msg = detections_message(
-            frame, result, frame.header, str(self.model.path.name), self.cfg.scene_stride_px
-        )
-        # Stamped once the message is built: packing masks and cutting depth crops is recognition's time,
-        # not the bus's.
-        msg.header = self.stamp(frame.header, recv_ns, m.Detections.SCHEMA)
-        self.publish(msg)
+        scaled = self.cfg.scale.policy != "fixed" and hasattr(self.model, "detect_scaled")
+        if len(frames) > 1 and hasattr(self.model, "detect_batch"):
+            if not scaled:
+                return self.model.detect_batch([f.color for f in frames])
+            items = [
+                (f.color, f.depth, f.depth_scale_m, f.intrinsics.fx if f.intrinsics is not None else None)
+                for f in frames
+            ]
+            return [r for r, _ in self.model.detect_scaled_batch(items, self.cfg.scale)]
+        if not scaled:
+            return [self.model.detect(f.color) for f in frames]
+        out = []
+        for f in frames:
+            fx = f.intrinsics.fx if f.intrinsics is not None else None
+            out.append(self.model.detect_scaled(f.color, self.cfg.scale, f.depth, f.depth_scale_m, fx)[0])
+        return out
+
+    def process_batch(self, batch: list[tuple[m.Frame, int]], done: set[int]) -> None:
+        """Frames (with their receipt time) -> one Detections each, or each counted dropped; ``done``
+        receives the index of every frame accounted for (published or dropped)."""
+        ready: list[tuple[int, m.Frame, int]] = []
+        for i, (frame, recv_ns) in enumerate(batch):
+            admitted = self._admit_frame(frame)
+            if admitted is None:
+                done.add(i)
+            else:
+                ready.append((i, admitted, recv_ns))
+        results = self._detect([f for _, f, _ in ready]) if ready else []
+        for (i, frame, recv_ns), result in zip(ready, results):
+            if len(result.scores) == 0:
+                self.report_drop(frame.header, "no_fruit")
+            else:
+                msg = detections_message(
+                    frame, result, frame.header, str(self.model.path.name), self.cfg.scene_stride_px
+                )
+                # Stamped once the message is built: packing masks and cutting depth crops is
+                # recognition's time, not the bus's.
+                msg.header = self.stamp(frame.header, recv_ns, m.Detections.SCHEMA)
+                self.publish(msg)
+            done.add(i)

@@ -163,6 +163,17 @@ class Inbox:
             self._evicted.clear()
             return out
 
+    def take(self, prefix: str, n: int) -> list[Incoming]:
+        """Up to ``n`` waiting messages of the channels whose name starts with ``prefix`` (a stage's input:
+        one latest slot per camera), oldest first, without waiting: what a stage batches with the one it
+        took (recognition runs them in one model call)."""
+        out: list[Incoming] = []
+        with self._cond:
+            mine = [c for k, c in self._channels.items() if k == prefix or k.startswith(prefix + " ")]
+            while len(out) < n and any(c.items for c in mine):
+                out.append(min((c for c in mine if c.items), key=lambda c: c.items[0][0]).items.popleft()[1])
+        return out
+
     def waiting(self) -> int:
         with self._cond:
             return sum(len(ch.items) for ch in self._channels.values())
@@ -368,7 +379,7 @@ class Service:
         on_evicted: Callable[[Incoming], None] | None = None,
         per_camera: bool = False,
         on_receipt: Callable[[object, str, int], bool] | None = None,
-    ) -> None:
+    ) -> str:
         """The one decode -> count -> enqueue path of every subscription.
 
         On Zenoh's thread: each payload's bytes are counted (``pomona_bus_received_bytes_total{topic}``)
@@ -384,6 +395,7 @@ class Service:
         ``on_receipt(message, key, recv_ns)``: runs on Zenoh's thread first; True means it took the
         message (not enqueued). Only for what must be timed at receipt and never wait behind the loop
         (the arm's deadman heartbeats); it must be short, lock-cheap and never publish.
+        Returns the inbox channel's name (with ``per_camera``, the prefix of every camera's channel).
         """
         received = self.metrics.bus_received.labels(self.name, self.instance, topic.name)
         channel = f"{topic.name} {key_expr}"
@@ -421,6 +433,7 @@ class Service:
             self.inbox.put(channel_for(key), Incoming(message, recv_ns, key, on_message))
 
         self._handles.append(self.bus.subscribe(key_expr, on_payload))
+        return channel
 
     def _admit(self, header, key: str) -> None:
         """Refuse (as a DecodeError: counted by reason, like any bad message) a header whose names are
@@ -515,7 +528,7 @@ class Stage(Service):
         # (issue 21); each camera has its own latest slot, so a busy worker drops a camera's older frame
         # for that camera's newer one, never for another camera's.
         key = self.input_topic.worker_key(self.robot, "*", self.instance)
-        self.subscribe(
+        self.input_channel = self.subscribe(
             self.input_topic,
             key,
             self._process_incoming,
