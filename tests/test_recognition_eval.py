@@ -79,10 +79,13 @@ def test_bench_runs_without_the_data_folder(tmp_path: Path):
     env = {"POMONA_DATA_DIR": str(empty), "PATH": "/usr/bin:/bin", "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "services.cli", "bench", "recognition", "--runs", "1", "--warmup", "0"]
     cmd += ["--frames", "640x480,1280x720", "--threads", "1", "--model", str(models_dir() / "dasnet.onnx")]
-    cmd += ["--paper-dir", str(empty), "--out", str(out)]
+    cmd += ["--paper-dir", str(empty), "--out", str(out), "--batch", "2"]
     p = subprocess.run(cmd, cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr[-2000:]
     assert "synthetic orchard_sim frames" in p.stdout
     rows = json.loads(out.read_text())["rows"]
     assert [r["frame"] for r in rows] == ["640x480", "1280x720"]
     assert all(r["detect_p50_ms"] > 0 for r in rows)
+    # --batch 2: two frames per call timed against two calls, on the shipped file's batch axis
+    assert all(r["batch"] == 2 and r["batched_model"] for r in rows)
+    assert all(r["batched_per_frame_p50_ms"] > 0 and r["singles_per_frame_p50_ms"] > 0 for r in rows)
