@@ -145,3 +145,19 @@ def test_a_replaced_message_is_handed_on_before_the_next_one_runs():
             assert svc.events.index(("evicted", odd)) < svc.events.index(("handled", odd + 1))
     finally:
         svc.close()
+
+
+def test_take_gives_the_waiting_messages_of_one_input_oldest_first():
+    """What recognition batches with the frame it took: the other cameras' slots of the same input, the
+    longest-waiting first, at most ``n``; another subscription's channel (or one whose name only starts
+    alike) is not touched."""
+    inbox = Inbox()
+    for name in ("frame k", "frame k cam0", "frame k cam1", "frame k cam2", "frame kx", "grasps g"):
+        inbox.channel(name, latest=name.startswith("frame"))
+    for seq, name in enumerate(("frame k cam2", "grasps g", "frame k cam0", "frame kx", "frame k cam1")):
+        inbox.put(name, Incoming(seq, 0, name))
+    got = inbox.take("frame k", 2)
+    assert [it.message for it in got] == [0, 2]  # cam2 then cam0: the order they came in
+    assert [it.message for it in inbox.take("frame k", 5)] == [4]
+    assert inbox.take("frame k", 5) == []
+    assert inbox.waiting() == 2  # grasps and "frame kx" untouched
