@@ -37,7 +37,12 @@ Definitions (base frame; see ``score_tree``):
   (within ``MATCH_SURFACE_M`` of) an apple already picked and on none still on the tree;
 - yield count error: |fruits counted by the tracker - countable apples| / countable apples, all trees,
   where countable = visible fraction reached ``COUNTABLE_FRACTION`` in some frame (a camera cannot
-  count what it never sees); also reported against every apple on the trees;
+  count what it never sees); also reported against every apple on the trees. The tracker counts a
+  fruit from every view, confirmed or not (``pose_consumer.tracking``: seen in ``count_hits`` frames,
+  once across gaps, merges and stations); ``count_errors`` splits the error into over-count (a count id
+  on an apple already counted, on no apple, or on one never countable) and under-count (countable
+  apples no count id landed on), ``harvest_count``;
+- wall_by_use (per station): the arm moving, before the first pick, between picks, the idle tail;
 - tracking (``motmetrics``, ``mot_accumulator``): per processed frame, the true apples at least
   ``COUNTABLE_FRACTION`` visible against the tracked fruit (id != 0) inside their sphere: ``idf1``,
   ``mota``, ``id_switches`` (overall and per tree), id switches per 100 tracks (distinct fruit ids
