@@ -68,7 +68,7 @@ def count_errors(
 ) -> dict[str, int]:
     """Over- and under-count of the count ids ``apple_of`` against the ``countable`` apples. One station
     of a row: ``apple_of`` its new count ids, ``countable`` its new countable apples, ``covered`` the
-    apples any count id of the row landed on (one counted from the station before is not under here),
+    apples count ids had landed on by then (one counted from the station before is not under here),
     ``countable_any`` the row's countable apples (one countable before is not over here).
     """
     per_apple = Counter(a for a in apple_of.values() if a is not None)

@@ -166,11 +166,12 @@ def _row_figures(rows: list[dict], logs: list) -> dict:
     # The count against the truth over the whole row (a fruit seen from two stations is one count id),
     # and per station the count ids first heard there against the apples first countable there.
     apple_of, first_frame = count_ids_by_apple(merged, every_apple)
-    covered = {a for a in apple_of.values() if a is not None}
     earlier: set[int] = set()  # apples counted by an earlier station's count ids
     for row, (log, _, _), countable in zip(rows, logs, new_countable):
         frames = set(log.tracks)
         new_ids = {cid: a for cid, a in apple_of.items() if first_frame[cid] in frames}
+        # Under here: new countable apples no count id had landed on by the time the station moved on.
+        covered = earlier | {a for a in new_ids.values() if a is not None}
         err = count_errors(new_ids, countable, covered, countable_seen)
         again = sum(1 for a in new_ids.values() if a in earlier and a in countable_seen)  # counted twice
         err["over_double"] += again
