@@ -51,10 +51,10 @@ Definitions (base frame; see ``score_tree``):
 
 Writes FILE.json (keys ``apples``, ``reachable``, ``picked``, ``attempts``, ``pick_success_rate``,
 ``failed_by_reason``, ``double_attempts``, ``picks_per_minute``, ``seconds_per_fruit``, ``share_picked``,
-``yield_count_error``, ``idf1``, ``mota``, ``id_switches``, ``id_switches_per_100``, plus ``per_tree``
-(each with ``attempt_detail``: every pick against the truth of the frame its pose came from, and
+``yield_count_error``, ``count_errors``, ``idf1``, ``mota``, ``id_switches``, ``id_switches_per_100``,
+plus ``per_tree`` (each with ``wall_by_use``, ``count_errors``, ``attempt_detail``: every pick against the truth of the frame its pose came from, and
 ``double_detail``), ``missed_by_stage``, ``frames``, ``goals``, and ``per_condition`` with
-``--condition all``) and a per-tree bar chart (FILE.png). Missed reachable apples are charged to a
+``--condition all``) and the picture (FILE.png: each station from the front, every apple by outcome). Missed reachable apples are charged to a
 stage: ``not_detected`` (no track ever matched it: recognition or cloud rejection), ``not_commanded``
 (tracked, never sent: pose checks or time), ``grasp_error`` (its last pick failed position_off /
 approach_off / no_fruit), ``collision`` (the gripper hit a neighbour), ``arm_failure`` (detach_failed),
