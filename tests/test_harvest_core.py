@@ -479,3 +479,45 @@ def test_a_neighbour_margin_blocks_a_shallow_push_the_fits_would_hide():
         book = TargetBook(PoseChecks(min_views=1, max_tilt_deg=0.0, neighbour_margin_m=margin), max_queue=4)
         book.offer(1, T, r, 0.0, 0, grasp=g)
         assert book.blocked(book.targets[0], neighbour) is blocked
+
+
+def test_after_a_collision_the_retry_goes_only_along_a_corridor_the_strict_canopy_check_clears():
+    """A shallow patch in the corridor (an apple no detection holds) passes the canopy rule and the
+    pick collides. The retry keeps its position (a right estimate never moves 1 cm; before, it waited for
+    good: ``not_sent``), but the canopy check turns strict for it: it goes tilted away from the patch."""
+    from services.pose_consumer.occupancy import OccupancyMap, corridor_points_in
+    from services.runtime.gripper import ArmSpec
+
+    T_base_camera = default_T_base_camera()
+    c, r = np.array([1.0, 0.0, 1.0]), 0.04
+    T = np.eye(4)
+    T[:3, 3] = c - np.array([0.7 * r, 0.0, 0.0])  # the visible cap; approach +x
+    T_cg = np.linalg.inv(T_base_camera) @ T
+    c_cam = np.linalg.inv(T_base_camera)[:3, :3] @ c + np.linalg.inv(T_base_camera)[:3, 3]
+    g = m.Grasp(
+        detection_index=0,
+        centre_m=c_cam.astype(np.float32),
+        radius_m=r,
+        position_m=T_cg[:3, 3].astype(np.float32),
+        T_camera_grasp=T_cg,
+    )
+    occ = OccupancyMap()
+    xs, zs = np.meshgrid(np.arange(0.90, 0.94, 0.005), np.arange(0.99, 1.01, 0.005))
+    patch = np.stack([xs.ravel(), np.full(xs.size, 0.037), zs.ravel()], axis=1)  # 13 mm inside, +y side
+    for _ in range(2):
+        occ.add(patch, [0.0, 0.0, 1.0])
+    book = TargetBook(PoseChecks(min_views=1), max_queue=4, occupancy=occ)
+    book.offer(1, T, r, 0.0, 0, grasp=g)
+    first = book.next_target(0.1)
+    pts, spec = occ.near(c, r, 2 * r + 0.09), ArmSpec()
+    assert first is not None and np.allclose(first.T_base_grasp[:3, 0], [1.0, 0.0, 0.0])  # straight in
+    assert corridor_points_in(first.T_base_grasp, c, r, pts, spec, 0.0075 + 0.012) <= 6  # passes the rule
+    assert corridor_points_in(first.T_base_grasp, c, r, pts, spec, 0.012) > 0  # the strict rule would not
+    book.send(first)
+    book.finish(1, 1.0, picked=False, reason="collision")
+    book.offer(1, T, r, 1.1, 0, grasp=g)  # the same estimate again
+    again = book.next_target(1.1)
+    assert again is not None and again.attempts == 1
+    assert np.allclose(again.T_base_grasp[:3, 3], T[:3, 3])  # same position, tilted
+    assert corridor_points_in(again.T_base_grasp, c, r, pts, spec, 0.012) == 0
+    assert again.T_base_grasp[1, 0] > 0  # its stand-off end swung to -y, away from the patch

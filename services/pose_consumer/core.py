@@ -149,6 +149,7 @@ class Target:
     centres: list[np.ndarray] = field(default_factory=list)  # recent sphere centres, base frame
     centre_m: np.ndarray | None = None  # their per-axis median (None: no view gave one)
     T_estimate: np.ndarray | None = None  # the views' pose; T_base_grasp may tilt it to clear neighbours
+    strict_canopy: bool = False  # a pick collided: the canopy check is strict for it (see blocked_level)
 
     def add_view(
         self, T_base_grasp: np.ndarray, radius_m: float, window: int, centre_m: np.ndarray | None = None
@@ -342,6 +343,8 @@ class TargetBook:
         max_in = occ.max_voxels_in if occ is not None else 0
         # A voxel's centre is up to half a voxel from the surface it stands for: that much more push.
         push = c.max_push_m + (occ.voxel_m / 2 if occ is not None else 0.0)
+        if occ is not None and t.strict_canopy:
+            max_in, push = occ.strict_max_voxels_in, c.max_push_m
         T0 = t.T_estimate if t.T_estimate is not None else t.T_base_grasp
         R = R + c.neighbour_margin_m  # the neighbours' fits are a few mm off
         T, depth = clear_approach(
@@ -386,7 +389,8 @@ class TargetBook:
     ) -> None:
         """The arm is done with a fruit's pick: picked, or failed (queued again while attempts remain
         and ``retry``; it waits for a pose newer than the failure, one that moved ``retry_shift_m`` unless
-        the arm's ``reason`` is one of ``checks.retry_same_pose_reasons``).
+        the arm's ``reason`` is one of ``checks.retry_same_pose_reasons``, or of
+        ``checks.strict_after_reasons``: then the canopy check turns strict for the fruit).
 
         A picked fruit leaves a gap: its neighbours (within ``neighbour_m``) were seen with it in their
         clouds, or behind it. Their views are dropped, and only views captured after ``stamp_ns`` (the
@@ -410,6 +414,12 @@ class TargetBook:
                 else:
                     # Retried from new views only: the ones that led to this failure are forgotten, and
                     # the new pick pose must differ from every failed one (the same estimate fails again).
-                    if reason not in self.checks.retry_same_pose_reasons:
+                    if (
+                        reason in self.checks.strict_after_reasons
+                        and self.occupancy is not None
+                        and self.occupancy.cfg.enabled
+                    ):
+                        t.strict_canopy = True
+                    elif reason not in self.checks.retry_same_pose_reasons:
                         t.failed_at.append(t.T_base_grasp[:3, 3].copy())
                     t.state, t.seen_s, t.views = "queued", now_s - self.checks.max_age_s - 1.0, []

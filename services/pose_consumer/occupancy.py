@@ -39,6 +39,10 @@ class OccupancyConfig:
     # A corridor is blocked when more than this many occupied voxels lie in it (deeper than the check's
     # max_push_m inside the open gripper's cylinder).
     max_voxels_in: int = 6
+    # For a fruit whose pick collided (``PoseChecks.strict_after_reasons``): what is in its corridor
+    # proved solid, so more than this many voxels deeper than max_push_m itself (no half-voxel
+    # allowance) block it. A shallow hit on an apple no detection holds passes the rule above.
+    strict_max_voxels_in: int = 0
 
 
 def _codes(keys: np.ndarray) -> np.ndarray:
