@@ -506,7 +506,7 @@ def test_after_a_collision_the_retry_goes_only_along_a_corridor_the_strict_canop
     patch = np.stack([xs.ravel(), np.full(xs.size, 0.037), zs.ravel()], axis=1)  # 13 mm inside, +y side
     for _ in range(2):
         occ.add(patch, [0.0, 0.0, 1.0])
-    book = TargetBook(PoseChecks(min_views=1), max_queue=4, occupancy=occ)
+    book = TargetBook(PoseChecks(min_views=1, strict_after_reasons=["collision"]), max_queue=4, occupancy=occ)
     book.offer(1, T, r, 0.0, 0, grasp=g)
     first = book.next_target(0.1)
     pts, spec = occ.near(c, r, 2 * r + 0.09), ArmSpec()

@@ -39,8 +39,10 @@ class PoseChecks:
     retry_same_pose_reasons: list[str] = field(default_factory=lambda: ["detach_failed"])
     # ... and after these the retry may keep its position: the canopy check turns strict for that fruit
     # (occupancy.strict_max_voxels_in), so it goes only along an approach clear of what the camera saw
-    # in the corridor that collided, else it waits ``blocked``. Before, it waited for a 1 cm shift.
-    strict_after_reasons: list[str] = field(default_factory=lambda: ["collision"])
+    # in the corridor that collided, else it waits ``blocked``. Off (empty) by default: on a row of 2
+    # the 2 apples retried so collided again, 3 more collisions and no pick (docs/harvest.md); a
+    # collided fruit waits for a 1 cm shift.
+    strict_after_reasons: list[str] = field(default_factory=list)
     # A picked fruit's neighbours within this (grasp positions; touching apples of up to 5 cm radius)
     # need views captured after the pick: the cluster changed.
     neighbour_m: float = 0.15
