@@ -24,6 +24,25 @@ def _fruits(n: int = 6, seed: int = 0) -> np.ndarray:
     return np.array(out)
 
 
+def grasp_of(c_base: np.ndarray, r: float) -> tuple[np.ndarray, m.Grasp]:
+    """T_base_grasp at the visible cap of a fruit at ``c_base`` (base frame), approached along +x, and the
+    Grasp message the default camera would carry for it."""
+    T_base_camera = default_T_base_camera()
+    T = np.eye(4)
+    T[:3, 3] = c_base - np.array([0.7 * r, 0.0, 0.0])
+    T_camera_base = np.linalg.inv(T_base_camera)
+    T_cg = T_camera_base @ T
+    c_cam = T_camera_base[:3, :3] @ c_base + T_camera_base[:3, 3]
+    g = m.Grasp(
+        detection_index=0,
+        centre_m=c_cam.astype(np.float32),
+        radius_m=r,
+        position_m=T_cg[:3, 3].astype(np.float32),
+        T_camera_grasp=T_cg,
+    )
+    return T, g
+
+
 def test_ids_stable_under_noise_and_shuffled_order():
     truth = _fruits()
     tr = FruitTracker(max_missed=3, confirm_hits=2)
@@ -423,22 +442,6 @@ def test_a_fruit_blocked_by_a_queued_one_waits_and_is_never_sent_through_it():
     """B (too small a fit to pick yet: not steady) is in A's way: A waits for B and is never sent
     through it (counted blocked once); with ``send_blocked`` (the earlier rule) it goes after
     blocked_hold_s."""
-    T_base_camera = default_T_base_camera()
-
-    def grasp_of(c, r):
-        T = np.eye(4)
-        T[:3, 3] = c - np.array([0.7 * r, 0.0, 0.0])
-        T_cg = np.linalg.inv(T_base_camera) @ T
-        c_cam = np.linalg.inv(T_base_camera)[:3, :3] @ c + np.linalg.inv(T_base_camera)[:3, 3]
-        g = m.Grasp(
-            detection_index=0,
-            centre_m=c_cam.astype(np.float32),
-            radius_m=r,
-            position_m=T_cg[:3, 3].astype(np.float32),
-            T_camera_grasp=T_cg,
-        )
-        return T, g
-
     checks = PoseChecks(min_views=1, max_age_s=10.0)
     book = TargetBook(checks, max_queue=4)
     Ta, ga = grasp_of(np.array([1.0, 0.0, 1.0]), 0.04)
@@ -461,19 +464,8 @@ def test_a_fruit_blocked_by_a_queued_one_waits_and_is_never_sent_through_it():
 def test_a_neighbour_margin_blocks_a_shallow_push_the_fits_would_hide():
     """A tracked neighbour 8 mm into the gripper's path passes the 12 mm allowance; counted 5 mm larger
     (``neighbour_margin_m``: its fit may be that far off) it blocks."""
-    T_base_camera = default_T_base_camera()
-    ca, r = np.array([1.0, 0.0, 1.0]), 0.04
-    T = np.eye(4)
-    T[:3, 3] = ca - [0.7 * r, 0.0, 0.0]
-    T_cg = np.linalg.inv(T_base_camera) @ T
-    c_cam = np.linalg.inv(T_base_camera)[:3, :3] @ ca + np.linalg.inv(T_base_camera)[:3, 3]
-    g = m.Grasp(
-        detection_index=0,
-        centre_m=c_cam.astype(np.float32),
-        radius_m=r,
-        position_m=T_cg[:3, 3].astype(np.float32),
-        T_camera_grasp=T_cg,
-    )
+    r = 0.04
+    T, g = grasp_of(np.array([1.0, 0.0, 1.0]), r)
     neighbour = (np.array([[0.92, 0.0, 1.082]]), np.array([0.04]))  # 0.09 - 0.082 = 8 mm in
     for margin, blocked in ((0.0, False), (0.005, True)):
         book = TargetBook(PoseChecks(min_views=1, max_tilt_deg=0.0, neighbour_margin_m=margin), max_queue=4)
@@ -549,19 +541,8 @@ def test_after_a_collision_the_retry_goes_only_along_a_corridor_the_strict_canop
     from services.pose_consumer.occupancy import OccupancyMap, corridor_points_in
     from services.runtime.gripper import ArmSpec
 
-    T_base_camera = default_T_base_camera()
     c, r = np.array([1.0, 0.0, 1.0]), 0.04
-    T = np.eye(4)
-    T[:3, 3] = c - np.array([0.7 * r, 0.0, 0.0])  # the visible cap; approach +x
-    T_cg = np.linalg.inv(T_base_camera) @ T
-    c_cam = np.linalg.inv(T_base_camera)[:3, :3] @ c + np.linalg.inv(T_base_camera)[:3, 3]
-    g = m.Grasp(
-        detection_index=0,
-        centre_m=c_cam.astype(np.float32),
-        radius_m=r,
-        position_m=T_cg[:3, 3].astype(np.float32),
-        T_camera_grasp=T_cg,
-    )
+    T, g = grasp_of(c, r)  # the visible cap; approach +x
     occ = OccupancyMap()
     xs, zs = np.meshgrid(np.arange(0.90, 0.94, 0.005), np.arange(0.99, 1.01, 0.005))
     patch = np.stack([xs.ravel(), np.full(xs.size, 0.037), zs.ravel()], axis=1)  # 13 mm inside, +y side
