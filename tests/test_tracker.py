@@ -204,3 +204,10 @@ def test_a_fruit_seen_from_two_stations_counts_once_its_neighbour_apart():
         tr.update(np.stack([again, neighbour]), [0.04, 0.04])
     assert tr.n_counted == 2
     assert sorted(tr.last_count_ids.tolist()) == [1, 2]
+
+
+def test_the_ended_tracks_kept_for_recounting_are_bounded():
+    from services.pose_consumer.tracking import MAX_ENDED_TRACKS, FruitTracker
+
+    tr = FruitTracker()
+    assert tr.ended.maxlen == MAX_ENDED_TRACKS  # a day's harvest cannot grow the scan every count makes

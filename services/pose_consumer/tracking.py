@@ -52,6 +52,9 @@ from scipy.optimize import linear_sum_assignment
 CHI2_3DOF_99 = 11.345  # squared Mahalanobis gate for a 3D position, 99 %
 
 
+MAX_ENDED_TRACKS = 2000
+
+
 @dataclass
 class Track:
     key: int  # internal, from creation; fruit_id is given at confirmation
@@ -99,7 +102,9 @@ class FruitTracker:
     tracks: list[Track] = field(default_factory=list)
     n_counted: int = 0
     merged: int = 0  # merges done (diagnostics)
-    ended: list[Track] = field(default_factory=list)  # counted tracks that ended: re-found, not recounted
+    # Counted tracks that ended: re-found, not recounted. Bounded (the oldest go first): every new count
+    # scans them, and a fruit thousands of tracks ago lies far behind the platform.
+    ended: deque = field(default_factory=lambda: deque(maxlen=MAX_ENDED_TRACKS))
     merged_count_ids: list[int] = field(default_factory=list)  # retired by this update's merges
     _next_count: int = 1
     frame_index: int = 0
