@@ -2,7 +2,7 @@
 # The Dasnet card's figures for one model file, one command each:
 #   models/dasnet_figures.sh MODEL.onnx OUT_DIR
 # Red (AppleBBCH81) and green (AppleBBCH76) photos on the validation photos (what legs are compared on) and
-# the committed test photos (services/offline/dasnet_test_split.json, which no leg selects on); synthetic
+# the committed test photos (services/offline/datasets/dasnet_test_split.json, which no leg selects on); synthetic
 # masks, with the Kinect spheres' frames as real no-apple frames (white balls); near apples at the
 # depth-guided scale. Each eval writes OUT_DIR/<name>.json and its console table to OUT_DIR/<name>.txt.
 # THREADS (default 1) and NICE (default 10) for running beside other work.

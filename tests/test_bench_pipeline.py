@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.offline.bench_pipeline import capacity_table, load_frames, render_frames
+from services.offline.bench.pipeline import capacity_table, load_frames, render_frames
 
 
 def test_capacity_table_is_cores_over_cpu_seconds_per_frame():

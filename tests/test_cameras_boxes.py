@@ -74,7 +74,7 @@ def test_without_root_the_rig_says_why_and_the_bench_skips_in_one_line(monkeypat
     import argparse
 
     from services.launcher import netns
-    from services.offline import bench_boxes
+    from services.offline.bench import boxes as bench_boxes
 
     monkeypatch.setattr(netns.os, "geteuid", lambda: 1000)
     reason = netns.why_not()
@@ -89,7 +89,7 @@ def test_without_root_the_rig_says_why_and_the_bench_skips_in_one_line(monkeypat
 
 
 def test_the_failover_window_is_the_lost_frames_span():
-    from services.offline.bench_boxes import failover_window
+    from services.offline.bench.boxes import failover_window
 
     assert failover_window([], 5.0) == 0.0
     assert failover_window([16, 18, 20], 5.0) == 1.0
@@ -98,7 +98,7 @@ def test_the_failover_window_is_the_lost_frames_span():
 def test_the_hop_from_camera_to_recognition_is_read_from_the_trails(tmp_path):
     import json
 
-    from services.offline.trail_tap import hop_figures
+    from services.offline.bench.trail_tap import hop_figures
 
     lines = []
     for k in range(8):  # hop 0.1 s + k ms, recognition 0.2 s; the first 5 frames are the warm-up

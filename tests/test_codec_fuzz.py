@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from hypothesis import HealthCheck, given, settings
 
-from services.offline.bench_fuzz import check_one, corpus, fuzz, strategies
+from services.offline.bench.fuzz import check_one, corpus, fuzz, strategies
 
 
 def test_the_golden_fixtures_decode_without_a_crash():

@@ -17,7 +17,7 @@ from exporters.dasnet.data import (
     read_yolo_labels,
     split_by_photo,
 )
-from services.offline.recognition_scoring import Tally, box_iou, match
+from services.offline.recognition.scoring import Tally, box_iou, match
 from services.recognition.postprocess import letterbox, nms, paste_mask, postprocess
 from services.runtime.paths import data_dir
 
@@ -165,7 +165,7 @@ def test_match_and_tally_count_tp_fp_fn():
 
 
 def test_mask_iou_and_its_box_ellipse_baseline():
-    from services.offline.recognition_scoring import box_ellipse
+    from services.offline.recognition.scoring import box_ellipse
     from services.recognition.postprocess import BoxMask
 
     H = W = 100
@@ -181,7 +181,7 @@ def test_mask_iou_and_its_box_ellipse_baseline():
 
 
 def test_surface_share_counts_the_mask_pixels_on_the_apple_sphere():
-    from services.offline.recognition_scoring import Spheres, surface_share
+    from services.offline.recognition.scoring import Spheres, surface_share
 
     H = W = 64
     f, c = 100.0, 31.5
@@ -214,7 +214,7 @@ def test_real_data_split_has_no_photo_in_both():
 
 
 def test_lookalike_tally_counts_what_a_detection_fires_on():
-    from services.offline.recognition_reports import LookalikeTally
+    from services.offline.recognition.reports import LookalikeTally
 
     t = LookalikeTally()
     dets = np.array([[10, 10, 30, 30], [100, 100, 110, 110]], np.float32)
@@ -229,7 +229,7 @@ def test_lookalike_tally_counts_what_a_detection_fires_on():
 def test_mask_gallery_draws_one_row_per_kept_true_positive(tmp_path):
     import cv2
 
-    from services.offline.recognition_pictures import GALLERY_TILE_PX, MaskGallery
+    from services.offline.recognition.pictures import GALLERY_TILE_PX, MaskGallery
     from services.recognition.postprocess import BoxMask
 
     H = W = 100

@@ -12,8 +12,8 @@ import pytest
 from exporters.dasnet.config import AugConfig, load_config
 from exporters.dasnet.data import Sample, augment
 from exporters.dasnet.train import parse_deadline, real_sets, split_metadata
-from services.offline.datasets import split_photos, split_sets
-from services.offline.lookalikes import KINDS, paste_hard_negatives
+from services.offline.datasets.photos import split_photos, split_sets
+from services.offline.recognition.lookalikes import KINDS, paste_hard_negatives
 
 
 def _one_apple(side: int = 60) -> Sample:

@@ -7,8 +7,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.offline.by_photo import by_photo_report, f1_of
-from services.offline.datasets import TEST_SPLIT_FILE, committed_test_photos, draw_test_split, split_photos
+from services.offline.datasets.photos import (
+    TEST_SPLIT_FILE,
+    committed_test_photos,
+    draw_test_split,
+    split_photos,
+)
+from services.offline.recognition.by_photo import by_photo_report, f1_of
 
 
 def _meta(red_val: list[str], red_train: list[str]) -> dict:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from proto.v1 import messages as m
-from services.offline.eval_harvest import TreeLog, score_tree, summarise, table, table5
+from services.offline.harvest.evaluate import TreeLog, score_tree, summarise, table, table5
 
 LO, HI = [0.2, -0.9, 0.1], [1.8, 0.9, 2.0]
 CENTRES = {
@@ -127,7 +127,7 @@ def test_score_tree():
 def test_the_picture_draws_every_station_and_the_summary(tmp_path):
     import cv2
 
-    from services.offline.harvest_picture import PANEL_H, PANEL_W, harvest_picture, round_ticks
+    from services.offline.harvest.picture import PANEL_H, PANEL_W, harvest_picture, round_ticks
 
     # Ticks at round multiples of 0.2 m whatever the station's offset (station 1 of a 0.7 m row).
     assert round_ticks(0.1, 1.3) == [0.2, 0.4, 0.6, 0.8, 1.0, 1.2]

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.offline.eval_sizing import band_stats, main
+from services.offline.grasp.sizing import band_stats, main
 
 
 def test_band_stats_split_by_visibility():

@@ -11,7 +11,7 @@ from services.grasp_estimation.estimators import (
     decode_pointnet,
     make_estimator,
 )
-from services.offline.eval_grasp import iou3d, score_estimate
+from services.offline.grasp.evaluate import iou3d, score_estimate
 from services.runtime import geometry
 from tests.clouds import sphere_cap
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from services.cli import main as pomona
-from services.offline.eval_grasp import load_clouds
+from services.offline.grasp.evaluate import load_clouds
 from services.runtime import geometry
 from services.runtime.paths import data_dir, models_dir
 from tests.clouds import sphere_cap
@@ -84,7 +84,7 @@ KINECT = data_dir() / "rgbd" / "kinect-spheres"
 @pytest.mark.skipif(not KINECT.is_dir(), reason=f"real data absent: {KINECT}")
 @pytest.mark.skipif(not (models_dir() / "pointnet.onnx").is_file(), reason="models/pointnet.onnx not present")
 def test_kinect_spheres_are_found_and_fit_consistently():
-    from services.offline.kinect_check import kinect_check, kinect_markdown
+    from services.offline.grasp.kinect_check import kinect_check, kinect_markdown
 
     rep = kinect_check()
     assert [f["n_spheres"] for f in rep["frames"]] == [4, 4]

@@ -9,8 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from services.offline import hand_eye_data as data
-from services.offline import hand_eye_solver as solver
+from services.offline.hand_eye.calibrate import data, solver
 
 SPEC = solver.BoardSpec()
 

@@ -477,8 +477,8 @@ def test_the_count_is_scored_over_and_under_apart():
     """A fruit counted twice and an apple never counted cancel in the net error: both are reported."""
     from types import SimpleNamespace
 
-    from services.offline.harvest_count import count_errors, count_ids_by_apple
-    from services.offline.harvest_log import TreeLog
+    from services.offline.harvest.count import count_errors, count_ids_by_apple
+    from services.offline.harvest.log import TreeLog
 
     apples = {1: (np.array([1.0, 0.0, 1.0]), 0.04), 2: (np.array([1.0, 0.2, 1.0]), 0.04)}
     log = TreeLog()
@@ -506,8 +506,8 @@ def test_a_station_whose_arm_has_nothing_left_need_not_wait_the_idle_time():
     neither tried nor blocked (it may still become steady) keeps the station waiting."""
     from types import SimpleNamespace
 
-    from services.offline.harvest_log import TreeLog
-    from services.offline.harvest_station import arm_has_nothing_left
+    from services.offline.harvest.log import TreeLog
+    from services.offline.harvest.station import arm_has_nothing_left
 
     lo, hi = np.array([0.2, -0.9, 0.1]), np.array([1.8, 0.9, 2.0])
 

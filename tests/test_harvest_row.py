@@ -8,7 +8,7 @@ import numpy as np
 
 from services.camera_ingest.config import SyntheticSourceConfig
 from services.camera_ingest.sources import TreeSource
-from services.offline.harvest_row import row_sets
+from services.offline.harvest.row import row_sets
 
 
 def _source(station: int, removed=()) -> TreeSource:
@@ -73,7 +73,7 @@ def test_the_arms_home_moves_with_the_platform_so_a_pick_costs_the_same_at_every
     from argparse import Namespace
 
     from services.arm_controller.config import ArmControllerConfig
-    from services.offline.harvest_row import station_arm_sets
+    from services.offline.harvest.row import station_arm_sets
     from services.runtime.config import load_config, parse_set_options
     from services.runtime.gripper import pick_duration_s
 

@@ -109,7 +109,7 @@ def test_infer_finds_near_apples_on_a_1080p_frame_at_06_m_with_the_depth_guided_
     for name in ("dasnet_int8.onnx", "pointnet.onnx"):
         if not (models_dir() / name).is_file():
             pytest.skip(f"{models_dir() / name} is missing")
-    from services.offline.recognition_scoring import box_iou
+    from services.offline.recognition.scoring import box_iou
     from services.orchard_sim import CameraConfig, SceneConfig, render_frame
 
     W, H, f = 1920, 1080, 1380.0

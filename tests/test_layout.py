@@ -180,3 +180,58 @@ def test_the_line_count_sees_a_long_module(tmp_path):
     (tmp_path / "services" / "x" / "long.py").write_text("pass\n" * (MAX_MODULE_LINES + 1))
     (tmp_path / "services" / "x" / "short.py").write_text("pass\n" * MAX_MODULE_LINES)
     assert long_modules(tmp_path) == {"services/x/long.py": MAX_MODULE_LINES + 1}
+
+
+# The offline floor is rooms by concern (issue 44): a handful of single tools at its top, every folder a
+# small share of the code, and exporters/ reaching it through one module.
+MAX_FILES_AT_OFFLINE_TOP = 5
+MAX_FOLDER_SHARE = 0.15
+
+
+def folder_shares(root: Path) -> dict[str, float]:
+    """Each folder under services/, proto/, exporters/: its own .py lines (not its sub-folders') over all."""
+    lines: dict[str, int] = {}
+    for top in ("services", "proto", "exporters"):
+        for path in (root / top).rglob("*.py"):
+            key = str(path.parent.relative_to(root))
+            lines[key] = lines.get(key, 0) + len(path.read_text().splitlines())
+    total = sum(lines.values()) or 1
+    return {k: v / total for k, v in lines.items()}
+
+
+def test_the_offline_floor_is_folders_by_concern():
+    offline = REPO / "services" / "offline"
+    top = sorted(p.name for p in offline.glob("*.py"))
+    assert len(top) <= MAX_FILES_AT_OFFLINE_TOP, f"files directly in services/offline/: {top}"
+    for pkg in (p for p in offline.iterdir() if p.is_dir() and p.name != "__pycache__"):
+        assert (pkg / "__init__.py").is_file(), f"{pkg.relative_to(REPO)} has no __init__.py"
+        prefixed = [p.name for p in pkg.glob(f"{pkg.name}_*.py")]
+        assert not prefixed, f"{pkg.relative_to(REPO)}: names repeat the folder's name: {prefixed}"
+
+
+def test_no_folder_holds_more_than_its_share_of_the_code():
+    big = {k: round(v, 3) for k, v in folder_shares(REPO).items() if v > MAX_FOLDER_SHARE}
+    assert not big, f"folders over {MAX_FOLDER_SHARE:.0%} of the code (split them by concern): {big}"
+
+
+def test_the_folder_share_sees_a_big_folder(tmp_path):
+    (tmp_path / "services" / "big").mkdir(parents=True)
+    (tmp_path / "services" / "small").mkdir(parents=True)
+    (tmp_path / "services" / "big" / "a.py").write_text("pass\n" * 90)
+    (tmp_path / "services" / "small" / "b.py").write_text("pass\n" * 10)
+    assert folder_shares(tmp_path) == {"services/big": 0.9, "services/small": 0.1}
+
+
+def test_the_exporters_contract_names_every_part_of_the_offline_floor():
+    """The contract forbids exporters/ every part of services.offline but training_api: a new part must be
+    added to it, or exporters could import it unseen."""
+    import tomllib
+
+    contracts = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["importlinter"]["contracts"]
+    (contract,) = [c for c in contracts if c["name"].startswith("exporters reach the offline floor")]
+    offline = REPO / "services" / "offline"
+    parts = {p.stem for p in offline.glob("*.py")} | {
+        p.name for p in offline.iterdir() if (p / "__init__.py").is_file()
+    }
+    expected = {f"services.offline.{name}" for name in parts - {"__init__", "training_api"}}
+    assert set(contract["forbidden_modules"]) == expected

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from exporters.dasnet import mine_negatives
-from services.offline.recognition_scoring import box_iou
+from services.offline.recognition.scoring import box_iou
 from services.orchard_sim import CameraConfig, SceneConfig, render_frame
 from services.runtime.paths import models_dir
 

@@ -378,7 +378,7 @@ def test_dataset_round_trip(tmp_path):
     import argparse
     import json
 
-    from services.offline.dataset_synth import add_arguments, run
+    from services.offline.datasets.synth import add_arguments, run
     from services.orchard_sim import load_clouds, load_frame
     from services.orchard_sim.io import rle_decode
 

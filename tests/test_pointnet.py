@@ -182,7 +182,7 @@ SHIPPED = models_dir() / "pointnet.onnx"
 def test_shipped_model_size_metadata_and_quality():
     """The shipped model on fresh generator clouds (seeds outside the training pool)."""
     from services.grasp_estimation.estimators import make_estimator
-    from services.offline.eval_grasp import preprocess_set, score_estimate
+    from services.offline.grasp.evaluate import preprocess_set, score_estimate
     from services.orchard_sim import make_fruit_clouds
     from services.runtime.onnx_meta import read_metadata
 

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.offline.recognition_data import compose_canvases, parse_sizes
-from services.offline.recognition_pictures import GALLERY_COLUMNS, GALLERY_TILE_PX, FalsePositiveGallery
+from services.offline.recognition.data import compose_canvases, parse_sizes
+from services.offline.recognition.pictures import GALLERY_COLUMNS, GALLERY_TILE_PX, FalsePositiveGallery
 from services.runtime.paths import REPO_ROOT, models_dir
 
 

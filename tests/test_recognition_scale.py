@@ -115,8 +115,8 @@ def test_depth_guided_detect_runs_once_at_the_chosen_scale():
 
 
 def test_near_evaluation_upscales_into_the_frame_and_fills_the_large_size_classes():
-    from services.offline.recognition_data import zoom_frames
-    from services.offline.recognition_reports import near_report
+    from services.offline.recognition.data import zoom_frames
+    from services.offline.recognition.reports import near_report
 
     img = _frame(640, 640, [(320, 300, 30), (20, 620, 30)])  # a 60-px apple, and one in a corner
     boxes = np.array([[290, 270, 350, 330], [-10, 590, 50, 650]], np.float32).clip(0, 640)

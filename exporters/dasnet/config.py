@@ -83,7 +83,7 @@ class AugConfig:
     size_target_px: tuple[float, float] = (16.0, 240.0)
     size_zoom_max: float = 4.0
     # Synthetic look-alikes pasted onto this share of the views (white tags, posts, yellow-green balls,
-    # yellow leaves; services/offline/lookalikes.py): background, never a box.
+    # yellow leaves; services/offline/recognition/lookalikes.py): background, never a box.
     hard_negative_p: float = 0.0
     hard_negative_max: int = 3
 

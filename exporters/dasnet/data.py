@@ -17,7 +17,7 @@ import numpy as np
 from exporters.dasnet.config import AugConfig, NetConfig
 
 # re-exported: the readers live with the torch-free offline tools
-from services.offline.datasets import (  # noqa: F401
+from services.offline.training_api import (  # noqa: F401
     list_yolo_pairs,
     photo_id,
     read_rgb,

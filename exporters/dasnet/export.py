@@ -234,14 +234,14 @@ def val_tally(onnx_path: Path, split, data_root: Path, threads: int = 2, per_set
     ``per_set`` (a dict) receives one Tally per set."""
     from tqdm import tqdm
 
-    from services.offline.datasets import (
+    from services.offline.training_api import (
+        Tally,
         committed_test_photos,
         list_yolo_pairs,
         photo_id,
         read_rgb,
         read_yolo_labels,
     )
-    from services.offline.recognition_scoring import Tally
     from services.recognition.model import DasnetModel
 
     model = DasnetModel.load(onnx_path, intra_op_threads=threads, score_threshold=0.05)
@@ -280,7 +280,7 @@ def quantize_int8(
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
-    from services.offline.datasets import list_yolo_pairs, photo_id, read_rgb
+    from services.offline.training_api import list_yolo_pairs, photo_id, read_rgb
     from services.recognition.postprocess import letterbox, resize_to_scale
 
     pairs = []
@@ -327,7 +327,7 @@ def quantize_int8(
 
 def run(args: argparse.Namespace) -> int:
     from exporters.onnx_common import write_metadata
-    from services.offline.recognition_scoring import PAPER_TABLE3
+    from services.offline.training_api import PAPER_TABLE3
     from services.runtime.paths import data_dir
 
     t0 = time.time()
@@ -377,7 +377,7 @@ def run(args: argparse.Namespace) -> int:
     if args.int8:
         if ck is None:
             # random weights: calibrate on real photos anyway (no split), so timing sees a real int8 graph
-            from services.offline.datasets import list_yolo_pairs, photo_id
+            from services.offline.training_api import list_yolo_pairs, photo_id
 
             root = data_root / "applebbch81"
             photos = sorted({photo_id(p[0].name) for p in list_yolo_pairs(root / "images", root / "labels")})
@@ -496,7 +496,7 @@ def compare_main(argv: list[str] | None = None) -> int:
     p.add_argument("old", type=Path)
     p.add_argument("--images", type=int, default=4, help="real photos (applebbch81, sorted, evenly spaced)")
     args = p.parse_args(argv)
-    from services.offline.datasets import read_rgb
+    from services.offline.training_api import read_rgb
     from services.recognition.model import DasnetModel
     from services.recognition.postprocess import resize_to_scale
     from services.runtime.paths import data_dir

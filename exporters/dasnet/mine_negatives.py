@@ -35,8 +35,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from exporters.dasnet.config import load_config
     from exporters.dasnet.train import real_sets
-    from services.offline.datasets import read_yolo_labels, split_sets
-    from services.offline.recognition_scoring import box_iou
+    from services.offline.training_api import box_iou, read_yolo_labels, split_sets
     from services.recognition.model import DasnetModel, default_model_path
     from services.runtime.paths import data_dir
 

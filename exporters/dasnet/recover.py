@@ -156,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from services.offline.datasets import list_yolo_pairs, photo_id, read_rgb
+    from services.offline.training_api import list_yolo_pairs, photo_id, read_rgb
     from services.recognition.postprocess import letterbox
     from services.runtime.paths import data_dir
 

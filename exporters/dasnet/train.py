@@ -75,7 +75,7 @@ def real_sets(cfg) -> list[tuple[str, int, int]]:
 
 def split_metadata(splits: dict) -> dict:
     """The split as the checkpoint and the ONNX metadata keep it: AppleBBCH81's at the top level (what
-    single-set readers use) and every set under ``sets`` (``services.offline.datasets.split_photos``)."""
+    single-set readers use) and every set under ``sets`` (``services.offline.datasets.photos.split_photos``)."""
     red = splits["applebbch81"]
     out = {"train_photos": red["train_photos"], "val_photos": red["val_photos"], "seed": red["seed"]}
     if len(splits) > 1:
@@ -178,7 +178,7 @@ def validate(model_eval, val_samples, cfg, max_images: int = 0):
     import torch
 
     from exporters.dasnet.model import DasnetExport
-    from services.offline.recognition_scoring import Tally
+    from services.offline.training_api import Tally
     from services.recognition.postprocess import letterbox, postprocess, resize_to_scale
 
     wrap = DasnetExport(model_eval).eval()
@@ -268,7 +268,7 @@ def configure(args: argparse.Namespace) -> Leg:
 def load_data(leg: Leg, data_dir_arg: Path | None) -> None:
     """The real train crops and val photos (split by source photo) and the synthetic pool, pre-shrunk."""
     from exporters.dasnet.data import load_real, load_synth_cache
-    from services.offline.datasets import committed_test_photos, photo_id, split_sets
+    from services.offline.training_api import committed_test_photos, photo_id, split_sets
     from services.runtime.paths import data_dir
 
     cfg, tc, nc = leg.cfg, leg.cfg.train, leg.cfg.net
@@ -402,7 +402,7 @@ def make_batch(leg: Leg, picked: list[tuple[str, int]]):
 
     from exporters.dasnet.data import assign, augment, mosaic
     from exporters.dasnet.model import STRIDES, normalise
-    from services.offline.lookalikes import paste_hard_negatives
+    from services.offline.training_api import paste_hard_negatives
 
     cfg, nc, rng, M = leg.cfg, leg.cfg.net, leg.rng, leg.cfg.net.mask_size
     imgs, boxes_l, masks_l, mw_l = [], [], [], []

@@ -93,7 +93,7 @@ def evaluate_val(
     """Per validation condition: mean IoU_3D and orientation error of the decoded network outputs."""
     from exporters.pointnet.pool import sample_points
     from services.grasp_estimation.estimators import decode_pointnet, network_input
-    from services.offline.eval_grasp import score_estimate
+    from services.offline.training_api import score_estimate
 
     out = {}
     for cond, d in val.items():

@@ -1,18 +1,18 @@
-"""Offline tools that run on the box without torch: evaluation, benchmarks, dataset tools, the Kinect check.
+"""Offline tools that run on the box without torch: evaluations, benchmarks, data sets, calibration.
 
 They score and time the ONNX models the services serve, through the same code the services call
 (``services.recognition.model``, ``services.grasp_estimation.estimators``, ...). No stage package imports
-from here; the torch side (``exporters``) may, never the reverse.
+from here; the torch side (``exporters``) may, only through ``training_api``, never the reverse.
 
-| module | command |
-|---|---|
-| ``eval_recognition`` | ``pomona eval recognition`` |
-| ``eval_grasp``, ``kinect_check`` | ``pomona eval grasp`` (``--kinect``) |
-| ``bench_bus`` | ``pomona bench bus`` |
-| ``bench_recognition`` | ``pomona bench recognition`` |
-| ``bench_grasp`` | ``pomona bench grasp`` |
-| ``bench_synth`` | ``pomona bench synth`` |
-| ``bench_pipeline`` | ``pomona bench pipeline`` |
-| ``dataset_synth``, ``dataset_show`` | ``pomona dataset synth``, ``pomona dataset show`` |
-| ``datasets`` | readers of the real photo sets (YOLO labels, the by-photo split) |
+| package or module | what | commands |
+|---|---|---|
+| ``bench`` | benchmarks, the soak, the timing-trail tap | ``pomona bench ...``, ``pomona soak`` |
+| ``harvest`` | the closed loop on simulated trees and its scoring | ``pomona eval harvest`` |
+| ``recognition`` | Dasnet's figures, scoring, reports, pictures, look-alikes | ``pomona eval recognition`` |
+| ``grasp`` | the paper's Tables 1-2, the chain's sizing, the Kinect spheres | ``pomona eval grasp``, ``pomona eval sizing`` |
+| ``datasets`` | the real photo sets and their split, the synthetic set | ``pomona dataset synth``, ``pomona dataset show`` |
+| ``hand_eye`` | the camera's ``T_base_camera`` from a ChArUco board | ``pomona calibrate hand-eye`` |
+| ``training_api`` | what ``exporters`` may use of this floor | |
+| ``results`` | docs/results.md's tables from the committed JSON | ``pomona results`` |
+| ``infer_demo`` | the inputs of ``pomona infer``'s demo frame | |
 """

@@ -19,8 +19,8 @@ SEED = 1
 def make(out: Path, first: int) -> int:
     import cv2
 
-    from services.offline.datasets import list_yolo_pairs, photo_id, read_rgb
-    from services.offline.recognition_data import compose_canvases
+    from services.offline.datasets.photos import list_yolo_pairs, photo_id, read_rgb
+    from services.offline.recognition.data import compose_canvases
     from services.recognition.model import default_model_path
     from services.runtime.onnx_meta import read_metadata
     from services.runtime.paths import data_dir

@@ -207,8 +207,8 @@ def test_importing_the_launcher_reads_no_description(tmp_path):
     env = child_env() | {"POMONA_PIPELINE_FILE": str(tmp_path / "none.toml")}
     code = (
         "import services.launcher.up, services.launcher.pipeline, services.launcher.stages as p, "
-        "services.offline.soak, "
-        "services.offline.bench_pipeline\n"
+        "services.offline.bench.soak, "
+        "services.offline.bench.pipeline\n"
         "from services.runtime.graph import _cached\n"
         "assert _cached.cache_info().currsize == 0, _cached.cache_info()\n"
         "try:\n    p.services()\nexcept Exception as exc:\n    print(type(exc).__name__)"

@@ -10,7 +10,7 @@ import argparse
 
 import pytest
 
-from services.offline.eval_harvest import run_tree
+from services.offline.harvest.evaluate import run_tree
 from services.pose_consumer.config import WorkspaceConfig
 from tests.integration.conftest import require_models
 
@@ -49,7 +49,7 @@ def test_short_closed_loop(tmp_path):
 def test_a_short_row_carries_the_tracker_across_stations(tmp_path):
     """Two overlapping stations in one pipeline: the camera restarted at station 1 continues the frame
     ids, every frame of both is accounted for, the picked apples stay off, the count goes on."""
-    from services.offline.harvest_row import run_row
+    from services.offline.harvest.row import run_row
 
     require_models()
     args = argparse.Namespace(

@@ -44,7 +44,7 @@ from pathlib import Path
 
 from services.launcher.boxes import BOXES_DIR
 from services.launcher.netns import GIGABIT, POOR, Link, TwoBoxes, why_not
-from services.offline.trail_tap import hop_figures
+from services.offline.bench.trail_tap import hop_figures
 
 # Issue 34's goals (the gigabit one was issue 21's 5 ms): a frame across 100 Mbit/s compressed, across
 # gigabit, two cameras at 3 Hz on one 2-core box, throughput with a second box, failover. The link's
@@ -169,7 +169,7 @@ def run_boxes(
             args += ["--expect", e]
         tx0 = rig.tx_bytes()
         sp = rig.popen("sensor", up_command(sensor_box, args), run_logs / "sensor.out")
-        tap = [sys.executable, "-m", "services.offline.trail_tap", "--connect", "tcp/127.0.0.1:7447"]
+        tap = [sys.executable, "-m", "services.offline.bench.trail_tap", "--connect", "tcp/127.0.0.1:7447"]
         rig.popen("sensor", [*tap, "--out", str(run_logs / "trails.jsonl")], run_logs / "tap.out")
         cut = {}
         if outage_s:

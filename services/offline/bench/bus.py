@@ -133,7 +133,7 @@ def _run_topology(topology: str, args: argparse.Namespace) -> dict:
         [
             sys.executable,
             "-c",
-            "import sys; from services.offline.bench_bus import _subscriber_main as s; s(sys.argv[1:])",
+            "import sys; from services.offline.bench.bus import _subscriber_main as s; s(sys.argv[1:])",
             *sub_args,
         ],
         stdin=subprocess.PIPE,

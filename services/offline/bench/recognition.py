@@ -104,7 +104,7 @@ def test_frames(sizes=FRAME_SIZES) -> tuple[dict[str, np.ndarray], str]:
     if imgs:
         import cv2
 
-        from services.offline.recognition_data import compose_canvases
+        from services.offline.recognition.data import compose_canvases
 
         def rgb(k):
             return np.ascontiguousarray(cv2.cvtColor(cv2.imread(str(imgs[k])), cv2.COLOR_BGR2RGB))
@@ -191,7 +191,7 @@ def time_model(
     depth_fx: tuple[np.ndarray, float] | None = None,
     batch: int = 1,
 ) -> dict[str, object]:
-    from services.offline.recognition_data import FX_BY_WIDTH_PX
+    from services.offline.recognition.data import FX_BY_WIDTH_PX
     from services.recognition.config import ScalePolicy
     from services.recognition.model import DasnetModel
     from services.recognition.postprocess import resize_to_scale
@@ -292,7 +292,7 @@ def time_batch(model, frame: np.ndarray, batch: int, runs: int, warmup: int) -> 
 
 
 def parse_frames(text: str) -> list[tuple[int, int]]:
-    from services.offline.recognition_data import parse_sizes
+    from services.offline.recognition.data import parse_sizes
 
     return parse_sizes(text, "--frames")
 

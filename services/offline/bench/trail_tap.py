@@ -1,4 +1,4 @@
-"""``python -m services.offline.trail_tap --connect EP --out F.jsonl``: the timing trail of every
+"""``python -m services.offline.bench.trail_tap --connect EP --out F.jsonl``: the timing trail of every
 Detections message, one JSON line each, until SIGTERM (``pomona bench boxes`` runs it on the sensor box).
 
 From the trail the bench reads the frame's hop from the camera to recognition (camera ``pub_ns`` to

@@ -400,14 +400,14 @@ def run(args: argparse.Namespace) -> int:
             "scale_m": meta.get("scale_m"),
         }
     if args.kinect:
-        from services.offline.kinect_check import kinect_check
+        from services.offline.grasp.kinect_check import kinect_check
 
         report["kinect"] = kinect_check(model_path=args.model)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2))
     md = markdown_table(report)
     if "kinect" in report:
-        from services.offline.kinect_check import kinect_markdown
+        from services.offline.grasp.kinect_check import kinect_markdown
 
         md += "\n" + kinect_markdown(report["kinect"])
     md_path = args.md or args.out.with_suffix(".md")

@@ -57,7 +57,7 @@ def band_stats(err_mm: np.ndarray, vis: np.ndarray) -> dict[str, dict]:
 
 def mask_for(kind: str, res, k: int, frame, apple_index: int, shape) -> np.ndarray:
     """The full-frame bool mask of detection ``k`` of ``res`` for ``--mask kind``."""
-    from services.offline.recognition_scoring import box_ellipse
+    from services.offline.recognition.scoring import box_ellipse
 
     H, W = shape
     if kind == "true":
@@ -84,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
     )
     from services.grasp_estimation.config import GraspEstimationConfig
     from services.grasp_estimation.estimators import estimator_from_config
-    from services.offline.recognition_scoring import box_iou
+    from services.offline.recognition.scoring import box_iou
     from services.orchard_sim import SceneConfig, render_frame
     from services.recognition.config import RecognitionConfig
     from services.recognition.model import DasnetModel, default_model_path

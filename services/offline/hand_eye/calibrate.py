@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.offline.hand_eye_data import (
+from services.offline.hand_eye.data import (
     append_ur_sample,
     load_samples,
     orchard_intrinsics,
@@ -44,14 +44,14 @@ from services.offline.hand_eye_data import (
     read_ur_tcp_pose,
     synthetic_set,
 )
-from services.offline.hand_eye_report import (
+from services.offline.hand_eye.report import (
     camera_config_snippet,
     camera_pose,
     config_comment,
     result_report,
     truth_report,
 )
-from services.offline.hand_eye_solver import METHODS, MODES, BoardSpec, solve
+from services.offline.hand_eye.solver import METHODS, MODES, BoardSpec, solve
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from proto.v1 import messages as m
-from services.offline.hand_eye_solver import (
+from services.offline.hand_eye.solver import (
     MODES,
     BoardSpec,
     T_from_rotvec,

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.offline.hand_eye_data import SyntheticSet
-from services.offline.hand_eye_solver import HandEyeResult, T_from_ur_pose, reject_summary, transform_error
+from services.offline.hand_eye.data import SyntheticSet
+from services.offline.hand_eye.solver import HandEyeResult, T_from_ur_pose, reject_summary, transform_error
 
 
 def camera_pose(res: HandEyeResult, observe_pose: list[float] | None, truth: SyntheticSet | None):

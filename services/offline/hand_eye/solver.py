@@ -1,5 +1,5 @@
 """Hand-eye calibration, the solver: ChArUco detection, OpenCV's closed forms, the reprojection
-refinement and the residuals (see :mod:`services.offline.hand_eye` for the set-ups and the command).
+refinement and the residuals (see :mod:`services.offline.hand_eye.calibrate` for the set-ups and the command).
 """
 
 from __future__ import annotations

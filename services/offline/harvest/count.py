@@ -22,7 +22,7 @@ from collections import Counter
 
 import numpy as np
 
-from services.offline.harvest_log import MATCH_SURFACE_M
+from services.offline.harvest.log import MATCH_SURFACE_M
 
 # Yield count error reported by the field work the issue names, beside ours.
 PUBLISHED_YIELD_ERROR = {

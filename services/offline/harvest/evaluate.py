@@ -3,7 +3,7 @@
 ``pomona eval harvest [--trees K | --row K] --out FILE.json [--seconds S] [--condition C|all]
 [--scene orchard|frame] [--apples LO,HI] [--seed N] [--time-scale X] [--plot FILE.png]``
 
-``--row K`` drives one pipeline through K overlapping stations of a row (services/offline/harvest_row.py);
+``--row K`` drives one pipeline through K overlapping stations of a row (services/offline/harvest/row.py);
 without it each tree is its own pipeline run. docs/harvest.md says what the planner checks and why.
 
 For each tree k (scene seed ``seed + k``, one platform station) it starts the real pipeline (router and
@@ -71,11 +71,11 @@ import sys
 import time
 from pathlib import Path
 
-from services.offline.harvest_log import CONDITIONS, COUNTABLE_FRACTION, VISIBLE_FRACTION, TreeLog
-from services.offline.harvest_mot import mot_accumulator, mot_scores
-from services.offline.harvest_report import station_line, table, table5
-from services.offline.harvest_scoring import score_tree, summarise
-from services.offline.harvest_station import run_tree
+from services.offline.harvest.log import CONDITIONS, COUNTABLE_FRACTION, VISIBLE_FRACTION, TreeLog
+from services.offline.harvest.mot import mot_accumulator, mot_scores
+from services.offline.harvest.report import station_line, table, table5
+from services.offline.harvest.scoring import score_tree, summarise
+from services.offline.harvest.station import run_tree
 
 __all__ = [
     "TreeLog",
@@ -279,7 +279,7 @@ def _config(args: argparse.Namespace) -> dict:
 
 def _write(args: argparse.Namespace, total: dict, results: dict) -> Path:
     """FILE.json, the picture, and the per-attempt detail in the log folder -> the picture's path."""
-    from services.offline.harvest_picture import harvest_picture
+    from services.offline.harvest.picture import harvest_picture
 
     plot_path = args.plot or args.out.with_suffix(".png")
     harvest_picture(total["per_tree"], total, plot_path, args.row_spacing_m if args.row else 0.0)
@@ -326,7 +326,7 @@ def run_condition(args: argparse.Namespace, workspace) -> dict | None:
 
 
 def _run_row_condition(args: argparse.Namespace, workspace) -> dict | None:
-    from services.offline.harvest_row import run_row, summarise_row
+    from services.offline.harvest.row import run_row, summarise_row
 
     try:
         rows, frames, row_fig = run_row(args, workspace)

@@ -6,7 +6,7 @@ import logging
 
 import numpy as np
 
-from services.offline.harvest_log import COUNTABLE_FRACTION, TreeLog
+from services.offline.harvest.log import COUNTABLE_FRACTION, TreeLog
 
 
 def mot_accumulator(log: TreeLog):

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from services.offline.harvest_count import PUBLISHED_YIELD_ERROR
-from services.offline.harvest_log import PAPER_SUCCESS
+from services.offline.harvest.count import PUBLISHED_YIELD_ERROR
+from services.offline.harvest.log import PAPER_SUCCESS
 
 
 def count_line(counted: int, countable: int, err: dict) -> str:

@@ -21,11 +21,11 @@ import time
 
 import numpy as np
 
-from services.offline.harvest_count import count_errors, count_ids_by_apple
-from services.offline.harvest_log import Listener, TreeLog
-from services.offline.harvest_mot import mot_accumulator, mot_scores
-from services.offline.harvest_scoring import score_tree, summarise, truth_sets
-from services.offline.harvest_station import drain_frames, station_options, watch_station
+from services.offline.harvest.count import count_errors, count_ids_by_apple
+from services.offline.harvest.log import Listener, TreeLog
+from services.offline.harvest.mot import mot_accumulator, mot_scores
+from services.offline.harvest.scoring import score_tree, summarise, truth_sets
+from services.offline.harvest.station import drain_frames, station_options, watch_station
 
 
 def row_sets(args, workspace) -> dict[str, list[str]]:
@@ -59,7 +59,7 @@ def station_arm_sets(k: int, args, spec=None) -> list[str]:
 def _move_arm(pipe, obs, log: TreeLog, k: int, args) -> None:
     """The platform moved to station ``k``: restart the arm controller with its home there, once no
     pick is in flight (the pose consumer, its tracker and map, runs through)."""
-    from services.offline.harvest_station import wait_arm_idle
+    from services.offline.harvest.station import wait_arm_idle
 
     wait_arm_idle(log, timeout_s=60.0)
     arm = next(p for p in pipe.procs if p.service == "arm_controller")

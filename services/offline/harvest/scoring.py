@@ -6,8 +6,8 @@ from collections import Counter
 
 import numpy as np
 
-from services.offline.harvest_count import count_errors, count_ids_by_apple
-from services.offline.harvest_log import (
+from services.offline.harvest.count import count_errors, count_ids_by_apple
+from services.offline.harvest.log import (
     COUNTABLE_FRACTION,
     GOAL_SUCCESS,
     GOALS,
@@ -15,7 +15,7 @@ from services.offline.harvest_log import (
     VISIBLE_FRACTION,
     TreeLog,
 )
-from services.offline.harvest_mot import mot_accumulator, mot_scores
+from services.offline.harvest.mot import mot_accumulator, mot_scores
 
 
 def _nearest_apple(

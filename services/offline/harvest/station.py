@@ -8,8 +8,8 @@ import time
 
 import numpy as np
 
-from services.offline.harvest_log import VISIBLE_FRACTION, Listener, TreeLog
-from services.offline.harvest_scoring import score_tree
+from services.offline.harvest.log import VISIBLE_FRACTION, Listener, TreeLog
+from services.offline.harvest.scoring import score_tree
 
 
 def _free_metrics_offset() -> int:

@@ -3,7 +3,7 @@ breakdown that was asked for (the same figures as the JSON report)."""
 
 from __future__ import annotations
 
-from services.offline.recognition_scoring import IOU_MATCH, PAPER_TABLE3, SIZE_BINS_PX, SURFACE_TOL_M
+from services.offline.recognition.scoring import IOU_MATCH, PAPER_TABLE3, SIZE_BINS_PX, SURFACE_TOL_M
 
 
 def print_report(out: dict, source: str) -> None:

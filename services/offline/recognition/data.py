@@ -5,14 +5,20 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.offline.recognition_scoring import Spheres
+from services.offline.recognition.scoring import Spheres
 
 FX_BY_WIDTH_PX = {640: 615.0, 1280: 920.0, 1920: 1380.0}
 
 
 def iter_yolo(args, meta):
     # exporters.dasnet.data is numpy + OpenCV only (no torch): safe on the harvester box
-    from services.offline.datasets import list_yolo_pairs, photo_id, read_rgb, read_yolo_labels, split_photos
+    from services.offline.datasets.photos import (
+        list_yolo_pairs,
+        photo_id,
+        read_rgb,
+        read_yolo_labels,
+        split_photos,
+    )
 
     pairs = list_yolo_pairs(args.images, args.labels)
     if args.split != "all":

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
-from services.offline.datasets import SPLITS
-from services.offline.recognition_data import iter_synth, iter_yolo, oracle_depth, parse_sizes
-from services.offline.recognition_pictures import FalsePositiveGallery, MaskGallery, plot_sweep
-from services.offline.recognition_reports import (
+from services.offline.datasets.photos import SPLITS
+from services.offline.recognition.data import iter_synth, iter_yolo, oracle_depth, parse_sizes
+from services.offline.recognition.pictures import FalsePositiveGallery, MaskGallery, plot_sweep
+from services.offline.recognition.reports import (
     LOOKALIKE_HIT_IOU,
     LOOKALIKE_SEED,
     LookalikeTally,
@@ -23,7 +23,7 @@ from services.offline.recognition_reports import (
     near_report,
     negatives_report,
 )
-from services.offline.recognition_scoring import IOU_MATCH, PAPER_TABLE3, SURFACE_TOL_M, Tally
+from services.offline.recognition.scoring import IOU_MATCH, PAPER_TABLE3, SURFACE_TOL_M, Tally
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -38,7 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="all",
         help="keep only the source photos of this split (the model's metadata split; for a model trained on "
         "several sets, the split of the set whose folder holds --images, e.g. applebbch76): val = the model's "
-        "held-out photos less the committed test photos (services/offline/dasnet_test_split.json), test = "
+        "held-out photos less the committed test photos (services/offline/datasets/dasnet_test_split.json), test = "
         "those, heldout = both",
     )
     parser.add_argument(
@@ -208,7 +208,7 @@ def evaluate_images(args, detect: Detector, images, total, thr: float) -> Evalua
         if ev.mask_gallery is not None and gt_masks is not None:
             ev.mask_gallery.add(img, res.boxes_xyxy[k], res.scores[k], kept_masks, gt, gt_masks)
         if args.lookalikes:
-            from services.offline.lookalikes import paste_hard_negatives
+            from services.offline.recognition.lookalikes import paste_hard_negatives
 
             rng = np.random.default_rng(LOOKALIKE_SEED + n)
             fs = detect.model.frame_scale
@@ -246,7 +246,7 @@ def headline(ev: Evaluation, thr: float) -> dict[str, object]:
         "breakdown_at_threshold": t.breakdown(),
     }
     if ev.per_photo:
-        from services.offline.by_photo import by_photo_report
+        from services.offline.recognition.by_photo import by_photo_report
 
         out["by_photo"] = by_photo_report({p: _counts(x.at(thr), x.n_gt) for p, x in ev.per_photo.items()})
     return out
@@ -315,7 +315,7 @@ def over_the_link(images, jpeg_quality: int, subsampling: str = "4:4:4"):
 
 
 def run(args: argparse.Namespace) -> int:
-    from services.offline.recognition_console import print_report
+    from services.offline.recognition.console import print_report
     from services.recognition.model import DasnetModel, default_model_path
 
     path = args.model or default_model_path()

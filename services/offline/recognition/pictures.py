@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.offline.recognition_scoring import Tally, box_ellipse, box_iou, match
+from services.offline.recognition.scoring import Tally, box_ellipse, box_iou, match
 
 
 def plot_sweep(tally: Tally, thr: float, path: Path, title: str) -> None:

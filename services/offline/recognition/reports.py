@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from services.offline.recognition_data import compose_canvases, zoom_frames
-from services.offline.recognition_scoring import IOU_MATCH, Tally, box_iou
+from services.offline.recognition.data import compose_canvases, zoom_frames
+from services.offline.recognition.scoring import IOU_MATCH, Tally, box_iou
 
 
 def _size_recalls(tally: Tally) -> dict[str, dict]:
@@ -114,7 +114,7 @@ def near_report(detect_fn, images, zooms, canvases, thr: float, seed: int = 0) -
 
 def negatives_report(model, folder: Path, thr: float) -> dict[str, object]:
     """Detections at the operating threshold on frames without apples: false positives per frame."""
-    from services.offline.datasets import read_rgb
+    from services.offline.datasets.photos import read_rgb
 
     # an RGB-D folder keeps its depth PNGs beside the colour ones (the Kinect's frameN_depth.png): not frames
     files = sorted(
