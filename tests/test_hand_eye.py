@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from services.offline.hand_eye.calibrate import data, solver
+from services.offline.hand_eye import data, solver
 
 SPEC = solver.BoardSpec()
 
