@@ -190,7 +190,7 @@ def test_refinement_keeps_the_start_on_very_noisy_clouds():
 def test_support_check_takes_the_fruit_out_of_a_cloud_spilling_onto_its_neighbour():
     """A mask over two touching apples (2/3 of the points on A): the cloud mean lies between them. The
     support check finds A's sphere and puts the grasp position at the mean of A's visible points."""
-    from services.grasp_estimation.estimators import SupportChecked
+    from services.grasp_estimation.support import SupportChecked
 
     rng = np.random.default_rng(3)
     ca, cb, r = np.array([0.0, 0.0, 1.0]), np.array([0.08, 0.0, 1.0]), 0.04
@@ -211,7 +211,7 @@ def test_support_check_takes_the_fruit_out_of_a_cloud_spilling_onto_its_neighbou
 
 
 def test_support_check_keeps_a_good_sphere_and_leaves_invalid_rows():
-    from services.grasp_estimation.estimators import SupportChecked
+    from services.grasp_estimation.support import SupportChecked
 
     rng = np.random.default_rng(4)
     pts, centres, _ = cap_batch(3, rng, noise=0.0005)

@@ -240,3 +240,30 @@ def test_masks_at_1080p_are_box_local_not_full_frame(dynamic):
     assert total_b == region_px < H * W  # all masks together are smaller than ONE full-frame mask
     # nothing full-frame per detection during detect either: before, 81 masks were 81 x 2 MB
     assert peak_b < 4 * H * W, f"detect peaked at {peak_b / 1e6:.1f} MB"
+
+
+def _greedy_nms(boxes, scores, iou_threshold):
+    """The greedy NMS the recognition stage ran before OpenCV's (the reference)."""
+    order = np.argsort(-scores, kind="stable")
+    areas = np.maximum(boxes[:, 2] - boxes[:, 0], 0) * np.maximum(boxes[:, 3] - boxes[:, 1], 0)
+    keep = []
+    while len(order):
+        i, rest = order[0], order[1:]
+        keep.append(i)
+        lo, hi = np.maximum(boxes[i, :2], boxes[rest, :2]), np.minimum(boxes[i, 2:], boxes[rest, 2:])
+        inter = np.prod(np.maximum(hi - lo, 0), axis=1)
+        order = rest[inter / np.maximum(areas[i] + areas[rest] - inter, 1e-9) <= iou_threshold]
+    return keep
+
+
+def test_opencv_nms_keeps_what_the_greedy_loop_kept():
+    from services.recognition.postprocess import nms
+
+    rng = np.random.default_rng(4)
+    for trial in range(200):
+        n = int(rng.integers(0, 120))
+        xy = rng.uniform(0, 600, (n, 2))
+        wh = rng.uniform(5, 80, (n, 2))
+        boxes = np.concatenate([xy, xy + wh], axis=1).astype(np.float32)
+        scores = rng.permutation(n).astype(np.float32) / max(n, 1)  # distinct: the order is defined
+        assert nms(boxes, scores, 0.5).tolist() == _greedy_nms(boxes, scores, 0.5), trial

@@ -2,7 +2,7 @@
 
 The detections carry the frame's depth decimated (``Detections.scene_depth``): leaves, branches and fruit
 that no box holds are in it. Cloud processing back-projects it, keeps the points within reach of a
-gripper's approach to some fruit it made a cloud of (``near_m`` of its centre), thins them to one per
+gripper's approach to some fruit it made a cloud of (``near_m`` of its centre: one KD-tree query), thins them to one per
 ``voxel_m`` voxel (open3d's voxel_down_sample) and sends them on with the clouds
 (``FruitClouds.obstacle_points_m``): the pose consumer never needs the frame itself.
 """
@@ -45,20 +45,22 @@ def obstacle_points(
     det: m.Detections, centres_m: np.ndarray, near_m: float, voxel_m: float, max_points: int
 ) -> np.ndarray:
     """The scene points within ``near_m`` of any fruit centre (``centres_m`` (K, 3), optical frame), one
-    per ``voxel_m`` voxel, at most ``max_points`` (the nearest to a fruit kept) -> (M, 3) float32."""
+    per ``voxel_m`` voxel, at most ``max_points`` (the nearest to a fruit kept) -> (M, 3) float32.
+
+    One KD-tree of the fruit centres per frame (scipy's cKDTree): each scene point asks for its nearest
+    fruit once, so the cost grows with the points, not with points x fruit."""
     pts = scene_points(det)
     centres = np.asarray(centres_m, np.float32).reshape(-1, 3)
     if not len(pts) or not len(centres) or near_m <= 0:
         return np.zeros((0, 3), np.float32)
-    d = np.full(len(pts), np.inf, np.float32)
-    for c in centres:  # K passes over M points: cheaper than an (M, K) matrix for 100 fruit
-        np.minimum(d, np.linalg.norm(pts - c, axis=1), out=d)
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(centres)
+    d, _ = tree.query(pts, distance_upper_bound=near_m)  # inf beyond near_m
     near = pts[d <= near_m]
     if len(near) and voxel_m > 0:
         near = voxel_downsample(near, voxel_m)
     if len(near) > max_points:
-        dn = np.full(len(near), np.inf, np.float32)
-        for c in centres:
-            np.minimum(dn, np.linalg.norm(near - c, axis=1), out=dn)
-        near = near[np.argsort(dn)[:max_points]]
+        dn, _ = tree.query(near)
+        near = near[np.argsort(dn, kind="stable")[:max_points]]
     return np.ascontiguousarray(near, np.float32)

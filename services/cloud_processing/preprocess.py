@@ -2,8 +2,8 @@
 
 mask + aligned depth + intrinsics -> points (``points_from_mask``), then ``preprocess_fruit``:
 drop non-finite and out-of-range points, Euclidean outlier rejection (distance to the cloud centre
-> ``outlier_factor`` x the mean distance, ``outlier_passes`` times), Open3D voxel downsampling
-(``voxel_size_m``), rejection of clouds with fewer than ``min_points`` voxels, and ``n_points`` picked
+> ``outlier_factor`` x the mean distance, ``outlier_passes`` times), voxel downsampling on open3d's grid
+(``voxel_size_m``; every fruit of a frame in one pass: ``grouped.py``), rejection of clouds with fewer than ``min_points`` voxels, and ``n_points`` picked
 at random without replacement (seeded through the caller's ``np.random.Generator``).
 
 All points are float32 metres in the camera optical frame O (x right, y down, z forward).
@@ -17,6 +17,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from proto.v1.messages import DISTORTION_MODELS
+from services.cloud_processing.grouped import (
+    group_means,
+    pick_grouped,
+    reject_outliers_grouped,
+    voxel_downsample_grouped,
+)
 
 REJECT_REASONS = ("too_few_points", "no_depth", "non_finite")
 
@@ -140,25 +146,72 @@ def points_from_mask(
 
 def reject_outliers(points: np.ndarray, factor: float, passes: int) -> np.ndarray:
     """Keep points within ``factor`` x the mean distance to the centroid, ``passes`` times. (M, 3)->(K, 3)"""
-    for _ in range(passes):
-        if len(points) < 2:
-            break
-        dist = np.linalg.norm(points - points.mean(axis=0), axis=1)
-        keep = dist <= factor * dist.mean()
-        if keep.all():
-            break  # further passes would keep everything too
-        points = points[keep]
-    return points
+    pts = np.asarray(points).reshape(-1, 3)
+    return pts[reject_outliers_grouped(pts, np.zeros(len(pts), np.int64), 1, factor, passes)]
 
 
 def voxel_downsample(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
-    """Open3D voxel downsampling (the mean of the points in each voxel). (M, 3) float -> (K, 3) float32."""
+    """Open3D voxel downsampling (the mean of the points in each voxel). (M, 3) float -> (K, 3) float32.
+    One call for a whole cloud (the obstacle points of a frame); fruit go through ``preprocess_groups``."""
     if voxel_size_m <= 0 or len(points) == 0:
         return points.astype(np.float32, copy=False)
     import open3d as o3d
 
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
     return np.asarray(pcd.voxel_down_sample(voxel_size_m).points, dtype=np.float32)
+
+
+def preprocess_groups(
+    points: np.ndarray,
+    labels: np.ndarray,
+    n_groups: int,
+    cfg: PreprocessConfig,
+    rng: np.random.Generator | None,
+) -> list[PreprocessResult]:
+    """The raw clouds of ``n_groups`` fruit at once: ``points`` (M, 3) float32 metres in O, ``labels`` (M,)
+    the fruit of each (0..n_groups-1) -> one PreprocessResult per fruit. With ``rng`` each kept cloud is
+    ``n_points`` of its voxels at random (``preprocess_fruit``); without, the whole voxel cloud
+    (``filter_and_downsample``)."""
+    pts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+    lab = np.asarray(labels, np.int64).reshape(-1)
+    n_raw = np.bincount(lab, minlength=n_groups)
+    finite = np.isfinite(pts).all(axis=1)
+    n_finite = np.bincount(lab[finite], minlength=n_groups)
+    ok = finite.copy()
+    ok[finite] = (pts[finite, 2] >= cfg.min_depth_m) & (pts[finite, 2] <= cfg.max_depth_m)
+    pts, lab = pts[ok], lab[ok]
+    n_in_range = np.bincount(lab, minlength=n_groups)
+    keep = reject_outliers_grouped(pts, lab, n_groups, cfg.outlier_factor, cfg.outlier_passes)
+    pts, lab = pts[keep], lab[keep]
+    n_filtered = np.bincount(lab, minlength=n_groups)
+    vox, vox_lab = voxel_downsample_grouped(pts, lab, n_groups, cfg.voxel_size_m)
+    n_voxel = np.bincount(vox_lab, minlength=n_groups)
+    centres, _ = group_means(vox, vox_lab, n_groups)
+    picked: dict[int, np.ndarray] = {}
+    if rng is not None:
+        idx, served = pick_grouped(vox_lab, n_groups, cfg.n_points, rng)
+        for g, rows in zip(served, idx.reshape(len(served), cfg.n_points)):
+            picked[int(g)] = vox[rows]
+    starts = np.r_[0, np.cumsum(n_voxel)]
+    nan3 = np.full(3, np.nan, np.float32)
+    out = []
+    for g in range(n_groups):
+        if n_raw[g] == 0 or (n_finite[g] and not n_in_range[g]):
+            out.append(PreprocessResult(None, nan3, int(n_raw[g]), 0, 0, "no_depth"))
+            continue
+        if not n_finite[g]:
+            out.append(PreprocessResult(None, nan3, int(n_raw[g]), 0, 0, "non_finite"))
+            continue
+        centre = centres[g].astype(np.float32) if n_voxel[g] else nan3
+        counts = (int(n_raw[g]), int(n_filtered[g]), int(n_voxel[g]))
+        if n_voxel[g] < cfg.min_points:
+            out.append(PreprocessResult(None, centre, *counts, "too_few_points"))
+        elif rng is None:
+            out.append(PreprocessResult(vox[starts[g] : starts[g + 1]], centre, *counts, None))
+        else:
+            sample = np.ascontiguousarray(picked[g], dtype=np.float32)
+            out.append(PreprocessResult(sample, sample.mean(axis=0).astype(np.float32), *counts, None))
+    return out
 
 
 def filter_and_downsample(points: np.ndarray, cfg: PreprocessConfig) -> PreprocessResult:
@@ -168,38 +221,10 @@ def filter_and_downsample(points: np.ndarray, cfg: PreprocessConfig) -> Preproce
     that each epoch can draw fresh 200-point subsets the same way the runtime does.
     """
     pts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
-    n_raw = len(pts)
-    nan3 = np.full(3, np.nan, np.float32)
-    if n_raw == 0:
-        return PreprocessResult(None, nan3, 0, 0, 0, "no_depth")
-    finite = np.isfinite(pts).all(axis=1)
-    if not finite.any():
-        return PreprocessResult(None, nan3, n_raw, 0, 0, "non_finite")
-    pts = pts[finite]
-    pts = pts[(pts[:, 2] >= cfg.min_depth_m) & (pts[:, 2] <= cfg.max_depth_m)]
-    if len(pts) == 0:
-        return PreprocessResult(None, nan3, n_raw, 0, 0, "no_depth")
-    pts = reject_outliers(pts, cfg.outlier_factor, cfg.outlier_passes)
-    n_filtered = len(pts)
-    vox = voxel_downsample(pts, cfg.voxel_size_m)
-    n_voxel = len(vox)
-    centre = vox.mean(axis=0).astype(np.float32) if n_voxel else nan3
-    if n_voxel < cfg.min_points:
-        return PreprocessResult(None, centre, n_raw, n_filtered, n_voxel, "too_few_points")
-    return PreprocessResult(vox, centre, n_raw, n_filtered, n_voxel, None)
-
-
-def pick_points(vox: np.ndarray, n_points: int, rng: np.random.Generator) -> np.ndarray:
-    """``n_points`` of the voxel cloud (K >= n_points, 3) at random, without replacement. -> float32."""
-    idx = rng.choice(len(vox), size=n_points, replace=False)
-    return np.ascontiguousarray(vox[idx], dtype=np.float32)
+    return preprocess_groups(pts, np.zeros(len(pts), np.int64), 1, cfg, None)[0]
 
 
 def preprocess_fruit(points: np.ndarray, cfg: PreprocessConfig, rng: np.random.Generator) -> PreprocessResult:
     """One fruit's raw cloud (M, 3) float32 metres in O -> PreprocessResult (see its docstring)."""
-    res = filter_and_downsample(points, cfg)
-    if res.points is None:
-        return res
-    out = pick_points(res.points, cfg.n_points, rng)
-    res.points, res.centre = out, out.mean(axis=0).astype(np.float32)
-    return res
+    pts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+    return preprocess_groups(pts, np.zeros(len(pts), np.int64), 1, cfg, rng)[0]

@@ -2,7 +2,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from services.grasp_estimation.estimators import SupportConfig
+from services.grasp_estimation.support import SupportConfig
 from services.runtime.config import CommonConfig
 
 
@@ -16,6 +16,6 @@ class GraspEstimationConfig:
         default_factory=dict
     )  # fields of PointNetConfig / RansacConfig / HoughConfig
     # After the estimator: the sphere each cloud supports best and the mean of its inliers as the grasp
-    # position (estimators.support_check; a mask that spills onto a neighbour or a leaf). enabled = false:
+    # position (support.support_check; a mask that spills onto a neighbour or a leaf). enabled = false:
     # the estimator's output alone (the paper's: the cloud mean).
     support: SupportConfig = field(default_factory=SupportConfig)

@@ -62,6 +62,7 @@ def make_grasp_estimate(
         & np.isfinite(phi)
     )
     T = np.tile(np.eye(4), (n, 1, 1))
+    T[finite] = geometry.T_camera_grasps(position[finite], theta[finite], phi[finite])
     reason: list[str | None] = []
     for i in range(n):
         if failed[i]:
@@ -74,8 +75,6 @@ def make_grasp_estimate(
             reason.append("radius_above_threshold")
         else:
             reason.append(None)
-        if finite[i]:
-            T[i] = geometry.T_camera_grasp(position[i], float(theta[i]), float(phi[i]))
     valid = np.array([r is None for r in reason], dtype=bool)
     return GraspEstimate(
         centre, radius, position, theta.astype(np.float32), phi.astype(np.float32), T, valid, reason, method

@@ -11,8 +11,8 @@ visible centre. ``decode_pointnet`` is THE decoding of the network's unit-free o
 model metadata, ×π/4, the radius filter for the paper's failure mode), used by the service and by
 ``pomona eval grasp`` alike.
 
-Here: PointNet, the factory and the support check; the returned type in :mod:`.estimate`, the sphere
-baselines in :mod:`.spheres`.
+Here: PointNet and the factory; the returned type in :mod:`.estimate`, the sphere baselines in
+:mod:`.spheres`, the support check in :mod:`.support`.
 """
 
 from __future__ import annotations
@@ -33,9 +33,8 @@ from services.grasp_estimation.spheres import (
     HoughEstimator,
     RansacConfig,
     RansacEstimator,
-    fit_sphere_lsq,
-    input_rng,
 )
+from services.grasp_estimation.support import SupportChecked
 from services.runtime import geometry
 
 GRASP_METHODS = ("pointnet", "ransac", "hough")
@@ -89,8 +88,8 @@ def refine_spheres(
         w = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
         J = np.concatenate([-diff / dist[..., None], -np.ones_like(e)[..., None]], axis=2)  # d e / d (c, r)
         JtW = J * w[..., None]
-        A = np.einsum("npi,npj->nij", JtW, J) + 1e-9 * np.eye(4)
-        b = np.einsum("npi,np->ni", JtW, e)
+        A = JtW.transpose(0, 2, 1) @ J + 1e-9 * np.eye(4)
+        b = (JtW.transpose(0, 2, 1) @ e[..., None])[..., 0]
         step = -np.linalg.solve(A, b[..., None])[..., 0]
         c += step[:, :3]
         r += step[:, 3]
@@ -314,158 +313,6 @@ def make_estimator(method: str, model_path: Path | None = None, intra_op_threads
     if method == "hough":
         return HoughEstimator(_build_cfg(HoughConfig, method, method_cfg))
     raise ValueError(f"unknown grasp method {method!r}; choose one of {GRASP_METHODS}")
-
-
-# ------------------------------------------------------------------------------------- support check
-
-
-@dataclass(frozen=True)
-class SupportConfig:
-    """The sphere a cloud supports best, and the grasp position on it (``support_check``).
-
-    On a tree, half the masks spill onto a touching neighbour or a leaf: the cloud then holds two or
-    more surfaces, its mean lies between them, and a whole-cloud fit (the network's, an LSQ or 4-point
-    RANSAC with uniform samples) lands between the fruits. A locally sampled RANSAC (the 3 other points
-    of each hypothesis drawn among the first's ``neighbours`` nearest: the points of one fruit) finds the
-    dominant fruit's sphere; the estimator's sphere is kept when it has as many inliers.
-    """
-
-    enabled: bool = True
-    inlier_m: float = 0.003  # | |p - c| - r | below this: on the sphere (the sensor's noise is ~1 mm at 1 m)
-    # Noisy depth widens it: at most this, from the robust residual scale of the best sphere's points.
-    max_inlier_m: float = 0.008
-    neighbours: int = 40  # the other 3 points of a hypothesis: among the first's this many nearest
-    # The estimator's sphere is kept without a search when this share of the points lies on it.
-    accept_fraction: float = 0.9
-    iterations: int = 300  # hypotheses: 3 from each of iterations / 3 seed points
-    min_radius_m: float = 0.02
-    max_radius_m: float = 0.07
-    # "centre": the approach runs from the grasp position to the sphere's centre; "estimator": the
-    # estimator's own angles where its sphere is kept (PointNet regresses them).
-    orientation: str = "centre"
-    seed: int = 0
-
-
-def _local_hypotheses(p: np.ndarray, cfg: SupportConfig, rng: np.random.Generator) -> np.ndarray:
-    """(K, 4) point indices: a random first point and 3 random others among its ``neighbours`` nearest
-    (the points of one fruit: 3 mm voxels put ~100 points on an apple's cap)."""
-    n = len(p)
-    k = min(cfg.neighbours, n - 1)
-    seeds = rng.choice(n, min(n, max(cfg.iterations // 3, 1)), replace=False)  # 3 hypotheses a seed
-    d2 = np.sum(p * p, axis=1)[None] - 2.0 * (p[seeds] @ p.T)  # + |p_seed|^2: the same along a row
-    d2[np.arange(len(seeds)), seeds] = np.inf  # never the seed itself
-    cand = np.repeat(np.argpartition(d2, k - 1, axis=1)[:, :k], 3, axis=0)  # (K, k) nearest of each seed
-    pick = np.argpartition(rng.random(cand.shape), 3, axis=1)[:, :3]
-    return np.concatenate([np.repeat(seeds, 3)[:, None], np.take_along_axis(cand, pick, axis=1)], axis=1)
-
-
-def _sphere_residuals(p: np.ndarray, c: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """| |p - c_k| - r_k | for every hypothesis k and point: (K, P)."""
-    d2 = np.sum(p * p, axis=1)[None] - 2.0 * (c @ p.T) + np.sum(c * c, axis=1)[:, None]
-    return np.abs(np.sqrt(np.maximum(d2, 0.0)) - r[:, None])
-
-
-def best_supported_sphere(
-    pts: np.ndarray, cfg: SupportConfig, rng: np.random.Generator
-) -> tuple[np.ndarray, float, np.ndarray] | None:
-    """One cloud (P, 3) metres -> (centre (3,), radius, inlier mask (P,)) of the sphere most points lie on
-    (locally sampled RANSAC, LSQ refits on the inliers), or None when no hypothesis is a fruit."""
-    mean = pts.mean(axis=0).astype(np.float64)
-    p = pts.astype(np.float64) - mean
-    if len(p) < 5:
-        return None
-    s = p[_local_hypotheses(p, cfg, rng)]  # (K, 4, 3)
-    A = np.concatenate([2.0 * s, np.ones((len(s), 4, 1))], axis=2)
-    b = np.sum(s * s, axis=2)
-    good = np.abs(np.linalg.det(A)) > 1e-15
-    if not good.any():
-        return None
-    sol = np.linalg.solve(A[good], b[good][..., None])[..., 0]
-    c = sol[:, :3]
-    r = np.sqrt(np.maximum(sol[:, 3] + np.sum(c * c, axis=1), 0.0))
-    # A fruit's sphere: in the radius bounds, its centre behind the nearest point (the camera sees the
-    # convex side).
-    z_min = p[:, 2].min()
-    ok = (r >= cfg.min_radius_m) & (r <= cfg.max_radius_m) & (c[:, 2] > z_min)
-    if not ok.any():
-        return None
-    c, r = c[ok], r[ok]
-    resid = _sphere_residuals(p, c, r)
-    best = int(np.argmax((resid < cfg.inlier_m).sum(axis=1)))
-    centre, radius = c[best], float(r[best])
-    e = resid[best]
-    inl = e < _inlier_threshold(e, cfg)
-    for _ in range(2):
-        if inl.sum() < 4:
-            break
-        c2, r2 = fit_sphere_lsq(p[inl])
-        if not (cfg.min_radius_m <= r2 <= cfg.max_radius_m and c2[2] > z_min):
-            break
-        centre, radius = c2, r2
-        e = _sphere_residuals(p, centre[None], np.array([radius]))[0]
-        inl = e < _inlier_threshold(e, cfg)
-    return centre + mean, radius, inl
-
-
-def _inlier_threshold(resid: np.ndarray, cfg: SupportConfig) -> float:
-    """``inlier_m``, widened on noisy depth to 2.5 x the robust scale of the residuals near the sphere."""
-    near = resid[resid < cfg.max_inlier_m]
-    if len(near) < 10:
-        return cfg.inlier_m
-    mid = np.partition(near, len(near) // 2)[len(near) // 2]
-    return float(min(max(cfg.inlier_m, 2.5 * 1.4826 * mid), cfg.max_inlier_m))
-
-
-def support_check(points: np.ndarray, g: GraspEstimate, cfg: SupportConfig, rng: np.random.Generator) -> int:
-    """In place: each valid row's sphere becomes the one its cloud supports best (the estimator's when it
-    has at least as many inliers as ``best_supported_sphere``'s), and its grasp position the mean of that
-    sphere's inliers (the visible part of that fruit: the paper's visible centre, without the points of
-    a neighbour or a leaf in the mask). The orientation stays the estimator's when its sphere is kept,
-    else it runs from the new position to the new centre. -> rows whose sphere was replaced."""
-    pts = np.asarray(points, np.float64)
-    replaced = 0
-    for i in np.flatnonzero(g.valid):
-        P = pts[i]
-        c0, r0 = g.centre_m[i].astype(np.float64), float(g.radius_m[i])
-        e0 = np.abs(np.linalg.norm(P - c0, axis=1) - r0)
-        inl0 = e0 < _inlier_threshold(e0, cfg)
-        # Most points on the estimator's sphere: one fruit's cloud, nothing to look for.
-        fit = best_supported_sphere(P, cfg, rng) if inl0.mean() < cfg.accept_fraction else None
-        if fit is not None and fit[2].sum() > inl0.sum():
-            c, r, inl = fit
-            replaced += 1
-            new_centre = True
-        else:
-            c, r, inl, new_centre = c0, r0, inl0, False
-        if inl.sum() < 4:
-            continue
-        position = P[inl].mean(axis=0)
-        if new_centre or cfg.orientation == "centre":
-            theta, phi = angles_from_centres(position[None], c[None])
-            lim = geometry.ANGLE_LIMIT_RAD
-            g.theta_rad[i] = np.clip(theta[0], -lim, lim)
-            g.phi_rad[i] = np.clip(phi[0], -lim, lim)
-            g.centre_m[i], g.radius_m[i] = c, r
-        g.position_m[i] = position
-        g.T_camera_grasp[i] = geometry.T_camera_grasp(position, float(g.theta_rad[i]), float(g.phi_rad[i]))
-    return replaced
-
-
-class SupportChecked:
-    """An estimator followed by ``support_check`` (the grasp estimation service's default)."""
-
-    def __init__(self, inner, cfg: SupportConfig = SupportConfig()):
-        self.inner = inner
-        self.cfg = cfg
-        self.method = inner.method
-        self.n_points = getattr(inner, "n_points", None)
-        self.replaced = 0  # spheres replaced so far (diagnostics)
-
-    def estimate(self, points: np.ndarray) -> GraspEstimate:
-        g = self.inner.estimate(points)
-        if len(g):
-            self.replaced += support_check(points, g, self.cfg, input_rng(self.cfg.seed, points))
-        return g
 
 
 def estimator_from_config(cfg) -> object:

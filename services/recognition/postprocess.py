@@ -101,22 +101,18 @@ def resize_to_scale(color_rgb: np.ndarray, scale: float, multiple: int = 32) -> 
 
 
 def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarray:
-    """Greedy NMS; boxes (N, 4) xyxy, scores (N,) -> kept indices (int64) by descending score."""
-    order = np.argsort(-scores, kind="stable")
-    areas = np.maximum(boxes[:, 2] - boxes[:, 0], 0) * np.maximum(boxes[:, 3] - boxes[:, 1], 0)
-    keep = []
-    while len(order):
-        i = order[0]
-        keep.append(i)
-        rest = order[1:]
-        ix0 = np.maximum(boxes[i, 0], boxes[rest, 0])
-        iy0 = np.maximum(boxes[i, 1], boxes[rest, 1])
-        ix1 = np.minimum(boxes[i, 2], boxes[rest, 2])
-        iy1 = np.minimum(boxes[i, 3], boxes[rest, 3])
-        inter = np.maximum(ix1 - ix0, 0) * np.maximum(iy1 - iy0, 0)
-        iou = inter / np.maximum(areas[i] + areas[rest] - inter, 1e-9)
-        order = rest[iou <= iou_threshold]
-    return np.asarray(keep, np.int64)
+    """Greedy NMS (OpenCV's ``cv2.dnn.NMSBoxes``); boxes (N, 4) xyxy, scores (N,) -> kept indices (int64)
+    by descending score. A box goes when its IoU with a kept, higher-scoring box is above the threshold."""
+    if len(scores) == 0:
+        return np.zeros(0, np.int64)
+    b = np.asarray(boxes, np.float64)
+    xywh = np.column_stack(
+        [b[:, 0], b[:, 1], np.maximum(b[:, 2] - b[:, 0], 0), np.maximum(b[:, 3] - b[:, 1], 0)]
+    )
+    s = np.asarray(scores, np.float64)
+    s = s + max(0.0, 1e-6 - float(s.min()))  # OpenCV keeps scores above a threshold >= 0: all positive
+    keep = cv2.dnn.NMSBoxes(xywh.tolist(), s.tolist(), 0.0, float(iou_threshold))
+    return np.asarray(keep, np.int64).reshape(-1)
 
 
 def mask_region(box_xyxy: np.ndarray, height: int, width: int) -> tuple[int, int, int, int]:

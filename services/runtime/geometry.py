@@ -55,9 +55,12 @@ def approach_direction_optical(theta: np.ndarray, phi: np.ndarray) -> np.ndarray
 
 
 def rotation_body_grasp(theta: float, phi: float) -> np.ndarray:
-    """The paper's T_GP rotation (Euler ZYX, θ about Z, φ about Y, ω = 0), in B. (3, 3)."""
+    """The paper's T_GP rotation (Euler ZYX, θ about Z, φ about Y, ω = 0), in B. (3, 3); with arrays of
+    angles (N,), (N, 3, 3)."""
     ct, st, cp, sp = np.cos(theta), np.sin(theta), np.cos(phi), np.sin(phi)
-    return np.array([[ct * cp, -st, ct * sp], [st * cp, ct, st * sp], [-sp, 0.0, cp]])
+    zero = np.zeros_like(ct)
+    R = np.array([[ct * cp, -st, ct * sp], [st * cp, ct, st * sp], [-sp, zero, cp]], dtype=np.float64)
+    return np.moveaxis(R, (0, 1), (-2, -1)) if R.ndim > 2 else R
 
 
 def T_camera_grasp(position_O: np.ndarray, theta: float, phi: float) -> np.ndarray:
@@ -68,6 +71,15 @@ def T_camera_grasp(position_O: np.ndarray, theta: float, phi: float) -> np.ndarr
     T = np.eye(4)
     T[:3, :3] = R_OPTICAL_BODY @ rotation_body_grasp(theta, phi)
     T[:3, 3] = np.asarray(position_O, np.float64)
+    return T
+
+
+def T_camera_grasps(position_O: np.ndarray, theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """``T_camera_grasp`` of N grasps at once: positions (N, 3), angles (N,) -> (N, 4, 4)."""
+    theta = np.asarray(theta, np.float64).reshape(-1)
+    T = np.tile(np.eye(4), (len(theta), 1, 1))
+    T[:, :3, :3] = R_OPTICAL_BODY @ rotation_body_grasp(theta, np.asarray(phi, np.float64).reshape(-1))
+    T[:, :3, 3] = np.asarray(position_O, np.float64).reshape(-1, 3)
     return T
 
 
