@@ -6,7 +6,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 import numpy as np
@@ -75,6 +75,7 @@ class SimulatedArm:
         self._sleep = sleep
         self.picks: list[np.ndarray] = []
         self.truth: list | None = None  # the latest SimTruth's apples, base frame
+        self.travel_m = np.zeros(3)  # how far the platform carried the arm (ArmWorkspace.follow_platform)
         self.halts: list[tuple[float, str]] = []  # (monotonic s, reason) of each halt: where a UR brakes
         self._halted: str | None = None
 
@@ -109,7 +110,10 @@ class SimulatedArm:
     ) -> float:
         """Seconds of one pick at this pose with the robot's timing (``ArmSpec``): home -> stand-off,
         approach, grasp, detach, back out, home, drop."""
-        return pick_duration_s(T_base_grasp, radius_m, self.spec, approach_speed_m_s)
+        spec = self.spec
+        if self.travel_m.any():  # the arm's home rides on the platform
+            spec = replace(spec, home_xyz_m=list(np.asarray(spec.home_xyz_m) + self.travel_m))
+        return pick_duration_s(T_base_grasp, radius_m, spec, approach_speed_m_s)
 
     def estimate_s(
         self, T_base_grasp: np.ndarray, radius_m: float, approach_speed_m_s: float | None

@@ -62,6 +62,7 @@ class CommandGate:
         self.max_age_s, self.max_skew_s = max_age_s, max_skew_s
         self.workspace, self.spec = workspace, spec
         self.newest: tuple[int, int] = (0, 0)  # the (epoch, command_id) last taken
+        self.travel_m = np.zeros(3)  # how far the platform carried the box (ArmWorkspace.follow_platform)
 
     def check(self, cmd: m.ArmCommand, key: str, now_ns: int) -> str | None:
         """None: the command may go to the safety state machine (and is now the newest); else why not."""
@@ -89,7 +90,7 @@ class CommandGate:
         T = np.asarray(cmd.T_base_grasp, np.float64)
         if not is_rigid_transform(T):
             return "bad_rotation"
-        p, ws = T[:3, 3], self.workspace
+        p, ws = T[:3, 3] - self.travel_m, self.workspace
         if np.any(p < np.asarray(ws.min_xyz_m)) or np.any(p > np.asarray(ws.max_xyz_m)):
             return "out_of_workspace"
         if not (math.isfinite(cmd.radius_m) and 0 < cmd.radius_m <= ws.max_radius_m):

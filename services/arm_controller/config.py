@@ -14,6 +14,11 @@ class ArmWorkspace:
     min_xyz_m: list[float] = field(default_factory=lambda: [0.2, -0.9, 0.1])
     max_xyz_m: list[float] = field(default_factory=lambda: [1.8, 0.9, 2.0])
     max_radius_m: float = 0.1  # a fruit radius beyond this (or <= 0) is no fruit: refused ``bad_radius``
+    # The simulated arm rides on the platform of the synthetic row: its box and its home move by the
+    # platform's travel, learnt from the synthetic camera's truth (its T_base_camera; geometry.
+    # platform_travel_m). ``pomona up``'s driving row sets it. A real arm's commands come in its own
+    # base frame: refused with ``arm = "ur"``.
+    follow_platform: bool = False
 
 
 @dataclass
@@ -77,3 +82,10 @@ class ArmControllerConfig:
     # Where the safety state survives a crash (systemd StateDirectory): a controller that died mid-pick,
     # or disarmed, starts disarmed and says why. "": not kept (tests, a laptop demo).
     state_dir: str = ""
+
+    def __post_init__(self) -> None:
+        if self.arm == "ur" and self.workspace.follow_platform:
+            raise ValueError(
+                "workspace.follow_platform is for the simulated arm on the synthetic row: a UR takes "
+                "commands in its own base frame"
+            )

@@ -16,6 +16,7 @@ from services.arm_controller.commands import CommandGate, command_sent_ns
 from services.arm_controller.config import ArmControllerConfig
 from services.arm_controller.safety import ArmSafety, Source, State, heartbeat_source
 from services.runtime.bus import Bus
+from services.runtime.geometry import platform_travel_m
 from services.runtime.service import Incoming, Service
 
 log = logging.getLogger(__name__)
@@ -235,6 +236,9 @@ class ArmControllerService(Service):
 
     def _on_truth(self, truth: m.SimTruth, key: str, recv_ns: int) -> None:
         self.arm.observe_truth(truth.apples)
+        if self.cfg.workspace.follow_platform and truth.T_base_camera is not None:
+            travel = platform_travel_m(truth.T_base_camera)
+            self.gate.travel_m = self.arm.travel_m = travel
 
     def _status(self, cmd: m.ArmCommand, state: str, reason: str = "", duration_s: float = 0.0) -> None:
         """Answer a command (on the loop's thread; a reliable put may block on a stalled router, which

@@ -38,11 +38,11 @@ from services.launcher.stages import graph, source
 from services.launcher.summary import print_summary, summary
 from services.launcher.supervisor import RestartPolicy, Supervisor
 from services.launcher.up_args import (
-    SCENE_SETS,
     add_arguments,
     apply_box,
     expectations,
     options_from_args,
+    scene_sets,
     source_sets,
 )
 from services.runtime.metrics import restarts_counter
@@ -193,7 +193,8 @@ def preflight(args: argparse.Namespace) -> tuple[PipelineOptions, dict[str, int]
     camera = opts.sets.setdefault("camera_ingest", [])
     if args.source:
         camera.extend(source_sets(args.source))
-    camera[:0] = SCENE_SETS[args.scene]  # before the user's --set values, which win
+    for service, sets in scene_sets(args.scene, args.source, camera).items():
+        opts.sets.setdefault(service, [])[:0] = sets  # before the user's --set values, which win
     try:
         policy = RestartPolicy(mode=args.restart, start_limit_burst=args.start_limit_burst)
     except ValueError as exc:

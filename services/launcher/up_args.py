@@ -16,17 +16,33 @@ from services.launcher.supervisor import RestartPolicy
 # so with "random" the arm has nothing to pick. The row's trees are the eval's orchard trees (60-120
 # apples in clusters behind leaves: `pomona eval harvest`), so every frame holds fruit; the platform
 # stays 180 s at each (some 15 picks at the shipped UR timing), then drives 2 m (4 s) to the next.
-SCENE_SETS: dict[str, list[str]] = {
-    "row": [
-        'synthetic.mode="tree"',
-        'synthetic.scene="orchard"',
-        "synthetic.n_apples=[60, 120]",
-        "synthetic.platform_speed_m_s=0.5",
-        "synthetic.station_dwell_s=180.0",
-        "synthetic.n_stations=100",
-    ],
-    "random": ['synthetic.mode="random"'],
+SCENE_SETS: dict[str, dict[str, list[str]]] = {
+    "row": {
+        "camera_ingest": [
+            'synthetic.mode="tree"',
+            'synthetic.scene="orchard"',
+            "synthetic.n_apples=[60, 120]",
+            "synthetic.platform_speed_m_s=0.5",
+            "synthetic.station_dwell_s=180.0",
+            "synthetic.n_stations=100",
+        ],
+        # The arm rides on the platform: its reach (and the simulated arm's home) moves with it from
+        # station to station, so every station's fruit is in reach (geometry.platform_travel_m).
+        "pose_consumer": ["workspace.follow_platform=true"],
+        "arm_controller": ["workspace.follow_platform=true"],
+    },
+    "random": {"camera_ingest": ['synthetic.mode="random"']},
 }
+
+
+def scene_sets(scene: str, source: str | None, camera_sets: list[str]) -> dict[str, list[str]]:
+    """What ``--scene`` gives each service. The reach that follows the platform reads the travel off the
+    synthetic camera's pose against the default mounting: only with that camera, mounted by default."""
+    sets = dict(SCENE_SETS[scene])
+    own_mount = any(s.startswith("T_base_camera") for s in camera_sets)
+    if source not in (None, "synthetic") or own_mount:
+        sets = {"camera_ingest": sets.get("camera_ingest", [])}
+    return sets
 
 
 def add_common_arguments(p: argparse.ArgumentParser) -> None:

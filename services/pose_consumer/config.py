@@ -13,6 +13,10 @@ class WorkspaceConfig:
 
     min_xyz_m: list[float] = field(default_factory=lambda: [0.2, -0.9, 0.1])
     max_xyz_m: list[float] = field(default_factory=lambda: [1.8, 0.9, 2.0])
+    # The box rides on the platform with the arm: shifted by how far the platform has carried the camera
+    # from its mounting (each frame's T_base_camera less the default mounting; geometry.platform_travel_m).
+    # ``pomona up``'s driving row sets it; a parked camera's travel is 0.
+    follow_platform: bool = False
 
 
 @dataclass

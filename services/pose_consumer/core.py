@@ -18,9 +18,15 @@ log = logging.getLogger(__name__)
 
 
 def check_grasp(
-    grasp: m.Grasp, T_base_grasp: np.ndarray, age_s: float, checks: PoseChecks, workspace: WorkspaceConfig
+    grasp: m.Grasp,
+    T_base_grasp: np.ndarray,
+    age_s: float,
+    checks: PoseChecks,
+    workspace: WorkspaceConfig,
+    travel_m: np.ndarray | None = None,
 ) -> str | None:
-    """None if the pose may be executed, else the low-cardinality reason it may not."""
+    """None if the pose may be executed, else the low-cardinality reason it may not. ``travel_m``: how far
+    the platform carried the arm's workspace box (``WorkspaceConfig.follow_platform``)."""
     if not grasp.valid:
         return "flagged_invalid"
     if not (np.isfinite(T_base_grasp).all() and math.isfinite(grasp.radius_m)):
@@ -32,7 +38,7 @@ def check_grasp(
         return "radius_out_of_range"
     if abs(grasp.theta_rad) > checks.max_angle_rad + 1e-9 or abs(grasp.phi_rad) > checks.max_angle_rad + 1e-9:
         return "angle_out_of_range"
-    p = T_base_grasp[:3, 3]
+    p = T_base_grasp[:3, 3] - (0.0 if travel_m is None else travel_m)
     if np.any(p < np.asarray(workspace.min_xyz_m)) or np.any(p > np.asarray(workspace.max_xyz_m)):
         return "outside_workspace"
     return None

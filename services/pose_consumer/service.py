@@ -19,6 +19,7 @@ from services.runtime.accounting import trail_latency
 from services.runtime.bounds import MAX_LIVE_TOKENS, valid_name
 from services.runtime.bus import Bus
 from services.runtime.camera_ledgers import CameraLedgers
+from services.runtime.geometry import platform_travel_m
 from services.runtime.metrics import BUDGET_S, pipeline_metrics
 from services.runtime.service import Service
 
@@ -202,6 +203,9 @@ class PoseConsumer(Service):
 
     def _take_poses(self, msg: m.GraspPoses, age_s: float) -> None:
         now = time.monotonic()
+        travel = None
+        if self.cfg.workspace.follow_platform and msg.T_base_camera is not None:
+            travel = platform_travel_m(msg.T_base_camera)
         with self._lock:
             self._observe_canopy(msg)
             fruit_ids, poses, tracks = self._track(msg)
@@ -210,7 +214,7 @@ class PoseConsumer(Service):
                 if T is None:  # no camera mounting came with the frame: no base-frame pose
                     reason = "no_mounting"
                 else:
-                    reason = check_grasp(g, T, age_s, self.cfg.checks, self.cfg.workspace)
+                    reason = check_grasp(g, T, age_s, self.cfg.checks, self.cfg.workspace, travel)
                 if reason is None and fruit_id == 0:
                     reason = "not_tracked"
                 if reason is None:

@@ -104,6 +104,15 @@ def sphere_aabb_iou(centre_a: np.ndarray, radius_a, centre_b: np.ndarray, radius
     return inter / np.maximum(vol_a + vol_b - inter, 1e-18)
 
 
+def platform_travel_m(T_base_camera: np.ndarray, T_mount: np.ndarray | None = None) -> np.ndarray:
+    """How far the platform has carried the camera from its mounting (``T_mount``, default
+    ``default_T_base_camera()``): (3,) metres in the base frame. The synthetic row's camera sends its pose
+    in the row's frame, travel included, so that fruit keep their positions from station to station; the
+    arm rides on the platform, so its reach moves by this much."""
+    mount = default_T_base_camera() if T_mount is None else np.asarray(T_mount, np.float64)
+    return np.asarray(T_base_camera, np.float64)[:3, 3] - mount[:3, 3]
+
+
 def default_T_base_camera(height_m: float = 1.0) -> np.ndarray:
     """The embedded default mounting: camera at ``height_m`` above the base origin, looking along base +x.
 
