@@ -159,7 +159,7 @@ def test_pose_consumer_tracks_fruit_ids_and_counts_them():
         pts = [np.add(a, rng.normal(0, 0.005, 3)), np.add(b, rng.normal(0, 0.005, 3))]
         order = [1, 0] if fid % 2 else [0, 1]
         hub.deliver(gkey, codec.encode(grasp_poses(fid, [pts[i] for i in order])))
-    pc.drain_inbox()
+        pc.drain_inbox()  # one frame at a time: the pose consumer keeps only the newest waiting
     got = [codec.decode(p, m.FruitTracks) for _, p in tracks]
     assert [t.header.frame_id for t in got] == list(range(5))
     by_index = [{f.detection_index: f.fruit_id for f in t.fruits} for t in got]

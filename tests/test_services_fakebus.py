@@ -349,14 +349,21 @@ def test_pose_consumer_checks_dedups_orders_and_accounts():
     reg = pc.metrics.registry
     gkey = keys.GRASPS.key(ROBOT, CAMERA)
     near, far = [0.0, 0.0, 0.6], [0.1, 0.0, 1.2]
+    # One frame at a time: the pose consumer keeps only the newest poses waiting (the rest are stale).
     hub.deliver(gkey, codec.encode(grasp_poses(0, [far, near])))
+    pc.drain_inbox()
     hub.deliver(gkey, codec.encode(grasp_poses(1, [[0.0, 0.0, 0.61]])))  # the same fruit again
+    pc.drain_inbox()
     hub.deliver(gkey, codec.encode(grasp_poses(2, [[0.0, 0.0, 5.0]])))  # outside the workspace
+    pc.drain_inbox()
     hub.deliver(gkey, codec.encode(grasp_poses(3, [[0.2, 0.1, 0.8]], radius=0.005)))  # defective depth
+    pc.drain_inbox()
     hub.deliver(gkey, codec.encode(grasp_poses(4, [[0.2, 0.1, 0.8]], theta=1.2)))
+    pc.drain_inbox()
     hub.deliver(
         gkey, codec.encode(grasp_poses(5, [[0.2, 0.1, 0.8]], stamp_ns=time.time_ns() - 5_000_000_000))
     )
+    pc.drain_inbox()
     hub.deliver(gkey, b"garbage")
     hub.deliver(
         keys.DROPPED.key(ROBOT, CAMERA),

@@ -23,6 +23,10 @@ class SyntheticSourceConfig:
     mode: str = "random"  # random | tree
     jitter_rot_rad: float = 0.003  # tree mode: camera shake per frame (std per axis)
     jitter_shift_m: float = 0.002
+    # Tree mode: the shake takes this many poses at a platform stop, each rendered once per state of the
+    # tree (a pick changes it) and replayed after; the camera then costs what a driver costs, not a
+    # renderer (issue 40: 65-76 % of a core at 5 Hz). 0: a new shake and a new render every frame.
+    view_pool: int = 8
     platform_speed_m_s: float = 0.0  # tree mode: 0 = parked at station 0
     station_spacing_m: float = 2.0  # along the row (base +y), one tree per station
     station_dwell_s: float = 60.0

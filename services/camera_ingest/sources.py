@@ -104,6 +104,9 @@ class TreeSource:
         )
         self.trees: dict[int, object] = {}
         self.rng = np.random.default_rng(cfg.seed)
+        self.version = 0  # the trees' state: a pick changes it, and the pooled views with it
+        self._views: dict[tuple, tuple[np.ndarray, object, np.ndarray]] = {}  # key -> (T, frame, ids)
+        self.renders = 0  # frames rendered (the rest were replayed from the view pool)
         self._lock = threading.Lock()
         t0 = time.monotonic()
         self.clock = clock or (lambda: time.monotonic() - t0)
@@ -141,7 +144,6 @@ class TreeSource:
         return merge_trees([self.tree(j) for j in ks], self.tree(k))
 
     def read(self) -> RawFrame:
-        from services.orchard_sim.tree import jitter_pose, render_tree
 
         t0 = time.perf_counter()
         y_m, station = self.platform.at(self.clock())
@@ -149,13 +151,11 @@ class TreeSource:
             station = self.cfg.station
             y_m = station * self.platform.spacing_m
         nearest = min(max(round(y_m / self.platform.spacing_m), 0), max(self.platform.n_stations - 1, 0))
-        T = self.mount.copy()
-        T[1, 3] += y_m
-        T = jitter_pose(T, self.rng, self.cfg.jitter_rot_rad, self.cfg.jitter_shift_m)
+        T0 = self.mount.copy()
+        T0[1, 3] += y_m
         with self._lock:
             tree = self.view_tree(nearest)
-            ids = tree.apple_ids.copy()
-            f = render_tree(tree, T, self.scene, self.rng)
+            T, f, ids = self._view(tree, T0, nearest, y_m)
         stamp_ns = time.time_ns()  # the image exists when rendering ends
         source_s = time.perf_counter() - t0
         self.index += 1
@@ -186,6 +186,28 @@ class TreeSource:
         )
         return rendered_frame(f, self.camera, stamp_ns, T_base_camera=T, truth=truth, source_s=source_s)
 
+    def _view(self, tree, T0: np.ndarray, station: int, y_m: float):
+        """The frame of this platform pose (under the lock): with a view pool, the pool's next shaken pose,
+        rendered once for the tree's present state and replayed after; else a new shake, a new render."""
+        from services.orchard_sim.tree import jitter_pose, render_tree
+
+        pool = self.cfg.view_pool
+        if pool <= 0:
+            T = jitter_pose(T0, self.rng, self.cfg.jitter_rot_rad, self.cfg.jitter_shift_m)
+            self.renders += 1
+            return T, render_tree(tree, T, self.scene, self.rng), tree.apple_ids.copy()
+        slot = self.index % pool
+        key = (station, round(y_m, 4), self.version, slot)
+        if key not in self._views:
+            if any(k[:3] != key[:3] for k in self._views):
+                self._views.clear()  # the platform moved or the tree changed: the pool is old
+            # The slot's shake and sensor noise are its own: a replayed view is the same frame.
+            rng = np.random.default_rng([self.cfg.seed, station, self.version, slot])
+            T = jitter_pose(T0, rng, self.cfg.jitter_rot_rad, self.cfg.jitter_shift_m)
+            self._views[key] = (T, render_tree(tree, T, self.scene, rng), tree.apple_ids.copy())
+            self.renders += 1
+        return self._views[key]
+
     def remove_picked(self, p_base_m: np.ndarray) -> int | None:
         """Take off the apple (of any tree) whose surface is within ``pick_match_m`` of the point."""
         with self._lock:
@@ -193,6 +215,7 @@ class TreeSource:
                 apple_id = tree.nearest(p_base_m, self.cfg.pick_match_m)
                 if apple_id is not None:
                     tree.remove(apple_id)
+                    self.version += 1
                     return apple_id
         return None
 

@@ -118,7 +118,10 @@ class PoseConsumerConfig:
     workspace: WorkspaceConfig = field(default_factory=WorkspaceConfig)
     checks: PoseChecks = field(default_factory=PoseChecks)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
-    max_queue: int = 32
+    # Fruit waiting to be picked at once: a real tree's face shows 30-100 apples, a dense cluster's
+    # blocked ones wait beside the free ones (32 filled with blocked fruit and refused the rest as
+    # queue_full on the row's orchard trees).
+    max_queue: int = 128
     # The canopy in front of the arm, from the obstacle points that come with the grasps (occupancy.py).
     occupancy: OccupancyConfig = field(default_factory=OccupancyConfig)
     # The robot's arm and gripper (services.runtime.gripper.ArmSpec; the arm controller's ``spec`` is the

@@ -213,6 +213,11 @@ class TargetBook:
         self.max_queue = max_queue
         self.max_attempts = max_attempts
         self.targets: list[Target] = []
+        # The targets' pick positions and fruit ids, row for row with ``targets``: a pose is matched to
+        # the book in one numpy pass (a dense tree holds a hundred targets, a frame fifty poses).
+        self._positions = np.zeros((0, 3))
+        self._ids = np.zeros(0, np.int64)
+        self._forgot_at: float | None = None
         self.replaced_positions = 0  # views whose cloud-mean position was replaced (diagnostics)
         self._hold_since: float | None = None  # since when only fruit blocked by a queued one are ready
 
@@ -235,26 +240,37 @@ class TargetBook:
             T_base_grasp, replaced = view_pose(grasp, T_base_grasp, self.checks)
             self.replaced_positions += replaced
         p = T_base_grasp[:3, 3]
-        near = [
-            t for t in self.targets if np.linalg.norm(t.T_base_grasp[:3, 3] - p) <= self.checks.same_fruit_m
-        ]
-        same = [t for t in self.targets if t.target_id == fruit_id]
-        if any(t.state != "queued" for t in (*same, *near)):
+        d2 = np.sum((self._positions - p) ** 2, axis=1)
+        rows = [*np.flatnonzero(self._ids == fruit_id), *np.flatnonzero(d2 <= self.checks.same_fruit_m**2)]
+        if any(self.targets[i].state != "queued" for i in rows):
             return "duplicate"
-        for t in (*same, *near):
+        for i in rows:
+            t = self.targets[i]
             if stamp_ns < t.valid_after_ns:
                 return "before_neighbour_pick"  # captured before a neighbour left the tree
             t.add_view(T_base_grasp, radius_m, self.checks.pose_window, centre)
             t.seen_s, t.stamp_ns = now_s, stamp_ns
+            self._positions[i] = t.T_base_grasp[:3, 3]
             return None
         if sum(t.state == "queued" for t in self.targets) >= self.max_queue:
             return "queue_full"
         t = Target(fruit_id, T_base_grasp, radius_m, now_s, stamp_ns)
         t.add_view(T_base_grasp, radius_m, self.checks.pose_window, centre)
         self.targets.append(t)
+        self._positions = np.vstack([self._positions, t.T_base_grasp[:3, 3]])
+        self._ids = np.append(self._ids, fruit_id)
         return None
 
+    def _reindex(self) -> None:
+        self._positions = np.reshape([t.T_base_grasp[:3, 3] for t in self.targets], (-1, 3))
+        self._ids = np.array([t.target_id for t in self.targets], np.int64)
+
     def forget(self, now_s: float) -> None:
+        """Drop what is no longer remembered (once per instant: every pose of a frame shares it)."""
+        if now_s == self._forgot_at:
+            return
+        self._forgot_at = now_s
+        before = len(self.targets)
         self.targets = [
             t
             for t in self.targets
@@ -266,6 +282,8 @@ class TargetBook:
             )
             or (t.state == "done" and now_s - t.seen_s <= self.checks.remember_s)
         ]
+        if len(self.targets) != before:
+            self._reindex()
 
     def next_target(
         self, now_s: float, obstacles: tuple[np.ndarray, np.ndarray] | None = None

@@ -25,6 +25,8 @@ from services.runtime.service import Service
 
 log = logging.getLogger(__name__)
 
+DECIDE_EVERY_S = 0.5  # the next target is chosen again at least this often with nothing new
+
 
 class PoseConsumer(Service):
     name = "pose_consumer"
@@ -54,6 +56,11 @@ class PoseConsumer(Service):
         # estimate of the pick plus command_margin_s once it accepted.
         self._in_flight: tuple[int, int, float] | None = None
         self._send_after_s = 0.0  # monotonic: no command before this (after an arm's refusal)
+        # The next target is chosen when something changed (new poses, an arm's answer), not on every
+        # turn of the loop: a dense tree's choice checks every ready fruit's approach. At the latest
+        # every DECIDE_EVERY_S (a blocked fruit's hold, a refusal's back-off run out).
+        self._decide = True
+        self._next_decision_s = 0.0
         self._next_command = 1
         # Command ids start at 1 in every life: statuses are matched on (this life's epoch, id), so an
         # earlier life's "succeeded" can never close a new command.
@@ -63,7 +70,15 @@ class PoseConsumer(Service):
         self._arm_reasons: set[str] = set()
 
     def setup(self) -> None:
-        self.subscribe(keys.GRASPS, keys.GRASPS.any_key(self.robot, self.camera), self._on_grasps)
+        # Newest value: poses a busy loop did not get to are worthless once newer ones came (the scene
+        # may have moved, the arm wants the freshest); each one replaced is accounted dropped stale.
+        self.subscribe(
+            keys.GRASPS,
+            keys.GRASPS.any_key(self.robot, self.camera),
+            self._on_grasps,
+            latest=True,
+            on_evicted=self._grasps_replaced,
+        )
         self.subscribe(keys.DROPPED, keys.DROPPED.any_key(self.robot, self.camera), self._on_dropped)
         self.subscribe(keys.ARM_STATUS, keys.ARM_STATUS.any_key(self.robot, self.camera), self._on_status)
         self.subscribe(
@@ -105,6 +120,13 @@ class PoseConsumer(Service):
 
     def _on_camera_status(self, msg: m.CameraStatus, key: str, recv_ns: int) -> None:
         self.ledgers.camera_status(msg)  # one that is refused is counted from the ledger's refusals
+
+    def _grasps_replaced(self, item) -> None:
+        """A frame's poses replaced by a newer frame's before the loop took them: dropped stale."""
+        self.metrics.drop("stale")
+        outcome = self.ledgers.resolve(item.message.header, "dropped", self.name, "stale")
+        if outcome is not None and outcome.found_after_lost:
+            self.metrics.bad("frame_found_after_lost")
 
     def _on_dropped(self, msg: m.FrameDropped, key: str, recv_ns: int) -> None:
         outcome = self.ledgers.resolve(msg.header, "dropped", msg.stage, msg.reason)
@@ -221,6 +243,7 @@ class PoseConsumer(Service):
                     reason = self.book.offer(fruit_id, T, g.radius_m, now, msg.header.stamp_ns, grasp=g)
                 if reason is not None:
                     self.pipeline.poses_rejected.labels(reason).inc()
+            self._decide = True
         self.bus.put(
             keys.FRUIT_TRACKS,
             keys.FRUIT_TRACKS.key(self.robot, self.camera),
@@ -229,6 +252,7 @@ class PoseConsumer(Service):
 
     # -- the arm ---------------------------------------------------------------------------------
     def _on_status(self, msg: m.ArmStatus, key: str, recv_ns: int) -> None:
+        self._decide = True
         if msg.header.epoch != self.epoch or not 0 < msg.command_id < self._next_command:
             self.metrics.bad("unknown_command")  # another life's status, or one for a command never sent
             return
@@ -287,8 +311,12 @@ class PoseConsumer(Service):
                 self.pipeline.arm_picks.labels("timeout").inc()
                 self.book.finish(self._in_flight[1], now, picked=False)
                 self._in_flight = None
+                self._decide = True
             if now < self._send_after_s:
                 return
+            if not self._decide and now < self._next_decision_s:
+                return
+            self._decide, self._next_decision_s = False, now + DECIDE_EVERY_S
             target = self.book.next_target(now, self._obstacles())
             if self.book.blocked_skips > self._blocked_counted:  # never sent: counted by reason
                 self.pipeline.poses_rejected.labels("blocked").inc(
