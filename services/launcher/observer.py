@@ -15,6 +15,7 @@ from proto.v1 import keys
 from proto.v1 import messages as m
 from services.launcher.camera_view import MAX_CAMERA_LIVES, CameraLife, CameraView
 from services.launcher.stages import box_of_instance
+from services.launcher.stations import Stations
 from services.runtime import metrics as mn
 from services.runtime.accounting import trail_latency
 from services.runtime.bounds import MAX_LIVE_TOKENS, MAX_TRAIL_NAMES, bounded_key, header_fault
@@ -60,7 +61,10 @@ class Observer:
         self._live_keys: set[str] = set()
         self._boxes_seen: set[str] = set()
         self._lock = threading.Lock()
+        self.stations = Stations()  # the first camera's figures per platform station
         self._handles = [
+            self.bus.subscribe(keys.SIM_TRUTH.any_key(robot, camera), self._on_truth),
+            self.bus.subscribe(keys.ARM_COMMAND.any_key(robot, camera), self._on_command),
             self.bus.subscribe(keys.CAMERA_STATUS.any_key(robot, "*"), self._on_camera_status),
             self.bus.watch_liveliness(keys.liveliness_pattern(robot, "*"), self._on_live),
             self.bus.subscribe(keys.GRASPS.any_key(robot, "*"), self._on_grasps),
@@ -281,6 +285,20 @@ class Observer:
                 v.last_id_by_instance[name] = max(v.last_id_by_instance.get(name, -1), msg.header.frame_id)
             v.poses.append(msg)
             v.n_grasps += sum(g.valid for g in msg.grasps)
+        if v.camera == self.camera:
+            self.stations.on_poses(msg, lat.e2e_s, time.monotonic())
+
+    def _on_truth(self, key: str, payload: bytes) -> None:
+        try:
+            self.stations.on_truth(codec.decode(payload, m.SimTruth))
+        except DecodeError:
+            return
+
+    def _on_command(self, key: str, payload: bytes) -> None:
+        try:
+            self.stations.on_command(codec.decode(payload, m.ArmCommand))
+        except DecodeError:
+            return
 
     def _on_dropped(self, key: str, payload: bytes) -> None:
         try:
@@ -302,6 +320,8 @@ class Observer:
         if v is not None and msg.state in m.ARM_TERMINAL_STATES:
             with self._lock:
                 v.arm[msg.state] += 1
+        if v is not None and v.camera == self.camera:
+            self.stations.on_status(msg)
 
     def fps(self, window_s: float = 5.0, camera: str | None = None) -> float:
         now = time.monotonic()

@@ -100,5 +100,23 @@ def print_summary(s: dict) -> None:
             f"(last {s['e2e_window_frames']} frames); {s['over_budget']} frame(s) over the "
             f"{s['budget_s']} s budget"
         )
+    print_stations(s)
     if s["restarts"]:
         print("restarts: " + ", ".join(f"{k} {v}" for k, v in sorted(s["restarts"].items())))
+
+
+def print_stations(s: dict) -> None:
+    """A line per platform station, and the camera's share of a core."""
+    for st in s.get("stations") or []:
+        lat = (
+            f"e2e p50 {st['e2e_p50_s']:.3f} s p99 {st['e2e_p99_s']:.3f} s"
+            if st["e2e_p50_s"] is not None
+            else "e2e -"
+        )
+        print(
+            f"station {st['station']}: {st['frames']} frames, {st['grasps_per_frame']:.1f} grasps/frame, "
+            f"{lat}, picks ok {st['picks_ok']} failed {st['picks_failed']}, "
+            f"idle with fruit in reach {st['idle_in_reach_s']:.1f} s"
+        )
+    if s.get("camera_cpu_share") is not None:
+        print(f"camera: {100 * s['camera_cpu_share']:.0f} % of one core")

@@ -35,6 +35,7 @@ from services.launcher.processes import (
     tail,
 )
 from services.launcher.stages import graph, source
+from services.launcher.stations import cpu_share
 from services.launcher.summary import print_summary, summary
 from services.launcher.supervisor import RestartPolicy, Supervisor
 from services.launcher.up_args import (
@@ -164,6 +165,7 @@ class UpRun:
     bridge: subprocess.Popen | None = None
     cams: list[ServiceProcess] = field(default_factory=list)
     code: int = 0
+    camera_cpu_share: float | None = None  # the camera process's CPU s per wall s, read before it stops
 
 
 def preflight(args: argparse.Namespace) -> tuple[PipelineOptions, dict[str, int], RestartPolicy] | int:
@@ -322,6 +324,8 @@ def stop_and_sum_up(r: UpRun, summary_path: Path | None) -> None:
     """Stop everything (the camera first), print the summary, and say what did not stop cleanly."""
     obs, pipe = r.obs, r.pipe
     stop_child(r.monitor)
+    if r.cams and r.cams[0].proc.poll() is None:
+        r.camera_cpu_share = cpu_share(r.cams[0].proc.pid)
     # The camera first (its final count comes on the bus); then the frames in flight get their outcome
     # (or are declared lost), then the rest.
     pipe.stop_camera()
@@ -357,6 +361,8 @@ def write_summary(r: UpRun, codes: dict, end_boxes: dict, end_ledgers: dict, pat
     lives = [life for life in obs.camera_lives() if life.heard]
     s["camera_lives"] = len(lives)
     s["camera_lives_killed"] = len([life for life in lives if not life.final])
+    s["stations"] = obs.stations.summary()
+    s["camera_cpu_share"] = r.camera_cpu_share
     print_summary(s)
     if path:
         path.write_text(json.dumps(s, indent=2))
