@@ -171,11 +171,19 @@ class CameraIngest(Service):
         else:
             self.removed_apples.append(apple_id)
 
+    def _count_rejected(self) -> None:
+        """A ROS 2 source's unusable messages, by reason, in pomona_bad_messages_total."""
+        take = getattr(self.source, "take_rejected", None)
+        for reason, n in (take() if take is not None else {}).items():
+            for _ in range(n):
+                self.metrics.bad(reason)
+
     def publish_one(self) -> bool:
         """Read and publish one frame; False when the source is exhausted."""
         try:
             raw = self.source.read()
         except MissedFrameError as exc:
+            self._count_rejected()
             # No frame, so no frame id: counted here; the next read may well succeed.
             self.metrics.drop("camera_missed")
             now = time.monotonic()
@@ -183,6 +191,7 @@ class CameraIngest(Service):
                 self._last_miss_log_s = now
                 log.warning("camera missed a frame (counted as camera_missed): %s", exc)
             return True
+        self._count_rejected()
         if raw is None:
             return False
         self.source_seconds.observe(raw.source_s)

@@ -68,6 +68,9 @@ class Pipeline:
         self.procs: list[ServiceProcess] = []
         self.env = dict(os.environ, PYTHONUNBUFFERED="1")
         self.env["PYTHONPATH"] = str(REPO) + os.pathsep + self.env.get("PYTHONPATH", "")
+        # A ROS 2 node a stage starts (the DDS camera, the bridge) discovers this box's nodes only,
+        # unless the deployment says otherwise (its environment, or the camera's ros2.discovery_range).
+        self.env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
     def _spawn(self, args: list[str], log_path: Path) -> subprocess.Popen:
         log_path.parent.mkdir(parents=True, exist_ok=True)

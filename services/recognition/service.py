@@ -148,7 +148,7 @@ class Recognition(Stage):
         if frame.compressed:  # from a camera on another box (image_transport)
             t0 = time.perf_counter()
             try:
-                frame = decompress(frame)
+                frame = decompress(frame, (self.cfg.common.max_frame_width, self.cfg.common.max_frame_height))
             except DecodeError as exc:
                 self.metrics.bad(exc.reason)
                 self.report_drop(frame.header, mn.BAD_IMAGE, str(exc))

@@ -102,16 +102,63 @@ class RclpyNode:
         self.context.try_shutdown()
 
 
+DISCOVERY_RANGES = ("LOCALHOST", "SUBNET", "OFF", "SYSTEM_DEFAULT")
+
+
+def gid_bytes(gid) -> bytes:
+    """A publisher GID as bytes (rclpy gives a dict with ``data``, or a list of ints), trailing zeros cut."""
+    if isinstance(gid, dict):
+        gid = gid.get("data")
+    try:
+        return bytes(gid or b"").rstrip(b"\0")
+    except (TypeError, ValueError):
+        return b""
+
+
+class PublisherFilter:
+    """Whether a message's publisher is the configured camera: its GID is one of ``gids`` (hex), or a
+    publisher of the topic that the ROS graph names as one of ``nodes``. An unknown GID looks the
+    graph up again at most once a second (a flood of foreign messages costs one lookup a second)."""
+
+    def __init__(self, listener: RclpyListener, nodes: list[str], gids: list[str]) -> None:
+        self.listener = listener
+        self.nodes = {"/" + n.strip("/") for n in nodes if n.strip("/")}
+        self.gids = {bytes.fromhex(g.replace(":", "").replace(".", "")).rstrip(b"\0") for g in gids}
+        self.anyone = not self.nodes and not self.gids
+        self._known: dict[str, set[bytes]] = {}
+        self._looked: dict[str, float] = {}
+
+    def __call__(self, topic: str, gid: bytes) -> bool:
+        import time
+
+        if self.anyone or (gid and gid in self.gids):
+            return True
+        if not gid or not self.nodes:
+            return False
+        known = self._known.setdefault(topic, set())
+        if gid not in known and time.monotonic() - self._looked.get(topic, -1e9) >= 1.0:
+            self._looked[topic] = time.monotonic()
+            found = self.listener.publisher_gids(topic)
+            known |= {g for g, node in found.items() if node in self.nodes}
+        return gid in known
+
+
 class RclpyListener:
     """A ROS 2 node of its own rclpy context that only subscribes, spun on its own thread. Each callback
     gets the serialised message (CDR bytes, ``raw=True``): the caller decodes it (``rosbags``), as the
     rmw_zenoh path does. Subscribe first, then :meth:`start`."""
 
-    def __init__(self, domain_id: int, name: str) -> None:
+    def __init__(self, domain_id: int, name: str, discovery_range: str = "") -> None:
         missing = rclpy_missing()
         if missing:
             raise Ros2UnavailableError(missing)
+        import os
         import threading
+
+        if discovery_range:  # read by rcl when the context starts: this process's nodes only
+            if discovery_range not in DISCOVERY_RANGES:
+                raise Ros2UnavailableError(f"discovery range {discovery_range!r}: one of {DISCOVERY_RANGES}")
+            os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = discovery_range
 
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
@@ -129,15 +176,28 @@ class RclpyListener:
         self._thread = threading.Thread(target=self._spin, name="rclpy-listener", daemon=True)
 
     def subscribe(self, topic: str, msgtype: str, qos: rk.RosQos, on_bytes, on_incompatible=None) -> None:
-        """``on_incompatible()``: a publisher of the topic whose QoS cannot match this subscription's."""
+        """``on_bytes(data, publisher_gid)`` (the GID's bytes, b"" when the RMW gives none);
+        ``on_incompatible()``: a publisher of the topic whose QoS cannot match this subscription's."""
         from rclpy.event_handler import SubscriptionEventCallbacks
 
         events = SubscriptionEventCallbacks(
             incompatible_qos=(lambda _event: on_incompatible()) if on_incompatible else None
         )
+
+        def with_info(data, info) -> None:
+            on_bytes(data, gid_bytes(info.get("publisher_gid") if isinstance(info, dict) else None))
+
         self.node.create_subscription(
-            message_class(msgtype), topic, on_bytes, qos_profile(qos), raw=True, event_callbacks=events
+            message_class(msgtype), topic, with_info, qos_profile(qos), raw=True, event_callbacks=events
         )
+
+    def publisher_gids(self, topic: str) -> dict[bytes, str]:
+        """GID -> fully qualified node name of every publisher of ``topic`` the graph knows now."""
+        out = {}
+        for ep in self.node.get_publishers_info_by_topic(topic):
+            ns = ep.node_namespace.rstrip("/")
+            out[gid_bytes(ep.endpoint_gid)] = f"{ns}/{ep.node_name}"
+        return out
 
     def start(self) -> None:
         self._thread.start()

@@ -25,6 +25,7 @@ class Ros2Bridge(Service):
     def __init__(self, cfg: Ros2BridgeConfig, bus: Bus | None = None) -> None:
         super().__init__(cfg.common, bus)
         self.cfg = cfg
+        self.frame_limit = (cfg.common.max_frame_width, cfg.common.max_frame_height)
         self.types = convert.RosTypes(cfg.ros_distro)  # an unknown distro fails here: exit 2
         conv = convert.Converter(
             self.types,
@@ -95,7 +96,9 @@ class Ros2Bridge(Service):
         topic = keys.topic_for_key(key)
         if topic is keys.FRAME:
             try:
-                msg = decompress(msg)  # a frame on its way to another box's worker is compressed
+                msg = decompress(
+                    msg, self.frame_limit
+                )  # a frame on its way to another box's worker is compressed
             except DecodeError as exc:
                 self.skipped.labels(self.name, self.instance, exc.reason).inc()
                 return

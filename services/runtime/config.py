@@ -68,6 +68,10 @@ class CommonConfig:
     bus: BusConfig = field(default_factory=BusConfig)
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     log_level: str = "INFO"
+    # The largest frame this deployment's cameras send (their declared resolution): a compressed link
+    # frame larger is refused before it is decoded (image_transport.decompress), bad_image.
+    max_frame_width: int = 1920
+    max_frame_height: int = 1080
 
 
 T = typing.TypeVar("T")

@@ -29,6 +29,9 @@ from proto.v1 import messages as m
 from services.runtime import metrics as mn
 
 LINK_COMPRESS = ("remote", "never", "always")
+# The largest frame a compressed link frame may decode to unless the deployment says its cameras'
+# (common.max_frame_width/height): RealSense's largest colour mode, not the codec's 8192x8192.
+MAX_FRAME = (1920, 1080)
 # cv2.IMWRITE_JPEG_SAMPLING_FACTOR_* (written out: importing cv2 here would load it for every config)
 JPEG_SUBSAMPLING = {"4:2:0": 0x221111, "4:2:2": 0x211111, "4:4:4": 0x111111}
 
@@ -130,15 +133,43 @@ def jpeg_size(data: bytes) -> tuple[int, int, int]:
     raise ValueError("no JPEG start-of-frame marker")
 
 
-def decompress(frame: m.Frame) -> m.Frame:
+def png_size(data: bytes) -> tuple[int, int]:
+    """(height, width) from a PNG's IHDR chunk, without decoding the image."""
+    if data[:8] != b"\x89PNG\r\n\x1a\n":
+        raise ValueError("not a PNG (no signature)")
+    if len(data) < 24 or data[12:16] != b"IHDR":
+        raise ValueError("PNG without an IHDR chunk first")
+    w, h = struct.unpack(">II", data[16:24])
+    return h, w
+
+
+def image_header(data: bytes) -> tuple[str, int, int]:
+    """("jpeg" | "png", height, width) of an encoded image, from its header alone; ValueError for anything
+    else (TIFF, WebP, BMP, ...: cv2.imdecode would decode those too)."""
+    if data[:2] == b"\xff\xd8":
+        try:
+            h, w, _ = jpeg_size(data)
+        except struct.error:
+            raise ValueError("JPEG header cut short") from None
+        return "jpeg", h, w
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        h, w = png_size(data)
+        return "png", h, w
+    raise ValueError("neither a JPEG nor a PNG")
+
+
+def decompress(frame: m.Frame, limit: tuple[int, int] = MAX_FRAME) -> m.Frame:
     """A compressed frame as raw (a raw one as it is); :class:`DecodeError` (``BAD_IMAGE``) when its
-    images are not what its intrinsics say."""
+    images are not what its intrinsics say, or larger than ``limit`` (width, height: the deployment's
+    cameras), checked before anything is decoded."""
     if not frame.compressed:
         return frame
     import cv2
     import zstandard
 
     w, h = frame.intrinsics.width, frame.intrinsics.height
+    if w > limit[0] or h > limit[1]:
+        raise DecodeError(mn.BAD_IMAGE, f"a compressed {w}x{h} frame: larger than {limit[0]}x{limit[1]}")
     jpeg = frame.color_jpeg.tobytes()
     try:
         size = jpeg_size(jpeg)
@@ -155,7 +186,7 @@ def decompress(frame: m.Frame) -> m.Frame:
         if declared != h * w * 2:
             raise DecodeError(mn.BAD_IMAGE, f"depth_zstd declares {declared} bytes, not {h * w * 2}")
         raw = zstandard.ZstdDecompressor().decompress(z, max_output_size=h * w * 2)
-    except zstandard.ZstdError as exc:
+    except (zstandard.ZstdError, ValueError) as exc:
         raise DecodeError(mn.BAD_IMAGE, f"depth_zstd: {exc}") from None
     if len(raw) != h * w * 2:
         raise DecodeError(mn.BAD_IMAGE, f"depth_zstd holds {len(raw)} bytes, not {h * w * 2}")

@@ -28,7 +28,7 @@ def rclpy_missing() -> str | None:
     return None if importlib.util.find_spec("rclpy") is not None else INSTALL_HINT
 
 
-def rclpy_env(env: dict[str, str], domain_id: int) -> dict[str, str]:
+def rclpy_env(env: dict[str, str], domain_id: int, discovery_range: str = "") -> dict[str, str]:
     """The environment of a child process that runs rclpy from PyPI's wheels.
 
     The wheels keep their shared libraries in ``<venv>/lib`` and ``site-packages/ros_*.libs`` and need
@@ -36,7 +36,9 @@ def rclpy_env(env: dict[str, str], domain_id: int) -> dict[str, str]:
     interpreter of the venv once. Set here, the child starts once (the bootstrapper sees its guard).
     rclpy itself needs nothing else; ``AMENT_PREFIX_PATH`` (the venv's prefix, for ament_index_python:
     package share folders, type descriptions) is added. ``RMW_IMPLEMENTATION`` is left to the user
-    (unset: the distribution's default, Fast DDS)."""
+    (unset: the distribution's default, Fast DDS). ``ROS_AUTOMATIC_DISCOVERY_RANGE``: ``discovery_range``,
+    else the environment's, else LOCALHOST (a node of the box talks to the box's nodes only, unless the
+    deployment says SUBNET)."""
     site = Path(sysconfig.get_paths()["purelib"])
     dirs = [str(Path(sys.prefix) / "lib"), *(str(p) for p in sorted(site.glob("ros_*.libs")))]
     dirs += [p for p in env.get("LD_LIBRARY_PATH", "").split(os.pathsep) if p]
@@ -46,4 +48,7 @@ def rclpy_env(env: dict[str, str], domain_id: int) -> dict[str, str]:
     prefixes = [sys.prefix, *(p for p in env.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p)]
     out["AMENT_PREFIX_PATH"] = os.pathsep.join(dict.fromkeys(prefixes))
     out["ROS_DOMAIN_ID"] = str(domain_id)
+    out["ROS_AUTOMATIC_DISCOVERY_RANGE"] = (
+        discovery_range or env.get("ROS_AUTOMATIC_DISCOVERY_RANGE") or "LOCALHOST"
+    )
     return out
