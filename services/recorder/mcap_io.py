@@ -18,6 +18,10 @@ from services.recorder.schemas import MESSAGE_ENCODING, SCHEMA_ENCODING, json_sc
 
 PROFILE = "pomona"
 CHUNK_BYTES = 1024 * 1024  # a 640x480 RGB-D frame is ~1.5 MB: about one frame per chunk, little to lose
+# The most a chunk may decompress to when read back (whatever it declares): our chunks hold one 1 MB
+# target, or one frame past it (a 1920x1080 RGB-D frame is ~10 MB). Larger is refused as damage.
+MAX_CHUNK_BYTES = 32 * 1024 * 1024
+U64 = (1 << 64) - 1
 
 
 class RecordingError(Exception):
@@ -30,16 +34,21 @@ class RecordingDamagedError(RecordingError):
     def __init__(self, path: Path, n_read: int, detail: str) -> None:
         super().__init__(f"{path}: damaged after {n_read} readable message(s): {detail}")
         self.n_read = n_read
+        # the count key of the damage: a chunk past the bounds is refused, anything else is damage
+        self.reason = "chunk_too_large" if "refused" in detail else "damaged"
 
 
 class PomonaWriter:
     """An MCAP writer with one channel per bus key and one jsonschema schema per proto message type."""
 
-    def __init__(self, path: Path, metadata: dict[str, dict[str, str]] | None = None) -> None:
+    def __init__(
+        self, path: Path, metadata: dict[str, dict[str, str]] | None = None, force: bool = False
+    ) -> None:
         from mcap.writer import CompressionType, Writer
 
         self.path = path
-        self._fh = open(path, "wb")  # noqa: SIM115 - closed in finish()
+        # An existing recording is never overwritten unless asked (FileExistsError, an OSError).
+        self._fh = open(path, "wb" if force else "xb")  # noqa: SIM115 - closed in finish()
         self._writer = Writer(self._fh, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
         self._writer.start(profile=PROFILE, library="pomona")
         self._schemas: dict[str, int] = {}
@@ -70,6 +79,9 @@ class PomonaWriter:
         return cid
 
     def add(self, key: str, payload: bytes, log_ns: int, publish_ns: int, sequence: int) -> None:
+        """ValueError, before anything is written, for a time that is not an MCAP uint64."""
+        if not (0 <= log_ns <= U64 and 0 <= publish_ns <= U64):
+            raise ValueError(f"log time {log_ns} / publish time {publish_ns} is not a uint64")
         self._writer.add_message(self.channel_id(key), log_ns, payload, publish_ns, sequence & 0xFFFFFFFF)
         self.bytes_written += len(payload)
         self.messages += 1
@@ -77,6 +89,21 @@ class PomonaWriter:
     @property
     def writer(self):
         return self._writer
+
+    def flush(self) -> None:
+        """The open chunk written out and the file on disk (fsync): a power cut loses no more than this."""
+        import os
+
+        self._writer.flush()
+        self._fh.flush()
+        os.fsync(self._fh.fileno())
+
+    def abort(self) -> None:
+        """After a failure: finish the file as far as it can be (a valid MCAP up to it), else close it."""
+        try:
+            self.finish()
+        except Exception:
+            self._fh.close()
 
     def finish(self) -> None:
         if not self._finished:
@@ -143,6 +170,10 @@ def read_messages(path: Path, topics: list[str] | None = None) -> Iterator[Recor
     n = 0
     try:
         if _summary_ok(fh):
+            try:
+                _check_chunk_sizes(fh)
+            except ChunkTooLargeError as exc:
+                raise RecordingDamagedError(path, n, f"refused: {exc}") from None
             reader = SeekingReader(fh, validate_crcs=True)
             try:
                 for schema, channel, msg in reader.iter_messages(log_time_order=True):
@@ -217,21 +248,77 @@ def _records_in(buf: bytes, complete: bool) -> Iterator:
         pos += 9 + length
 
 
+class ChunkTooLargeError(ValueError):
+    """A chunk that declares, or decompresses to, more than its own size or :data:`MAX_CHUNK_BYTES`."""
+
+
+def zstd_bounded(data: bytes, declared: int, complete: bool = True) -> bytes:
+    """A chunk's zstd data decompressed to at most ``declared`` bytes (its record's ``uncompressed_size``)
+    and :data:`MAX_CHUNK_BYTES`: the frame's own declared size is checked first, then the output is
+    read in pieces and stopped past the cap, so a 2 KB frame that says 64 MiB costs nothing.
+    ``complete=False``: a chunk cut short, whose output up to the cut is returned."""
+    import zstandard
+
+    cap = min(declared, MAX_CHUNK_BYTES) if declared > 0 else MAX_CHUNK_BYTES
+    try:
+        size = zstandard.frame_content_size(data)
+    except zstandard.ZstdError:
+        size = -1
+    if size > cap:
+        raise ChunkTooLargeError(f"a zstd chunk declaring {size} bytes (at most {cap})")
+    out = bytearray()
+    reader = zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data), read_across_frames=True)
+    try:
+        while len(out) <= cap:
+            piece = reader.read(min(1 << 20, cap + 1 - len(out)))
+            if not piece:
+                break
+            out += piece
+    except zstandard.ZstdError:
+        if complete:
+            raise
+    if len(out) > cap:
+        raise ChunkTooLargeError(f"a zstd chunk decompressing past {cap} bytes")
+    return bytes(out)
+
+
+def _check_chunk_sizes(fh) -> None:
+    """ChunkTooLargeError when any chunk of the summary declares, or its zstd frame declares, more than
+    its index's size or :data:`MAX_CHUNK_BYTES` (the mcap library decompresses a chunk uncapped)."""
+    import zstandard
+    from mcap.reader import SeekingReader
+
+    summary = SeekingReader(fh).get_summary()
+    for ci in summary.chunk_indexes:
+        if ci.uncompressed_size > MAX_CHUNK_BYTES:
+            raise ChunkTooLargeError(
+                f"a chunk declaring {ci.uncompressed_size} bytes (at most {MAX_CHUNK_BYTES})"
+            )
+        if ci.compression != "zstd":
+            continue
+        fh.seek(ci.chunk_start_offset + 9 + 28)
+        (clen,) = struct.unpack("<I", fh.read(4))
+        fh.seek(clen + 8, io.SEEK_CUR)
+        try:
+            size = zstandard.frame_content_size(fh.read(18))
+        except zstandard.ZstdError:
+            continue  # not even a zstd frame: the reader reports the damage
+        if size > ci.uncompressed_size:
+            raise ChunkTooLargeError(f"a zstd chunk declaring {size} bytes, its index {ci.uncompressed_size}")
+    fh.seek(0)
+
+
 def _partial_chunk(body: bytes) -> Iterator:
     """The whole records of a chunk record cut short (its tail missing)."""
     head = 8 + 8 + 8 + 4
     if len(body) < head + 4:
         return
+    (declared,) = struct.unpack_from("<Q", body, 16)
     (clen,) = struct.unpack_from("<I", body, head)
     compression = body[head + 4 : head + 4 + clen].decode(errors="replace")
     data = body[head + 4 + clen + 8 :]
     if compression == "zstd":
-        import zstandard
-
-        try:
-            data = zstandard.ZstdDecompressor().decompressobj().decompress(data)
-        except zstandard.ZstdError:
-            return
+        data = zstd_bounded(data, declared, complete=False)  # ChunkTooLargeError: the caller's damage
     elif compression:
         return  # lz4 frames are not decoded partially here
     yield from _records_in(data, complete=False)
@@ -258,10 +345,22 @@ def _data_records(fh) -> Iterator:
         if len(header) < 9:
             raise _DamageError(f"the file ends at byte {offset} without a footer (truncated)")
         opcode, length = struct.unpack("<BQ", header)
-        body = fh.read(min(length, 1 << 34))
+        if opcode not in readers and opcode not in (Opcode.CHUNK, Opcode.DATA_END, Opcode.FOOTER):
+            end = fh.seek(0, io.SEEK_END)
+            if offset + 9 + length > end:
+                raise _DamageError(f"a record at byte {offset} is cut short (truncated)")
+            fh.seek(offset + 9 + length)  # an attachment, an index...: skipped, never read into memory
+            continue
+        if length > 2 * MAX_CHUNK_BYTES:
+            raise _DamageError(f"a record at byte {offset} declares {length} bytes: refused")
+        body = fh.read(length)
         if len(body) < length:
             if opcode == Opcode.CHUNK:
-                yield from _partial_chunk(body)
+                try:
+                    partial = list(_partial_chunk(body))
+                except ChunkTooLargeError as exc:
+                    raise _DamageError(f"the chunk at byte {offset} is refused: {exc}") from None
+                yield from partial
             raise _DamageError(
                 f"a record at byte {offset} is cut short (truncated: {len(body)} of {length} bytes)"
             )
@@ -273,11 +372,7 @@ def _data_records(fh) -> Iterator:
             try:
                 chunk = Chunk.read(ReadDataStream(io.BytesIO(body)))
                 if chunk.compression == "zstd":
-                    import zstandard
-
-                    data = zstandard.ZstdDecompressor().decompress(
-                        chunk.data, max_output_size=chunk.uncompressed_size
-                    )
+                    data = zstd_bounded(chunk.data, chunk.uncompressed_size)
                 elif chunk.compression == "lz4":
                     import lz4.frame
 
@@ -287,6 +382,8 @@ def _data_records(fh) -> Iterator:
                 if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
                     raise ValueError("CRC mismatch")
                 records = list(_records_in(data, complete=True))
+            except ChunkTooLargeError as exc:
+                raise _DamageError(f"the chunk at byte {offset} is refused: {exc}") from None
             except Exception as exc:
                 raise _DamageError(
                     f"the chunk at byte {offset} is corrupt ({type(exc).__name__}: {exc})"[:300]

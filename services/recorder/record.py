@@ -21,7 +21,7 @@ from proto import codec
 from proto.errors import DecodeError
 from proto.v1 import keys
 from proto.v1 import messages as m
-from services.recorder.mcap_io import PomonaWriter, configs_metadata
+from services.recorder.mcap_io import U64, PomonaWriter, configs_metadata
 from services.runtime.bounds import header_fault
 from services.runtime.bus import Bus
 from services.runtime.bus_cli import add_bus_arguments, open_bus_from_args
@@ -44,6 +44,7 @@ MAX_KEYS = 4096
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("key", nargs="?", default="pomona/**", help="zenoh key expression (default pomona/**)")
     p.add_argument("--out", type=Path, required=True, help="the MCAP file to write")
+    p.add_argument("--force", action="store_true", help="overwrite an existing recording (default: refuse)")
     add_bus_arguments(p)
     p.add_argument(
         "--max-bytes",
@@ -268,8 +269,10 @@ class Recorder:
         metadata: dict[str, dict[str, str]] | None = None,
         foxglove: bool = False,
         ros2_bag: Path | None = None,
+        force: bool = False,
     ) -> None:
         self.bus = bus
+        self.force = force
         self.out = Path(out)
         self.key_expr = key_expr
         self.max_bytes = max_bytes
@@ -279,14 +282,16 @@ class Recorder:
         self.files: list[Path] = []
         self.channels: Counter = Counter()
         self.undecodable: Counter = Counter()
+        self.bad_stamps: Counter = Counter()  # a trail/capture stamp that is not a uint64: log time kept
         self.dropped_behind = 0
         self.not_written = 0  # messages that arrived after a write error
         self.beyond_max_keys = 0  # messages on a new key once MAX_KEYS keys were recorded
         self._keys: set[str] = set()
-        # A write error (disk full, the file's disk gone) stops the writer: set with the error, so
-        # `pomona record` exits non-zero instead of looking healthy while it records nothing.
+        # A write error (disk full, the file's disk gone) or any other failure of the writer stops it: set
+        # with the error, so `pomona record` exits non-zero instead of looking healthy while it records
+        # nothing; the file is finished up to the failure.
         self.failed = threading.Event()
-        self.error: OSError | None = None
+        self.error: Exception | None = None
         self.gaps = FrameGaps()
         self._queue: queue.Queue = queue.Queue()
         self._queued_bytes = 0
@@ -343,7 +348,7 @@ class Recorder:
         path = self._path(len(self.files))
         meta = dict(self.metadata)
         meta["pomona"] = {**meta.get("pomona", {}), "part": str(len(self.files)), "key_expr": self.key_expr}
-        self._writer = PomonaWriter(path, meta)
+        self._writer = PomonaWriter(path, meta, force=self.force)
         if self._foxglove is not None:
             self._foxglove.bind(self._writer)
         self.files.append(path)
@@ -352,7 +357,7 @@ class Recorder:
     def _write_loop(self) -> None:
         try:
             self._write_until_stopped()
-        except OSError as exc:
+        except Exception as exc:  # any failure: said and counted, never a writer thread dying silently
             self.error = exc
             self.failed.set()
             with self._lock:  # what is still queued is not written: counted
@@ -380,13 +385,13 @@ class Recorder:
                     self._queued_bytes -= len(payload)
                 try:
                     self._write(key, payload, log_ns)
-                except OSError:
+                except Exception:
                     self.not_written += 1
                     raise
                 unflushed += 1
             if unflushed and (item is ... or time.monotonic() - last_flush >= FLUSH_EVERY_S):
                 # On disk within about a second: a recorder killed outright (power, SIGKILL) loses at most that.
-                self._writer.writer.flush()
+                self._writer.flush()  # and fsync
                 last_flush, unflushed = time.monotonic(), 0
 
     def _write(self, key: str, payload: bytes, log_ns: int) -> None:
@@ -406,6 +411,9 @@ class Recorder:
             self.undecodable[key] += 1
         else:
             publish_ns = header.trail[-1].pub_ns if header.trail else header.stamp_ns
+            if not 0 <= publish_ns <= U64:  # a StageStamp with pub_ns -1 decodes: stored, counted
+                self.bad_stamps[key] += 1
+                publish_ns = log_ns
             sequence = header.frame_id
             if topic is keys.FRAME:
                 if header_fault(header, key) is None:  # the key's own names: as many cameras as keys
@@ -427,7 +435,9 @@ class Recorder:
         self._thread.join()
         if self._ros2 is not None:
             self._ros2.close()
-        if self._writer is not None and not self.failed.is_set():
+        if self._writer is not None and self.failed.is_set():
+            self._writer.abort()  # a valid file up to the failure where the disk allows
+        elif self._writer is not None:
             try:
                 self._writer.finish()
             except OSError as exc:
@@ -438,6 +448,7 @@ class Recorder:
         out = {"channels": dict(sorted(self.channels.items())), "missed": self.gaps.missed()}
         out["gaps"] = self.gaps.bounds()
         out["dropped_behind"], out["beyond_max_keys"] = self.dropped_behind, self.beyond_max_keys
+        out["bad_stamps"] = sum(self.bad_stamps.values())
         if self.error is not None:
             out["not_written"] = self.not_written
         return out
@@ -474,6 +485,8 @@ class Recorder:
             lines.append(f"frames left out of the missed count ({reason}): {n}")
         if self.beyond_max_keys:
             lines.append(f"not recorded, on keys beyond the first {MAX_KEYS}: {self.beyond_max_keys}")
+        for key, n in sorted(self.bad_stamps.items()):
+            lines.append(f"  a stamp that is not a uint64 (stored with the log time): {key}: {n}")
         for key, n in sorted(self.undecodable.items()):
             lines.append(f"  without a readable header (stored as is): {key}: {n}")
         return "\n".join(lines)
@@ -498,11 +511,20 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         rec = Recorder(
-            bus, args.out, args.key, args.max_bytes, args.max_seconds, metadata, args.foxglove, args.ros2
+            bus,
+            args.out,
+            args.key,
+            args.max_bytes,
+            args.max_seconds,
+            metadata,
+            args.foxglove,
+            args.ros2,
+            force=args.force,
         )
         rec.start()
     except OSError as exc:
-        print(f"pomona record: {args.out}: {exc.strerror or exc}", file=sys.stderr)
+        hint = " (--force overwrites it)" if isinstance(exc, FileExistsError) else ""
+        print(f"pomona record: {exc.filename or args.out}: {exc.strerror or exc}{hint}", file=sys.stderr)
         bus.close()
         return 2
     stop = threading.Event()
@@ -523,7 +545,9 @@ def run(args: argparse.Namespace) -> int:
     if args.summary_json:
         args.summary_json.write_text(json.dumps(rec.summary(), indent=2))
     if rec.error is not None:
-        where = rec.error.filename or rec.files[-1]
-        print(f"pomona record: writing {where}: {rec.error.strerror or rec.error}", file=sys.stderr)
+        err = rec.error
+        where = getattr(err, "filename", None) or rec.files[-1]
+        what = getattr(err, "strerror", None) or f"{type(err).__name__}: {err}"
+        print(f"pomona record: writing {where}: {what}", file=sys.stderr)
         return 1
     return 0
