@@ -212,3 +212,22 @@ def test_the_ur_adapter_refuses_a_pose_that_is_not_a_rotation():
     arm = URArm(URArmConfig(), control=fake, receive=fake, io=fake)
     r = arm.pick(pose() * 1.5, 0.04)
     assert (r.success, r.reason) == (False, "bad_rotation") and fake.moves == 0
+
+
+def test_a_forged_huge_command_id_does_not_lock_out_the_real_commander():
+    """Issue 45: one ArmCommand with command_id 2**62 on a plain router made every later real command a
+    duplicate until the controller restarted."""
+    g = gate()
+    assert g.check(cmd(1), KEY, time.time_ns()) is None
+    assert g.check(cmd(2**62), KEY, time.time_ns()) == "command_id_jump"  # the commander's own epoch
+    forged_epoch = time.time_ns()  # a newer commander life that is not the real commander
+    assert g.check(cmd(2**62, epoch=forged_epoch), KEY, time.time_ns()) == "command_id_jump"
+    assert g.check(cmd(1, epoch=forged_epoch), KEY, time.time_ns()) is None  # a forged life, id 1
+    assert g.check(cmd(2), KEY, time.time_ns()) is None  # the real commander goes on
+    assert g.check(cmd(3), KEY, time.time_ns()) is None
+    assert g.check(cmd(3), KEY, time.time_ns()) == "duplicate"
+    g2 = gate()
+    g2.restore((EPOCH, 7))
+    assert g2.check(cmd(7), KEY, time.time_ns()) == "duplicate"
+    assert g2.check(cmd(3, epoch=EPOCH - 5), KEY, time.time_ns()) == "duplicate"  # an earlier life
+    assert g2.check(cmd(8), KEY, time.time_ns()) is None

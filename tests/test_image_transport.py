@@ -173,3 +173,26 @@ def test_recognition_takes_compressed_frames_and_counts_bad_ones():
     assert [codec.decode(p, m.FrameDropped).reason for _, p in drops] == [mn.BAD_IMAGE]
     assert model.calls == 1
     rec.close()
+
+
+def test_a_link_frame_larger_than_the_deployment_s_cameras_is_refused_before_decoding(monkeypatch):
+    """Issue 45: a frame whose intrinsics say 8192x8192 decoded to ~540 MB across the stages. The bound is
+    the deployment's (common.max_frame_width/height, default 1920x1080), checked before any decoding."""
+    import cv2
+
+    intr = m.CameraIntrinsics(fx=500.0, fy=500.0, cx=1000, cy=500, width=2000, height=1000)
+    big = dataclasses.replace(
+        synthetic_frame(),
+        color=np.zeros((1000, 2000, 3), np.uint8),
+        depth=np.zeros((1000, 2000), np.uint16),
+        intrinsics=intr,
+    )
+    z = FrameCodec(LinkCompression(compress="always")).compress(big)
+    calls = []
+    monkeypatch.setattr(cv2, "imdecode", lambda *a: calls.append(1))  # never reached
+    with pytest.raises(DecodeError, match="larger than 1920x1080") as err:
+        decompress(z)
+    assert err.value.reason == mn.BAD_IMAGE and calls == []
+    small = FrameCodec(LinkCompression(compress="always")).compress(synthetic_frame())  # 160x120
+    with pytest.raises(DecodeError, match="larger than 100x100"):
+        decompress(small, (100, 100))

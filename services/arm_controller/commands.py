@@ -9,8 +9,12 @@ counted by the service (``pomona_frames_dropped_total{reason}``) and answered ``
   our clock): nothing to tell a repeat from a new command by;
 - ``stale``: sent more than ``max_command_age_s`` ago (a replay, a command held up on the way);
   ``clock_skew``: sent further in the future than ``max_clock_skew_s`` (the pose consumer's guard);
-- ``duplicate``: an ``(epoch, command_id)`` not above the newest taken from this commander (a command
-  put twice, an earlier life's command): commands are taken only in increasing order;
+- ``duplicate``: a ``command_id`` not above the newest taken from its commander life (``epoch``: a
+  command put twice), or a life older than every one kept (an earlier life's command);
+- ``command_id_jump``: a ``command_id`` more than :data:`MAX_COMMAND_ID_STEP` above its life's newest
+  (a commander's ids go up by one): a forged id of 2**62 never makes the real commander's "duplicate".
+  The gate keeps the newest id per commander life (at most :data:`MAX_COMMANDER_LIVES`, the one with the
+  fewest commands taken forgotten first), so a forged newer epoch does not lock out the real one either;
 - ``bad_rotation``: ``T_base_grasp`` is not a rigid transform (never re-normalised);
 - ``out_of_workspace``: the target outside the arm's box; ``bad_radius``: no fruit's radius;
   ``bad_speed``: an approach speed that is not positive or above the arm's.
@@ -35,11 +39,16 @@ REFUSALS = (
     "stale",
     "clock_skew",
     "duplicate",
+    "command_id_jump",
     "bad_rotation",
     "out_of_workspace",
     "bad_radius",
     "bad_speed",
 )
+
+
+MAX_COMMAND_ID_STEP = 1000  # ids a commander life may skip (refused commands leave gaps)
+MAX_COMMANDER_LIVES = 8  # commander lives (epochs) whose newest id is kept
 
 
 def command_sent_ns(cmd: m.ArmCommand) -> int:
@@ -62,6 +71,35 @@ class CommandGate:
         self.max_age_s, self.max_skew_s = max_age_s, max_skew_s
         self.workspace, self.spec = workspace, spec
         self.newest: tuple[int, int] = (0, 0)  # the (epoch, command_id) last taken
+        self._lives: dict[int, list[int]] = {}  # epoch -> [newest command_id, commands taken]
+        self._floor = 0  # lives at or below this epoch are earlier ones: refused
+
+    def restore(self, newest: tuple[int, int]) -> None:
+        """The last life's newest command (the state file): it and every earlier command are duplicates."""
+        self.newest = newest
+        self._lives = {newest[0]: [newest[1], 1]}
+        self._floor = newest[0] - 1
+
+    def _verdict(self, epoch: int, command_id: int) -> str | None:
+        life = self._lives.get(epoch)
+        if life is None:
+            if epoch <= self._floor or (self._lives and epoch < min(self._lives)):
+                return "duplicate"
+            return "command_id_jump" if command_id > MAX_COMMAND_ID_STEP else None
+        if command_id <= life[0]:
+            return "duplicate"
+        return "command_id_jump" if command_id > life[0] + MAX_COMMAND_ID_STEP else None
+
+    def _take(self, epoch: int, command_id: int) -> None:
+        life = self._lives.get(epoch)
+        if life is None:
+            if len(self._lives) >= MAX_COMMANDER_LIVES:  # forget the life with the fewest commands taken
+                gone = min(self._lives, key=lambda e: (self._lives[e][1], e))
+                del self._lives[gone]
+            life = self._lives[epoch] = [command_id, 0]
+        life[0] = command_id
+        life[1] += 1
+        self.newest = (epoch, command_id)
 
     def check(self, cmd: m.ArmCommand, key: str, now_ns: int) -> str | None:
         """None: the command may go to the safety state machine (and is now the newest); else why not."""
@@ -77,12 +115,13 @@ class CommandGate:
         why = age_verdict((now_ns - command_sent_ns(cmd)) / 1e9, self.max_age_s, self.max_skew_s)
         if why is not None:
             return why
-        if (h.epoch, cmd.command_id) <= self.newest:
-            return "duplicate"
+        why = self._verdict(h.epoch, cmd.command_id)
+        if why is not None:
+            return why
         why = self.check_target(cmd)
         if why is not None:
             return why
-        self.newest = (h.epoch, cmd.command_id)
+        self._take(h.epoch, cmd.command_id)
         return None
 
     def check_target(self, cmd: m.ArmCommand) -> str | None:

@@ -114,7 +114,7 @@ class ArmControllerService(Service):
             return
         newest = data.get("newest_command")
         if isinstance(newest, list) and len(newest) == 2 and all(isinstance(v, int) for v in newest):
-            self.gate.newest = (newest[0], newest[1])  # a command seen by the last life is a duplicate now
+            self.gate.restore((newest[0], newest[1]))  # a command seen by the last life is a duplicate now
         if data.get("picking") or data.get("state") == State.EXECUTING:
             why = "restarted_mid_pick"
         elif data.get("state") == State.DISARMED:
