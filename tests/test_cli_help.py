@@ -28,9 +28,7 @@ def test_every_command_has_help(words, capsys):
 def documented_modules(root: Path) -> set[str]:
     """Every ``python -m services.X`` in the README, docs/, models/, deploy/ and the modules' docstrings."""
     texts = [root / "README.md", *(root / "docs").rglob("*.md"), *(root / "models").glob("*.md")]
-    texts += [
-        p for p in (root / "deploy").rglob("*") if p.is_file() and p.suffix in (".toml", ".service", "")
-    ]
+    texts += [p for p in (root / "deploy").rglob("*") if p.is_file() and p.suffix in (".toml", ".service", "")]
     texts += list((root / "services").rglob("*.py"))
     found = set()
     for path in texts:
