@@ -31,6 +31,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="Hypothesis seed (default 0)")
     parser.add_argument("--json", type=Path, default=None, help="write the figures (and any crash) here")
     parser.add_argument("--max-crashes", type=int, default=20, help="stop after this many crashes")
+    parser.add_argument(
+        "--edges",
+        action="store_true",
+        help="fuzz the edges instead: the ROS 2 camera's messages, link frames, MCAP files, the recorder "
+        "(services/offline/bench/fuzz_edges.py)",
+    )
+    parser.add_argument("--out", type=Path, default=None, help="--edges: write the figures here (as --json)")
 
 
 def corpus() -> list[bytes]:
@@ -271,6 +278,10 @@ def fuzz(minutes: float, seed: int = 0, max_crashes: int = 20) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.edges:
+        from services.offline.bench import fuzz_edges
+
+        return fuzz_edges.run(args)
     if args.minutes <= 0:
         print("pomona bench fuzz: --minutes must be > 0")
         return 2
