@@ -33,6 +33,10 @@ from pathlib import Path
 EDGES = ("ros2_camera_info", "ros2_image", "ros2_compressed", "link_frame", "mcap_reader", "recorder")
 
 
+class _TimeUp(BaseException):
+    """Ends the Hypothesis run when the time is up (a BaseException: never taken for a failure)."""
+
+
 def peak_rss_mb() -> float:
     return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
 
@@ -46,7 +50,6 @@ class Edges:
 
         from proto.v1 import keys
         from services.camera_ingest.ros2_source import Ros2Source, Ros2SourceConfig
-        from services.offline.bench import fuzz
         from services.recorder.mcap_io import PomonaWriter
         from services.recorder.record import Recorder
         from services.ros2_bridge.convert import RosTypes
@@ -72,7 +75,12 @@ class Edges:
             intrinsics=m.CameraIntrinsics(fx=60.0, fy=60.0, cx=32, cy=24, width=64, height=48),
         )
         self.link = FrameCodec(LinkCompression(compress="always")).compress(frame)
-        self.corpus = fuzz.corpus()
+        from services.runtime.paths import REPO_ROOT
+
+        # the golden fixtures (as pomona bench fuzz's corpus; not imported from it: fuzz.py dispatches here)
+        self.corpus = [
+            p.read_bytes() for p in sorted((REPO_ROOT / "tests/fixtures/proto_v1").glob("*.msgpack"))
+        ]
         rec_path = work / "seed.mcap"
         w = PomonaWriter(rec_path, {"pomona": {"part": "0"}}, force=True)
         for i, payload in enumerate(self.corpus[:6]):
@@ -276,8 +284,6 @@ def run_one(e: Edges, edge: str, x) -> None:
 def fuzz_edges(minutes: float, seed: int = 0, max_crashes: int = 20) -> dict:
     from hypothesis import HealthCheck, given, settings
     from hypothesis import seed as hseed
-
-    from services.offline.bench.fuzz import _TimeUp
 
     stats: dict = {"edges": {k: {"inputs": 0, "crashes": 0} for k in EDGES}, "crashes": 0, "examples": []}
     deadline = time.monotonic() + minutes * 60
