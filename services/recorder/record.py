@@ -448,7 +448,8 @@ class Recorder:
         out = {"channels": dict(sorted(self.channels.items())), "missed": self.gaps.missed()}
         out["gaps"] = self.gaps.bounds()
         out["dropped_behind"], out["beyond_max_keys"] = self.dropped_behind, self.beyond_max_keys
-        out["bad_stamps"] = sum(self.bad_stamps.values())
+        if self.bad_stamps:
+            out["bad_stamps"] = sum(self.bad_stamps.values())
         if self.error is not None:
             out["not_written"] = self.not_written
         return out
