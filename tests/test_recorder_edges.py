@@ -152,3 +152,20 @@ def test_a_chunk_whose_frame_declares_more_than_its_index_is_refused(tmp_path):
     assert np.frombuffer(
         mcap_io.zstd_bounded(nosize[: len(nosize) // 2], 64 << 20, complete=False), np.uint8
     ).size
+
+
+def test_a_chunk_index_pointing_past_the_file_is_damage_not_a_crash(tmp_path):
+    """Found by `pomona bench fuzz --edges`: a summary whose chunk offset is absurd raised ValueError."""
+    from mcap.reader import SeekingReader
+
+    path = tmp_path / "r.mcap"
+    _record(path, [dropped(0)])
+    data = bytearray(path.read_bytes())
+    with open(path, "rb") as fh:
+        ci = SeekingReader(fh).get_summary().chunk_indexes[0]
+    pos = data.rfind(ci.chunk_start_offset.to_bytes(8, "little"))  # the index's chunk_start_offset
+    for bad in (2**63 + 5, 2**40):
+        data[pos : pos + 8] = bad.to_bytes(8, "little")
+        (tmp_path / "bad.mcap").write_bytes(bytes(data))
+        with pytest.raises(RecordingDamagedError):
+            list(read_messages(tmp_path / "bad.mcap"))

@@ -174,6 +174,10 @@ def read_messages(path: Path, topics: list[str] | None = None) -> Iterator[Recor
                 _check_chunk_sizes(fh)
             except ChunkTooLargeError as exc:
                 raise RecordingDamagedError(path, n, f"refused: {exc}") from None
+            except (ValueError, OSError, struct.error, OverflowError) as exc:  # an index past the file
+                raise RecordingDamagedError(
+                    path, n, f"a damaged chunk index ({type(exc).__name__})"
+                ) from None
             reader = SeekingReader(fh, validate_crcs=True)
             try:
                 for schema, channel, msg in reader.iter_messages(log_time_order=True):
