@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -196,6 +197,10 @@ class URArm:
             dashboard = dashboard_client.DashboardClient(cfg.host)
         self.control, self.receive, self.io, self.dashboard = control, receive, io, dashboard
         self._sleep = sleep
+        # Motion calls and the halt, one at a time: a halt from the deadman thread never interleaves with a
+        # moveL being sent. The service bounds how long it waits for a halt (service.HALT_TIMEOUT_S).
+        self._rtde = threading.Lock()
+        self._braked = False  # halted since the last moveL: a second halt (the service's) sends nothing
         self._arm_watchdog()
 
     def _arm_watchdog(self) -> None:
@@ -208,7 +213,8 @@ class URArm:
     def keepalive(self) -> None:
         """Kick the robot-side watchdog (called from the controller's loop and every safe point)."""
         if self.cfg.watchdog_hz > 0:
-            self.control.kickWatchdog()
+            with self._rtde:
+                self.control.kickWatchdog()
 
     def estimate_s(
         self, T_base_grasp: np.ndarray, radius_m: float, approach_speed_m_s: float | None
@@ -223,9 +229,11 @@ class URArm:
         reason = should_stop()
         if reason is not None:
             return reason
-        if not self.control.moveL(pose, speed, self.spec.accel_m_s2, True):
-            return "rejected_by_controller"
-        while self.control.getAsyncOperationProgress() >= 0:  # < 0: the move has finished
+        with self._rtde:
+            if not self.control.moveL(pose, speed, self.spec.accel_m_s2, True):
+                return "rejected_by_controller"
+            self._braked = False
+        while self._progress() >= 0:  # < 0: the move has finished
             self.keepalive()
             reason = should_stop()
             if reason is not None:
@@ -236,12 +244,22 @@ class URArm:
             self._sleep(SAFE_POINT_S / 5)
         return None
 
+    def _progress(self) -> float:
+        with self._rtde:
+            return self.control.getAsyncOperationProgress()
+
     def halt(self, reason: str) -> None:
-        if reason == "deadman" and hasattr(self.control, "triggerProtectiveStop"):
-            self.control.triggerProtectiveStop()
-        else:
-            self.control.stopL(self.cfg.stop_decel_m_s2)
-        self.control.stopScript()
+        """Brake and end the control script: serialised with the motion calls (``_rtde``); once per
+        move (the pick's own safe point and the service's deadman thread may both ask)."""
+        with self._rtde:
+            if self._braked:
+                return
+            self._braked = True
+            if reason == "deadman" and hasattr(self.control, "triggerProtectiveStop"):
+                self.control.triggerProtectiveStop()
+            else:
+                self.control.stopL(self.cfg.stop_decel_m_s2)
+            self.control.stopScript()
 
     def _grip(self, on: bool) -> None:
         self.io.setStandardDigitalOut(self.cfg.gripper_output, on)

@@ -48,8 +48,22 @@ class Source(StrEnum):
     OTHER = "other"  # anything else under the topic: a wildcard put, an unknown suffix
 
 
+# Reasons the service gives beyond the state machine's (issue 41), each defined once here:
+STALE_AT_START = (
+    "stale_at_start"  # fresh at receipt, but stale (or superseded, or disarmed) when it would move
+)
+STATE_NOT_SAVED = "state_not_saved"  # the safety state could not be made durable: no pick starts
+HALT_TIMEOUT = (
+    "halt_timeout"  # the arm's halt call did not return in time: disarmed (the arm's state is unknown)
+)
+STALE_HEARTBEAT = (
+    "stale_heartbeat"  # a plain heartbeat sent too long ago (or ahead of our clock): keeps nothing alive
+)
+STALE_REARM = "stale_rearm"  # a re-arm sent too long ago (a replay) or ahead of our clock
+REARM_BEFORE_DISARM = "rearm_before_disarm"  # a re-arm sent before the disarm it would answer
+
 # How a pick may end that leaves the arm in a state nobody vouched for: it stays disarmed.
-DISARMING_REASONS = frozenset({"deadman", "protective_stop", "emergency_stop", "driver_error"})
+DISARMING_REASONS = frozenset({"deadman", "protective_stop", "emergency_stop", "driver_error", HALT_TIMEOUT})
 
 
 @dataclass(frozen=True)
@@ -89,6 +103,12 @@ class ArmSafety:
         self._recovering = False  # a ``recover`` decision is out; only its report can re-arm
         self.commander_epoch = 0  # the epoch of the command being picked: only its heartbeats count
         self.counts: Counter[str] = Counter()
+
+    def disarm(self, reason: str) -> None:
+        """The service disarms (its halt did not return in time): a pick in flight stops at its next
+        safe point, and only a re-arm re-arms."""
+        if self.state is not State.DISARMED:
+            self._disarm(reason)
 
     def restore(self, disarmed_by: str) -> None:
         """Start disarmed (a previous life ended mid-pick or disarmed): only a re-arm leaves it."""

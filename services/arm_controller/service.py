@@ -1,12 +1,9 @@
 from __future__ import annotations
 
-import json
 import logging
-import os
 import threading
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 from proto import codec
 from proto.v1 import keys
@@ -14,48 +11,34 @@ from proto.v1 import messages as m
 from services.arm_controller.arm import SAFE_POINT_S, ArmController, make_arm
 from services.arm_controller.commands import CommandGate, command_sent_ns
 from services.arm_controller.config import ArmControllerConfig
-from services.arm_controller.safety import ArmSafety, Source, State, heartbeat_source
+from services.arm_controller.safety import (
+    HALT_TIMEOUT,
+    REARM_BEFORE_DISARM,
+    STALE_AT_START,
+    STALE_HEARTBEAT,
+    STALE_REARM,
+    STATE_NOT_SAVED,
+    ArmSafety,
+    Source,
+    State,
+    heartbeat_source,
+)
+from services.arm_controller.state_file import STATE_FILE, SafetyStateFile
 from services.runtime.bus import Bus
+from services.runtime.config import ConfigError
+from services.runtime.freshness import age_verdict
 from services.runtime.service import Incoming, Service
 
 log = logging.getLogger(__name__)
 
+__all__ = ["COMMAND_INBOX", "HALT_TIMEOUT_S", "STATE_FILE", "ArmControllerService"]
+
 # Commands waiting for the loop: more than this while the loop is busy means a runaway sender; the
 # oldest are pushed out and answered ``rejected``/``inbox_full`` (never run late).
 COMMAND_INBOX = 16
-STATE_FILE = "arm_safety.json"  # in ``state_dir``
-
-
-class SafetyStateFile:
-    """The safety state on disk, written (atomically, synced) on every change: what a restarted
-    controller needs to start safe. A missing file is a first start; an unreadable one starts disarmed."""
-
-    def __init__(self, state_dir: str) -> None:
-        self.path = Path(state_dir) / STATE_FILE
-        self._last: dict | None = None
-
-    def load(self) -> dict | None:
-        if not self.path.exists():
-            return None
-        try:
-            data = json.loads(self.path.read_text())
-            if not isinstance(data, dict):
-                raise ValueError("not a JSON object")
-            return data
-        except (OSError, ValueError) as exc:
-            return {"state": "disarmed", "disarmed_by": "state_unreadable", "error": str(exc)}
-
-    def save(self, data: dict) -> None:
-        if data == self._last:
-            return
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_suffix(".tmp")
-        with open(tmp, "w") as fh:
-            fh.write(json.dumps(data))
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, self.path)
-        self._last = data
+# The longest the service waits for the arm's halt call (it runs on a worker thread): past it the arm is
+# marked disarmed (``halt_timeout``) and the robot-side watchdog is what stops it.
+HALT_TIMEOUT_S = 0.2
 
 
 class ArmControllerService(Service):
@@ -87,14 +70,30 @@ class ArmControllerService(Service):
         bus: Bus | None = None,
         arm: ArmController | None = None,
         clock: Callable[[], float] = time.monotonic,
+        wall_ns: Callable[[], int] = time.time_ns,
+        halt_timeout_s: float = HALT_TIMEOUT_S,
     ) -> None:
+        if cfg.arm == "ur" and not cfg.state_dir:
+            raise ConfigError(
+                'arm_controller: arm = "ur" needs state_dir (where the safety state survives a crash, '
+                "e.g. /var/lib/pomona/arm_controller): without it a controller killed mid-pick restarts armed"
+            )
         super().__init__(cfg.common, bus)
         self.cfg = cfg
         self.arm = arm
         self._clock = clock
+        self._wall_ns = wall_ns  # the wall clock commands are aged against (tests step it)
+        self.halt_timeout_s = halt_timeout_s
         self.safety = ArmSafety(cfg.deadman_s, clock())
         # The state machine is shared by the loop, Zenoh's thread (heartbeats) and the deadman thread.
         self._lock = threading.RLock()
+        # State saves, one at a time, each of a snapshot taken under ``_lock`` (never held while writing):
+        # order ``_save_lock`` then ``_lock``, never the other way round.
+        self._save_lock = threading.Lock()
+        self.save_failed = False  # the last save failed: no pick starts until one succeeds
+        self.disarmed_at_ns = 0  # wall clock of the current disarm (0: armed); a re-arm must be later
+        self._halt_worker: threading.Thread | None = None
+        self._halted_this_pick = False
         self.gate = CommandGate(
             self.robot, self.camera, cfg.max_command_age_s, cfg.max_clock_skew_s, cfg.workspace, cfg.spec
         )
@@ -123,6 +122,9 @@ class ArmControllerService(Service):
             return
         self.safety.restore(why)
         self.restored_disarmed = why
+        at = data.get("disarmed_at_ns")
+        # Not known (an older file, a pick cut short): the restart itself; a re-arm sent before it is refused.
+        self.disarmed_at_ns = at if isinstance(at, int) and why != "restarted_mid_pick" else self._wall_ns()
         last = (
             f"ended mid-pick (command {data.get('command')})"
             if why == "restarted_mid_pick"
@@ -132,23 +134,39 @@ class ArmControllerService(Service):
             "starting DISARMED: the last life %s (%s); check the arm, then `pomona arm rearm`", last, why
         )
 
-    def _persist(self) -> None:
-        """Write the safety state (on the calling thread; a file, never the bus). Under ``_lock``."""
-        if self.state_file is None:
-            return
+    def _snapshot(self) -> dict:
+        """The state to save (under ``_lock``); notes when a disarm began."""
+        if self.safety.state is State.DISARMED:
+            self.disarmed_at_ns = self.disarmed_at_ns or self._wall_ns()
+        else:
+            self.disarmed_at_ns = 0
         cmd = self._picking or self._started
-        data = {
+        return {
             "state": str(self.safety.state),
             "picking": self.safety.picking,
             "disarmed_by": self.safety.disarmed_by,
+            "disarmed_at_ns": self.disarmed_at_ns,
             "command": [cmd.header.epoch, cmd.command_id] if cmd is not None else None,
             "newest_command": list(self.gate.newest),
         }
-        try:
-            self.state_file.save(data)
-        except OSError:  # a full or read-only disk must not stop the arm from stopping: say so loudly
-            self.metrics.bad("state_not_saved")
-            log.exception("could not save the safety state to %s", self.state_file.path)
+
+    def _persist(self) -> bool:
+        """Save the safety state (a file, never the bus); True when it is durable. Never under ``_lock``:
+        a slow disk holds only other saves, never a heartbeat, a safe point or a halt."""
+        with self._save_lock:
+            with self._lock:
+                data = self._snapshot()
+            if self.state_file is None:
+                return True
+            try:
+                self.state_file.save(data)
+            except OSError:  # a full or read-only disk: no pick starts until a save works again
+                self.save_failed = True
+                self.metrics.bad(STATE_NOT_SAVED)
+                log.exception("could not save the safety state to %s", self.state_file.path)
+                return False
+            self.save_failed = False
+            return True
 
     @property
     def disarmed(self) -> bool:
@@ -191,42 +209,71 @@ class ArmControllerService(Service):
         """Tick the state machine between the loop's safe points; on a deadman stop, halt the arm from
         here (never behind a put: this thread publishes nothing)."""
         while not self.stop_event.wait(SAFE_POINT_S / 2):
-            if self._tick() == "deadman":
-                self._halt("deadman")
+            self._tick()
 
     def _halt(self, reason: str) -> None:
+        """The one halt path (the deadman thread's and every safe point's): once per pick, the arm's
+        ``halt`` on a worker thread, waited for at most ``halt_timeout_s``. A halt that does not return
+        in time (a hung driver, a motion call holding the arm's lock) leaves the arm disarmed
+        (``halt_timeout``); the robot-side watchdog stops it when the kicks stop."""
         halt = getattr(self.arm, "halt", None)
-        if halt is None:
+        if halt is None or self._halted_this_pick:
             return
-        try:
-            halt(reason)
-        except Exception:  # the pick's own safe point stops it too; a robot-side watchdog backs both
-            log.exception("halting the arm (%s) failed", reason)
+        self._halted_this_pick = True
+
+        def run() -> None:
+            try:
+                halt(reason)
+            except Exception:  # the pick's own safe point stops it too; a robot-side watchdog backs both
+                log.exception("halting the arm (%s) failed", reason)
+
+        worker = self._halt_worker
+        if worker is None or not worker.is_alive():  # never a second one behind a halt still stuck
+            worker = self._halt_worker = threading.Thread(target=run, name="halt", daemon=True)
+            worker.start()
+            worker.join(self.halt_timeout_s)
+        if worker.is_alive():
+            with self._lock:
+                self.safety.disarm(HALT_TIMEOUT)
+            self.metrics.drop(HALT_TIMEOUT)
+            log.error(
+                "halting the arm (%s) did not return within %.2f s: disarmed; the robot-side watchdog "
+                "stops it", reason, self.halt_timeout_s,
+            )  # fmt: skip
+            self._persist()
 
     def _tick(self) -> str | None:
-        """Ask the state machine at a safe point (either thread): None to go on, else why to stop. The
-        deadman is counted and logged once, by the thread that saw it fire."""
+        """Ask the state machine at a safe point (either thread): None to go on, else why to stop, after
+        halting the arm. The deadman is counted and logged once, by the thread that saw it fire: it
+        halts first and persists after (a slow disk never delays the halt)."""
         with self._lock:
             was = self.safety.state
             d = self.safety.on_tick(self._clock())
-            if d.action != "stop":
-                return None
-            if was is State.EXECUTING and d.reason == "deadman":
+            fired = d.action == "stop" and was is State.EXECUTING and d.reason == "deadman"
+            if fired:
                 self.deadman_stops.append(self._clock())
-                self.metrics.drop("deadman")
-                self._persist()
-                log.error(
-                    "deadman: nothing from the pose consumer for %.1f s while moving: arm stopped and "
-                    "disarmed until `pomona arm rearm`",
-                    self._clock() - self.safety.last_heard_s,
-                )
-            return d.reason
+        if d.action != "stop":
+            return None
+        self._halt(d.reason)
+        if fired:
+            self.metrics.drop("deadman")
+            log.error(
+                "deadman: nothing from the pose consumer for %.1f s while moving: arm stopped and "
+                "disarmed until `pomona arm rearm`",
+                self._clock() - self.safety.last_heard_s,
+            )
+            self._persist()
+        return d.reason
 
     def _heartbeat_at_receipt(self, hb: m.ArmHeartbeat, key: str, recv_ns: int) -> bool:
         """On Zenoh's thread: a plain heartbeat is timed here, at receipt, and never queued behind the
         loop. Anything else under the topic (re-arms, bad keys) goes to the loop."""
         if hb.rearm or heartbeat_source(key, self.robot) is not Source.HEARTBEAT:
             return False
+        age_s = (recv_ns - hb.header.stamp_ns) / 1e9
+        if age_verdict(age_s, self.cfg.max_command_age_s, self.cfg.max_clock_skew_s) is not None:
+            self.metrics.bad(STALE_HEARTBEAT)  # a replayed or held-up heartbeat is no proof of life
+            return True
         with self._lock:
             d = self.safety.on_heartbeat(Source.HEARTBEAT, False, self._clock(), hb.header.epoch)
         if d.action == "refuse":
@@ -267,7 +314,13 @@ class ArmControllerService(Service):
             d = self.safety.on_command(self._clock(), cmd.header.epoch) if why is None else None
             if d is not None and d.action == "start":
                 self._started = cmd
+        # The pick starts only once "executing" is durable: a crash after the motion began finds it.
+        if not self._persist() and d is not None and d.action == "start":
+            with self._lock:
+                self._started = None
+                self.safety.on_pick_done(STATE_NOT_SAVED)
             self._persist()
+            why = STATE_NOT_SAVED
         if why is not None:
             self.metrics.drop(why)
             age_s = (recv_ns - command_sent_ns(cmd)) / 1e9
@@ -293,10 +346,15 @@ class ArmControllerService(Service):
 
     def _on_heartbeat(self, hb: m.ArmHeartbeat, key: str, recv_ns: int) -> None:
         """Re-arms and refused heartbeats, on the loop (plain ones: :meth:`_heartbeat_at_receipt`)."""
+        source = heartbeat_source(key, self.robot)
+        if source is Source.REARM and hb.rearm:
+            why = self._rearm_verdict(hb, recv_ns)
+            if why is not None:
+                self.metrics.bad(why)
+                log.warning("re-arm by %s refused: %s", hb.sender, why)
+                return
         with self._lock:
-            d = self.safety.on_heartbeat(
-                heartbeat_source(key, self.robot), hb.rearm, self._clock(), hb.header.epoch
-            )
+            d = self.safety.on_heartbeat(source, hb.rearm, self._clock(), hb.header.epoch)
         if d.action == "recover":
             self._recover(hb.sender)
         elif d.action == "refuse":
@@ -305,6 +363,17 @@ class ArmControllerService(Service):
                 return
             self.metrics.bad(d.reason)  # a heartbeat nobody should send: PomonaBadMessages
             log.warning("heartbeat from %s on %s refused: %s", hb.sender, key, d.reason)
+
+    def _rearm_verdict(self, hb: m.ArmHeartbeat, recv_ns: int) -> str | None:
+        """A re-arm is aged like a command, and answers one disarm: it must be sent after it began
+        (``disarmed_at_ns``). A replayed or held-up re-arm is refused, never obeyed."""
+        age_s = (recv_ns - hb.header.stamp_ns) / 1e9
+        if age_verdict(age_s, self.cfg.max_command_age_s, self.cfg.max_clock_skew_s) is not None:
+            return STALE_REARM
+        with self._lock:
+            if self.safety.state is State.DISARMED and hb.header.stamp_ns <= self.disarmed_at_ns:
+                return REARM_BEFORE_DISARM
+        return None
 
     def _recover(self, sender: str) -> None:
         """The operator re-armed: make the arm ready (an arm without ``recover``, the simulated one, is)."""
@@ -318,7 +387,7 @@ class ArmControllerService(Service):
                 why = type(exc).__name__
         with self._lock:
             d = self.safety.on_recovered(why is None, self._clock())
-            self._persist()
+        self._persist()
         if why is None:
             log.warning("re-armed by %s", sender)
         else:
@@ -338,6 +407,7 @@ class ArmControllerService(Service):
         self._keepalive()  # a pick is many safe points: the watchdog sees the loop alive throughout
         self.drain_inbox()  # commands (rejected busy) and re-arms that came during the pick
         if self.stop_event.is_set():
+            self._halt("stopped")
             return "stopped"
         return self._tick()
 
@@ -348,13 +418,34 @@ class ArmControllerService(Service):
         if cmd is not None:
             self._pick(cmd)
 
+    def _stale_at_start(self, cmd: m.ArmCommand) -> bool:
+        """Checked again when the motion would start (after the inbox and the status puts): the command
+        is still fresh, still the newest of its commander (epoch), the arm still executing it, and its
+        state durable."""
+        age_s = (self._wall_ns() - command_sent_ns(cmd)) / 1e9
+        with self._lock:
+            current = (
+                self.safety.state is State.EXECUTING
+                and self.safety.commander_epoch == cmd.header.epoch
+                and self.gate.newest == (cmd.header.epoch, cmd.command_id)
+            )
+        fresh = age_verdict(age_s, self.cfg.max_command_age_s, self.cfg.max_clock_skew_s) is None
+        return not (fresh and current and not self.save_failed)
+
     def _pick(self, cmd: m.ArmCommand) -> None:
         self.metrics.in_progress.labels(self.name, self.instance).inc()
         t0 = time.perf_counter()
         reason = "driver_error"
         self._picking = cmd
+        self._halted_this_pick = False
         try:
             self._status(cmd, "executing")
+            if self._stale_at_start(cmd):
+                reason = STALE_AT_START
+                self.metrics.drop(STALE_AT_START)
+                log.warning("command %d refused at its start: %s", cmd.command_id, STALE_AT_START)
+                self._status(cmd, "rejected", STALE_AT_START)
+                return
             result = self.arm.pick(cmd.T_base_grasp, cmd.radius_m, self.should_stop, cmd.approach_speed_m_s)
             reason = "" if result.success else result.reason
             self._status(cmd, "succeeded" if result.success else "failed", result.reason, result.duration_s)
@@ -365,7 +456,7 @@ class ArmControllerService(Service):
             with self._lock:
                 self.safety.on_pick_done(reason)
                 self._picking = None
-                self._persist()
+            self._persist()
             if self.disarmed and self.safety.disarmed_by != "deadman":
                 log.error("pick %d ended in %s: disarmed until `pomona arm rearm`", cmd.command_id, reason)
             self.metrics.in_progress.labels(self.name, self.instance).dec()
