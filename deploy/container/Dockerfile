@@ -13,7 +13,10 @@ RUN apt-get update \
     && apt-get install -y --no-install-recommends libusb-1.0-0 libgomp1 libgl1 \
     && rm -rf /var/lib/apt/lists/*
 
-RUN useradd --system --uid 10001 --create-home --home-dir /var/lib/pomona pomona
+RUN useradd --system --uid 10001 --create-home --home-dir /var/lib/pomona pomona \
+    && install -d -o pomona -g pomona /var/lib/pomona/arm_controller
+# /var/lib/pomona/arm_controller: the arm's safety state (compose mounts the named volume arm-state there;
+# a fresh volume takes this folder's owner, so the service can write it).
 
 WORKDIR /opt/pomona
 # README.m[d]: copied when present (pyproject names it as the long description).

@@ -104,6 +104,7 @@ services:
       - --set=common.bus.config_file="/etc/pomona/zenoh/compose/arm_controller.cam0.json5"
       - --set=common.metrics.host="0.0.0.0"
       - --set=common.metrics.port=9106
+      - --set=state_dir="/var/lib/pomona/arm_controller"  # the base file's arm-state volume
 
   monitor:
     <<: *hardened

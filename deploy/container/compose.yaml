@@ -89,6 +89,11 @@ services:
       - --set=common.bus.connect=["tcp/router:7447"]
       - --set=common.metrics.host="0.0.0.0"
       - --set=common.metrics.port=9106
+      # The safety state survives the container (a named volume): killed mid-pick or disarmed, a new
+      # container starts disarmed until `pomona arm rearm` (docs/arm-safety.md).
+      - --set=state_dir="/var/lib/pomona/arm_controller"
+    volumes:
+      - arm-state:/var/lib/pomona/arm_controller
 
   monitor:
     <<: *pomona
@@ -124,3 +129,6 @@ services:
       - ../grafana/dashboards:/var/lib/grafana/dashboards/pomona:ro
     ports:
       - "127.0.0.1:3000:3000"
+
+volumes:
+  arm-state:  # the arm controller's safety state (state_dir)

@@ -20,6 +20,10 @@ from services.launcher.stages import graph, metrics_port, per_camera, services, 
 REPO = Path(__file__).resolve().parents[2]
 
 ROUTER_PORT = 7447
+# The stage whose safety state must survive a crash (services/arm_controller, ``state_dir``), and where
+# under the log folder it is kept when no ``state_dir`` is given.
+ARM_STAGE = "arm_controller"
+ARM_STATE_FOLDER = "arm-state"
 
 
 @dataclass
@@ -42,6 +46,9 @@ class PipelineOptions:
     sets: dict[str, list[str]] = field(default_factory=dict)  # service -> ["key=value", ...]
     configs: dict[str, str] = field(default_factory=dict)  # service -> TOML path
     log_dir: Path = Path("runs/logs")
+    # Where each arm controller keeps its safety state (a folder per instance), so one killed mid-pick
+    # and restarted by the supervisor starts disarmed. None: ``<log_dir>/arm-state``.
+    state_dir: Path | None = None
     robot: str = "harvester1"
     camera: str = "cam0"
     # Issue 21: camera/arm pairs on this box (empty: ``camera`` alone). Every non-scalable stage (camera,
@@ -58,6 +65,9 @@ class PipelineOptions:
 
     def camera_names(self) -> tuple[str, ...]:
         return tuple(self.cameras) or (self.camera,)
+
+    def arm_state_root(self) -> Path:
+        return self.state_dir if self.state_dir is not None else self.log_dir / ARM_STATE_FOLDER
 
 
 class Pipeline:
@@ -132,6 +142,9 @@ class Pipeline:
         ]
         if service in self.opts.configs:
             args += ["--config", self.opts.configs[service]]
+        if service == ARM_STAGE:  # after the config file (its "" is the laptop default), before --set
+            state = (self.opts.arm_state_root() / instance).resolve()
+            args += ["--set", f'state_dir="{state}"']
         for s in [*self.opts.sets.get(service, []), *(extra_sets or [])]:
             args += ["--set", s]
         log_path = self.opts.log_dir / f"{instance}.log"

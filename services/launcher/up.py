@@ -231,6 +231,11 @@ def start_up(r: UpRun, args: argparse.Namespace, expect: dict[str, int], sup_arg
     """Every service, the observers asked for, all live; then the cameras, supervised."""
     pipe, opts = r.pipe, r.pipe.opts
     print(f"starting the pipeline (logs in {opts.log_dir}) ...", flush=True)
+    print(
+        f"the arm's safety state lives in {opts.arm_state_root().resolve()} (killed mid-pick, an arm "
+        "controller restarts disarmed until `pomona arm rearm`)",
+        flush=True,
+    )
     pipe.start_all()
     if not args.no_monitor:
         r.monitor, note = start_monitor(

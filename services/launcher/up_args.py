@@ -56,6 +56,12 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
         "--rate-hz", type=float, default=None, help="camera frame rate (default from its config: 5)"
     )
     p.add_argument("--log-dir", type=Path, default=Path("runs/logs"), help="service logs (default runs/logs)")
+    p.add_argument(
+        "--state-dir",
+        type=Path,
+        default=None,
+        help="the arm controllers' safety state, kept across restarts (default <log-dir>/arm-state)",
+    )
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -203,6 +209,7 @@ def options_from_args(args: argparse.Namespace) -> PipelineOptions:
         sets=sets,
         configs=configs,
         log_dir=args.log_dir,
+        state_dir=getattr(args, "state_dir", None),
         cameras=cameras,
     )
 

@@ -1,7 +1,8 @@
 """An arm controller killed mid-pick (kill -9) under ``pomona up`` comes back disarmed (issue 29).
 
-Real processes: ``pomona up`` (the shipped models, the row of trees, the simulated arm at the shipped
-UR timing in real time) with the arm's safety state in a state dir. Once a pick is executing, the arm
+Real processes: ``pomona up`` with its defaults (the shipped models, the row of trees, the simulated arm
+at the shipped UR timing in real time); no ``state_dir`` is given: the launcher keeps the arm's safety
+state under its run folder (``<log-dir>/arm-state``, issue 41). Once a pick is executing, the arm
 controller is killed with SIGKILL; the launcher restarts it. The new life says why it starts disarmed,
 rejects commands ``disarmed``, and takes commands again only after ``pomona arm rearm``.
 About 60-120 s on 2 busy cores.
@@ -9,6 +10,7 @@ About 60-120 s on 2 busy cores.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -23,6 +25,7 @@ import pytest
 from proto import codec
 from proto.v1 import keys
 from proto.v1 import messages as m
+from services.arm_controller.state_file import STATE_FILE
 from services.runtime.bus import open_bus
 from services.runtime.config import BusConfig
 from tests.integration.conftest import REPO, child_env, free_metrics_offset, free_port, require_models
@@ -48,15 +51,17 @@ def logs_say(log_dir: Path, text: str) -> bool:
 def test_an_arm_controller_killed_mid_pick_restarts_disarmed_until_the_operator_rearms():
     require_models()
     tmp = Path(tempfile.mkdtemp(prefix="pomona-armcrash-"))
-    port, state_dir = free_port(), tmp / "arm-state"
+    port, state_file = free_port(), tmp / "arm-state" / "arm_controller-0" / STATE_FILE
     lines: list[str] = []
     proc = subprocess.Popen(
         [sys.executable, "-m", "services.cli", "up", "--port", str(port),
          "--metrics-offset", str(free_metrics_offset(16000)), "--metrics-port", "0", "--log-dir", str(tmp),
-         "--rate-hz", "3", "--no-monitor", "--set", f'arm_controller.state_dir="{state_dir}"'],
-        cwd=REPO, env=child_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+         "--rate-hz", "3", "--no-monitor"],
+        cwd=REPO, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     threading.Thread(target=lambda: lines.extend(line.strip() for line in proc.stderr), daemon=True).start()
+    said: list[str] = []
+    threading.Thread(target=lambda: said.extend(line.strip() for line in proc.stdout), daemon=True).start()
     endpoint = f"tcp/127.0.0.1:{port}"
     statuses: list[tuple[float, m.ArmStatus]] = []
     bus = None
@@ -67,6 +72,8 @@ def test_an_arm_controller_killed_mid_pick_restarts_disarmed_until_the_operator_
             lambda k, p: statuses.append((time.monotonic(), codec.decode(p, m.ArmStatus))),
         )
         wait_for(lambda: any(s.state == "executing" for _, s in statuses), 240, "a pick executing")
+        assert any(f"safety state lives in {(tmp / 'arm-state').resolve()}" in line for line in said), said
+        assert json.loads(state_file.read_text())["picking"]  # on disk before the motion began
         os.kill(pid_of(port, "arm_controller-0"), signal.SIGKILL)  # mid-pick: the shipped pick takes ~10 s
         t_kill = time.monotonic()
         wait_for(lambda: any("arm_controller-0 restarted" in line for line in lines), 30, "the restart")
@@ -78,7 +85,7 @@ def test_an_arm_controller_killed_mid_pick_restarts_disarmed_until_the_operator_
             90,
             "a disarmed rejection",
         )
-        assert not any(t > t_kill and s.state == "executing" for t, s in statuses)
+        assert not any(t > t_kill and s.state in ("accepted", "executing", "succeeded") for t, s in statuses)
         t_rearm = time.monotonic()
         r = subprocess.run(
             [sys.executable, "-m", "services.cli", "arm", "rearm", "--connect", endpoint],
