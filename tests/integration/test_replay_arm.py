@@ -19,10 +19,12 @@ from proto.v1 import keys
 from proto.v1 import messages as m
 from services.arm_controller.arm import SimulatedArm
 from services.arm_controller.config import ArmControllerConfig, SimArmConfig
-from services.arm_controller.service import ArmControllerService
+from services.arm_controller.safety import REARM_BEFORE_DISARM, STALE_REARM
+from services.arm_controller.service import STATE_FILE, ArmControllerService
 from services.launcher.pipeline import pipeline_running
 from services.launcher.processes import PipelineOptions
 from services.runtime.config import BusConfig, CommonConfig
+from services.runtime.metrics import BAD_MESSAGES
 from tests.integration.conftest import REPO, child_env, free_metrics_offset, free_port, require_models
 
 pytest.importorskip("mcap", reason="the mcap package is needed: pip install -e '.[dev]'")
@@ -65,6 +67,10 @@ def harvest(tmp_path_factory):
         rec = start_recorder(pipe.endpoint, out, summary)
         pipe.start_camera()
         picked = wait_for(lambda: any(s.state == "succeeded" for s in live), timeout_s=150)
+        # The operator re-arms during the recording (the live arm is armed: a no-op there); replayed
+        # with --include-arm beside a disarmed arm it must not re-arm it (issue 41).
+        obs.bus.put(keys.ARM_HEARTBEAT, keys.rearm_key("harvester1", "cam0"), rearm_payload())
+        time.sleep(1.0)  # the recorder has it
         rec.send_signal(signal.SIGTERM)
         report = rec.communicate(timeout=30)[0]
         handle.close()
@@ -73,14 +79,34 @@ def harvest(tmp_path_factory):
     return {"path": out, "tmp": tmp, "live": live}
 
 
+def rearm_payload() -> bytes:
+    hb = m.ArmHeartbeat(
+        header=m.make_header(m.ArmHeartbeat.SCHEMA, "harvester1", "cam0", 1, time.time_ns()),
+        sender="operator-test",
+        seq=1,
+        rearm=True,
+    )
+    return codec.encode(hb)
+
+
 def test_a_recorded_harvest_replayed_beside_a_fresh_arm_executes_no_pick(harvest, router_endpoint):
     recorded = [msg.key for msg in read_messages(harvest["path"])]
+    assert keys.rearm_key("harvester1", "cam0") in recorded
     arm_keys = [k for k in recorded if keys.topic_for_key(k) in (keys.ARM_COMMAND, keys.ARM_HEARTBEAT)]
     n_commands = sum(1 for k in arm_keys if keys.topic_for_key(k) is keys.ARM_COMMAND)
     assert n_commands >= 1 and any(k.endswith("/arm/heartbeat/v1") for k in arm_keys)
     bus_cfg = BusConfig(mode="client", connect=[router_endpoint])
     arm = SimulatedArm(SimArmConfig(time_scale=0.0, success_rate=1.0))
-    svc = ArmControllerService(ArmControllerConfig(common=CommonConfig(bus=bus_cfg)), arm=arm)
+    # The fresh arm starts disarmed (a deadman, now: after the recording), so a replayed re-arm that
+    # were obeyed would show: it must stay disarmed.
+    state_dir = harvest["tmp"] / "arm-state"
+    state_dir.mkdir(exist_ok=True)
+    (state_dir / STATE_FILE).write_text(
+        json.dumps({"state": "disarmed", "disarmed_by": "deadman", "disarmed_at_ns": time.time_ns()})
+    )
+    arm_cfg = ArmControllerConfig(common=CommonConfig(bus=bus_cfg), state_dir=str(state_dir))
+    svc = ArmControllerService(arm_cfg, arm=arm)
+    assert svc.disarmed
     runner = threading.Thread(target=svc.run)
     runner.start()
     # What this controller answers (the recording's own arm statuses are replayed on the same keys).
@@ -130,4 +156,14 @@ def test_a_recorded_harvest_replayed_beside_a_fresh_arm_executes_no_pick(harvest
     assert all(state == "rejected" for _, state, _ in answers), Counter(a[1] for a in answers)
     reasons = Counter(reason for _, _, reason in answers)
     assert set(reasons) <= {"stale", "duplicate"} and reasons["stale"] >= 1, reasons
-    assert not svc.disarmed  # the replayed heartbeats and re-arms changed nothing either
+    assert svc.disarmed, (
+        "a replayed re-arm re-armed the arm"
+    )  # the replayed heartbeats and re-arms changed nothing
+    refused = {
+        r: svc.metrics.registry.get_sample_value(
+            BAD_MESSAGES, {"service": svc.name, "instance": svc.instance, "reason": r}
+        )
+        or 0.0
+        for r in (STALE_REARM, REARM_BEFORE_DISARM)
+    }
+    assert sum(refused.values()) >= 1, refused  # the replayed re-arm was heard, refused and counted
