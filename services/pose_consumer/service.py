@@ -118,6 +118,8 @@ class PoseConsumer(Service):
             return  # a duplicate delivery: already accounted for
         if outcome.found_after_lost:  # counted lost before: an earlier outcome claimed a later id
             self.metrics.bad("frame_found_after_lost")
+        if outcome.overturned_drop:  # a drop notice came first (forged, early): the poses are used
+            self.metrics.bad(mn.EARLY_DROP)
         lat = trail_latency(msg.header, now_ns)
         self.pipeline.clock_skew.set(max(0.0, -lat.e2e_s))
         self.pipeline.e2e.observe(max(0.0, lat.e2e_s))

@@ -53,6 +53,7 @@ class Outcome:
     last_frame_id: int = -1  # a lost range's last id (-1: just ``frame_id``)
     epoch: int = 0
     found_after_lost: bool = False  # this frame had been declared lost: its lost count was taken back
+    overturned_drop: bool = False  # its poses came after a drop notice for it: the drop was taken back
 
     def __post_init__(self) -> None:
         if self.last_frame_id < self.frame_id:
@@ -93,6 +94,9 @@ class _Life:
     # camera's final count says it never sent them.
     ahead: dict = field(default_factory=dict)
     final: bool = False  # the camera said its final count: no id above it exists
+    # Frames resolved by a drop notice (id -> counted key), the newest ``max_drops_kept``: poses that
+    # still come for one overturn it (a drop notice never decides a frame ahead of its poses).
+    drops: dict = field(default_factory=dict)
 
     def take_lost(self, frame_id: int) -> bool:
         for i, (lo, hi) in enumerate(self.lost):
@@ -164,6 +168,8 @@ class FrameLedger:
     # Outcomes arrive slightly out of order (a frame dropped early overtakes one still in flight): ids just
     # below the first one seen are still counted when they come, but never declared lost.
     reorder_window: int = 32
+    max_drops_kept: int = 1024  # per life: drop notices that poses arriving later may still overturn
+    early_drops: int = 0  # drop notices overturned by the frame's poses (forged, or a stage's bug)
     _lives: dict = field(default_factory=dict)  # epoch -> _Life, oldest activity first
     _newest: object = None  # the epoch of the confirmed life created or confirmed last
     _expect_first: int | None = None
@@ -250,6 +256,8 @@ class FrameLedger:
             if not life.confirmed and len(life.held) >= self.max_held:
                 self.refused[mn.UNCONFIRMED_LIFE] += 1
                 return None
+            if outcome == "processed" and frame_id in life.drops:
+                return self._overturn(life, frame_id, key, epoch)
             if frame_id < life.next_unresolved:
                 if life.take_lost(frame_id):
                     # Declared lost, yet here it is: an outcome for a later id came early (a stage's bug,
@@ -269,10 +277,28 @@ class FrameLedger:
             if frame_id in life.done:
                 return None
             life.done.add(frame_id)
-            life.raise_max(frame_id, now)
+            if not (outcome == "dropped" and self.confirm_lives and frame_id > life.camera_high >= 0):
+                life.raise_max(frame_id, now)  # a drop notice above the camera's own count moves nothing
             self._take(life, frame_id, key)
+            if outcome == "dropped":
+                life.drops[frame_id] = key
+                if len(life.drops) > self.max_drops_kept:
+                    del life.drops[next(iter(life.drops))]
             life.advance()
             return Outcome(frame_id, outcome, stage, reason, epoch=epoch)
+
+    def _overturn(self, life: _Life, frame_id: int, key: tuple[str, str, str], epoch: int) -> Outcome:
+        """The poses of a frame a drop notice resolved first: the frame was processed after all."""
+        dropped = life.drops.pop(frame_id)
+        if life.confirmed:
+            self._count(dropped, -1)
+            self._count(key, 1)
+            if frame_id in life.ahead:
+                life.ahead[frame_id] = key
+        else:
+            life.held[frame_id] = key
+        self.early_drops += 1
+        return Outcome(frame_id, key[0], key[1], key[2], epoch=epoch, overturned_drop=True)
 
     def _take(self, life: _Life, frame_id: int, key: tuple[str, str, str]) -> None:
         if life.confirmed:

@@ -106,6 +106,8 @@ BAD_IMAGE = "bad_image"
 TOO_MANY_TOKENS = "too_many_tokens"  # a liveliness token past bounds.MAX_LIVE_TOKENS
 FRAME_ID_JUMP = "frame_id_jump"  # an id implausibly far above its camera life's (ledgers, recorder)
 UNCONFIRMED_LIFE = "unconfirmed_life"  # an outcome for a camera life its camera never confirmed, refused
+# A FrameDropped for a frame whose GraspPoses came after it (forged, or a stage's bug): the poses decide.
+EARLY_DROP = "early_drop"
 TOO_MANY_GAPS = "too_many_gaps"  # a FramesSkipped past a camera life's bound of announced gaps
 
 
