@@ -4,7 +4,7 @@ recoveries, with time passing in between, and checks what must hold after every 
 
 from __future__ import annotations
 
-from hypothesis import given, settings
+from hypothesis import find, given, settings
 from hypothesis import strategies as st
 
 from proto.v1 import keys
@@ -13,8 +13,9 @@ from services.arm_controller.safety import DISARMING_REASONS, ArmSafety, Source,
 DEADMAN_S = 1.0
 
 events = st.one_of(
-    st.tuples(st.just("command")),
-    st.tuples(st.just("heartbeat"), st.sampled_from(list(Source)), st.booleans()),
+    # Two commander lives (epochs 1 and 2): the other life's heartbeats during a pick are refused.
+    st.tuples(st.just("command"), st.sampled_from([1, 2])),
+    st.tuples(st.just("heartbeat"), st.sampled_from(list(Source)), st.booleans(), st.sampled_from([1, 2])),
     st.tuples(st.just("tick")),
     st.tuples(
         st.just("done"),
@@ -28,6 +29,20 @@ steps = st.lists(st.tuples(events, st.floats(0.0, 1.6)), max_size=60)
 @settings(max_examples=400, deadline=None)
 @given(steps)
 def test_the_safety_properties_hold_over_any_sequence(seq):
+    check_sequence(seq)
+
+
+def test_the_property_reaches_the_branches_it_claims():
+    """The strategy does generate each case the property checks (issue 41: it once never sent a wrong
+    epoch); ``find`` fails when no sequence reaches one."""
+    for branch in ("wrong_epoch", "deadman", "recover", "rearm_not_operator", "busy", "disarmed"):
+        find(steps, lambda seq, b=branch: b in check_sequence(seq), settings=settings(max_examples=2000))
+
+
+def check_sequence(seq) -> set[str]:
+    """Run one sequence against the model, asserting every property; returns the branches it reached."""
+    reached: set[str] = set()
+    commander = 0
     now = 0.0
     s = ArmSafety(DEADMAN_S, now)
     heard = now  # the last command or plain heartbeat without rearm: what the deadman may count
@@ -39,35 +54,45 @@ def test_the_safety_properties_hold_over_any_sequence(seq):
         now += dt
         before = s.state
         if event == "command":
-            d = s.on_command(now)
-            heard = now
+            (epoch,) = args
+            d = s.on_command(now, epoch)
+            if not picking or epoch == commander:
+                heard = now  # proof of life of its own commander's pick only
             if d.action == "start":
                 assert before is State.IDLE and not picking, "a pick started while busy or disarmed"
                 assert not must_rearm, "a pick started after a stop without a re-arm"
-                picking = True
+                picking, commander = True, epoch
             else:
                 assert d.action == "reject"
                 assert d.reason == ("disarmed" if before is State.DISARMED else "busy")
                 assert before is State.DISARMED or picking
+                reached.add(d.reason)
         elif event == "heartbeat":
-            source, rearm = args
-            d = s.on_heartbeat(source, rearm, now)
+            source, rearm, epoch = args
+            d = s.on_heartbeat(source, rearm, now, epoch)
             assert d.action in ("none", "refuse", "recover")
             if d.action == "recover":
                 assert source is Source.REARM and rearm, "re-armed by something else than the operator"
                 assert before is State.DISARMED and not picking
                 recover_out = True
+                reached.add("recover")
             if source is Source.HEARTBEAT and rearm:
                 plain_rearms += 1
                 assert (d.action, d.reason) == ("refuse", "rearm_not_operator")
+                reached.add("rearm_not_operator")
             if source is Source.HEARTBEAT and not rearm:
-                heard = now
+                if picking and epoch != commander:
+                    assert (d.action, d.reason) == ("refuse", "wrong_epoch"), "another life kept it alive"
+                    reached.add("wrong_epoch")
+                else:
+                    heard = now
             if source is not Source.HEARTBEAT:
                 assert s.last_heard_s == heard, "the re-arm key kept the deadman quiet"
         elif event == "tick":
             d = s.on_tick(now)
             if picking and before is State.EXECUTING and now - heard > DEADMAN_S:
                 assert (d.action, d.reason) == ("stop", "deadman")
+                reached.add("deadman")
             elif picking and before is State.DISARMED:
                 assert d.action == "stop", "a disarmed arm was let go on"
             else:
@@ -95,6 +120,7 @@ def test_the_safety_properties_hold_over_any_sequence(seq):
         assert (s.state is State.EXECUTING) <= picking
         assert (s.state is State.DISARMED) == must_rearm
         assert s.counts["rearm_not_operator"] == plain_rearms
+    return reached
 
 
 def test_a_disarm_leaves_nothing_to_run_later():
