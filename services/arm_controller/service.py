@@ -217,9 +217,10 @@ class ArmControllerService(Service):
         in time (a hung driver, a motion call holding the arm's lock) leaves the arm disarmed
         (``halt_timeout``); the robot-side watchdog stops it when the kicks stop."""
         halt = getattr(self.arm, "halt", None)
-        if halt is None or self._halted_this_pick:
-            return
-        self._halted_this_pick = True
+        with self._lock:  # the deadman thread and a safe point may both get here: one halts
+            if halt is None or self._halted_this_pick:
+                return
+            self._halted_this_pick = True
 
         def run() -> None:
             try:
