@@ -421,14 +421,16 @@ class ArmControllerService(Service):
 
     def _stale_at_start(self, cmd: m.ArmCommand) -> bool:
         """Checked again when the motion would start (after the inbox and the status puts): the command
-        is still fresh, still the newest of its commander (epoch), the arm still executing it, and its
-        state durable."""
-        age_s = (self._wall_ns() - command_sent_ns(cmd)) / 1e9
+        is still fresh, its commander's life (epoch) the picking one and not ahead of our clock, the arm
+        still executing it, and its state durable. (A later command, rejected ``busy`` meanwhile, does
+        not cancel it.)"""
+        now_ns = self._wall_ns()
+        age_s = (now_ns - command_sent_ns(cmd)) / 1e9
         with self._lock:
             current = (
                 self.safety.state is State.EXECUTING
                 and self.safety.commander_epoch == cmd.header.epoch
-                and self.gate.newest == (cmd.header.epoch, cmd.command_id)
+                and 0 < cmd.header.epoch <= now_ns + self.cfg.max_clock_skew_s * 1e9
             )
         fresh = age_verdict(age_s, self.cfg.max_command_age_s, self.cfg.max_clock_skew_s) is None
         return not (fresh and current and not self.save_failed)
