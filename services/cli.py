@@ -90,6 +90,11 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     ),
     (("bench", "pipeline"), "services.offline.bench.pipeline", "end-to-end latency of the running pipeline"),
     (
+        ("bench", "density"),
+        "services.offline.bench.density",
+        "the running pipeline on trees of 5-100 apples: e2e and per-stage p99 against the apples in view",
+    ),
+    (
         ("bench", "boxes"),
         "services.offline.bench.boxes",
         "the pipeline on two network boxes made here (namespaces, veth, tc): fps, e2e, failover",
@@ -147,6 +152,9 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    from services.runtime.parent import die_with_parent
+
+    die_with_parent()  # a router, monitor or recorder pomona up started ends with it
     from services.runtime.graph import PipelineFileError
 
     try:

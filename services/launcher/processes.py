@@ -16,6 +16,7 @@ from pathlib import Path
 
 from services.launcher.ports import listening
 from services.launcher.stages import graph, metrics_port, per_camera, services, source
+from services.runtime.parent import child_env
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -76,7 +77,8 @@ class Pipeline:
         self.endpoint = f"tcp/127.0.0.1:{opts.router_port}"
         self.router: subprocess.Popen | None = None
         self.procs: list[ServiceProcess] = []
-        self.env = dict(os.environ, PYTHONUNBUFFERED="1")
+        # Every child ends with this launcher, however it ends (services.runtime.parent).
+        self.env = child_env(dict(os.environ, PYTHONUNBUFFERED="1"))
         self.env["PYTHONPATH"] = str(REPO) + os.pathsep + self.env.get("PYTHONPATH", "")
         # A ROS 2 node a stage starts (the DDS camera, the bridge) discovers this box's nodes only,
         # unless the deployment says otherwise (its environment, or the camera's ros2.discovery_range).

@@ -3,7 +3,7 @@
 Each table sits between ``<!-- results:NAME -->`` and ``<!-- /results:NAME -->`` in the document; the
 text around them is left as it is. The JSON is the committed output of the command named above each
 table (``docs/recognition/leg6_int8/*.json``: ``models/dasnet_figures.sh``; ``docs/bench/eval_sizing.json``:
-``pomona eval sizing``), so a figure in the table is always one a command produced; ``--check`` (and
+``pomona eval sizing``; ``docs/bench/density.json``: ``pomona bench density``), so a figure in the table is always one a command produced; ``--check`` (and
 ``tests/test_results_doc.py``) fails when the document and the JSON disagree.
 """
 
@@ -21,6 +21,7 @@ REPO = Path(__file__).resolve().parents[2]
 DOC = REPO / "docs" / "results.md"
 RECOGNITION_DIR = REPO / "docs" / "recognition" / "leg6_int8"
 SIZING_JSON = REPO / "docs" / "bench" / "eval_sizing.json"
+DENSITY_JSON = REPO / "docs" / "bench" / "density.json"
 
 
 class ResultsError(ValueError):
@@ -111,9 +112,46 @@ def sizing_table(path: Path = SIZING_JSON) -> list[str]:
     return markdown_table(header, rows)
 
 
+def _density_row(r: dict) -> tuple[str, ...]:
+    e, st = r["e2e_s"], r["stages_s"]
+    stage_ms = " / ".join(f"{1000 * st[s]['p99']:.0f}" if st.get(s) else "-" for s in DENSITY_STAGES)
+    cpu = sum(r["cpu_s_per_frame"].values())
+    return (
+        str(r["n_apples"]),
+        f"{r['grasps_per_frame']:.1f}",
+        *(f"{e[q]:.3f} s" for q in ("p50", "p95", "p99")),
+        stage_ms,
+        f"{cpu:.3f} s",
+        f"{r['over_budget']} of {r['processed']}",
+    )
+
+
+DENSITY_STAGES = ("recognition", "cloud_processing", "grasp_estimation", "pose_consumer", "bus")
+
+
+def density_table(path: Path = DENSITY_JSON) -> list[str]:
+    """One row per tree size of ``pomona bench density``'s JSON."""
+    d = _read(path)
+    rows = [_row(path, "a bench density run", _density_row, r) for r in d.get("runs", [])]
+    if not rows:
+        raise ResultsError(f"{path}: not a bench density result (no runs)")
+    header = (
+        "apples on the tree",
+        "grasps per frame",
+        "e2e p50",
+        "p95",
+        "p99",
+        "stage p99 ms: recognition / cloud / grasp / pose / bus",
+        "CPU per frame, all services",
+        "over 0.32 s",
+    )
+    return markdown_table(header, rows)
+
+
 TABLES: dict[str, Callable[[], list[str]]] = {
     "recognition": recognition_table,
     "sizing": sizing_table,
+    "density": density_table,
 }
 
 

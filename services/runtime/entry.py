@@ -8,6 +8,7 @@ import sys
 
 from services.runtime.config import ConfigError, load_config, parse_set_options
 from services.runtime.logs import setup_logging
+from services.runtime.parent import die_with_parent
 
 # The exit codes every service uses (the supervisor and the systemd units act on them):
 EXIT_CANNOT_START = 2  # configuration, model or start-up error: restarting would fail the same way
@@ -30,6 +31,7 @@ def service_main(service_cls: type, config_cls: type, argv: list[str] | None = N
     )
     p.add_argument("--print-config", action="store_true", help="print the effective config and exit")
     args = p.parse_args(argv)
+    die_with_parent()
     try:
         cfg = load_config(config_cls, args.config or None, parse_set_options(args.set))
     except ConfigError as exc:
