@@ -79,6 +79,6 @@ def test_a_short_row_carries_the_tracker_across_stations(tmp_path):
     )
     # The arm's base rode on the platform: a second life for station 1 (its home there:
     # tests/test_harvest_row.py).
-    arm_logs = "".join(p.read_text() for p in (tmp_path / "logs").rglob("arm_controller*"))
+    arm_logs = "".join(p.read_text() for p in (tmp_path / "logs").rglob("arm_controller*.log"))
     assert arm_logs.count("starting: services.arm_controller") == 2
     assert row_fig["count_errors"]["count_ids"] >= row_fig["counted"]

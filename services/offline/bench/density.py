@@ -4,8 +4,9 @@ default rate. Per N: e2e p50/p95/p99, per-stage p50/p99, CPU seconds per frame p
 the 0.32 s budget, grasps per frame. The paper's budget is per frame, whatever the tree: the goal is an
 e2e p99 at N = 100 within 0.20 s and within 1.5x the p99 at N = 5 (issue 40).
 
-N is the apples on the tree (``orchard_sim.orchard_tree``: clusters, leaves in front of most); the grasps
-per frame say how many the camera saw and the pipeline posed.
+N is the apples in the frame: the paper's benchmark frame (``--scene frame``, default) with N apples instead
+of 5-7, or an orchard tree of N apples (``--scene orchard``: clusters, leaves in front of most, so a small
+tree may show none). The grasps per frame say how many the camera saw and the pipeline posed.
 """
 
 from __future__ import annotations
@@ -33,14 +34,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--frames", type=int, default=60, help="frames per N (default 60)")
     p.add_argument("--warmup", type=int, default=5, help="first frames left out of the latencies (default 5)")
-    p.add_argument("--seed", type=int, default=0, help="the trees' seed (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="the scenes' seed (default 0)")
+    p.add_argument(
+        "--scene",
+        choices=("frame", "orchard"),
+        default="frame",
+        help="frame: the benchmark frame with N apples (default); orchard: an orchard tree of N apples",
+    )
     p.add_argument("--out", type=Path, default=Path("bench-density.json"), help="JSON results")
     p.add_argument("--chart", type=Path, default=None, help="PNG: p99 against N (default next to --out)")
 
 
-def render_tree_frames(n_apples: int, frames: int, seed: int, folder: Path) -> None:
-    """``frames`` views of one orchard tree of ``n_apples`` apples (a parked platform's shaking camera),
-    written as a folder the camera replays (color/, depth/, intrinsics.json)."""
+def render_tree_frames(n_apples: int, frames: int, seed: int, folder: Path, scene: str = "frame") -> None:
+    """``frames`` views of one scene of ``n_apples`` apples (a parked platform's shaking camera), written
+    as a folder the camera replays (color/, depth/, intrinsics.json)."""
     import cv2
     from tqdm import tqdm
 
@@ -48,7 +55,7 @@ def render_tree_frames(n_apples: int, frames: int, seed: int, folder: Path) -> N
     from services.camera_ingest.sources import TreeSource
 
     cfg = SyntheticSourceConfig(
-        mode="tree", scene="orchard", n_apples=[n_apples, n_apples], seed=seed, view_pool=0
+        mode="tree", scene=scene, n_apples=[n_apples, n_apples], seed=seed, view_pool=0
     )
     src = TreeSource(cfg, clock=lambda: 0.0)
     (folder / "color").mkdir(parents=True, exist_ok=True)
@@ -75,7 +82,7 @@ def render_tree_frames(n_apples: int, frames: int, seed: int, folder: Path) -> N
 
 def measure_density(opts, n_apples: int, args: argparse.Namespace, rate_hz: float) -> dict:
     with tempfile.TemporaryDirectory(prefix=f"pomona-density-{n_apples}-") as tmp:
-        render_tree_frames(n_apples, args.frames, args.seed, Path(tmp))
+        render_tree_frames(n_apples, args.frames, args.seed, Path(tmp), args.scene)
         o = copy.deepcopy(opts)
         o.sets.setdefault("camera_ingest", []).extend(
             ['source="folder"', f'folder.path="{Path(tmp).resolve()}"', "folder.preload=true"]
@@ -153,6 +160,7 @@ def run(args: argparse.Namespace) -> int:
     lo, hi = p99[str(min(ns))], p99[str(max(ns))]
     report = {
         "benchmark": "density",
+        "scene": args.scene,
         "rate_hz": rate_hz,
         "frames_per_n": args.frames,
         "budget_s": BUDGET_S,
