@@ -70,15 +70,12 @@ class PoseConsumer(Service):
         self._arm_reasons: set[str] = set()
 
     def setup(self) -> None:
-        # Newest value: poses a busy loop did not get to are worthless once newer ones came (the scene
-        # may have moved, the arm wants the freshest); each one replaced is accounted dropped stale.
-        self.subscribe(
-            keys.GRASPS,
-            keys.GRASPS.any_key(self.robot, self.camera),
-            self._on_grasps,
-            latest=True,
-            on_evicted=self._grasps_replaced,
-        )
+        # Every frame's poses, in order (a FIFO, not the newest value): each is a view for the tracker and
+        # the end of its frame's ledger, which observers (pomona up, the eval) keep too, and a frame the
+        # pose consumer skipped would be processed in theirs and dropped in its own. The stages before it
+        # shed (one latest-value slot each), so poses come no faster than they are made, and one costs
+        # a few ms here (issue 40: the book matched in one numpy pass, the next target chosen on change).
+        self.subscribe(keys.GRASPS, keys.GRASPS.any_key(self.robot, self.camera), self._on_grasps)
         self.subscribe(keys.DROPPED, keys.DROPPED.any_key(self.robot, self.camera), self._on_dropped)
         self.subscribe(keys.ARM_STATUS, keys.ARM_STATUS.any_key(self.robot, self.camera), self._on_status)
         self.subscribe(
@@ -120,13 +117,6 @@ class PoseConsumer(Service):
 
     def _on_camera_status(self, msg: m.CameraStatus, key: str, recv_ns: int) -> None:
         self.ledgers.camera_status(msg)  # one that is refused is counted from the ledger's refusals
-
-    def _grasps_replaced(self, item) -> None:
-        """A frame's poses replaced by a newer frame's before the loop took them: dropped stale."""
-        self.metrics.drop("stale")
-        outcome = self.ledgers.resolve(item.message.header, "dropped", self.name, "stale")
-        if outcome is not None and outcome.found_after_lost:
-            self.metrics.bad("frame_found_after_lost")
 
     def _on_dropped(self, msg: m.FrameDropped, key: str, recv_ns: int) -> None:
         outcome = self.ledgers.resolve(msg.header, "dropped", msg.stage, msg.reason)

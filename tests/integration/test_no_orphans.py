@@ -47,9 +47,18 @@ def alive(pids: list[int]) -> list[int]:
 
 
 def launch(kind: str, tmp_path: Path) -> subprocess.Popen:
-    port, offset = free_port(), free_metrics_offset(24800)
+    port, offset = free_port(), free_metrics_offset(14000)
     if kind == "up":
-        args = ["up", "--no-monitor", "--port", str(port), "--metrics-offset", str(offset)]
+        args = [
+            "up",
+            "--no-monitor",
+            "--port",
+            str(port),
+            "--metrics-offset",
+            str(offset),
+            "--metrics-port",
+            "0",
+        ]
         args += ["--log-dir", str(tmp_path / "logs")]
     else:
         args = ["eval", "harvest", "--trees", "1", "--seconds", "120", "--out", str(tmp_path / "h.json")]
