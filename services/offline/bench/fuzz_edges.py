@@ -38,7 +38,15 @@ class _TimeUp(BaseException):
 
 
 def peak_rss_mb() -> float:
-    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+    """This process's peak RSS (VmHWM: its own memory map's). ``ru_maxrss`` is not: Linux keeps across an
+    exec the high-water mark of the memory the process was forked with, so a fuzzer started from a big
+    parent (a test run) reported the parent's size."""
+    try:
+        with open("/proc/self/status") as f:
+            hwm = next(line for line in f if line.startswith("VmHWM:"))
+        return round(int(hwm.split()[1]) / 1024, 1)
+    except (OSError, StopIteration, ValueError):
+        return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
 
 
 class Edges:
