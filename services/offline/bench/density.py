@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 from services.launcher.up_args import add_common_arguments, options_from_args
-from services.offline.bench.pipeline import measure
+from services.offline.bench.pipeline import measure, render_frames
 from services.runtime.metrics import BUDGET_S
 
 DEFAULT_NS = (5, 25, 50, 100)
@@ -48,36 +48,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def render_tree_frames(n_apples: int, frames: int, seed: int, folder: Path, scene: str = "frame") -> None:
     """``frames`` views of one scene of ``n_apples`` apples (a parked platform's shaking camera), written
     as a folder the camera replays (color/, depth/, intrinsics.json)."""
-    import cv2
-    from tqdm import tqdm
-
     from services.camera_ingest.config import SyntheticSourceConfig
     from services.camera_ingest.sources import TreeSource
 
     cfg = SyntheticSourceConfig(
         mode="tree", scene=scene, n_apples=[n_apples, n_apples], seed=seed, view_pool=0
     )
-    src = TreeSource(cfg, clock=lambda: 0.0)
-    (folder / "color").mkdir(parents=True, exist_ok=True)
-    (folder / "depth").mkdir(parents=True, exist_ok=True)
-    intr = None
-    for k in tqdm(range(frames), desc=f"rendering N={n_apples}", unit="frame", leave=False):
-        raw = src.read()
-        intr = raw.intrinsics
-        cv2.imwrite(str(folder / "color" / f"{k:05d}.png"), cv2.cvtColor(raw.color, cv2.COLOR_RGB2BGR))
-        cv2.imwrite(str(folder / "depth" / f"{k:05d}.png"), raw.depth)
-    (folder / "intrinsics.json").write_text(
-        json.dumps(
-            {
-                "fx": intr.fx,
-                "fy": intr.fy,
-                "cx": intr.cx,
-                "cy": intr.cy,
-                "width": intr.width,
-                "height": intr.height,
-            }
-        )
-    )
+    render_frames(frames, folder, TreeSource(cfg, clock=lambda: 0.0))
 
 
 def measure_density(opts, n_apples: int, args: argparse.Namespace, rate_hz: float) -> dict:

@@ -108,16 +108,18 @@ def scrape_histogram(port: int, name: str) -> tuple[float, float]:
     return total, count
 
 
-def render_frames(n: int, folder: Path | None) -> list[tuple[np.ndarray, np.ndarray, m.CameraIntrinsics]]:
-    """The synthetic camera's first ``n`` frames (its default config: the frames the pipeline sees);
-    written as a replayable folder when ``folder`` is given."""
+def render_frames(
+    n: int, folder: Path | None, source=None
+) -> list[tuple[np.ndarray, np.ndarray, m.CameraIntrinsics]]:
+    """The first ``n`` frames of ``source`` (default: the synthetic camera with its default config, the
+    frames the pipeline sees); written as a replayable folder when ``folder`` is given."""
     import cv2
     from tqdm import tqdm
 
     from services.camera_ingest.config import SyntheticSourceConfig
     from services.camera_ingest.sources import SyntheticSource
 
-    src = SyntheticSource(SyntheticSourceConfig())
+    src = source or SyntheticSource(SyntheticSourceConfig())
     out = []
     if folder is not None:
         (folder / "color").mkdir(parents=True, exist_ok=True)
