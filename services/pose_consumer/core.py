@@ -307,12 +307,16 @@ class TargetBook:
         ]
         if not fresh:
             return None
+        known = self.obstacles(obstacles)  # once for every candidate: the same tree for all of them
+        fresh.sort(key=lambda t: float(np.linalg.norm(t.T_base_grasp[:3, 3])))
         levels = []
         for i, t in enumerate(fresh):
-            level = self.blocked_level(t, obstacles)
+            level = self.blocked_level(t, obstacles, known)
             self.blocked_skips += level > 0 and not t.blocked
             t.blocked = level > 0
-            levels.append((level, float(np.linalg.norm(t.T_base_grasp[:3, 3])), i, t))
+            levels.append((level, i, t))
+            if level == 0 and not c.send_blocked:
+                break  # the nearest clear one: the farther ones need no approach checked (issue 40)
         best = min(levels)
         if best[0] > 0 and not c.send_blocked:
             return None
@@ -322,7 +326,7 @@ class TargetBook:
             if now_s - self._hold_since < c.blocked_hold_s:
                 return None
         self._hold_since = None
-        return best[3]
+        return best[2]
 
     def obstacles(
         self, extra: tuple[np.ndarray, np.ndarray] | None = None
@@ -348,14 +352,20 @@ class TargetBook:
         simulated arm's ``collision``: ``gripper_intrusion_m`` beyond ``max_push_m``)."""
         return self.blocked_level(t, extra) > 0
 
-    def blocked_level(self, t: Target, extra: tuple[np.ndarray, np.ndarray] | None = None) -> int:
+    def blocked_level(
+        self,
+        t: Target,
+        extra: tuple[np.ndarray, np.ndarray] | None = None,
+        known: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    ) -> int:
         """0: the gripper reaches ``t`` clear of its neighbours and of the canopy's occupied voxels
         (``clear_approach``'s pose becomes ``t.T_base_grasp``); 1: blocked by a fruit the book will not
-        pick, or by the canopy; 2: blocked by a queued fruit only (pick that first)."""
+        pick, or by the canopy; 2: blocked by a queued fruit only (pick that first). ``known``: what
+        ``obstacles(extra)`` gives, when the caller already has it."""
         c = self.checks
         if c.max_push_m <= 0 or t.centre_m is None:
             return 0
-        C, R, Q = self.obstacles(extra)
+        C, R, Q = known if known is not None else self.obstacles(extra)
         others = np.linalg.norm(C - t.centre_m, axis=1) > 0.5 * t.radius_m  # not the fruit itself
         pts = None
         if self.occupancy is not None and self.occupancy.cfg.enabled:
