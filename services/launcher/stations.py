@@ -51,9 +51,11 @@ class StationTally:
         }
 
 
-def in_reach(msg: m.GraspPoses, box: WorkspaceConfig | None = None) -> bool:
+DEFAULT_BOX = WorkspaceConfig()
+
+
+def in_reach(msg: m.GraspPoses, box: WorkspaceConfig = DEFAULT_BOX) -> bool:
     """Whether any valid grasp of the frame lies in the arm's box, moved with the platform."""
-    box = box or WorkspaceConfig()
     travel = platform_travel_m(msg.T_base_camera) if msg.T_base_camera is not None else np.zeros(3)
     lo, hi = np.asarray(box.min_xyz_m) + travel, np.asarray(box.max_xyz_m) + travel
     for g in msg.grasps:
