@@ -188,10 +188,10 @@ def support_check(points: np.ndarray, g: GraspEstimate, cfg: SupportConfig, rng:
     new_angles = enough & (replaced | (cfg.orientation == "centre"))
     theta, phi = angles_from_centres(position, c)
     lim = geometry.ANGLE_LIMIT_RAD
-    for j in np.flatnonzero(new_angles):
-        i = rows[j]
-        g.theta_rad[i], g.phi_rad[i] = np.clip(theta[j], -lim, lim), np.clip(phi[j], -lim, lim)
-        g.centre_m[i], g.radius_m[i] = c[j], r[j]
+    turned = rows[new_angles]
+    g.theta_rad[turned] = np.clip(theta[new_angles], -lim, lim)
+    g.phi_rad[turned] = np.clip(phi[new_angles], -lim, lim)
+    g.centre_m[turned], g.radius_m[turned] = c[new_angles], r[new_angles]
     moved = rows[enough]
     g.position_m[moved] = position[enough]
     g.T_camera_grasp[moved] = geometry.T_camera_grasps(
